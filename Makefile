@@ -1,0 +1,37 @@
+# The two commands of the README: `make demo` and `make test`. Both set everything up first.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+# The CPU wheel of PyTorch that lies on this machine's disk; on a GPU machine: make TORCH=torch
+TORCH ?= torch==2.13.0
+SUDO := $(shell [ "$$(id -u)" -eq 0 ] || echo sudo)
+STAMP := $(VENV)/.installed
+DEMO ?= demo
+
+.PHONY: setup demo test lint clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@# open3d needs libusb-1.0 from the system
+	@ldconfig -p | grep -q 'libusb-1.0.so.0' || $(SUDO) apt-get install -y libusb-1.0-0 \
+		|| ($(SUDO) apt-get update && $(SUDO) apt-get install -y libusb-1.0-0)
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet "$(TORCH)"
+	$(BIN)/pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+demo: setup
+	$(BIN)/datagen synth --pipeline synthetic
+	$(BIN)/datagen inspect --pipeline synthetic --check all --json $(DEMO)/inspect.json --preview $(DEMO)/preview.png
+
+test: setup
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -n 2
+
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+clean:
+	rm -rf $(DEMO) .pytest_cache .ruff_cache

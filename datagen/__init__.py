@@ -1,0 +1,18 @@
+"""datagen: SfM scenes -> image pairs with ground-truth overlap boxes -> webdataset shards.
+
+Conventions used throughout the package (and stated again where they matter):
+
+* Pixel coordinates follow COLMAP: ``(0, 0)`` is the top-left *corner* of the top-left pixel, so the
+  centre of pixel ``(col u, row v)`` is at ``(u + 0.5, v + 0.5)``.
+* Poses are ``cam_from_world`` 4x4 matrices (world-to-camera): ``x_cam = R @ x_world + t``.
+  Cameras look down +z, with x to the right and y down.
+* Depth maps are z-depth (distance along the optical axis), float32, ``0`` meaning invalid.
+* Images are handed around as RGB ``uint8`` arrays of shape ``(H, W, 3)``.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("oetr")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0+unknown"

@@ -1,0 +1,203 @@
+"""Synthetic scenes: rendered with open3d, written in the MegaDepth layout, read back as MegaDepth.
+
+``write_synthetic(out, config)`` writes, for every scene ``synthNNN``:
+
+* ``Undistorted_SfM/<scene>/images/<view>.jpg`` (RGB renders),
+* ``Undistorted_SfM/<scene>/sparse/`` (a binary COLMAP model written with pycolmap: PINHOLE
+  cameras, exact poses, sparse points seen in two or more views with exact observations),
+* ``phoenix/S6/zl548/MegaDepth_v1/<scene>/dense0/depths/<view>.h5`` (z-depth, 0 = sky),
+* ``Undistorted_SfM/<scene>/world.json`` (the primitives, so that exact geometry can be rebuilt),
+
+and ``synthetic.json`` at the root last, as the mark of a complete dataset. The same config and
+seed give the same files.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from datagen import __version__
+from datagen.colmap_model import write_model
+from datagen.errors import BadInputError
+from datagen.io import write_depth_h5, write_image
+from datagen.scene import Scene
+from datagen.sources.megadepth import SFM_DIR, MegaDepthSource
+from datagen.synth.cameras import Camera, random_cameras
+from datagen.synth.render import Renderer
+from datagen.synth.textures import TextureBank
+from datagen.synth.world import World, random_world
+
+MARKER = "synthetic.json"
+DEPTH_ROOT = "phoenix/S6/zl548/MegaDepth_v1"
+
+
+@dataclass
+class SynthConfig:
+    """What to render.
+
+    Attributes:
+        scenes, views: number of scenes and of views per scene.
+        seed: master seed; scene ``i`` uses ``(seed, i)``.
+        long_side: long image side in pixels (aspect ratios and orientations vary per view).
+        textures: folder of photos to texture surfaces with; procedural textures when ``None``.
+        supersample: colour rays per pixel side.
+        points_per_view: sparse points seeded from each view (kept if seen by two views or more).
+        distance: camera distance range to the scene focus (world units; log-uniform).
+    """
+
+    scenes: int = 3
+    views: int = 8
+    seed: int = 0
+    long_side: int = 640
+    textures: str | None = None
+    supersample: int = 2
+    points_per_view: int = 400
+    distance: tuple[float, float] = (3.0, 24.0)
+
+    def to_json(self) -> dict:
+        return {**asdict(self), "distance": list(self.distance)}
+
+
+def scene_name(index: int) -> str:
+    return f"synth{index:03d}"
+
+
+def write_synthetic(out: str | Path, config: SynthConfig, progress: bool = True) -> list[str]:
+    """Render and write ``config.scenes`` scenes under ``out``; returns their ids.
+
+    A folder that already holds the same dataset is left as is; one holding a different
+    configuration is refused (``BadInputError``), so nothing written is silently replaced.
+    """
+    out = Path(out)
+    marker = out / MARKER
+    if marker.is_file():
+        existing = json.loads(marker.read_text())
+        if existing["config"] != config.to_json():
+            raise BadInputError(
+                marker,
+                f"holds a synthetic dataset with another configuration ({existing['config']}); choose another folder",
+                "config-mismatch",
+            )
+        return existing["scenes"]
+    ids = [scene_name(i) for i in range(config.scenes)]
+    for i, scene_id in enumerate(tqdm(ids, desc="render scenes", unit="scene", disable=not progress)):
+        _write_scene(out, scene_id, np.random.default_rng([config.seed, i]), config)
+    marker.write_text(json.dumps({"config": config.to_json(), "scenes": ids, "version": __version__}, indent=2))
+    return ids
+
+
+def _write_scene(out: Path, scene_id: str, rng: np.random.Generator, config: SynthConfig) -> None:
+    if config.textures is not None:
+        textures = TextureBank.from_photos(config.textures, 24, rng)
+    else:
+        textures = TextureBank.procedural(12, rng)
+    world = random_world(rng, len(textures))
+    renderer = Renderer(world, textures)
+    cameras = _usable_cameras(rng, world, renderer, config)
+    # Write into temporary folders and rename: an interrupted run leaves no half scene behind.
+    scene_tmp = out / SFM_DIR / f".{scene_id}.tmp"
+    depth_tmp = out / DEPTH_ROOT / f".{scene_id}.tmp"
+    for tmp in (scene_tmp, depth_tmp):
+        shutil.rmtree(tmp, ignore_errors=True)
+    (scene_tmp / "images").mkdir(parents=True)
+    (depth_tmp / "dense0" / "depths").mkdir(parents=True)
+    names, depths = [], []
+    for k, cam in enumerate(cameras):
+        name = f"{scene_id}_{k:04d}.jpg"
+        rgb, depth = renderer.render(cam.K, cam.cam_from_world, cam.width, cam.height, config.supersample, rng)
+        write_image(scene_tmp / "images" / name, rgb)
+        write_depth_h5(depth_tmp / "dense0" / "depths" / f"{Path(name).stem}.h5", depth)
+        names.append(name)
+        depths.append(depth)
+    keypoints, points = _sparse_points(rng, cameras, depths, config.points_per_view)
+    write_model(
+        scene_tmp / "sparse",
+        [(c.K, c.width, c.height) for c in cameras],
+        [(n, c.cam_from_world, kp) for n, c, kp in zip(names, cameras, keypoints, strict=True)],
+        points,
+    )
+    (scene_tmp / "world.json").write_text(json.dumps(world.to_json()))
+    for tmp in (depth_tmp, scene_tmp):
+        final = tmp.with_name(scene_id)
+        shutil.rmtree(final, ignore_errors=True)
+        tmp.rename(final)
+
+
+def _usable_cameras(rng, world: World, renderer: Renderer, config: SynthConfig) -> list[Camera]:
+    """Cameras that see mostly scene (not sky) and are not inside a solid."""
+    boxes = [p.mesh().get_axis_aligned_bounding_box() for p in world.primitives[1:]]
+    cameras: list[Camera] = []
+    while len(cameras) < config.views:
+        (cam,) = random_cameras(rng, world, 1, config.long_side, config.distance)
+        eye = -cam.cam_from_world[:3, :3].T @ cam.cam_from_world[:3, 3]
+        if any(np.all(eye > b.get_min_bound() - 0.3) and np.all(eye < b.get_max_bound() + 0.3) for b in boxes):
+            continue
+        small = np.diag([0.1, 0.1, 1.0]) @ cam.K
+        coverage = (renderer.depth(small, cam.cam_from_world, cam.width // 10, cam.height // 10) > 0).mean()
+        if coverage >= 0.6:
+            cameras.append(cam)
+    return cameras
+
+
+def _sparse_points(rng, cameras: list[Camera], depths: list[np.ndarray], per_view: int, rel_tol: float = 0.005):
+    """Sparse points with exact observations, as an SfM model would hold them.
+
+    Points are seeded at random valid pixels of every view and observed in every view where they
+    project inside the image, in front, and agree with that view's depth within ``rel_tol``.
+    Returns per-view keypoint lists and ``[(xyz, [(view, keypoint index), ...]), ...]`` for points
+    seen at least twice.
+    """
+    seeds = []
+    for cam, depth in zip(cameras, depths, strict=True):
+        v, u = np.nonzero(depth > 0)
+        pick = rng.choice(v.size, size=min(per_view, v.size), replace=False)
+        pix = np.stack([u[pick] + 0.5, v[pick] + 0.5, np.ones(pick.size)], axis=1)
+        cam_pts = (pix @ np.linalg.inv(cam.K).T) * depth[v[pick], u[pick], None]
+        R, t = cam.cam_from_world[:3, :3], cam.cam_from_world[:3, 3]
+        seeds.append((cam_pts - t) @ R)  # world = R^T (x_cam - t)
+    xyz = np.concatenate(seeds)
+    keypoints: list[list[np.ndarray]] = [[] for _ in cameras]
+    tracks: list[list[tuple[int, int]]] = [[] for _ in range(len(xyz))]
+    for j, (cam, depth) in enumerate(zip(cameras, depths, strict=True)):
+        x_cam = xyz @ cam.cam_from_world[:3, :3].T + cam.cam_from_world[:3, 3]
+        z = x_cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (x_cam @ cam.K.T)[:, :2] / z[:, None]
+        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        idx = np.flatnonzero(inside)
+        d = depth[uv[idx, 1].astype(int), uv[idx, 0].astype(int)]
+        visible = idx[(d > 0) & (np.abs(d - z[idx]) < rel_tol * z[idx])]
+        for p in visible:
+            tracks[p].append((j, len(keypoints[j])))
+            keypoints[j].append(uv[p])
+    points = [(xyz[p], tracks[p]) for p in range(len(xyz)) if len(tracks[p]) >= 2]
+    # Observations of dropped points stay as 2D keypoints without a 3D point, as in real models.
+    return [np.array(k).reshape(-1, 2) for k in keypoints], points
+
+
+class SyntheticSource(MegaDepthSource):
+    """Synthetic scenes under ``root``, rendered there first unless already there.
+
+    Reads exactly like :class:`MegaDepthSource` (that is the point). The options are those of
+    :class:`SynthConfig`; with none, an existing dataset is read whatever its configuration.
+    """
+
+    name = "synthetic"
+
+    def __init__(self, root: str | Path, progress: bool = False, **config):
+        root = Path(root)
+        if config or not (root / MARKER).is_file():
+            root.mkdir(parents=True, exist_ok=True)
+            write_synthetic(root, SynthConfig(**config), progress=progress)
+        super().__init__(root)
+
+    def load_scene(self, scene_id: str) -> Scene:
+        scene = super().load_scene(scene_id)
+        scene.source = self.name
+        return scene

@@ -1,0 +1,72 @@
+"""Camera placement for synthetic scenes: many distances, so that overlap scale ratios reach 4+."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from datagen.synth.world import World
+
+# (W, H) choices: landscape and portrait, as in photo collections.
+IMAGE_SHAPES = ((4, 3), (3, 4), (3, 2), (2, 3), (16, 9), (1, 1))
+
+
+@dataclass
+class Camera:
+    """A pinhole camera: ``K`` (3x3), ``cam_from_world`` (4x4), size in pixels."""
+
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    width: int
+    height: int
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0), roll: float = 0.0) -> np.ndarray:
+    """``(4, 4)`` cam_from_world of a camera at ``eye`` looking at ``target`` (x right, y down)."""
+    forward = np.asarray(target, float) - np.asarray(eye, float)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    c, s = np.cos(roll), np.sin(roll)
+    right, down = c * right + s * down, -s * right + c * down
+    R = np.stack([right, down, forward])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ np.asarray(eye, float)
+    return T
+
+
+def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
+    """Pinhole K with square pixels and the principal point at the image centre."""
+    f = width / 2 / np.tan(np.radians(hfov_deg) / 2)
+    return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+
+
+def random_cameras(
+    rng: np.random.Generator, world: World, n: int, long_side: int = 640, distance: tuple[float, float] = (3.0, 24.0)
+) -> list[Camera]:
+    """``n`` cameras around the world's focus, facing it from the open (-y) side.
+
+    Distances are log-uniform in ``distance`` (a ratio of 8 by default) and fields of view vary
+    from 35 to 75 degrees, so the same surface appears at very different scales in different views.
+    """
+    cameras = []
+    focus = np.asarray(world.focus)
+    for _ in range(n):
+        d = float(np.exp(rng.uniform(*np.log(distance))))
+        azimuth = np.radians(rng.uniform(-150, -30))
+        elevation = np.radians(rng.uniform(8, 40))
+        eye = focus + d * np.array(
+            [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+        )
+        eye[2] = max(eye[2], 0.4)
+        target = focus + rng.uniform(-1, 1, 3) * np.array([world.radius * 0.6, world.radius * 0.4, 1.0])
+        target[2] = max(target[2], 0.3)
+        aspect = IMAGE_SHAPES[int(rng.integers(len(IMAGE_SHAPES)))]
+        scale = long_side / max(aspect)
+        width, height = round(aspect[0] * scale), round(aspect[1] * scale)
+        K = intrinsics(width, height, float(rng.uniform(35, 75)))
+        cameras.append(Camera(K, look_at(eye, target, roll=float(rng.normal(0, 0.05))), width, height))
+    return cameras

@@ -1,0 +1,134 @@
+"""The ``datagen`` command line: synth and inspect end to end, and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+
+from datagen.cli import main
+from datagen.io import read_image
+
+
+def test_synth_then_inspect(tmp_path, capsys):
+    out = tmp_path / "syn"
+    assert main(["-q", "synth", "--out", str(out), "--scenes", "1", "--views", "3", "--long-side", "96"]) == 0
+    assert (
+        main(
+            [
+                "inspect",
+                "--source",
+                "synthetic",
+                "--root",
+                str(out),
+                "--check",
+                "all",
+                "--json",
+                str(tmp_path / "r.json"),
+                "--preview",
+                str(tmp_path / "p.png"),
+            ]
+        )
+        == 0
+    )
+    printed = capsys.readouterr().out
+    assert "synth000" in printed and "1 scene(s), 3 views" in printed
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["scenes"][0]["views"] == 3 and report["scenes"][0]["with_depth"] == 3
+    sheet = read_image(tmp_path / "p.png")
+    assert sheet.ndim == 3 and sheet.std() > 0
+
+
+def test_synth_with_photo_textures(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rng = np.random.default_rng(0)
+    import cv2
+
+    for i in range(3):
+        cv2.imwrite(str(photos / f"{i}.jpg"), rng.integers(0, 255, (60, 80, 3), dtype=np.uint8))
+    (photos / "broken.jpg").write_bytes(b"nope")
+    out = tmp_path / "syn"
+    assert (
+        main(
+            [
+                "-q",
+                "synth",
+                "--out",
+                str(out),
+                "--scenes",
+                "1",
+                "--views",
+                "2",
+                "--long-side",
+                "64",
+                "--textures",
+                str(photos),
+            ]
+        )
+        == 0
+    )
+    assert len(list((out / "Undistorted_SfM" / "synth000" / "images").glob("*.jpg"))) == 2
+
+
+def test_inspect_counts_bad_scenes_and_views(synthetic_root, tmp_path, capsys):
+    root = tmp_path / "md"
+    shutil.copytree(synthetic_root, root)
+    first = sorted((root / "Undistorted_SfM" / "synth000" / "images").iterdir())[0]
+    data = first.read_bytes()
+    first.write_bytes(data[: len(data) // 3])  # truncated JPEG
+    for image in (root / "Undistorted_SfM" / "synth001" / "images").iterdir():
+        image.unlink()  # a scene with no usable view
+    assert (
+        main(
+            [
+                "inspect",
+                "--source",
+                "megadepth",
+                "--root",
+                str(root),
+                "--check",
+                "all",
+                "--json",
+                str(tmp_path / "r.json"),
+            ]
+        )
+        == 0
+    )
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["skipped_scenes"] == {"empty-scene": 1}
+    assert report["scenes"][0]["skipped"] == {"truncated-jpeg": 1}
+    assert "1 scene(s) skipped" in capsys.readouterr().out
+
+
+def test_bad_input_is_one_line_and_status_2(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "datagen.cli", "inspect", "--source", "colmap", "--root", str(tmp_path / "missing")],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        f"error: {tmp_path / 'missing'}: COLMAP workspace does not exist or is not a folder"
+    ]
+
+
+def test_console_script_help():
+    datagen = shutil.which("datagen")
+    assert datagen is not None, "the datagen console script is not installed"
+    result = subprocess.run([datagen, "synth", "--help"], capture_output=True, text=True)
+    assert result.returncode == 0 and "--textures" in result.stdout
+
+
+def test_pipeline_settings(tmp_path, monkeypatch, capsys):
+    (tmp_path / "pipelines.yaml").write_text(
+        "tiny:\n  source: synthetic\n  root: syn\n  synth: {scenes: 1, views: 2, long_side: 64}\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    assert main(["-q", "synth", "--pipeline", "tiny"]) == 0
+    assert main(["inspect", "--pipeline", "tiny"]) == 0
+    assert "1 scene(s), 2 views" in capsys.readouterr().out
+    assert main(["inspect", "--pipeline", "nope"]) == 2

@@ -1,0 +1,132 @@
+"""The synthetic renderer and dataset writer against analytic geometry."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from datagen.sources import open_source
+from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.synth.cameras import intrinsics, look_at
+from datagen.synth.render import Renderer
+from datagen.synth.textures import TextureBank
+from datagen.synth.world import Primitive, World
+from oetr.geometry import pixel_centers, project, relative_pose, transform, unproject
+
+PLANE_NORMAL_PITCH = 0.3  # radians; tilted, so that depth varies across the image
+
+
+def _plane_world():
+    plane = Primitive("plane", (200.0, 200.0, 0.0), (0.0, 0.0, 0.0), pitch=PLANE_NORMAL_PITCH)
+    return World([plane]), plane.rotation()[:, 2]
+
+
+def _cameras():
+    K0, K1 = intrinsics(160, 120, 60.0), intrinsics(90, 130, 45.0)
+    T0 = look_at(np.array([1.0, -8.0, 6.0]), np.array([0.5, 0.0, 0.0]))
+    T1 = look_at(np.array([-3.0, -5.0, 3.0]), np.array([0.0, 1.0, 0.5]), roll=0.1)
+    return (K0, T0, 160, 120), (K1, T1, 90, 130)
+
+
+def test_depth_matches_analytic_ray_plane_intersection():
+    world, normal = _plane_world()
+    renderer = Renderer(world, TextureBank.procedural(1, np.random.default_rng(0), size=64))
+    for K, T, w, h in _cameras():
+        depth = renderer.depth(K, T, w, h)
+        # Ray through each pixel centre: o + s * d with d = R^T K^-1 [x, y, 1] (camera z = 1),
+        # so s is the z-depth. Plane: n . X = 0.
+        origin = -T[:3, :3].T @ T[:3, 3]
+        xy = pixel_centers(w, h)
+        d = (np.concatenate([xy, np.ones((h, w, 1))], -1) @ np.linalg.inv(K).T) @ T[:3, :3]
+        s = -(origin @ normal) / (d @ normal)
+        expected = np.where(s > 0, s, 0)
+        assert (depth > 0).mean() > 0.5
+        np.testing.assert_allclose(depth, expected, rtol=2e-5, atol=1e-5)
+
+
+def test_pixel_through_depth_and_pose_lands_on_the_plane_homography():
+    world, normal = _plane_world()
+    renderer = Renderer(world, TextureBank.procedural(1, np.random.default_rng(0), size=64))
+    (K0, T0, w0, h0), (K1, T1, _, _) = _cameras()
+    depth0 = renderer.depth(K0, T0, w0, h0)
+    xy0 = pixel_centers(w0, h0, stride=7)
+    d0 = depth0[xy0[..., 1].astype(int), xy0[..., 0].astype(int)]
+    assert (d0 > 0).all()
+    xy1, z1 = project(transform(relative_pose(T0, T1), unproject(xy0, d0, K0)), K1)
+    # Analytic: the plane n.X = 0 is n0 . x_cam = d0 in camera 0 (n0 = R0 n, d0 = n0 . t0), so
+    # x1 = R x + t = (R + t n0^T / d0) x and H = K1 (R + t n0^T / d0) K0^-1.
+    T01 = relative_pose(T0, T1)
+    n0 = T0[:3, :3] @ normal
+    dist0 = n0 @ T0[:3, 3]
+    H = K1 @ (T01[:3, :3] + np.outer(T01[:3, 3], n0) / dist0) @ np.linalg.inv(K0)
+    ph = np.concatenate([xy0, np.ones((*xy0.shape[:2], 1))], -1) @ H.T
+    expected = ph[..., :2] / ph[..., 2:]
+    assert (z1 > 0).all()
+    assert np.abs(xy1 - expected).max() < 1e-2  # sub-pixel (float32 depth limits it to ~1e-4 px)
+
+
+def test_same_seed_same_files(tmp_path):
+    config = SynthConfig(scenes=1, views=3, seed=3, long_side=128, points_per_view=50)
+    digests = []
+    for run in ("a", "b"):
+        write_synthetic(tmp_path / run, config, progress=False)
+        files = sorted(p for p in (tmp_path / run).rglob("*") if p.is_file())
+        digests.append(
+            {
+                p.relative_to(tmp_path / run).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in files
+                if p.suffix != ".h5"
+            }
+        )  # HDF5 headers hold timestamps
+    assert digests[0] == digests[1]
+    assert any(name.endswith(".jpg") for name in digests[0])
+
+
+def test_other_config_in_same_folder_is_refused(tmp_path):
+    write_synthetic(tmp_path, SynthConfig(scenes=1, views=2, long_side=96, points_per_view=20), progress=False)
+    from datagen.errors import BadInputError
+
+    with pytest.raises(BadInputError, match="another configuration"):
+        write_synthetic(tmp_path, SynthConfig(scenes=1, views=3, long_side=96), progress=False)
+
+
+def test_dataset_reads_back_with_exact_geometry(synthetic_root):
+    source = open_source("synthetic", synthetic_root)
+    assert source.scene_ids() == ["synth000", "synth001"]
+    scene = source.load_scene("synth000")
+    assert scene.source == "synthetic" and len(scene.views) == 5 and scene.has_dense_depth
+    world = World.from_json(json.loads((synthetic_root / "Undistorted_SfM/synth000/world.json").read_text()))
+    # Every sparse observation is the exact projection of its 3D point.
+    xyz = dict(zip(scene.point3D_ids.tolist(), scene.points3D, strict=True))
+    for view in scene.views:
+        pts = np.array([xyz[i] for i in view.point3D_ids])
+        xy, z = project(transform(view.cam_from_world, pts), view.K)
+        assert (z > 0).all()
+        np.testing.assert_allclose(xy, view.keypoints, atol=1e-6)
+        # Depth at the observation agrees with the point's z (to the float32 depth precision).
+        depth = view.load_depth()
+        d = depth[view.keypoints[:, 1].astype(int), view.keypoints[:, 0].astype(int)]
+        assert np.all(np.abs(d - z) < 0.005 * z)
+    assert len(world.primitives) >= 3
+
+
+def test_views_vary_in_size_orientation_and_scale(tmp_path):
+    root = tmp_path / "s"
+    write_synthetic(root, SynthConfig(scenes=1, views=14, seed=1, long_side=160, points_per_view=150), progress=False)
+    scene = open_source("synthetic", root).load_scene("synth000")
+    assert {v.width > v.height for v in scene.views} == {True, False}
+    # Scale ratio of paper Eq. 5 on the boxes of the points two views share: some pairs reach 4.
+    ratios = []
+    pairs, _ = scene.covisibility()
+    for i, j in pairs:
+        a, b = scene.views[i], scene.views[j]
+        common, ia, ib = np.intersect1d(a.point3D_ids, b.point3D_ids, return_indices=True)
+        if len(common) < 10:
+            continue
+        wa, ha = np.ptp(a.keypoints[ia], axis=0)
+        wb, hb = np.ptp(b.keypoints[ib], axis=0)
+        ratios.append(max(wa / wb, wb / wa, ha / hb, hb / ha))
+    assert max(ratios) >= 4
