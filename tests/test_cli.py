@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -117,9 +118,9 @@ def test_bad_input_is_one_line_and_status_2(tmp_path):
 
 
 def test_console_script_help():
-    datagen = shutil.which("datagen")
-    assert datagen is not None, "the datagen console script is not installed"
-    result = subprocess.run([datagen, "synth", "--help"], capture_output=True, text=True)
+    datagen = Path(sys.executable).parent / "datagen"  # installed beside the interpreter running the tests
+    assert datagen.is_file(), "the datagen console script is not installed"
+    result = subprocess.run([str(datagen), "synth", "--help"], capture_output=True, text=True)
     assert result.returncode == 0 and "--textures" in result.stdout
 
 
