@@ -53,19 +53,27 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def source_from_arguments(args: argparse.Namespace):
-    """Build the source named by the flags (or by ``--pipeline``, flags winning)."""
+def source_settings(args: argparse.Namespace) -> tuple[str, str, dict, dict]:
+    """``(source, root, source options, pipeline settings)`` from the flags and ``--pipeline``
+    (flags win). A synthetic pipeline's ``synth`` section becomes the source's options."""
     settings: dict = load_pipeline(args.pipeline, args.pipelines) if args.pipeline else {}
     name = args.source or settings.get("source")
     root = args.root or settings.get("root")
     if name is None or root is None:
         raise SystemExit("error: give --source and --root, or --pipeline NAME")
     options = dict(settings.get("options") or {})
+    if name == "synthetic":
+        options.update(settings.get("synth") or {})
     for flag, owner in SOURCE_OPTION_FLAGS.items():
         value = getattr(args, flag)
         if value is not None and owner == name:
-            options[flag] = value
-    options = {k: v for k, v in options.items() if SOURCE_OPTION_FLAGS.get(k) in (None, name)}
+            options[flag] = str(value) if isinstance(value, Path) else value
+    return name, str(root), options, settings
+
+
+def source_from_arguments(args: argparse.Namespace):
+    """The source named by the flags, and the selected scene ids."""
+    name, root, options, _ = source_settings(args)
     source = open_source(name, root, **options)
     return source, select_scenes(source.scene_ids(), args.scenes, source.root)
 
@@ -123,6 +131,100 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0 if rows else 2
 
 
+BUILD_FLAGS = (
+    "min_overlap",
+    "max_overlap",
+    "overlap_bins",
+    "pairs_per_scene",
+    "candidates_per_pair",
+    "min_covisible",
+    "seed",
+    "exclude",
+    "val_scenes",
+    "max_size",
+    "depth_size",
+    "stride",
+    "depth_tolerance",
+    "min_box",
+    "jpeg_quality",
+    "shard_size",
+)
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from datagen.build import BuildConfig, run_build
+
+    name, root, options, settings = source_settings(args)
+    values = dict(settings.get("build") or {})
+    values.update({k: getattr(args, k) for k in BUILD_FLAGS if getattr(args, k) is not None})
+    out = args.out or settings.get("out")
+    if out is None:
+        raise SystemExit("error: give --out DIR (or a pipeline with an 'out' entry)")
+    config = BuildConfig(source=name, root=root, source_options=options, scenes=args.scenes, **values)
+    manifest = run_build(config, out, workers=args.workers, overwrite=args.overwrite, progress=not args.quiet)
+    _print_build_summary(manifest)
+    shards = ", ".join(f"{split}/ {len(info['shards'])} shard(s)" for split, info in sorted(manifest["splits"].items()))
+    print(f"{manifest['pairs']} pairs in {out} (pairs.jsonl, manifest.json, {shards})")
+    return 0 if manifest["pairs"] else 2
+
+
+def _print_build_summary(manifest: dict) -> None:
+    rows = []
+    for scene, st in manifest["scenes"].items():
+        skipped = {**{f"view:{k}": v for k, v in st["views_skipped"].items()}, **st["pairs_skipped"]}
+        rows.append(
+            {
+                "scene": scene,
+                "split": st["split"],
+                "gt": st["gt"],
+                "views": st["views"],
+                "candidates": st["candidates"],
+                "scored": st["scored"],
+                "in_range": st["in_range"],
+                "pairs": st["pairs"],
+                **{k: st["strata"].get(k, 0) for k in ("[1,2)", "[2,3)", "[3,4)", "[4,inf)")},
+                "skipped": ", ".join(f"{k}={v}" for k, v in skipped.items()) or "-",
+                "seconds": round(sum(st["seconds"].values()), 1),
+            }
+        )
+    _print_rows(rows)
+    if manifest["excluded_scenes"]:
+        print(f"excluded from every split ({manifest['config']['exclude']}): {', '.join(manifest['excluded_scenes'])}")
+    if manifest["skipped_scenes"]:
+        print(f"skipped scenes: {', '.join(f'{k} ({v})' for k, v in manifest['skipped_scenes'].items())}")
+    strata = "  ".join(f"{k}: {v}" for k, v in manifest["strata"].items())
+    print(f"pairs per scale-ratio stratum: {strata}")
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from datagen.show import show
+
+    print(f"{args.n} pairs drawn to {show(args.out, args.n, args.split, args.seed, args.png)}")
+    return 0
+
+
+def cmd_stats(args: argparse.Namespace) -> int:
+    from datagen.stats import plot, read_records, summarize
+
+    records = read_records(args.out)
+    print(summarize(records))
+    if not args.no_plot:
+        print(f"histograms plotted to {plot(records, args.png or args.out / 'stats.png')}")
+    return 0
+
+
+def _print_rows(rows: list[dict]) -> None:
+    if not rows:
+        print("(nothing)")
+        return
+    headers = list(rows[0])
+    cells = [[str(r[h]) for h in headers] for r in rows]
+    widths = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(headers)]
+    print("  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True)))
+    for c in cells:
+        print("  ".join(x.ljust(w) for x, w in zip(c, widths, strict=True)))
+
+
 def _print_table(rows: list[dict]) -> None:
     headers = ["scene", "views", "with_depth", "points3D", "covisible_pairs", "skipped"]
     cells = [
@@ -178,6 +280,75 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preview", type=Path, help="write a contact sheet (images and depth) to this PNG")
     p.add_argument("--preview-scenes", type=int, default=3, help="scenes in the contact sheet (default 3)")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser(
+        "build",
+        help="compute ground-truth overlap boxes and write webdataset shards",
+        description="Turn scenes into image pairs with ground-truth overlap boxes (dense depth "
+        "reprojection, or covisible sparse points), sampled over overlap bins, split into "
+        "train/val (IMC2021 scenes kept out), and written as webdataset shards with "
+        "pairs.jsonl and manifest.json. Re-running resumes; a different configuration into "
+        "the same folder is refused unless --overwrite.",
+    )
+    add_source_arguments(p)
+    p.add_argument("--out", type=Path, help="output folder")
+    g = p.add_argument_group("pairs")
+    g.add_argument("--min-overlap", type=float, help="lowest pair overlap kept (default 0.1, as the paper)")
+    g.add_argument("--max-overlap", type=float, help="highest pair overlap kept (default 0.7)")
+    g.add_argument("--overlap-bins", type=int, help="bins the kept pairs are balanced over (default 6)")
+    g.add_argument("--pairs-per-scene", type=int, help="at most this many pairs per scene (default 200; 0: all)")
+    g.add_argument(
+        "--candidates-per-pair", type=float, help="dense-score at most this many candidates per pair kept (default 4)"
+    )
+    g.add_argument("--min-covisible", type=int, help="candidates share at least this many sparse points (default 10)")
+    g.add_argument("--seed", type=int, help="random seed (default 0); same seed, byte-identical pairs.jsonl")
+    g = p.add_argument_group("splits")
+    g.add_argument(
+        "--exclude",
+        choices=["imc2021", "none"],
+        help="scene list kept out of every split (default: imc2021 for megadepth, none otherwise)",
+    )
+    g.add_argument(
+        "--val-scenes",
+        nargs="*",
+        metavar="ID",
+        help="validation scenes (default: 0015 0022 for megadepth, the last synthetic scene, none for colmap)",
+    )
+    g = p.add_argument_group("labels and storage")
+    g.add_argument("--depth-tolerance", type=float, help="relative depth tolerance of visibility (default 0.02)")
+    g.add_argument(
+        "--stride", type=int, help="labelling grid stride in pixels (default: ~200 samples on the long side)"
+    )
+    g.add_argument("--min-box", type=float, help="boxes smaller than this many pixels are degenerate (default 8)")
+    g.add_argument("--max-size", type=int, help="long side of stored images (default: keep)")
+    g.add_argument("--depth-size", type=int, help="long side of stored float16 depth (default 256)")
+    g.add_argument("--jpeg-quality", type=int, help="JPEG quality of stored images (default 95)")
+    g.add_argument("--shard-size", type=int, help="samples per shard (default 500)")
+    p.add_argument("--workers", type=int, default=1, help="scenes built in parallel (default 1)")
+    p.add_argument("--overwrite", action="store_true", help="replace a build made with another configuration")
+    p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser(
+        "show",
+        help="draw pairs of a build with their boxes",
+        description="Draw random pairs from a build's shards with their ground-truth boxes to a PNG.",
+    )
+    p.add_argument("out", type=Path, help="a build folder")
+    p.add_argument("--n", type=int, default=8, help="pairs to draw (default 8)")
+    p.add_argument("--split", help="only this split")
+    p.add_argument("--seed", type=int, default=0, help="which pairs (default 0)")
+    p.add_argument("--png", type=Path, help="output PNG (default OUT/show.png)")
+    p.set_defaults(func=cmd_show)
+
+    p = sub.add_parser(
+        "stats",
+        help="overlap and scale-ratio histograms of a build",
+        description="Print and plot the overlap and scale-ratio distributions of a build, per split.",
+    )
+    p.add_argument("out", type=Path, help="a build folder")
+    p.add_argument("--png", type=Path, help="output PNG (default OUT/stats.png)")
+    p.add_argument("--no-plot", action="store_true", help="print only")
+    p.set_defaults(func=cmd_stats)
     return parser
 
 

@@ -44,8 +44,9 @@ class SkipCounter:
         logger.log(level, "skipped %s%s", error, suffix)
 
     def add(self, reason: str, n: int = 1) -> None:
-        """Count ``n`` skips without logging (the caller has logged them)."""
-        self.counts[reason] += n
+        """Count ``n`` skips without logging (the caller has logged them or logs a summary)."""
+        if n:
+            self.counts[reason] += n
 
     def update(self, other: SkipCounter | dict[str, int]) -> None:
         self.counts.update(other.counts if isinstance(other, SkipCounter) else other)

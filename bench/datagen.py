@@ -1,0 +1,96 @@
+"""Pair scoring: ours (grid samples, cached depth) vs the naive per-pair full-resolution loop.
+
+The naive loop is the official OETR code's approach: for every pair, read both depth maps and
+reproject every valid pixel at full resolution, in both directions. Both sides here use the same
+visibility test, so the box IoU between them measures what the sampling grid costs in accuracy.
+Then a full scene build, with the time per stage (reading depth, scoring, images, writing).
+
+    python bench/datagen.py [--long-side 960] [--views 10] [--pairs 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+# This script is named like the package it measures: keep its own folder off the import path.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+import numpy as np  # noqa: E402
+
+from datagen.build import BuildConfig, run_build  # noqa: E402
+from datagen.overlap import PairScorer, dense_overlap, sample_depth  # noqa: E402
+from datagen.sources import open_source  # noqa: E402
+from datagen.sources.synthetic import SynthConfig, write_synthetic  # noqa: E402
+from oetr.boxes import box_iou  # noqa: E402
+
+
+def naive_scores(views, pairs, rel_tol):
+    """Per pair: read both depth maps, score every pixel (stride 1)."""
+    out = []
+    for i, j in pairs:
+        d0, d1 = views[i].load_depth(), views[j].load_depth()
+        s0, s1 = sample_depth(d0, views[i].K, 1), sample_depth(d1, views[j].K, 1)
+        out.append(dense_overlap(views[i], views[j], s0, s1, d0, d1, rel_tol))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--long-side", type=int, default=960, help="image long side of the synthetic scene")
+    parser.add_argument("--views", type=int, default=10)
+    parser.add_argument("--pairs", type=int, default=30, help="pairs scored by both methods")
+    parser.add_argument("--data", type=Path, help="an existing synthetic dataset to use instead of rendering one")
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.data or Path(tmp) / "synthetic"
+        if args.data is None:
+            print(f"rendering 1 scene x {args.views} views, long side {args.long_side} ...")
+            write_synthetic(
+                root, SynthConfig(scenes=1, views=args.views, long_side=args.long_side, seed=3), progress=False
+            )
+        source = open_source("synthetic", root)
+        scene = source.load_scene(source.scene_ids()[0])
+        pairs, _ = scene.covisibility()
+        pairs = [tuple(p) for p in pairs[: args.pairs].tolist()]
+        rel_tol = BuildConfig("synthetic", str(root)).depth_tolerance
+
+        start = time.perf_counter()
+        naive = naive_scores(scene.views, pairs, rel_tol)
+        t_naive = time.perf_counter() - start
+        start = time.perf_counter()
+        scorer = PairScorer(scene.views, rel_tol=rel_tol)
+        ours = [scorer.score(i, j) for i, j in pairs]
+        t_ours = time.perf_counter() - start
+
+        ious, gaps = [], []
+        for a, b in zip(naive, ours, strict=True):
+            for box_a, box_b in ((a.box0, b.box0), (a.box1, b.box1)):
+                if box_a is not None and box_b is not None:
+                    ious.append(float(box_iou(box_a, box_b)))
+            gaps += [abs(a.overlap0 - b.overlap0), abs(a.overlap1 - b.overlap1)]
+        w, h = scene.views[0].size
+        print(f"\npair scoring, {len(pairs)} pairs, images ~{w}x{h}, stride {scorer.stride_of(0)} (ours) vs 1 (naive)")
+        print(f"  naive per-pair full resolution: {t_naive:8.3f} s  ({1000 * t_naive / len(pairs):7.1f} ms/pair)")
+        print(f"  ours (grid, cached depth):      {t_ours:8.3f} s  ({1000 * t_ours / len(pairs):7.1f} ms/pair)")
+        print(
+            f"  speed-up: {t_naive / t_ours:.1f}x   box IoU ours vs naive: mean {np.mean(ious):.4f}, "
+            f"min {np.min(ious):.4f}   overlap gap: max {np.max(gaps):.4f}"
+        )
+
+        out = Path(tmp) / "build"
+        start = time.perf_counter()
+        manifest = run_build(BuildConfig("synthetic", str(root), pairs_per_scene=0, val_scenes=[]), out, progress=False)
+        total = time.perf_counter() - start
+        seconds = next(iter(manifest["scenes"].values()))["seconds"]
+        print(f"\nfull scene build: {manifest['pairs']} pairs written in {total:.2f} s")
+        for stage, s in sorted(seconds.items(), key=lambda kv: -kv[1]):
+            print(f"  {stage:14s} {s:7.3f} s  {100 * s / total:5.1f} %")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,123 @@
+"""The pair record and the shard sample layout: the contract between datagen and training.
+
+A **pair record** is one JSON object: a line of ``OUT/pairs.jsonl`` and the ``meta.json`` of the
+shard sample with the same ``key``. A **shard sample** holds::
+
+    <key>.image0.jpg   <key>.image1.jpg     the images as stored (RGB JPEG, maybe resized)
+    <key>.meta.json                          the pair record
+    <key>.depth0.npy   <key>.depth1.npy     z-depth at reduced resolution, float16, 0 = invalid
+                                            (absent when the record's ``gt`` is ``"sparse"``)
+
+Conventions: pixels as COLMAP (``(0, 0)`` = top-left corner of the top-left pixel), boxes xyxy in
+stored-image pixels, ``K0``/``K1`` for the stored images, ``T_0to1`` maps camera-0 coordinates to
+camera-1 coordinates (scene units). A stored depth map of size ``(Wd, Hd)`` for an image of size
+``(W, H)`` has intrinsics ``diag(Wd / W, Hd / H, 1) @ K``; multiply its values by ``depth_unit0``
+(``depth_unit1``) to get scene units (a power of two that keeps float16 in range). Its pixel
+``(xd, yd)`` holds the depth of the source pixel nearest to its centre.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+IMAGE_FIELDS = ("image0.jpg", "image1.jpg")
+DEPTH_FIELDS = ("depth0.npy", "depth1.npy")
+META_FIELD = "meta.json"
+GT_KINDS = ("dense", "sparse")
+SCHEMA_VERSION = 1
+
+REQUIRED_FIELDS = (
+    "key", "scene", "split", "image0", "image1", "size0", "size1", "K0", "K1", "T_0to1",
+    "box0", "box1", "overlap0", "overlap1", "overlap", "scale_ratio", "gt",
+)  # fmt: skip
+
+
+@dataclass
+class PairRecord:
+    """One training/validation pair and its ground truth.
+
+    Attributes:
+        key: unique sample key, no dots (``<scene>__<i>__<j>`` with view indices).
+        scene, split: scene id and ``"train"`` / ``"val"``.
+        image0, image1: image paths relative to the source root.
+        size0, size1: ``[W, H]`` of the images as stored in the shard.
+        K0, K1: ``3x3`` intrinsics of the stored images.
+        T_0to1: ``4x4`` relative pose, camera 0 -> camera 1.
+        box0, box1: ``[x0, y0, x1, y1]`` overlap boxes in stored-image pixels.
+        overlap0, overlap1: share of each image's valid pixels (or sparse points) seen by the other.
+        overlap: ``min(overlap0, overlap1)``.
+        scale_ratio: paper Eq. 5 on the two boxes (>= 1).
+        gt: ``"dense"`` (depth reprojection) or ``"sparse"`` (covisible SfM points).
+        covisible_points: sparse 3D points the two views share (0 when unknown).
+        depth_size0, depth_size1: ``[Wd, Hd]`` of the stored depth maps (``None`` when sparse).
+        depth_unit0, depth_unit1: scene units per stored depth unit.
+        source_size0, source_size1: ``[W, H]`` of the original images.
+        depth_tolerance: relative depth tolerance the labels were computed with.
+        stride: pixel stride of the labelling grid (in original pixels).
+    """
+
+    key: str
+    scene: str
+    split: str
+    image0: str
+    image1: str
+    size0: list[int]
+    size1: list[int]
+    K0: list[list[float]]
+    K1: list[list[float]]
+    T_0to1: list[list[float]]
+    box0: list[float]
+    box1: list[float]
+    overlap0: float
+    overlap1: float
+    overlap: float
+    scale_ratio: float
+    gt: str
+    covisible_points: int = 0
+    depth_size0: list[int] | None = None
+    depth_size1: list[int] | None = None
+    depth_unit0: float = 1.0
+    depth_unit1: float = 1.0
+    source_size0: list[int] = field(default_factory=list)
+    source_size1: list[int] = field(default_factory=list)
+    depth_tolerance: float | None = None
+    stride: int | None = None
+    schema: int = SCHEMA_VERSION
+
+    def to_json(self) -> str:
+        """One line of JSON, keys in a fixed order (byte-identical for identical records)."""
+        return json.dumps(asdict(self), separators=(",", ":"))
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> PairRecord:
+        """Parse and validate a record; raises ``ValueError`` naming the problem."""
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"pair record is not JSON ({e})") from e
+        if not isinstance(data, dict):
+            raise ValueError("pair record is not a JSON object")
+        missing = [name for name in REQUIRED_FIELDS if name not in data]
+        if missing:
+            raise ValueError(f"pair record lacks {', '.join(missing)}")
+        known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
+        record = cls(**known)
+        record.validate()
+        return record
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` when a field is malformed."""
+        if "." in self.key:
+            raise ValueError(f"key {self.key!r} contains a dot")
+        for name in ("box0", "box1"):
+            box = getattr(self, name)
+            if not (isinstance(box, list) and len(box) == 4 and box[0] < box[2] and box[1] < box[3]):
+                raise ValueError(f"{name} {box!r} is not a non-empty [x0, y0, x1, y1] box")
+        for name in ("K0", "K1"):
+            if len(getattr(self, name)) != 3:
+                raise ValueError(f"{name} is not 3x3")
+        if len(self.T_0to1) != 4:
+            raise ValueError("T_0to1 is not 4x4")
+        if self.gt not in GT_KINDS:
+            raise ValueError(f"gt {self.gt!r} is not one of {GT_KINDS}")

@@ -1,0 +1,44 @@
+"""Train/val/excluded scene assignment.
+
+MegaDepth scenes that overlap the IMC2021 / PhotoTourism test data must never reach training
+(glue-factory's clean lists): ``--exclude imc2021`` drops them, and is the default for MegaDepth.
+Validation scenes (MegaDepth-1500's 0015 and 0022 by default) go to the ``val`` split.
+"""
+
+from __future__ import annotations
+
+IMC2021_TEST = ("0008", "0019", "0021", "0024", "0025", "0032", "0063", "1589")
+IMC2021_DROPPED = (
+    "0000", "0002", "0011", "0020", "0033", "0050", "0092", "0103", "0105", "0121", "0133", "0143", "0168",
+    "0176", "0177", "0178", "0209", "0229", "0265", "0349", "0366", "0412", "0430", "0443", "0474", "0494",
+    "0860", "1001", "4541", "5014", "5015", "5016",
+)  # fmt: skip
+MEGADEPTH_VAL = ("0015", "0022")
+EXCLUSION_LISTS = {"imc2021": IMC2021_TEST + IMC2021_DROPPED, "none": ()}
+
+
+def default_exclusion(source: str) -> str:
+    return "imc2021" if source == "megadepth" else "none"
+
+
+def default_val_scenes(source: str, scene_ids: list[str]) -> list[str]:
+    """MegaDepth: 0015 and 0022; synthetic: the last scene (when there are two or more); else none."""
+    if source == "megadepth":
+        return list(MEGADEPTH_VAL)
+    if source == "synthetic" and len(scene_ids) >= 2:
+        return [sorted(scene_ids)[-1]]
+    return []
+
+
+def assign_splits(scene_ids: list[str], exclude: str, val_scenes: list[str]) -> dict[str, str]:
+    """``scene -> "train" | "val" | "excluded"`` for every scene id.
+
+    Raises ``ValueError`` for an unknown exclusion list or a validation scene that is excluded.
+    """
+    if exclude not in EXCLUSION_LISTS:
+        raise ValueError(f"unknown exclusion list {exclude!r}; choose one of {', '.join(EXCLUSION_LISTS)}")
+    excluded = set(EXCLUSION_LISTS[exclude])
+    clash = sorted(excluded & set(val_scenes))
+    if clash:
+        raise ValueError(f"validation scene(s) {', '.join(clash)} are in the {exclude} exclusion list")
+    return {s: "excluded" if s in excluded else "val" if s in set(val_scenes) else "train" for s in sorted(scene_ids)}

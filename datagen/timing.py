@@ -1,0 +1,29 @@
+"""Wall-clock time per stage, to show where a build spends its time."""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+
+
+class StageTimer:
+    """Accumulates seconds per named stage: ``with timer("score"): ...``."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    @contextmanager
+    def __call__(self, stage: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] += time.perf_counter() - start
+
+    def update(self, other: dict[str, float]) -> None:
+        for stage, seconds in other.items():
+            self.seconds[stage] += seconds
+
+    def as_dict(self) -> dict[str, float]:
+        return {stage: round(s, 3) for stage, s in sorted(self.seconds.items())}
