@@ -27,6 +27,9 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(BIN)/datagen synth --pipeline synthetic
 	$(BIN)/datagen inspect --pipeline synthetic --check all --json $(DEMO)/inspect.json --preview $(DEMO)/preview.png
+	$(BIN)/datagen build --pipeline synthetic --workers 2
+	$(BIN)/datagen show $(DEMO)/shards --n 8
+	$(BIN)/datagen stats $(DEMO)/shards
 
 test: setup
 	$(BIN)/ruff check .
