@@ -22,10 +22,11 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 import numpy as np  # noqa: E402
 
 from datagen.build import BuildConfig, run_build  # noqa: E402
-from datagen.overlap import PairScorer, dense_overlap, sample_depth  # noqa: E402
+from datagen.overlap import PairScorer, dense_overlap  # noqa: E402
 from datagen.sources import open_source  # noqa: E402
 from datagen.sources.synthetic import SynthConfig, write_synthetic  # noqa: E402
 from oetr.boxes import box_iou  # noqa: E402
+from oetr.visibility import sample_depth  # noqa: E402
 
 
 def naive_scores(views, pairs, rel_tol):

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from datagen.errors import BadInputError, SkipCounter
-from datagen.overlap import sample_depth
 from datagen.scene import Scene
+from oetr.visibility import sample_depth
 
 FRUSTUM_SAMPLES = 24  # coarse samples along the long side for the frustum fallback
 

@@ -22,7 +22,7 @@ from datagen.build import BuildConfig, run_build
 from datagen.cli import main
 from datagen.errors import BadInputError
 from datagen.io import write_depth_h5
-from datagen.overlap import dense_overlap, sample_depth
+from datagen.overlap import dense_overlap
 from datagen.scene import View
 from datagen.sources import open_source
 from datagen.sources.synthetic import SynthConfig, write_synthetic
@@ -31,6 +31,7 @@ from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import Primitive, World
 from oetr.boxes import box_iou
+from oetr.visibility import sample_depth
 
 
 @pytest.fixture(scope="module")

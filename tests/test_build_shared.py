@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from datagen.build import BuildConfig, run_build
-from datagen.overlap import dense_overlap, sample_depth
+from datagen.overlap import dense_overlap
 from datagen.scene import View
+from oetr.visibility import sample_depth
 
 pytestmark = pytest.mark.shared_data
 

@@ -1,0 +1,144 @@
+"""Time guided vs plain matching per pair, side by side in one run, for SIFT and DISK+LightGlue.
+
+    python bench/guided.py [--pairs 6] [--long-side 640] [--repeats 3] [--matchers sift disk+lightglue]
+
+Pairs: views of freshly rendered synthetic scenes (in a temporary folder) and, when present, the
+real MegaDepth pair of ``../shared/data/megadepth_sample``; ground-truth boxes come from depth
+reprojection (``datagen.overlap``, as in the shards). A pair's time is the best of ``--repeats``
+runs of :func:`oetr.guided.match_pair` (crop, resize, extract, match, map back; not image
+loading), after one warm-up run per matcher. The pose error of each result is printed beside its
+time, so that speed is never read alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import logging
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+# bench/datagen.py, beside this script, would shadow the datagen package: keep this folder off the path.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+import numpy as np  # noqa: E402
+
+from datagen.overlap import PairScorer  # noqa: E402
+from datagen.sources import open_source  # noqa: E402
+from oetr.boxes import scale_ratio  # noqa: E402
+from oetr.guided import match_pair  # noqa: E402
+from oetr.matchers import make_matcher  # noqa: E402
+from oetr.metrics import evaluate_pair  # noqa: E402
+
+SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+@dataclass
+class Pair:
+    name: str
+    image0: np.ndarray
+    image1: np.ndarray
+    K0: np.ndarray
+    K1: np.ndarray
+    T_0to1: np.ndarray
+    box0: np.ndarray
+    box1: np.ndarray
+
+
+def make_pair(name: str, scorer: PairScorer, i: int, j: int, min_box_share: float = 0.02) -> Pair | None:
+    """Views ``i`` and ``j`` of a scene with their ground-truth boxes, or ``None`` when either box
+    covers less than ``min_box_share`` of its image."""
+    overlap = scorer.score(i, j)
+    v0, v1 = scorer.views[i], scorer.views[j]
+    if overlap.box0 is None or overlap.box1 is None:
+        return None
+    for box, view in ((overlap.box0, v0), (overlap.box1, v1)):
+        if (box[2] - box[0]) * (box[3] - box[1]) < min_box_share * view.width * view.height:
+            return None
+    T_0to1 = v1.cam_from_world @ np.linalg.inv(v0.cam_from_world)
+    return Pair(name, v0.load_image(), v1.load_image(), v0.K, v1.K, T_0to1, overlap.box0, overlap.box1)
+
+
+def synthetic_pairs(root: Path, count: int) -> list[Pair]:
+    source = open_source("synthetic", root, scenes=2, views=8, seed=0, long_side=640, points_per_view=100)
+    pairs = []
+    for scene_id in source.scene_ids():
+        scorer = PairScorer(source.load_scene(scene_id).views)
+        for i, j in itertools.combinations(range(len(scorer.views)), 2):
+            name = f"{Path(scorer.views[i].name).stem}-{Path(scorer.views[j].name).stem}"
+            pair = make_pair(name, scorer, i, j)
+            if pair is not None:
+                pairs.append(pair)
+    # The widest spread of scale ratios among the usable pairs.
+    pairs.sort(key=lambda p: float(scale_ratio(p.box0, p.box1)))
+    picks = np.unique(np.linspace(0, len(pairs) - 1, min(count, len(pairs))).round().astype(int))
+    return [pairs[i] for i in picks]
+
+
+def megadepth_pair(root: Path) -> Pair | None:
+    if not (root / "sample.npz").is_file():
+        return None
+    scene = open_source("megadepth", root, scene_info=root / "sample.npz", trust_pickle=True).load_scene("sample")
+    names = [v.name for v in scene.views]
+    i, j = names.index("5122787062_7ef463a806_o.jpg"), names.index("8583256543_96562c14f2_o.jpg")
+    return make_pair("megadepth_sample", PairScorer(scene.views), i, j)
+
+
+def best_time(fn, repeats: int):
+    times, result = [], None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - start)
+    return min(times), result
+
+
+def bench(matcher_name: str, pairs: list[Pair], long_side: int, max_keypoints: int, repeats: int) -> None:
+    matcher = make_matcher(matcher_name, max_keypoints=max_keypoints)
+    match_pair(matcher, pairs[0].image0, pairs[0].image1, long_side=long_side)  # warm-up
+    print(f"\n{matcher_name} (long side {long_side}, {max_keypoints} keypoints, best of {repeats})")
+    header = f"{'pair':34s} {'scale':>5s} {'plain s':>8s} {'guided s':>8s} {'ratio':>6s}"
+    print(f"{header}  matches p/g   error p/g (deg)  path")
+    totals = np.zeros(2)
+    for pair in pairs:
+        row = []
+        for boxes in ((), (pair.box0, pair.box1)):
+            run = partial(match_pair, matcher, pair.image0, pair.image1, *boxes, long_side=long_side)
+            seconds, result = best_time(run, repeats)
+            m = result.matches
+            metrics = evaluate_pair(m.mkpts0, m.mkpts1, pair.K0, pair.K1, pair.T_0to1, len(m.kpts0), len(m.kpts1))
+            row.append((seconds, len(m), metrics.error_pose, result.path))
+        (tp, np_, ep, _), (tg, ng, eg, path) = row
+        totals += (tp, tg)
+        ratio = float(scale_ratio(pair.box0, pair.box1))
+        print(
+            f"{pair.name:34s} {ratio:5.2f} {tp:8.3f} {tg:8.3f} {tg / tp:6.2f}  {np_:5d}/{ng:<5d}  "
+            f"{ep:7.2f}/{eg:<7.2f}  {path}"
+        )
+    print(f"{'total':34s} {'':5s} {totals[0]:8.3f} {totals[1]:8.3f} {totals[1] / totals[0]:6.2f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--pairs", type=int, default=6, help="synthetic pairs")
+    parser.add_argument("--long-side", type=int, default=640, help="plain matching's long side, the crops' limit")
+    parser.add_argument("--max-keypoints", type=int, default=2048)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--matchers", nargs="+", default=["sift", "disk+lightglue"])
+    args = parser.parse_args()
+    logging.getLogger("datagen").setLevel(logging.ERROR)  # the sample's scene_info lists 1763 absent images
+    with tempfile.TemporaryDirectory() as tmp:
+        pairs = synthetic_pairs(Path(tmp), args.pairs)
+    real = megadepth_pair(SHARED_DATA / "megadepth_sample")
+    pairs += [real] if real is not None else []
+    for name in args.matchers:
+        bench(name, pairs, args.long_side, args.max_keypoints, args.repeats)
+
+
+if __name__ == "__main__":
+    main()

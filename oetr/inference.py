@@ -1,0 +1,174 @@
+"""Inference plumbing: turning numpy images into network inputs, and the checkpoint file format.
+
+Images: ``predict`` takes ``uint8`` arrays, ``(H, W, 3)`` RGB or BGR as its ``color`` says. Grey
+``(H, W)`` or ``(H, W, 1)`` images are replicated to three channels; a fourth (alpha) channel is
+dropped, not composited. Images are resized so that their long side is ``long_side`` (aspect ratio
+kept; each side rounded to whole pixels, so the two axes may scale by slightly different factors),
+normalised with the ImageNet mean and standard deviation on RGB, and zero-padded at the bottom and
+right to a multiple of the network stride. Pixel coordinates follow COLMAP: ``(0, 0)`` is the
+top-left corner of the top-left pixel, so resizing maps a coordinate ``x`` to ``x * scale``.
+
+Checkpoints are ``torch.save``'d dicts ``{"oetr_config": dict, "state_dict": dict, ...}``:
+``oetr_config`` is :meth:`OETRConfig.to_dict` (JSON-able), ``state_dict`` the network's tensors,
+whose keys may carry a ``"model."`` prefix (a Lightning module holding the network as ``model``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+CHECKPOINT_FORMAT = "oetr-checkpoint/1"
+LIGHTNING_PREFIX = "model."
+
+
+class CheckpointError(ValueError):
+    """A file that is missing or is not an OETR checkpoint; the message names the file."""
+
+    def __init__(self, path: str | Path, problem: str):
+        super().__init__(f"{path}: {problem}")
+        self.path = Path(path)
+
+
+@dataclass
+class PreparedImage:
+    """A network input made from one image.
+
+    Attributes:
+        tensor: ``[3, H', W']`` float32 normalised RGB, padded to a multiple of the stride.
+        mask: ``[H', W']`` bool, True on image pixels, or ``None`` when nothing was padded.
+        scale: ``(sx, sy)`` resized / original pixels per axis.
+        size: ``(W, H)`` of the original image.
+    """
+
+    tensor: torch.Tensor
+    mask: torch.Tensor | None
+    scale: tuple[float, float]
+    size: tuple[int, int]
+
+    def to_original(self, boxes: np.ndarray) -> np.ndarray:
+        """``(..., 4)`` xyxy boxes in network-input pixels -> original pixels, clipped to the image."""
+        sx, sy = self.scale
+        w, h = self.size
+        boxes = np.asarray(boxes, dtype=np.float64) / np.array([sx, sy, sx, sy])
+        return np.clip(boxes, 0.0, np.array([w, h, w, h], dtype=np.float64))
+
+
+def to_rgb(image: np.ndarray, color: str = "rgb") -> np.ndarray:
+    """Check an image and return it as ``(H, W, 3)`` uint8 RGB (see the module docstring).
+
+    Raises:
+        TypeError: not a numpy array, or not ``uint8``.
+        ValueError: an unknown ``color``, or a shape that is not an image.
+    """
+    if color not in ("rgb", "bgr"):
+        raise ValueError(f"color must be 'rgb' or 'bgr', got {color!r}")
+    if not isinstance(image, np.ndarray):
+        raise TypeError(f"an image must be a numpy array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise TypeError(f"an image must be uint8 (0..255), got {image.dtype}; convert it first")
+    if image.ndim == 2:
+        image = image[..., None]
+    if image.ndim != 3 or image.shape[2] not in (1, 3, 4):
+        raise ValueError(f"an image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got shape {image.shape}")
+    if image.shape[2] == 1:
+        return np.repeat(image, 3, axis=2)
+    image = image[..., :3]
+    return np.ascontiguousarray(image[..., ::-1] if color == "bgr" else image)
+
+
+def resize_long_side(rgb: np.ndarray, long_side: int) -> tuple[np.ndarray, tuple[float, float]]:
+    """Resize so that the long side is ``long_side`` px, keeping the aspect ratio.
+
+    Returns the image and ``(sx, sy)`` = new / old size per axis. Area averaging when shrinking
+    (no aliasing), bilinear when enlarging.
+    """
+    h, w = rgb.shape[:2]
+    s = long_side / max(h, w)
+    new_w, new_h = max(1, round(w * s)), max(1, round(h * s))
+    if (new_w, new_h) != (w, h):
+        rgb = cv2.resize(rgb, (new_w, new_h), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+    return rgb, (new_w / w, new_h / h)
+
+
+def normalize_image(rgb: np.ndarray) -> torch.Tensor:
+    """``(H, W, 3)`` uint8 RGB -> ``[3, H, W]`` float32, ImageNet mean/std normalised."""
+    x = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255)
+    mean, std = torch.tensor(IMAGENET_MEAN)[:, None, None], torch.tensor(IMAGENET_STD)[:, None, None]
+    return (x - mean) / std
+
+
+def pad_batch(images: list[torch.Tensor], multiple: int = 32) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Stack ``[C, H_i, W_i]`` tensors into ``[B, C, H, W]``, zero-padded at the bottom and right.
+
+    ``H, W`` are the largest sizes rounded up to ``multiple``. Returns the batch and its
+    ``[B, H, W]`` mask (True on image pixels), or ``None`` for the mask when nothing is padded.
+    """
+    h = -(-max(x.shape[-2] for x in images) // multiple) * multiple
+    w = -(-max(x.shape[-1] for x in images) // multiple) * multiple
+    batch = images[0].new_zeros(len(images), images[0].shape[0], h, w)
+    mask = torch.zeros(len(images), h, w, dtype=torch.bool, device=images[0].device)
+    for i, x in enumerate(images):
+        batch[i, :, : x.shape[-2], : x.shape[-1]] = x
+        mask[i, : x.shape[-2], : x.shape[-1]] = True
+    return batch, None if bool(mask.all()) else mask
+
+
+def prepare_image(image: np.ndarray, long_side: int, multiple: int, color: str = "rgb") -> PreparedImage:
+    """Check, convert, resize, normalise and pad one image for the network.
+
+    Raises:
+        TypeError, ValueError: see :func:`to_rgb`; ValueError also for an image whose short side is
+        under ``multiple`` px, before or after resizing (too small or too elongated to see).
+    """
+    rgb = to_rgb(image, color)
+    h, w = rgb.shape[:2]
+    if min(h, w) < multiple:
+        raise ValueError(f"image is {w}x{h}: both sides must be at least the network stride ({multiple} px)")
+    rgb, scale = resize_long_side(rgb, long_side)
+    if min(rgb.shape[:2]) < multiple:
+        raise ValueError(
+            f"image is {w}x{h}: resized to a long side of {long_side} px its short side falls under "
+            f"{multiple} px; use a larger long side"
+        )
+    tensor, mask = pad_batch([normalize_image(rgb)], multiple)
+    return PreparedImage(tensor[0], None if mask is None else mask[0], scale, (w, h))
+
+
+def write_checkpoint(path: str | Path, config: dict, state_dict: dict[str, torch.Tensor]) -> None:
+    """Write the checkpoint format of the module docstring."""
+    torch.save({"format": CHECKPOINT_FORMAT, "oetr_config": config, "state_dict": state_dict}, Path(path))
+
+
+def read_checkpoint(path: str | Path, map_location="cpu") -> tuple[dict, dict[str, torch.Tensor]]:
+    """Read ``(config, state_dict)`` from a checkpoint, with the ``"model."`` prefix stripped.
+
+    Loads with ``weights_only=True``: no pickled code runs. When any key carries the prefix, keys
+    without it (other parts of a Lightning module) are dropped.
+
+    Raises:
+        CheckpointError: missing file, not loadable, or not in the checkpoint format.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(path, "no such checkpoint file")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # pickle, zip and EOF errors alike mean "not a checkpoint"
+        problem = "not a PyTorch checkpoint, or one holding more than tensors and plain data"
+        raise CheckpointError(path, f"{problem} (torch.load with weights_only=True: {type(e).__name__})") from e
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("oetr_config"), dict):
+        found = sorted(map(str, ckpt)) if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise CheckpointError(path, f"not an OETR checkpoint (no 'oetr_config' dict; found {found})")
+    state = ckpt.get("state_dict")
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise CheckpointError(path, "not an OETR checkpoint (no 'state_dict' of tensors)")
+    if any(k.startswith(LIGHTNING_PREFIX) for k in state):
+        state = {k[len(LIGHTNING_PREFIX) :]: v for k, v in state.items() if k.startswith(LIGHTNING_PREFIX)}
+    return ckpt["oetr_config"], state

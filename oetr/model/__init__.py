@@ -1,0 +1,6 @@
+"""The OETR network: ``OETR("paper")`` or ``OETR("small")``, ``OETR.from_checkpoint(path)``."""
+
+from .backbone import load_imagenet_weights
+from .oetr import OETR, PRESETS, OETRConfig
+
+__all__ = ["OETR", "PRESETS", "OETRConfig", "load_imagenet_weights"]

@@ -1,0 +1,90 @@
+"""Image pairs with known geometry for the matching tests: textures zoomed analytically, and rendered
+views with exact depth and ground-truth overlap boxes from depth reprojection."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from datagen.synth.cameras import intrinsics, look_at
+from datagen.synth.render import Renderer
+from datagen.synth.textures import TextureBank
+from datagen.synth.world import random_world
+from oetr.geometry import project, relative_pose, transform, unproject
+
+
+def texture(rng: np.random.Generator, size: int) -> np.ndarray:
+    """``(size, size, 3)`` uint8 multi-scale coloured noise: corners and blobs at every scale."""
+    image = np.zeros((size, size, 3), np.float32)
+    for sigma, weight in ((1.0, 0.25), (2.5, 0.35), (6.0, 0.5), (16.0, 0.6)):
+        noise = cv2.GaussianBlur(rng.normal(0, 1, (size, size, 3)).astype(np.float32), (0, 0), sigma)
+        image += weight * noise / noise.std()
+    return (np.clip(0.5 + 0.12 * image, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def zoom_pair(size: int = 640, window: tuple[int, int] = (320, 240), factor: int = 2, seed: int = 0):
+    """Image 0: a texture shrunk ``factor`` times (``factor`` divides ``size``); image 1: a ``window``
+    ``(W, H)`` of it at full resolution. Returns both and the window offset; the truth in COLMAP
+    pixels is ``x1 = factor * x0 - offset``."""
+    tex = texture(np.random.default_rng(seed), size)
+    image0 = cv2.resize(tex, (size // factor, size // factor), interpolation=cv2.INTER_AREA)
+    offset = np.array([size // 4, size // 3])
+    image1 = np.ascontiguousarray(tex[offset[1] : offset[1] + window[1], offset[0] : offset[0] + window[0]])
+    return image0, image1, offset
+
+
+def visible_box(depth_i, K_i, depth_j, K_j, T_itoj, rel_tol: float = 0.01) -> np.ndarray | None:
+    """Tight xyxy box of image i's valid-depth pixels whose surface point is visible in image j: in
+    front of j, inside it, and within ``rel_tol`` (relative) of j's depth where it lands."""
+    v, u = np.nonzero(depth_i > 0)
+    xy = np.stack([u + 0.5, v + 0.5], -1)
+    uv, z = project(transform(T_itoj, unproject(xy, depth_i[v, u], K_i)), K_j)
+    h, w = depth_j.shape
+    idx = np.flatnonzero((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h))
+    d = depth_j[uv[idx, 1].astype(int), uv[idx, 0].astype(int)]
+    keep = idx[(d > 0) & (np.abs(d - z[idx]) <= rel_tol * z[idx])]
+    if keep.size == 0:
+        return None
+    return np.array([u[keep].min(), v[keep].min(), u[keep].max() + 1, v[keep].max() + 1], np.float64)
+
+
+@dataclass
+class RenderedPair:
+    image0: np.ndarray
+    image1: np.ndarray
+    K0: np.ndarray
+    K1: np.ndarray
+    T_0to1: np.ndarray
+    box0: np.ndarray | None
+    box1: np.ndarray | None
+
+
+def render_scale_pair(
+    seed: int, distance_ratio: float = 5.0, size: tuple[int, int] = (480, 360), near: float = 5.0
+) -> RenderedPair:
+    """Two views of a random synthetic world aimed at one point, the second ``distance_ratio`` times
+    farther away and 10-25 degrees around it, so that the overlap scale ratio is about that ratio."""
+    rng = np.random.default_rng(seed)
+    textures = TextureBank.procedural(6, rng, size=256)
+    world = random_world(rng, len(textures))
+    renderer = Renderer(world, textures)
+    target = np.asarray(world.focus) + rng.uniform(-1, 1, 3) * [2.0, 1.0, 0.5]
+    azimuth0 = np.radians(rng.uniform(-120, -60))
+    azimuth1 = azimuth0 + np.radians(rng.choice([-1, 1]) * rng.uniform(10, 25))
+    elevation = np.radians(rng.uniform(15, 30))
+
+    def eye(distance: float, azimuth: float) -> np.ndarray:
+        direction = [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+        return target + distance * np.array(direction)
+
+    width, height = size
+    K = intrinsics(width, height, 50.0)
+    T0, T1 = look_at(eye(near, azimuth0), target), look_at(eye(near * distance_ratio, azimuth1), target)
+    image0, depth0 = renderer.render(K, T0, width, height, rng=rng)
+    image1, depth1 = renderer.render(K, T1, width, height, rng=rng)
+    T_0to1 = relative_pose(T0, T1)
+    box0 = visible_box(depth0, K, depth1, K, T_0to1)
+    box1 = visible_box(depth1, K, depth0, K, np.linalg.inv(T_0to1))
+    return RenderedPair(image0, image1, K, K, T_0to1, box0, box1)

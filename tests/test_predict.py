@@ -1,0 +1,212 @@
+"""Inference: ``OETR.predict`` on numpy images, checkpoints, and the ``oetr predict`` command."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from overlap_pairs import overlap_pair, texture
+
+from oetr.cli import main
+from oetr.inference import CheckpointError
+from oetr.model import OETR
+
+
+@pytest.fixture
+def model() -> OETR:
+    torch.manual_seed(0)
+    return OETR("small").eval()
+
+
+@pytest.fixture
+def pair():
+    rng = np.random.default_rng(3)
+    return overlap_pair(texture(512, rng), (300, 200), (150, 260), rng)
+
+
+@pytest.fixture
+def checkpoint(tmp_path, model):
+    path = tmp_path / "small.ckpt"
+    model.save_checkpoint(path)
+    return path
+
+
+def test_predict_gives_boxes_inside_the_original_images(model, pair):
+    boxes = model.predict(pair.image0, pair.image1)
+    for box, image in ((boxes["box0"], pair.image0), (boxes["box1"], pair.image1)):
+        h, w = image.shape[:2]
+        assert box.shape == (4,) and box.dtype == np.float64
+        assert 0 <= box[0] <= box[2] <= w and 0 <= box[1] <= box[3] <= h
+
+
+def test_predict_resizes_pads_and_maps_boxes_back(model, monkeypatch):
+    """300x200 at long side 320 -> 320x213 (padded to 320x224); 150x260 -> 185x320 (-> 192x320)."""
+    seen = {}
+
+    def forward(image0, image1, mask0=None, mask1=None):
+        seen.update(image0=image0, image1=image1, mask0=mask0, mask1=mask1)
+        return {"box0": torch.tensor([[32.0, 16.0, 160.0, 106.5]]), "box1": torch.tensor([[0.0, 0.0, 185.0, 320.0]])}
+
+    monkeypatch.setattr(model, "forward", forward)
+    image0, image1 = np.zeros((200, 300, 3), np.uint8), np.zeros((260, 150, 3), np.uint8)
+    boxes = model.predict(image0, image1, long_side=320)
+    assert seen["image0"].shape == (1, 3, 224, 320) and seen["image1"].shape == (1, 3, 320, 192)
+    assert seen["mask0"][0].sum(0).max() == 213 and seen["mask0"][0].sum(1).max() == 320
+    assert seen["mask1"][0].sum(0).max() == 320 and seen["mask1"][0].sum(1).max() == 185
+    np.testing.assert_allclose(boxes["box0"], [30.0, 16 * 200 / 213, 150.0, 106.5 * 200 / 213])
+    np.testing.assert_allclose(boxes["box1"], [0.0, 0.0, 150.0, 260.0])
+    # Zero pixels normalise to -mean/std; the padding stays exactly zero.
+    assert seen["image0"][0, :, 213:].abs().max() == 0 and seen["image0"][0, 0, 0, 0] == pytest.approx(-0.485 / 0.229)
+
+
+def test_colour_orders_grey_and_alpha(model, pair):
+    rgb = model.predict(pair.image0, pair.image1)
+    bgr = model.predict(pair.image0[..., ::-1], pair.image1[..., ::-1], color="bgr")
+    np.testing.assert_array_equal(rgb["box0"], bgr["box0"])
+    np.testing.assert_array_equal(rgb["box1"], bgr["box1"])
+    swapped = model.predict(pair.image0[..., ::-1], pair.image1[..., ::-1])  # BGR read as RGB: other colours
+    assert not np.array_equal(rgb["box0"], swapped["box0"])
+
+    alpha = np.full((*pair.image0.shape[:2], 1), 7, np.uint8)
+    rgba = model.predict(np.concatenate([pair.image0, alpha], 2), pair.image1)
+    np.testing.assert_array_equal(rgba["box0"], rgb["box0"])  # alpha is dropped
+
+    grey = cv2.cvtColor(pair.image0, cv2.COLOR_RGB2GRAY)
+    as_rgb = model.predict(np.repeat(grey[..., None], 3, 2), pair.image1)
+    np.testing.assert_array_equal(model.predict(grey, pair.image1)["box0"], as_rgb["box0"])
+    np.testing.assert_array_equal(model.predict(grey[..., None], pair.image1)["box0"], as_rgb["box0"])
+
+
+@pytest.mark.parametrize(
+    ("image", "kwargs", "error", "match"),
+    [
+        (np.zeros((64, 64, 3), np.float32), {}, TypeError, "must be uint8"),
+        (np.zeros((64, 64, 3), np.uint16), {}, TypeError, "must be uint8"),
+        ([[0, 1], [2, 3]], {}, TypeError, "numpy array"),
+        (np.zeros((64, 64, 2), np.uint8), {}, ValueError, "got shape"),
+        (np.zeros((2, 64, 64, 3), np.uint8), {}, ValueError, "got shape"),
+        (np.zeros((20, 64, 3), np.uint8), {}, ValueError, "at least the network stride"),
+        (np.zeros((40, 2000, 3), np.uint8), {}, ValueError, "larger long side"),
+        (np.zeros((64, 64, 3), np.uint8), {"color": "hsv"}, ValueError, "'rgb' or 'bgr'"),
+    ],
+)
+def test_bad_images_give_clear_errors(model, image, kwargs, error, match):
+    with pytest.raises(error, match=match):
+        model.predict(image, np.zeros((64, 64, 3), np.uint8), **kwargs)
+
+
+def test_checkpoint_round_trip(model, checkpoint, pair):
+    loaded = OETR.from_checkpoint(checkpoint)
+    assert loaded.conf == model.conf and not loaded.training
+    image0, image1 = torch.randn(1, 3, 96, 128), torch.randn(1, 3, 128, 96)
+    with torch.no_grad():
+        a, b = model(image0, image1), loaded(image0, image1)
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    np.testing.assert_array_equal(
+        model.predict(pair.image0, pair.image1)["box0"], loaded.predict(pair.image0, pair.image1)["box0"]
+    )
+    saved = torch.load(checkpoint, weights_only=True)
+    assert json.loads(json.dumps(saved["oetr_config"])) == saved["oetr_config"]
+
+
+def test_lightning_style_checkpoint_loads(tmp_path, model):
+    """Keys prefixed ``model.`` beside other module state, plus Lightning's own entries."""
+    state = {f"model.{k}": v for k, v in model.state_dict().items()} | {"loss.weight": torch.ones(1)}
+    ckpt = {"epoch": 3, "global_step": 100, "state_dict": state, "oetr_config": model.conf.to_dict()}
+    torch.save(ckpt, tmp_path / "last.ckpt")
+    loaded = OETR.from_checkpoint(tmp_path / "last.ckpt")
+    for key, value in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+
+
+class Arbitrary:  # a pickled object that weights_only loading refuses
+    pass
+
+
+def test_checkpoint_errors(tmp_path, model):
+    cases = {
+        "missing.ckpt": None,
+        "text.ckpt": b"hello",
+        "tensor.ckpt": torch.zeros(3),
+        "plain.ckpt": {"state_dict": model.state_dict()},
+        "config.ckpt": {"oetr_config": {"dimension": 3}, "state_dict": model.state_dict()},
+        "other.ckpt": {"oetr_config": OETR("paper").conf.to_dict(), "state_dict": model.state_dict()},
+        "partial.ckpt": {"oetr_config": model.conf.to_dict(), "state_dict": {"query0": model.query0}},
+    }
+    for name, content in cases.items():
+        path = tmp_path / name
+        if isinstance(content, bytes):
+            path.write_bytes(content)
+        elif content is not None:
+            torch.save(content, path)
+        with pytest.raises(CheckpointError, match=name.replace(".", r"\.")):
+            OETR.from_checkpoint(path)
+    with open(tmp_path / "code.ckpt", "wb") as f:
+        pickle.dump({"oetr_config": {}, "state_dict": Arbitrary()}, f, protocol=2)
+    with pytest.raises(CheckpointError, match="not a PyTorch checkpoint"):
+        OETR.from_checkpoint(tmp_path / "code.ckpt")
+
+
+def write_pair(tmp_path, pair) -> tuple[str, str]:
+    paths = str(tmp_path / "a.png"), str(tmp_path / "b.jpg")
+    for path, image in zip(paths, (pair.image0, pair.image1), strict=True):
+        assert cv2.imwrite(path, cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    return paths
+
+
+def test_cli_predict_end_to_end(tmp_path, checkpoint, pair, capsys):
+    image0, image1 = write_pair(tmp_path, pair)
+    vis = tmp_path / "vis.png"
+    assert (
+        main(["predict", "--checkpoint", str(checkpoint), image0, image1, "--out", str(vis), "--color", "255,0,0"]) == 0
+    )
+    result = json.loads(capsys.readouterr().out)
+    assert result["size0"] == [300, 200] and result["size1"] == [150, 260]
+    assert len(result["box0"]) == 4 and len(result["box1"]) == 4
+    assert 0 <= result["box0"][0] <= result["box0"][2] <= 300
+    drawing = cv2.imread(str(vis))
+    assert drawing is not None and drawing.shape[0] == 480
+    assert ((drawing[..., 2] == 255) & (drawing[..., 1] == 0) & (drawing[..., 0] == 0)).any()  # red boxes (BGR)
+
+
+def test_cli_errors_are_one_line(tmp_path, checkpoint, pair, capsys):
+    image0, image1 = write_pair(tmp_path, pair)
+    (tmp_path / "notes.txt").write_text("not an image")
+    tiny = tmp_path / "tiny.png"
+    cv2.imwrite(str(tiny), np.zeros((16, 16, 3), np.uint8))
+    runs = {
+        "not a decodable image": [str(checkpoint), str(tmp_path / "notes.txt"), image1],
+        "cannot read image": [str(checkpoint), str(tmp_path / "nowhere.png"), image1],
+        "no such checkpoint": [str(tmp_path / "none.ckpt"), image0, image1],
+        "not a PyTorch checkpoint": [str(tmp_path / "notes.txt"), image0, image1],
+        "network stride": [str(checkpoint), str(tiny), image1],
+    }
+    for message, (ckpt, a, b) in runs.items():
+        assert main(["predict", "--checkpoint", ckpt, a, b]) == 2, message
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
+    assert main(["predict", "--checkpoint", str(checkpoint), image0, image1, "--device", "gpu0"]) == 2
+    assert "not a torch device" in capsys.readouterr().err
+    assert main(["predict", "--checkpoint", str(checkpoint), image0, image1, "--out", str(tmp_path / "v.xyz")]) == 2
+    assert "cannot write the drawing" in capsys.readouterr().err
+
+
+def test_python_m_oetr_cli(tmp_path, checkpoint, pair):
+    image0, image1 = write_pair(tmp_path, pair)
+    done = subprocess.run(
+        [sys.executable, "-m", "oetr.cli", "predict", "--checkpoint", str(checkpoint), image0, image1],
+        capture_output=True,
+        text=True,
+        check=False,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert done.returncode == 0, done.stderr
+    assert set(json.loads(done.stdout)) == {"image0", "image1", "size0", "size1", "box0", "box1"}

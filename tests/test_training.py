@@ -1,0 +1,236 @@
+"""Lightning training on shards made in the test: loader, labels under crops, DDP, resume, bad samples."""
+
+from __future__ import annotations
+
+import io
+import json
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import webdataset as wds
+
+from datagen.build import BuildConfig, run_build
+from datagen.overlap import dense_overlap
+from datagen.scene import View
+from datagen.sources import open_source
+from oetr.model import OETR
+from oetr.visibility import sample_depth
+from training.cli import main as train_main
+from training.data import Augmentation, PairProcessor, ShardDataModule, ShardPairs, crop_labels, decode_sample
+
+CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "tiny-cpu.yaml"
+
+
+@pytest.fixture(scope="module")
+def shards(synthetic_root, tmp_path_factory):
+    """Shards from the session's synthetic scenes, depth stored at full resolution (exact crops)."""
+    out = tmp_path_factory.mktemp("shards")
+    run_build(
+        BuildConfig(source="synthetic", root=str(synthetic_root), depth_size=256, pairs_per_scene=0),
+        out,
+        progress=False,
+    )
+    return out
+
+
+def _samples(out: Path, split: str = "train"):
+    manifest = json.loads((out / "manifest.json").read_text())
+    return list(wds.WebDataset([str(out / s) for s in manifest["splits"][split]["shards"]], shardshuffle=False))
+
+
+def _fit_args(shards: Path, root: Path, *extra: str) -> list[str]:
+    return [
+        "fit",
+        "-c",
+        str(CONFIG),
+        f"--data.shards={shards}",
+        "--data.num_workers=0",
+        "--data.batch_size=2",
+        "--data.resize=128",
+        "--data.pad_to=128",
+        "--data.epoch_samples=8",
+        f"--trainer.default_root_dir={root}",
+        "--trainer.logger=false",
+        "--trainer.enable_progress_bar=false",
+        "--trainer.max_epochs=1",
+        "--model.panel_every_n_steps=0",
+        *extra,
+    ]
+
+
+class _FakeTrainer:
+    def __init__(self, rank: int, world: int):
+        self.global_rank, self.world_size, self.current_epoch = rank, world, 0
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_loader_yields_exactly_the_configured_batches_per_rank(shards, workers):
+    for rank in (0, 1):
+        dm = ShardDataModule(str(shards), batch_size=3, resize=96, pad_to=96, epoch_samples=20, num_workers=workers)
+        dm.trainer = _FakeTrainer(rank, 2)
+        batches = list(dm.train_dataloader())
+        assert len(batches) == 4  # ceil(20 / (3 * 2))
+        assert all(b["image0"].shape == (3, 3, 96, 96) and b["mask0"].dtype == torch.bool for b in batches)
+
+
+def test_validation_ranks_get_equal_batches_and_cover_every_pair(shards):
+    manifest = json.loads((shards / "manifest.json").read_text())
+    total = manifest["splits"]["val"]["pairs"]
+    keys, counts = [], []
+    for rank in (0, 1):
+        dm = ShardDataModule(str(shards), batch_size=4, resize=96, pad_to=96, num_workers=0)
+        dm.trainer = _FakeTrainer(rank, 2)
+        batches = list(dm.val_dataloader())
+        counts.append(sum(len(b["key"]) for b in batches))
+        keys += [k for b in batches for k, v in zip(b["key"], b["valid"].tolist(), strict=True) if v]
+    assert counts[0] == counts[1] == -(-total // 2)
+    assert sorted(keys) == sorted(
+        json.loads(r)["key"]
+        for r in (shards / "pairs.jsonl").read_text().splitlines()
+        if json.loads(r)["split"] == "val"
+    )
+
+
+def test_boxes_recomputed_after_a_crop_match_datagen_on_the_cropped_images(shards, synthetic_root):
+    """crop_labels (from the shard's depth) vs datagen's ground truth on cropped views of the source."""
+    scene = open_source("synthetic", synthetic_root).load_scene("synth000")
+    rng = random.Random(0)
+    checked = 0
+    for sample in _samples(shards)[:6]:
+        decoded = decode_sample(sample)
+        record = decoded["record"]
+        if record.scene != "synth000":
+            continue
+        _, i, j = record.key.split("__")
+        views = [scene.views[int(i)], scene.views[int(j)]]
+        crops = [[rng.randrange(0, 40), rng.randrange(0, 30), 0, 0] for _ in views]
+        for crop, view in zip(crops, views, strict=True):
+            crop[2], crop[3] = view.width - rng.randrange(0, 40), view.height - rng.randrange(0, 30)
+        box0, box1, o0, o1 = crop_labels(record, decoded["depths"], crops)
+        # Truth: datagen on views whose image *is* the crop (shifted K, cropped full-resolution depth).
+        cropped, depths = [], []
+        for (x0, y0, x1, y1), view in zip(crops, views, strict=True):
+            K = view.K.copy()
+            K[:2, 2] -= [x0, y0]
+            cropped.append(View(view.name, view.image_path, K, view.cam_from_world, x1 - x0, y1 - y0))
+            depths.append(view.load_depth()[y0:y1, x0:x1])
+        truth = dense_overlap(
+            *cropped,
+            *(sample_depth(d, v.K, 1) for d, v in zip(depths, cropped, strict=True)),
+            *depths,
+            record.depth_tolerance,
+        )
+        if truth.box0 is None or truth.box1 is None:
+            continue
+        offsets = [np.array(c[:2] * 2, float) for c in crops]
+        assert np.abs(box0 - offsets[0] - truth.box0).max() <= 1.0
+        assert np.abs(box1 - offsets[1] - truth.box1).max() <= 1.0
+        assert abs(o0 - truth.overlap0) < 0.02 and abs(o1 - truth.overlap1) < 0.02
+        checked += 1
+    assert checked >= 2
+
+
+def test_crops_change_the_labels_consistently(shards):
+    processor = PairProcessor(128, 128, Augmentation(crop_prob=1.0, min_crop=0.5, photometric_prob=1.0))
+    rng = random.Random(1)
+    changed = 0
+    for sample in _samples(shards)[:8]:
+        decoded = decode_sample(sample)
+        out = processor(decoded, rng)
+        for k in "01":
+            w, h = out[f"size{k}"].tolist()
+            x0, y0, x1, y1 = out[f"box{k}"].tolist()
+            assert 0 <= x0 < x1 <= w + 1e-3 and 0 <= y0 < y1 <= h + 1e-3
+            assert out[f"mask{k}"][: int(h), : int(w)].all() and not out[f"mask{k}"].sum() > w * h
+        changed += abs(out["overlap0"] - decoded["record"].overlap0) > 1e-3
+    assert changed > 0
+
+
+def _shard_with_bad_samples(shards: Path, dest: Path) -> Path:
+    """A shard holding a truncated JPEG, a meta.json without box0, then a good sample."""
+    good = _samples(shards)[:3]
+    broken = {**good[1], "image0.jpg": good[1]["image0.jpg"][:100]}
+    meta = json.loads(good[2]["meta.json"])
+    del meta["box0"]
+    no_box = {**good[2], "meta.json": json.dumps(meta).encode()}
+    dest.mkdir()
+    path = dest / "bad-000000.tar"
+    with wds.TarWriter(str(path), encoder=False) as writer:
+        for sample in (broken, no_box, good[0]):
+            writer.write({k: v for k, v in sample.items() if not k.startswith("__") or k == "__key__"})
+    return path
+
+
+def test_corrupt_samples_are_skipped_and_counted(shards, tmp_path):
+    path = _shard_with_bad_samples(shards, tmp_path / "bad")
+    dataset = ShardPairs(
+        [str(path)], PairProcessor(96, 96), batch_size=1, seed=0, rank=0, world_size=1, train=False, total_samples=1
+    )
+    batches = list(dataset)  # the skips are counted on the next batch out
+    assert [b["key"] for b in batches] == [[json.loads(_samples(shards)[0]["meta.json"])["key"]]]
+    assert int(batches[0]["skipped"]) == 2
+
+
+def test_fast_dev_run_fit_and_checkpoint_loads(shards, tmp_path):
+    assert train_main(_fit_args(shards, tmp_path / "run", "--trainer.fast_dev_run=2")) == 0
+    assert train_main(_fit_args(shards, tmp_path / "full")) == 0
+    ckpt = tmp_path / "full" / "checkpoints" / "last.ckpt"
+    model = OETR.from_checkpoint(ckpt)
+    assert model.conf == OETR("small").conf
+    state = torch.load(ckpt, weights_only=True)
+    assert state["global_step"] == 4  # 8 samples / batch 2
+
+
+def test_resume_continues_the_global_step(shards, tmp_path):
+    root = tmp_path / "run"
+    assert train_main(_fit_args(shards, root)) == 0
+    ckpt = root / "checkpoints" / "last.ckpt"
+    assert torch.load(ckpt, weights_only=True)["global_step"] == 4
+    assert train_main([*_fit_args(shards, root, "--trainer.max_epochs=2"), f"--ckpt_path={ckpt}"]) == 0
+    resumed = torch.load(ckpt, weights_only=True)
+    assert resumed["global_step"] == 8 and resumed["epoch"] == 1
+    assert resumed["lr_schedulers"][0]["last_epoch"] == 2
+
+
+def test_two_process_ddp_on_cpu_runs_equal_steps(shards, tmp_path):
+    root = tmp_path / "ddp"
+    args = _fit_args(
+        shards,
+        root,
+        "--trainer.devices=2",
+        "--trainer.strategy=ddp",
+        "--data.epoch_samples=12",
+        "--trainer.callbacks+=training.callbacks.RankSummary",
+    )
+    result = subprocess.run([sys.executable, "-m", "training.cli", *args], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    summaries = [json.loads((root / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert summaries[0]["world_size"] == 2
+    assert summaries[0]["global_step"] == summaries[1]["global_step"] == 3  # ceil(12 / (2 * 2))
+    assert summaries[0]["train_batches"] == summaries[1]["train_batches"] == 3
+
+
+def test_print_config():
+    result = subprocess.run(
+        [sys.executable, "-m", "training.cli", "fit", "-c", str(CONFIG), "--print_config"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "reload_dataloaders_every_n_epochs: 1" in result.stdout and "model: small" in result.stdout
+
+
+def test_depth_in_shards_is_float16_with_unit(shards):
+    sample = _samples(shards)[0]
+    depth = np.load(io.BytesIO(sample["depth0.npy"]))
+    meta = json.loads(sample["meta.json"])
+    assert depth.dtype == np.float16 and list(depth.shape[::-1]) == meta["depth_size0"]
+    image = cv2.imdecode(np.frombuffer(sample["image0.jpg"], np.uint8), cv2.IMREAD_COLOR)
+    assert list(image.shape[1::-1]) == meta["size0"]

@@ -1,0 +1,1 @@
+"""training: Lightning training of OETR on datagen's webdataset shards (``oetr-train``)."""

@@ -1,0 +1,188 @@
+"""The LightningModule: OETR, its loss (paper Eq. 4), AdamW with a step schedule, box metrics.
+
+Validation metrics, over both images of every valid pair (``oetr.boxes`` conventions):
+
+* ``val/iou``: mean IoU of predicted and ground-truth boxes;
+* ``val/recall@t``: share of boxes with IoU >= t, for t = 0.5, 0.75, 0.9;
+* ``val/oiou``: overall IoU, total intersection area / total union area (large boxes weigh more);
+* ``val/iou_whole``: the same mean IoU for the trivial prediction "the whole image", the baseline
+  a trained model must beat.
+
+Image panels (pairs with ground truth in green, predictions in red) go to TensorBoard when the
+logger has ``add_image``, and to PNG files under the log folder otherwise.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torchmetrics import MeanMetric, SumMetric
+
+from oetr.boxes import box_area, box_iou, intersection
+from oetr.inference import IMAGENET_MEAN, IMAGENET_STD
+from oetr.losses import LossWeights, OETRLoss
+from oetr.model import OETR
+
+logger = logging.getLogger("training")
+RECALL_THRESHOLDS = (0.5, 0.75, 0.9)
+
+
+def _recall_key(threshold: float) -> str:
+    return f"recall{round(threshold * 100)}"  # module names cannot hold dots
+
+
+class OETRModule(pl.LightningModule):
+    """Trains :class:`oetr.model.OETR`.
+
+    Args:
+        model: a preset name (``"paper"``, ``"small"``) or an ``OETRConfig`` dict.
+        backbone_weights: torchvision ResNet-50 ImageNet weights file (``None``: none, or torch
+            hub's cache file ``"hub"``).
+        lr, weight_decay: AdamW (paper: 1e-4 and 1e-4).
+        milestones, gamma: the learning rate is multiplied by ``gamma`` at these epochs.
+        loss_weights: ``{"consistency", "center", "giou", "l1"}`` (paper: 1, 1, 0.5, 0.5).
+        panel_every_n_steps: log a panel of training pairs every this many steps (0: never).
+        panel_pairs: pairs per panel.
+    """
+
+    def __init__(
+        self,
+        model: str | dict = "small",
+        backbone_weights: str | None = None,
+        lr: float = 1e-4,
+        weight_decay: float = 1e-4,
+        milestones: list[int] | None = None,
+        gamma: float = 0.1,
+        loss_weights: dict | None = None,
+        panel_every_n_steps: int = 500,
+        panel_pairs: int = 4,
+    ):
+        super().__init__()
+        self.save_hyperparameters()
+        self.model = OETR(model)
+        if backbone_weights:
+            used = self.model.load_backbone_weights(None if backbone_weights == "hub" else backbone_weights)
+            logger.info("backbone weights loaded from %s", used)
+        self.loss = OETRLoss(LossWeights(**(loss_weights or {})))
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.val_metrics = torch.nn.ModuleDict({
+            "iou": MeanMetric(), "iou_whole": MeanMetric(),
+            **{_recall_key(t): MeanMetric() for t in RECALL_THRESHOLDS},
+            "intersection": SumMetric(), "union": SumMetric(),
+        })  # fmt: skip
+
+    def _normalize(self, image: torch.Tensor) -> torch.Tensor:
+        """``[B, 3, H, W]`` uint8 RGB -> ImageNet-normalised float."""
+        return (image.float() / 255 - self.mean) / self.std
+
+    def forward(self, batch: dict) -> dict:
+        return self.model(
+            self._normalize(batch["image0"]), self._normalize(batch["image1"]), batch["mask0"], batch["mask1"]
+        )
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        pred = self(batch)
+        losses = self.loss(pred, batch["box0"], batch["box1"], batch["valid"])
+        b = batch["image0"].shape[0]
+        self.log_dict({f"train/{k}": v for k, v in losses.items()}, prog_bar=False, batch_size=b, sync_dist=True)
+        self.log("train/loss", losses["total"], prog_bar=True, batch_size=b, sync_dist=True)
+        self.log("train/skipped", batch["skipped"].float(), reduce_fx="sum", batch_size=b, sync_dist=True)
+        every = self.hparams.panel_every_n_steps
+        if every and self.global_step % every == 0 and self.global_rank == 0:
+            self._log_panel(batch, pred, f"train/panel_{self.global_step:07d}")
+        return losses["total"]
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        pred = self(batch)
+        valid = batch["valid"].bool()
+        losses = self.loss(pred, batch["box0"], batch["box1"], valid)
+        self.log("val/loss", losses["total"], batch_size=int(valid.sum().clamp_min(1)), sync_dist=True)
+        for k in "01":
+            gt, box = batch[f"box{k}"][valid], pred[f"box{k}"][valid].float()
+            if not len(gt):
+                continue
+            size = batch[f"size{k}"][valid]
+            whole = torch.cat([torch.zeros_like(size), size], dim=1)
+            iou = box_iou(box, gt)
+            self.val_metrics["iou"].update(iou)
+            self.val_metrics["iou_whole"].update(box_iou(whole, gt))
+            for t in RECALL_THRESHOLDS:
+                self.val_metrics[_recall_key(t)].update((iou >= t).float())
+            inter = box_area(intersection(box, gt))
+            self.val_metrics["intersection"].update(inter)
+            self.val_metrics["union"].update(box_area(box) + box_area(gt) - inter)
+        if batch_idx == 0 and self.global_rank == 0:
+            self._log_panel(batch, pred, f"val/panel_{self.global_step:07d}")
+
+    def on_validation_epoch_end(self) -> None:
+        m = self.val_metrics
+        if not m["iou"].update_called:
+            return
+        values = {f"val/{k}": m[k].compute() for k in ("iou", "iou_whole")}
+        values.update({f"val/recall@{t}": m[_recall_key(t)].compute() for t in RECALL_THRESHOLDS})
+        values["val/oiou"] = m["intersection"].compute() / m["union"].compute().clamp_min(1e-9)
+        self.log_dict(values, prog_bar=False)
+        self.log("val_iou", values["val/iou"], prog_bar=True)  # a slash-free name for checkpoint file names
+        for metric in m.values():
+            metric.reset()
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self.validation_step(batch, batch_idx)
+
+    def on_test_epoch_end(self) -> None:
+        self.on_validation_epoch_end()
+
+    def configure_optimizers(self):
+        optimizer = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        milestones = self.hparams.milestones or []
+        scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=milestones, gamma=self.hparams.gamma)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        # What OETR.from_checkpoint needs (it strips the "model." prefix of the state dict).
+        checkpoint["oetr_config"] = self.model.conf.to_dict()
+
+    def setup(self, stage: str) -> None:
+        # trainer.log_dir is a collective under DDP: read it here, on every rank, not in rank-0-only code.
+        self._panel_dir = Path(self.trainer.log_dir or self.trainer.default_root_dir) / "panels"
+
+    def on_train_epoch_start(self) -> None:
+        self.log("train/lr", self.trainer.optimizers[0].param_groups[0]["lr"], sync_dist=True)
+
+    # ----------------------------------------------------------------------------------------------
+
+    def _log_panel(self, batch: dict, pred: dict, name: str) -> None:
+        panel = draw_panel(
+            batch, {k: pred[k].detach().float().cpu() for k in ("box0", "box1")}, self.hparams.panel_pairs
+        )
+        experiment = getattr(self.logger, "experiment", None)
+        if experiment is not None and hasattr(experiment, "add_image"):
+            experiment.add_image(name, panel, self.global_step, dataformats="HWC")
+            return
+        self._panel_dir.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(self._panel_dir / f"{name.replace('/', '_')}.png"), panel[..., ::-1])
+
+
+def draw_panel(batch: dict, pred: dict, pairs: int = 4, height: int = 200) -> np.ndarray:
+    """``(H, W, 3)`` uint8 RGB: one row per pair, ground truth in green, prediction in red."""
+    rows = []
+    for b in range(min(pairs, batch["image0"].shape[0])):
+        tiles = []
+        for k in "01":
+            w, h = (int(v) for v in batch[f"size{k}"][b])
+            image = np.ascontiguousarray(batch[f"image{k}"][b, :, :h, :w].permute(1, 2, 0).cpu().numpy())
+            s = height / h
+            image = np.ascontiguousarray(cv2.resize(image, (max(1, round(w * s)), height)))
+            for box, colour in ((batch[f"box{k}"][b], (0, 255, 0)), (pred[f"box{k}"][b], (255, 0, 0))):
+                x0, y0, x1, y1 = (round(float(v) * s) for v in box)
+                cv2.rectangle(image, (x0, y0), (x1 - 1, y1 - 1), colour, 2)
+            tiles += [image, np.zeros((height, 4, 3), np.uint8)]
+        rows.append(np.concatenate(tiles, axis=1))
+    width = max(r.shape[1] for r in rows)
+    return np.concatenate([np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
