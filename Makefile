@@ -30,6 +30,12 @@ demo: setup
 	$(BIN)/datagen build --pipeline synthetic --workers 2
 	$(BIN)/datagen show $(DEMO)/shards --n 8
 	$(BIN)/datagen stats $(DEMO)/shards
+	$(BIN)/oetr-train fit -c training/configs/tiny-cpu.yaml --data.shards $(DEMO)/shards \
+		--trainer.default_root_dir $(DEMO)/train --trainer.logger.init_args.save_dir $(DEMO)/train
+	$(BIN)/python -m training.report --checkpoint $(DEMO)/train/checkpoints/last.ckpt --shards $(DEMO)/shards \
+		--out $(DEMO)/report
+	$(BIN)/oetr evaluate --shards $(DEMO)/shards --split val --overlap none,gt,model \
+		--checkpoint $(DEMO)/train/checkpoints/last.ckpt --long-side native --out $(DEMO)/evaluate
 
 test: setup
 	$(BIN)/ruff check .

@@ -163,3 +163,26 @@ def clip_boxes(boxes, width, height):
             _clamp(boxes[..., 3], 0.0, height),
         ]
     )
+
+
+RECALL_THRESHOLDS = (0.5, 0.75, 0.9)
+
+
+def box_metrics(pred: np.ndarray, gt: np.ndarray, thresholds=RECALL_THRESHOLDS) -> dict[str, float]:
+    """How well ``(N, 4)`` predicted boxes match ``(N, 4)`` ground-truth boxes (numpy).
+
+    Returns ``iou`` (mean IoU), ``recall@t`` (share of boxes with IoU >= t) and ``oiou`` (overall
+    IoU: total intersection area / total union area, so that large boxes weigh more); NaN for
+    ``N = 0``.
+    """
+    pred, gt = np.asarray(pred, np.float64).reshape(-1, 4), np.asarray(gt, np.float64).reshape(-1, 4)
+    if not len(gt):
+        return {"iou": math.nan, **{f"recall@{t}": math.nan for t in thresholds}, "oiou": math.nan}
+    iou = box_iou(pred, gt)
+    inter = box_area(intersection(pred, gt))
+    union = box_area(pred) + box_area(gt) - inter
+    return {
+        "iou": float(iou.mean()),
+        **{f"recall@{t}": float((iou >= t).mean()) for t in thresholds},
+        "oiou": float(inter.sum() / max(union.sum(), 1e-12)),
+    }

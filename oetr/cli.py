@@ -1,6 +1,10 @@
 """The ``oetr`` command line.
 
     oetr predict --checkpoint C IMG0 IMG1 [--out vis.png] [--color R,G,B] [--long-side N] [--device D]
+    oetr evaluate (--shards SPEC [--split val] | --pairs FILE --images DIR) --out DIR
+        [--overlap none,gt,model] [--checkpoint C] [--matcher sift] [--max-keypoints N] [--long-side N|native]
+        [--ransac ransac|magsac] [--ransac-threshold PX] [--min-matches N] [--max-pairs N]
+        [--match-pictures N] [--device D] [-q]
 
 Each subcommand is an ``add_<name>(subparsers)`` function that registers its arguments and its
 ``run(args) -> int``. A problem with the inputs ends in one line ``error: ...`` on stderr and exit
@@ -10,6 +14,7 @@ status 2.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import sys
 from pathlib import Path
@@ -19,7 +24,12 @@ import cv2
 import numpy as np
 import torch
 
+from .eval_inputs import open_pairs_file, open_shards
+from .eval_report import markdown_report
+from .evaluate import MODEL, NONE, OVERLAP_MODES, RANSAC_METHODS, EvaluationSettings, run_evaluation
 from .inference import CheckpointError
+from .matchers import MATCHERS, Matcher, make_matcher
+from .metrics import RANSAC_THRESHOLD
 from .model import OETR
 
 VIS_HEIGHT = 480  # px, height of each image in the drawing
@@ -109,10 +119,172 @@ def run_predict(args) -> int:
     return 0
 
 
+def _overlap_modes(text: str) -> list[str]:
+    modes = [m.strip() for m in text.split(",") if m.strip()]
+    unknown = [m for m in modes if m not in OVERLAP_MODES]
+    if unknown or not modes:
+        raise argparse.ArgumentTypeError(f"expected {', '.join(OVERLAP_MODES)} (comma-separated), got {text!r}")
+    return modes
+
+
+def _long_side(text: str) -> int | None:
+    if text == "native":
+        return None
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"expected a number of pixels or 'native', got {text!r}")
+    return int(text)
+
+
+def add_evaluate(subparsers) -> None:
+    p = subparsers.add_parser(
+        "evaluate",
+        help="match image pairs with and without overlap guidance and measure the relative poses",
+        description="Match every pair with each --overlap mode side by side (none: whole images; gt: "
+        "guided by ground-truth boxes; model: guided by an OETR checkpoint's boxes) and write report.json, "
+        "report.md, pairs.jsonl, pose_error.png and matches/*.png into --out.",
+    )
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument(
+        "--shards", metavar="SPEC", help="a datagen build folder, a shard .tar, or a glob / {000..009} pattern"
+    )
+    source.add_argument(
+        "--pairs",
+        type=Path,
+        metavar="FILE",
+        help="a pairs file: SuperGlue (name0 name1 rot0 rot1 K0 K1 T_0to1) or OETR assets "
+        "(name0 name1 K0 K1 T_0to1 box0 box1), told apart by the number of fields",
+    )
+    p.add_argument(
+        "--images", type=Path, metavar="DIR", help="with --pairs: the folder its image names are relative to"
+    )
+    p.add_argument("--split", help="with --shards on a build folder: the split to read (default val)")
+    p.add_argument(
+        "--overlap",
+        action="append",
+        type=_overlap_modes,
+        metavar="MODES",
+        help="none, gt, model: repeat or comma-separate to compare them on the same pairs (default none)",
+    )
+    p.add_argument("--checkpoint", type=Path, metavar="FILE", help="the OETR checkpoint of --overlap model")
+    p.add_argument("--matcher", choices=list(MATCHERS), default="sift", help="local features (default sift)")
+    p.add_argument("--max-keypoints", type=int, metavar="N", help="keypoints per image (default: the matcher's)")
+    p.add_argument(
+        "--long-side",
+        type=_long_side,
+        default=640,
+        metavar="PX",
+        help="plain matching resizes images to this long side, guided crops are capped at it; 'native' "
+        "keeps the images' size (default 640)",
+    )
+    p.add_argument("--ransac", choices=list(RANSAC_METHODS), default="ransac", help="pose estimator (default ransac)")
+    p.add_argument(
+        "--ransac-threshold",
+        type=float,
+        default=RANSAC_THRESHOLD,
+        metavar="PX",
+        help=f"RANSAC threshold in pixels at the --long-side resolution (default {RANSAC_THRESHOLD:g})",
+    )
+    p.add_argument(
+        "--min-matches", type=int, default=20, metavar="N", help="guided results with fewer fall back (default 20)"
+    )
+    p.add_argument("--max-pairs", type=int, metavar="N", help="evaluate the first N pairs of the input only")
+    p.add_argument(
+        "--match-pictures", type=int, default=3, metavar="N", help="draw the matches of the first N pairs (default 3)"
+    )
+    p.add_argument("--device", help="torch device of the model and learned matchers (default: cuda if available)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=run_evaluate)
+
+
+def _torch_device(text: str | None) -> torch.device:
+    if text is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(text)
+    except RuntimeError as e:
+        raise CommandError(f"--device {text}: not a torch device") from e
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise CommandError(f"--device {text}: CUDA is not available")
+    return device
+
+
+def _matcher(name: str, max_keypoints: int | None, device: torch.device) -> Matcher:
+    accepted = inspect.signature(MATCHERS[name]).parameters
+    options = {"max_keypoints": max_keypoints} if max_keypoints is not None else {}
+    if "device" in accepted:
+        options["device"] = str(device)
+    try:
+        return make_matcher(name, **options)
+    except FileNotFoundError as e:  # learned matchers without their weights
+        raise CommandError(str(e)) from e
+
+
+def _check_evaluate_args(args, modes: list[str]) -> None:
+    if args.pairs is not None and args.images is None:
+        raise CommandError("--pairs needs --images DIR, the folder its image names are relative to")
+    if args.shards is not None and args.images is not None:
+        raise CommandError("--images goes with --pairs; shards hold their images")
+    if args.split is not None and not (args.shards is not None and Path(args.shards).is_dir()):
+        raise CommandError("--split goes with --shards on a build folder (it picks one of its splits)")
+    if MODEL in modes and args.checkpoint is None:
+        raise CommandError("--overlap model needs --checkpoint")
+    if args.checkpoint is not None and MODEL not in modes:
+        raise CommandError("--checkpoint is only used by --overlap model; add it to --overlap")
+    for name in ("max_pairs", "max_keypoints"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            raise CommandError(f"--{name.replace('_', '-')} must be at least 1")
+    for name in ("match_pictures", "min_matches"):
+        if getattr(args, name) < 0:
+            raise CommandError(f"--{name.replace('_', '-')} must not be negative")
+
+
+def run_evaluate(args) -> int:
+    """Evaluate, write the outputs into ``--out`` and print the markdown summary."""
+    modes = list(dict.fromkeys(m for group in args.overlap or [[NONE]] for m in group))
+    _check_evaluate_args(args, modes)
+    settings = EvaluationSettings(
+        long_side=args.long_side,
+        ransac=args.ransac,
+        ransac_threshold=args.ransac_threshold,
+        min_matches=args.min_matches,
+    )
+    if args.shards is not None:
+        pair_input = open_shards(args.shards, args.split or "val")
+    else:
+        pair_input = open_pairs_file(args.pairs, args.images)
+    device = _torch_device(args.device)
+    model = OETR.from_checkpoint(args.checkpoint, map_location=device) if MODEL in modes else None
+    matcher = _matcher(args.matcher, args.max_keypoints, device)
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CommandError(f"{args.out}: cannot create the output folder ({e.strerror or e})") from e
+    info = {"matcher": args.matcher, "max_keypoints": args.max_keypoints, "checkpoint": args.checkpoint}
+    report = run_evaluation(
+        pair_input,
+        matcher,
+        modes,
+        args.out,
+        settings,
+        model=model,
+        max_pairs=args.max_pairs,
+        match_pictures=args.match_pictures,
+        progress=not args.quiet,
+        info={k: str(v) if isinstance(v, Path) else v for k, v in info.items()},
+    )
+    print(markdown_report(report))
+    print(f"wrote report.json, report.md, pairs.jsonl, pose_error.png and matches/ into {args.out}")
+    if report["pairs"] == 0:
+        raise CommandError(f"no pair could be evaluated ({report['skipped']['count']} skipped, see report.json)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="oetr", description="Overlap estimation (OETR) to guide feature matching.")
     subparsers = parser.add_subparsers(dest="command", required=True)
     add_predict(subparsers)
+    add_evaluate(subparsers)
     return parser
 
 
@@ -120,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (CommandError, CheckpointError, ValueError) as e:  # ValueError: an image predict cannot use
+    except (CommandError, CheckpointError, ValueError) as e:  # ValueError: inputs a command cannot use
         print(f"error: {e}", file=sys.stderr)
         return 2
 

@@ -173,7 +173,10 @@ def estimate_relative_pose(
     focal = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
     x0 = to_normalized(np.asarray(kpts0, np.float64), K0)
     x1 = to_normalized(np.asarray(kpts1, np.float64), K1)
-    E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=method, prob=confidence, threshold=threshold / focal)
+    try:
+        E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=method, prob=confidence, threshold=threshold / focal)
+    except cv2.error:  # degenerate input (e.g. every match at one point) trips OpenCV's solver asserts
+        return None
     if E is None or len(E) < 3:
         return None
     best = None

@@ -12,7 +12,8 @@ from datagen.synth.cameras import intrinsics, look_at
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import random_world
-from oetr.geometry import project, relative_pose, transform, unproject
+from oetr.geometry import relative_pose
+from oetr.visibility import depth_overlap
 
 
 def texture(rng: np.random.Generator, size: int) -> np.ndarray:
@@ -33,21 +34,6 @@ def zoom_pair(size: int = 640, window: tuple[int, int] = (320, 240), factor: int
     offset = np.array([size // 4, size // 3])
     image1 = np.ascontiguousarray(tex[offset[1] : offset[1] + window[1], offset[0] : offset[0] + window[0]])
     return image0, image1, offset
-
-
-def visible_box(depth_i, K_i, depth_j, K_j, T_itoj, rel_tol: float = 0.01) -> np.ndarray | None:
-    """Tight xyxy box of image i's valid-depth pixels whose surface point is visible in image j: in
-    front of j, inside it, and within ``rel_tol`` (relative) of j's depth where it lands."""
-    v, u = np.nonzero(depth_i > 0)
-    xy = np.stack([u + 0.5, v + 0.5], -1)
-    uv, z = project(transform(T_itoj, unproject(xy, depth_i[v, u], K_i)), K_j)
-    h, w = depth_j.shape
-    idx = np.flatnonzero((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h))
-    d = depth_j[uv[idx, 1].astype(int), uv[idx, 0].astype(int)]
-    keep = idx[(d > 0) & (np.abs(d - z[idx]) <= rel_tol * z[idx])]
-    if keep.size == 0:
-        return None
-    return np.array([u[keep].min(), v[keep].min(), u[keep].max() + 1, v[keep].max() + 1], np.float64)
 
 
 @dataclass
@@ -85,6 +71,6 @@ def render_scale_pair(
     image0, depth0 = renderer.render(K, T0, width, height, rng=rng)
     image1, depth1 = renderer.render(K, T1, width, height, rng=rng)
     T_0to1 = relative_pose(T0, T1)
-    box0 = visible_box(depth0, K, depth1, K, T_0to1)
-    box1 = visible_box(depth1, K, depth0, K, np.linalg.inv(T_0to1))
+    # The package's own ground truth (the test pairs then have the boxes datagen would write).
+    _, _, box0, box1 = depth_overlap(depth0, K, depth1, K, T_0to1, rel_tol=0.02)
     return RenderedPair(image0, image1, K, K, T_0to1, box0, box1)

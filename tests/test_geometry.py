@@ -143,3 +143,15 @@ def test_estimate_relative_pose_keeps_distant_points():
 def test_estimate_relative_pose_needs_five_matches():
     xy0, xy1, K0, K1, _ = _scene(np.random.default_rng(4), 4)
     assert estimate_relative_pose(xy0, xy1, K0, K1) is None
+
+
+def test_degenerate_matches_give_no_pose_instead_of_an_opencv_error(monkeypatch):
+    """OpenCV's 5-point solver asserts on some degenerate inputs: that pair fails, the run goes on."""
+
+    def solver_assert(*args, **kwargs):
+        raise cv2.error("solvePoly: assertion failed")
+
+    monkeypatch.setattr(cv2, "findEssentialMat", solver_assert)
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    points = np.random.default_rng(0).uniform(0, 400, (30, 2))
+    assert estimate_relative_pose(points, points + 5, K, K) is None

@@ -178,11 +178,14 @@ def test_corrupt_samples_are_skipped_and_counted(shards, tmp_path):
 
 
 def test_fast_dev_run_fit_and_checkpoint_loads(shards, tmp_path):
-    assert train_main(_fit_args(shards, tmp_path / "run", "--trainer.fast_dev_run=2")) == 0
+    assert (
+        train_main(_fit_args(shards, tmp_path / "run", "--trainer.fast_dev_run=2", "--model.guided_val_pairs=2")) == 0
+    )
     assert train_main(_fit_args(shards, tmp_path / "full")) == 0
     ckpt = tmp_path / "full" / "checkpoints" / "last.ckpt"
     model = OETR.from_checkpoint(ckpt)
-    assert model.conf == OETR("small").conf
+    assert model.conf.dim == OETR("small").conf.dim
+    assert model.conf.long_side == 128  # the resolution it was trained at
     state = torch.load(ckpt, weights_only=True)
     assert state["global_step"] == 4  # 8 samples / batch 2
 
@@ -194,8 +197,9 @@ def test_resume_continues_the_global_step(shards, tmp_path):
     assert torch.load(ckpt, weights_only=True)["global_step"] == 4
     assert train_main([*_fit_args(shards, root, "--trainer.max_epochs=2"), f"--ckpt_path={ckpt}"]) == 0
     resumed = torch.load(ckpt, weights_only=True)
-    assert resumed["global_step"] == 8 and resumed["epoch"] == 1
-    assert resumed["lr_schedulers"][0]["last_epoch"] == 2
+    assert resumed["global_step"] == 8
+    assert resumed["loops"]["fit_loop"]["epoch_progress"]["total"]["completed"] == 2
+    assert resumed["lr_schedulers"][0]["last_epoch"] == 8  # a per-step schedule
 
 
 def test_two_process_ddp_on_cpu_runs_equal_steps(shards, tmp_path):
@@ -234,3 +238,44 @@ def test_depth_in_shards_is_float16_with_unit(shards):
     assert depth.dtype == np.float16 and list(depth.shape[::-1]) == meta["depth_size0"]
     image = cv2.imdecode(np.frombuffer(sample["image0.jpg"], np.uint8), cv2.IMREAD_COLOR)
     assert list(image.shape[1::-1]) == meta["size0"]
+
+
+def test_intrinsics_and_pose_follow_crops_resizes_and_swaps(shards):
+    """A surface point seen in both stored images lands where the processed K0, K1, T_0to1 say."""
+    processor = PairProcessor(128, 128, Augmentation(crop_prob=1.0, photometric_prob=0.0, swap_prob=1.0))
+    sample = decode_sample(_samples(shards)[0])
+    record, depths = sample["record"], sample["depths"]
+    out = processor(sample, random.Random(3))
+    # out's image 0 is the stored image 1 (swapped): take a valid depth pixel of stored image 1.
+    (w, h), (wd, hd) = record.size1, record.depth_size1
+    rows, cols = np.nonzero(depths[1] > 0)
+    pick = len(rows) // 2
+    xy_stored = np.array([(cols[pick] + 0.5) * w / wd, (rows[pick] + 0.5) * h / hd])
+    z = float(depths[1][rows[pick], cols[pick]])
+    K1 = np.array(record.K1)
+    point1 = z * np.linalg.inv(K1) @ [*xy_stored, 1]  # camera-1 coordinates
+    crop, size = out["crop0"].numpy(), out["size0"].numpy()
+    scale = size / (crop[2:] - crop[:2])
+    xy_out0 = (xy_stored - crop[:2]) * scale
+    K_out0, K_out1, T = out["K0"].numpy(), out["K1"].numpy(), out["T_0to1"].numpy()
+    np.testing.assert_allclose(K_out0 @ point1 / point1[2], [*xy_out0, 1], atol=1e-6)
+    # Into the other processed image: through T (stored 1 -> stored 0) and K_out1, and through the
+    # stored geometry followed by image 1's crop and resize: the same pixel.
+    p = T[:3, :3] @ point1 + T[:3, 3]
+    via_out = (K_out1 @ p)[:2] / p[2]
+    stored = (np.array(record.K0) @ p)[:2] / p[2]
+    crop1, size1 = out["crop1"].numpy(), out["size1"].numpy()
+    np.testing.assert_allclose(via_out, (stored - crop1[:2]) * size1 / (crop1[2:] - crop1[:2]), atol=1e-6)
+
+
+def test_validation_matches_pairs_plain_and_guided(shards):
+    from training.module import OETRModule
+
+    module = OETRModule("small", guided_val_pairs=3)
+    dm = ShardDataModule(str(shards), batch_size=4, resize=160, pad_to=160, num_workers=0)
+    batch = next(iter(dm.val_dataloader()))
+    with torch.no_grad():
+        pred = module(batch)
+    module._match_pairs(batch, pred, batch["valid"].bool())
+    assert len(module._pose_errors["plain"]) == len(module._pose_errors["guided"]) == 3
+    assert all(e >= 0 for e in module._pose_errors["plain"])

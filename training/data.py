@@ -44,6 +44,7 @@ class Augmentation:
         min_crop: smallest crop side fraction.
         min_overlap: a crop leaving less overlap than this (either image) is undone.
         photometric_prob: chance of brightness/contrast/saturation/hue jitter, noise and blur.
+        swap_prob: chance of swapping the two images of the pair (both queries see both roles).
         brightness, contrast, saturation: maximum relative change; hue: maximum shift in degrees.
     """
 
@@ -51,6 +52,7 @@ class Augmentation:
     min_crop: float = 0.5
     min_overlap: float = 0.05
     photometric_prob: float = 0.8
+    swap_prob: float = 0.5
     brightness: float = 0.25
     contrast: float = 0.25
     saturation: float = 0.25
@@ -141,6 +143,12 @@ def _photometric(rgb: np.ndarray, aug: Augmentation, rng: random.Random) -> np.n
 class PairProcessor:
     """Decoded sample -> fixed-size tensors (see the module docstring).
 
+    Per image ``k``: ``image{k}`` ``(3, S, S)`` uint8 RGB (image top-left, zero padding),
+    ``mask{k}`` ``(S, S)`` bool (True on the image), ``box{k}`` ``(4,)`` xyxy and ``size{k}`` ``(W, H)``
+    in those pixels, ``K{k}`` ``(3, 3)`` for them, ``crop{k}`` (the xyxy region of the stored image
+    it shows), ``overlap{k}``; per pair: ``T_0to1`` ``(4, 4)``,
+    ``key``, ``scale_ratio`` (of the stored pair), ``valid``.
+
     Args:
         resize: long side of each image after resizing (aspect ratio kept).
         pad_to: side of the square both images are padded to (>= resize, a multiple of 32).
@@ -174,7 +182,11 @@ class PairProcessor:
                     and (box_size(np.stack([box0, box1])) >= 4).all()
                 ):
                     boxes, overlaps, crops = [box0, box1], [o0, o1], trial
-        out = {"key": record.key, "scale_ratio": record.scale_ratio}
+        out = {
+            "key": record.key,
+            "scale_ratio": record.scale_ratio,
+            "T_0to1": torch.tensor(record.T_0to1, dtype=torch.float64),
+        }
         for k in (0, 1):
             x0, y0, x1, y1 = crops[k]
             image = images[k][y0:y1, x0:x1]
@@ -194,8 +206,23 @@ class PairProcessor:
             out[f"box{k}"] = torch.tensor(box, dtype=torch.float32)
             out[f"size{k}"] = torch.tensor([w, h], dtype=torch.float32)
             out[f"overlap{k}"] = float(overlaps[k])
+            K = np.array(record.K0 if k == 0 else record.K1)
+            K[:2, 2] -= [x0, y0]  # crop, then resize (exact with corner-origin pixels)
+            out[f"K{k}"] = torch.tensor(np.diag([sx, sy, 1.0]) @ K, dtype=torch.float64)
+            out[f"crop{k}"] = torch.tensor(crops[k], dtype=torch.float32)  # in the stored image's pixels
         out["valid"] = True
+        if aug is not None and rng.random() < aug.swap_prob:
+            out = {_swapped(name): value for name, value in out.items()}
+            out["T_0to1"] = torch.linalg.inv(out["T_0to1"])
         return out
+
+
+def _swapped(name: str) -> str:
+    """``image0`` <-> ``image1`` (and every other per-image field); pair fields (``T_0to1``, which the
+    caller inverts) unchanged."""
+    if name == "T_0to1":
+        return name
+    return name[:-1] + {"0": "1", "1": "0"}[name[-1]] if name[-1] in "01" else name
 
 
 def collate(samples: list[dict], skipped: int = 0) -> dict:

@@ -6,7 +6,10 @@ Validation metrics, over both images of every valid pair (``oetr.boxes`` convent
 * ``val/recall@t``: share of boxes with IoU >= t, for t = 0.5, 0.75, 0.9;
 * ``val/oiou``: overall IoU, total intersection area / total union area (large boxes weigh more);
 * ``val/iou_whole``: the same mean IoU for the trivial prediction "the whole image", the baseline
-  a trained model must beat.
+  a trained model must beat;
+* ``val/auc@{5,10,20}_{plain,guided}`` (with ``guided_val_pairs``): relative-pose AUC of SIFT
+  matching on the first validation pairs, plain and guided by the predicted boxes
+  (:func:`oetr.guided.match_pair`, :func:`oetr.metrics.evaluate_pair`): what the boxes buy.
 
 Image panels (pairs with ground truth in green, predictions in red) go to TensorBoard when the
 logger has ``add_image``, and to PNG files under the log folder otherwise.
@@ -23,13 +26,15 @@ import numpy as np
 import torch
 from torchmetrics import MeanMetric, SumMetric
 
-from oetr.boxes import box_area, box_iou, intersection
+from oetr.boxes import RECALL_THRESHOLDS, box_area, box_iou, intersection
+from oetr.guided import match_pair
 from oetr.inference import IMAGENET_MEAN, IMAGENET_STD
 from oetr.losses import LossWeights, OETRLoss
+from oetr.matchers import make_matcher
+from oetr.metrics import AUC_THRESHOLDS, evaluate_pair, pose_auc
 from oetr.model import OETR
 
 logger = logging.getLogger("training")
-RECALL_THRESHOLDS = (0.5, 0.75, 0.9)
 
 
 def _recall_key(threshold: float) -> str:
@@ -44,10 +49,13 @@ class OETRModule(pl.LightningModule):
         backbone_weights: torchvision ResNet-50 ImageNet weights file (``None``: none, or torch
             hub's cache file ``"hub"``).
         lr, weight_decay: AdamW (paper: 1e-4 and 1e-4).
-        milestones, gamma: the learning rate is multiplied by ``gamma`` at these epochs.
+        milestones, gamma: the learning rate is multiplied by ``gamma`` at each of these epochs.
+        warmup_steps: linear learning-rate warm-up over the first steps (0: none).
         loss_weights: ``{"consistency", "center", "giou", "l1"}`` (paper: 1, 1, 0.5, 0.5).
         panel_every_n_steps: log a panel of training pairs every this many steps (0: never).
         panel_pairs: pairs per panel.
+        guided_val_pairs: validation pairs matched with SIFT, plain and guided, each validation
+            (on rank 0; 0: none).
     """
 
     def __init__(
@@ -59,8 +67,10 @@ class OETRModule(pl.LightningModule):
         milestones: list[int] | None = None,
         gamma: float = 0.1,
         loss_weights: dict | None = None,
+        warmup_steps: int = 0,
         panel_every_n_steps: int = 500,
         panel_pairs: int = 4,
+        guided_val_pairs: int = 0,
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -76,6 +86,7 @@ class OETRModule(pl.LightningModule):
             **{_recall_key(t): MeanMetric() for t in RECALL_THRESHOLDS},
             "intersection": SumMetric(), "union": SumMetric(),
         })  # fmt: skip
+        self._pose_errors: dict[str, list[float]] = {"plain": [], "guided": []}
 
     def _normalize(self, image: torch.Tensor) -> torch.Tensor:
         """``[B, 3, H, W]`` uint8 RGB -> ImageNet-normalised float."""
@@ -119,8 +130,35 @@ class OETRModule(pl.LightningModule):
             self.val_metrics["union"].update(box_area(box) + box_area(gt) - inter)
         if batch_idx == 0 and self.global_rank == 0:
             self._log_panel(batch, pred, f"val/panel_{self.global_step:07d}")
+        if self.global_rank == 0 and len(self._pose_errors["plain"]) < self.hparams.guided_val_pairs:
+            self._match_pairs(batch, pred, valid)
+
+    def _match_pairs(self, batch: dict, pred: dict, valid: torch.Tensor) -> None:
+        """SIFT on the pair as the network saw it, plain and guided by the predicted boxes."""
+        matcher = make_matcher("sift")
+        for b in torch.nonzero(valid).flatten().tolist():
+            if len(self._pose_errors["plain"]) >= self.hparams.guided_val_pairs:
+                return
+            images, boxes = [], []
+            for k in "01":
+                w, h = (int(v) for v in batch[f"size{k}"][b])
+                images.append(np.ascontiguousarray(batch[f"image{k}"][b, :, :h, :w].permute(1, 2, 0).cpu().numpy()))
+                boxes.append(pred[f"box{k}"][b].detach().float().cpu().numpy())
+            K0, K1, T = (batch[name][b].cpu().numpy() for name in ("K0", "K1", "T_0to1"))
+            for mode, guide in (("plain", (None, None)), ("guided", tuple(boxes))):
+                m = match_pair(matcher, images[0], images[1], *guide).matches
+                result = evaluate_pair(m.mkpts0, m.mkpts1, K0, K1, T, len(m.kpts0), len(m.kpts1))
+                self._pose_errors[mode].append(result.error_pose)
+
+    def _log_pose_auc(self) -> None:
+        for mode, errors in self._pose_errors.items():
+            if errors:
+                for threshold, auc in zip(AUC_THRESHOLDS, pose_auc(errors), strict=True):
+                    self.log(f"val/auc@{threshold:g}_{mode}", auc, rank_zero_only=True)
+            errors.clear()
 
     def on_validation_epoch_end(self) -> None:
+        self._log_pose_auc()
         m = self.val_metrics
         if not m["iou"].update_called:
             return
@@ -140,13 +178,25 @@ class OETRModule(pl.LightningModule):
 
     def configure_optimizers(self):
         optimizer = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
-        milestones = self.hparams.milestones or []
-        scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=milestones, gamma=self.hparams.gamma)
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self._lr_factor)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def _lr_factor(self, step: int) -> float:
+        """Warm-up (per step) times the step schedule (per epoch): a pure function of step and epoch,
+        so a resumed run continues on the same curve."""
+        warmup = min(1.0, (step + 1) / self.hparams.warmup_steps) if self.hparams.warmup_steps else 1.0
+        epoch = self.trainer.current_epoch if self._trainer is not None else 0
+        passed = sum(epoch >= m for m in self.hparams.milestones or [])
+        return warmup * self.hparams.gamma**passed
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        # What OETR.from_checkpoint needs (it strips the "model." prefix of the state dict).
-        checkpoint["oetr_config"] = self.model.conf.to_dict()
+        # What OETR.from_checkpoint needs (it strips the "model." prefix of the state dict). The
+        # inference resolution is the one the network was trained at.
+        config = self.model.conf.to_dict()
+        resize = getattr(getattr(self.trainer, "datamodule", None), "resize", None)
+        if resize:
+            config["long_side"] = int(resize)
+        checkpoint["oetr_config"] = config
 
     def setup(self, stage: str) -> None:
         # trainer.log_dir is a collective under DDP: read it here, on every rank, not in rank-0-only code.

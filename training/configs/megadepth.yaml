@@ -36,6 +36,7 @@ model:
   weight_decay: 0.0001
   milestones: [25, 32]
   gamma: 0.1
+  warmup_steps: 1000
   panel_every_n_steps: 1000
 data:
   shards: data/shards/megadepth

@@ -1,12 +1,12 @@
-# A few minutes on 2 CPU cores: the small network on small inputs. `make demo` runs it.
+# Minutes on 2 CPU cores: the small network, 256 px inputs, ~800 steps. `make demo` runs it.
 #   oetr-train fit -c training/configs/tiny-cpu.yaml --data.shards demo/shards
 seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  precision: 32-true
-  max_epochs: 6
-  log_every_n_steps: 10
+  precision: 32-true          # bf16 autocast is slower than fp32 for the small network on CPU
+  max_epochs: 4
+  log_every_n_steps: 20
   gradient_clip_val: 1.0
   default_root_dir: runs/tiny-cpu
   enable_progress_bar: true
@@ -14,7 +14,8 @@ trainer:
     class_path: lightning.pytorch.loggers.CSVLogger
     init_args:
       save_dir: runs/tiny-cpu
-      name: logs
+      name: ""
+      version: ""
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
@@ -25,16 +26,22 @@ trainer:
         auto_insert_metric_name: false
 model:
   model: small
-  lr: 0.0005
+  lr: 0.001
   weight_decay: 0.0001
-  milestones: [5]
-  gamma: 0.2
-  panel_every_n_steps: 100
+  warmup_steps: 50
+  milestones: [3]
+  gamma: 0.3
+  panel_every_n_steps: 200
+  guided_val_pairs: 16
 data:
   shards: demo/shards
   batch_size: 8
   resize: 256
   pad_to: 256
-  epoch_samples: 800
-  num_workers: 2
+  epoch_samples: 1600         # 200 steps an epoch
+  num_workers: 1
   seed: 0
+  augmentation:
+    crop_prob: 0.0            # crops pay off with more data and steps than a demo has
+    photometric_prob: 0.5
+    swap_prob: 0.5

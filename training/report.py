@@ -1,0 +1,151 @@
+"""Box-accuracy report of a trained checkpoint on held-out shards, against the trivial baseline.
+
+    python -m training.report --checkpoint runs/tiny-cpu/.../last.ckpt --shards demo/shards --out demo/report
+
+For every pair of the split, the checkpoint's boxes come from the public inference path
+(:meth:`oetr.model.OETR.predict` on the images as stored in the shards) and are compared with the
+ground truth (:func:`oetr.boxes.box_metrics`: mean IoU, recall at IoU 0.5/0.75/0.9, overall IoU),
+overall and per scale-ratio stratum, beside the baseline that predicts the whole image. Writes
+``report.json``, ``report.md`` and ``pairs.png`` (ground truth green, prediction red, whole image
+nothing to draw) into ``--out`` and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import webdataset as wds
+from tqdm import tqdm
+
+from datagen.schema import IMAGE_FIELDS, META_FIELD
+from oetr.boxes import SCALE_STRATA, box_metrics, scale_stratum
+from oetr.inference import CheckpointError
+from oetr.model import OETR
+from training.data import expand_shards
+
+
+def predict_split(model: OETR, urls: list[str], long_side: int | None, max_pairs: int | None) -> list[dict]:
+    """Per pair: key, scale ratio, image sizes, ground-truth and predicted boxes (stored-image pixels)."""
+    rows = []
+    for sample in tqdm(wds.WebDataset(urls, shardshuffle=False, empty_check=False), desc="predict", unit="pair"):
+        meta = json.loads(sample[META_FIELD])
+        images = [cv2.imdecode(np.frombuffer(sample[f], np.uint8), cv2.IMREAD_COLOR) for f in IMAGE_FIELDS]
+        boxes = model.predict(images[0], images[1], color="bgr", long_side=long_side)
+        rows.append(
+            {
+                "key": meta["key"],
+                "scale_ratio": meta["scale_ratio"],
+                "size0": meta["size0"],
+                "size1": meta["size1"],
+                "gt0": meta["box0"],
+                "gt1": meta["box1"],
+                "pred0": boxes["box0"].tolist(),
+                "pred1": boxes["box1"].tolist(),
+            }
+        )
+        if max_pairs and len(rows) >= max_pairs:
+            break
+    return rows
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Metrics of the model and of the whole-image baseline, overall and per stratum."""
+
+    def metrics(subset: list[dict]) -> dict:
+        gt = [r[f"gt{k}"] for r in subset for k in "01"]
+        pred = [r[f"pred{k}"] for r in subset for k in "01"]
+        whole = [[0, 0, *r[f"size{k}"]] for r in subset for k in "01"]
+        return {"pairs": len(subset), "model": box_metrics(pred, gt), "whole_image": box_metrics(whole, gt)}
+
+    strata = {
+        scale_stratum(lo): [r for r in rows if scale_stratum(r["scale_ratio"]) == scale_stratum(lo)]
+        for lo, _ in SCALE_STRATA
+    }
+    return {"overall": metrics(rows), "strata": {name: metrics(rs) for name, rs in strata.items() if rs}}
+
+
+def markdown(summary: dict, checkpoint: str) -> str:
+    names = list(summary["overall"]["model"])
+    lines = [
+        f"# Overlap boxes of `{checkpoint}`",
+        "",
+        f"{summary['overall']['pairs']} held-out pairs, both images each.",
+        "",
+        "| | pairs | " + " | ".join(names) + " |",
+        "|---|---|" + "---|" * len(names),
+    ]
+    groups = [("all", summary["overall"]), *summary["strata"].items()]
+    for label, group in groups:
+        for who in ("model", "whole_image"):
+            values = " | ".join(f"{group[who][n]:.3f}" for n in names)
+            lines.append(f"| {label} {who.replace('_', ' ')} | {group['pairs']} | {values} |")
+    return "\n".join(lines) + "\n"
+
+
+def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path:
+    """The first ``n`` pairs with ground truth (green) and prediction (red)."""
+    wanted = {r["key"]: r for r in rows[:n]}
+    tiles = []
+    for sample in wds.WebDataset(urls, shardshuffle=False, empty_check=False):
+        row = wanted.get(json.loads(sample[META_FIELD])["key"])
+        if row is None:
+            continue
+        pair = []
+        for k, field in zip("01", IMAGE_FIELDS, strict=True):
+            image = cv2.imdecode(np.frombuffer(sample[field], np.uint8), cv2.IMREAD_COLOR)
+            s = 240 / image.shape[0]
+            image = cv2.resize(image, (round(image.shape[1] * s), 240), interpolation=cv2.INTER_AREA)
+            for box, colour in ((row[f"gt{k}"], (0, 200, 0)), (row[f"pred{k}"], (0, 0, 255))):
+                x0, y0, x1, y1 = (round(v * s) for v in box)
+                cv2.rectangle(image, (x0, y0), (x1 - 1, y1 - 1), colour, 2)
+            pair += [image, np.zeros((240, 4, 3), np.uint8)]
+        tiles.append(np.concatenate(pair, axis=1))
+        if len(tiles) == len(wanted):
+            break
+    width = max(t.shape[1] for t in tiles)
+    sheet = np.concatenate([np.pad(t, ((0, 4), (0, width - t.shape[1]), (0, 0))) for t in tiles], axis=0)
+    cv2.imwrite(str(path), sheet)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m training.report", description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", required=True, help="an OETR or Lightning checkpoint")
+    parser.add_argument("--shards", required=True, help="a datagen build folder, or shard URLs/patterns")
+    parser.add_argument("--split", default="val", help="split of a build folder (default: val)")
+    parser.add_argument("--out", type=Path, required=True, help="report folder")
+    parser.add_argument("--long-side", type=int, help="inference long side (default: the model's)")
+    parser.add_argument("--max-pairs", type=int, help="at most this many pairs")
+    parser.add_argument("--pictures", type=int, default=8, help="pairs drawn in pairs.png (default 8)")
+    args = parser.parse_args(argv)
+    try:
+        model = OETR.from_checkpoint(args.checkpoint)
+        urls = expand_shards(args.shards, args.split)
+    except (CheckpointError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rows = predict_split(model, urls, args.long_side, args.max_pairs)
+    summary = summarize(rows)
+    args.out.mkdir(parents=True, exist_ok=True)
+    report = {"checkpoint": str(args.checkpoint), "shards": args.shards, "split": args.split, **summary}
+    (args.out / "report.json").write_text(json.dumps(report, indent=2))
+    (args.out / "pairs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    table = markdown(summary, args.checkpoint)
+    (args.out / "report.md").write_text(table)
+    draw(rows, urls, args.pictures, args.out / "pairs.png")
+    print(table)
+    overall = summary["overall"]
+    print(
+        f"mean IoU {overall['model']['iou']:.3f} (model) vs {overall['whole_image']['iou']:.3f} (whole image) "
+        f"on {overall['pairs']} pairs; report in {args.out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
