@@ -96,11 +96,13 @@ def depth_normals(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.n
     for dr, dc in ((0, 1), (1, 0)):
         ra, ca = np.minimum(rows + dr, h - 1), np.minimum(cols + dc, w - 1)
         rb, cb = np.maximum(rows - dr, 0), np.maximum(cols - dc, 0)
-        gap_a = np.where(depth[ra, ca] > 0, np.abs(depth[ra, ca] - centre), np.inf)
-        gap_b = np.where(depth[rb, cb] > 0, np.abs(depth[rb, cb] - centre), np.inf)
+        da, db = depth[ra, ca], depth[rb, cb]
+        gap_a = np.where(da > 0, np.abs(da - centre), np.inf)
+        gap_b = np.where(db > 0, np.abs(db - centre), np.inf)
         forward = gap_a <= gap_b
-        pa, pb = _unproject_pixels(depth, K, ra, ca), _unproject_pixels(depth, K, rb, cb)
-        tangents.append(np.where(forward[:, None], pa - points, points - pb))
+        # Unproject only the chosen neighbour; (p_b - p) * -1 == p - p_b exactly.
+        neighbour = _unproject_pixels(depth, K, np.where(forward, ra, rb), np.where(forward, ca, cb))
+        tangents.append((neighbour - points) * np.where(forward, 1.0, -1.0)[:, None])
     normals = np.cross(tangents[0], tangents[1])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     away = np.sum(normals * points, axis=1) > 0  # the camera is at the origin

@@ -3,6 +3,7 @@ matching resolution, outputs of every mode side by side, skips and one-line erro
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 
@@ -381,3 +382,35 @@ def test_megadepth_sample_plain_and_guided_by_depth_boxes(shared_data, tmp_path)
     assert gt["num_matches"] > 2 * none["num_matches"] and gt["precision"] > none["precision"] + 0.05
     assert gt["matching_score"] > 2 * none["matching_score"]
     assert none["auc@20"] > 0.8 and gt["auc@20"] > 0.8
+
+
+def _strecha_camera(path):
+    """``K`` (3 rows), distortion, ``R`` camera-to-world (3 rows), centre ``C``, size: x ~ K R^T (X - C)."""
+    rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+    K, R, C = np.array(rows[0:3], float), np.array(rows[4:7], float), np.array(rows[7], float)
+    cam_from_world = np.eye(4)
+    cam_from_world[:3, :3], cam_from_world[:3, 3] = R.T, -R.T @ C
+    return K, cam_from_world
+
+
+@pytest.mark.slow
+@pytest.mark.shared_data
+def test_strecha_ground_truth_as_a_superglue_pairs_file(shared_data, tmp_path):
+    """Strecha's cameras -> a SuperGlue pairs file of consecutive views -> ``oetr evaluate``."""
+    root = shared_data / "strecha"
+    lines = []
+    for scene in ("fountain-P11", "Herz-Jesus-P8"):
+        cameras = sorted((root / scene / "gt_dense_cameras").glob("*.jpg.camera"))
+        for a, b in itertools.pairwise(cameras):
+            (K0, T0), (K1, T1) = _strecha_camera(a), _strecha_camera(b)
+            names = [f"{scene}/images/{c.name[: -len('.camera')]}" for c in (a, b)]
+            lines.append(" ".join([*names, "0", "0", _numbers(K0), _numbers(K1), _numbers(T1 @ np.linalg.inv(T0))]))
+    (tmp_path / "strecha.txt").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "strecha"
+    args = ["evaluate", "--pairs", str(tmp_path / "strecha.txt"), "--images", str(root), "--long-side", "1024"]
+    assert main([*args, "--overlap", "none", "--out", str(out), "--match-pictures", "1", "-q"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    none = report["modes"]["none"]
+    # Observed (SIFT, 1024 px): AUC@5/10/20 0.912/0.956/0.978, mAA@10 0.994, precision 0.979, 1179 matches.
+    assert report["pairs"] == 17 and report["skipped"]["count"] == 0
+    assert none["auc@5"] > 0.8 and none["precision"] > 0.9

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 
@@ -138,28 +137,3 @@ def test_scannet_sample_pose_with_sift(shared_data):
     # pair. Observed: AUC@5/10/20 0.039/0.053/0.060, precision 0.146, matching score 0.010.
     assert summary["pairs"] == 15 and summary["failures"] == 0
     assert summary["precision"] > 0.1  # under the inverse pose (a convention slip) it is 0.03
-
-
-def _strecha_camera(path):
-    """``K`` (3 rows), distortion, ``R`` camera-to-world (3 rows), centre ``C``, size: x ~ K R^T (X - C)."""
-    rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
-    K, R, C = np.array(rows[0:3], float), np.array(rows[4:7], float), np.array(rows[7], float)
-    cam_from_world = np.eye(4)
-    cam_from_world[:3, :3], cam_from_world[:3, 3] = R.T, -R.T @ C
-    return K, cam_from_world
-
-
-@pytest.mark.slow
-@pytest.mark.shared_data
-def test_strecha_consecutive_pairs_pose_with_sift(shared_data):
-    pairs = []
-    for scene in ("fountain-P11", "Herz-Jesus-P8"):
-        cameras = sorted((shared_data / "strecha" / scene / "gt_dense_cameras").glob("*.jpg.camera"))
-        for a, b in itertools.pairwise(cameras):
-            (K0, T0), (K1, T1) = _strecha_camera(a), _strecha_camera(b)
-            images = shared_data / "strecha" / scene / "images"
-            pairs.append((images / a.name[:-7], images / b.name[:-7], K0, K1, T1 @ np.linalg.inv(T0)))
-    summary = aggregate(list(_sift_results(pairs, long_side=1024)))
-    # Observed: AUC@5/10/20 0.929/0.965/0.982, mAA@10 0.994, precision 0.975 over 17 pairs.
-    assert summary["pairs"] == 17
-    assert summary["auc@5"] > 0.8 and summary["precision"] > 0.9

@@ -197,9 +197,17 @@ def test_resume_continues_the_global_step(shards, tmp_path):
     assert torch.load(ckpt, weights_only=True)["global_step"] == 4
     assert train_main([*_fit_args(shards, root, "--trainer.max_epochs=2"), f"--ckpt_path={ckpt}"]) == 0
     resumed = torch.load(ckpt, weights_only=True)
-    assert resumed["global_step"] == 8
-    assert resumed["loops"]["fit_loop"]["epoch_progress"]["total"]["completed"] == 2
+    assert resumed["global_step"] == 8 and resumed["epoch"] == 1  # saved after epoch 1's validation
     assert resumed["lr_schedulers"][0]["last_epoch"] == 8  # a per-step schedule
+
+
+def test_last_checkpoint_is_the_latest_even_when_validation_does_not_improve(shards, tmp_path):
+    root = tmp_path / "flat"
+    assert train_main(_fit_args(shards, root, "--trainer.max_epochs=2", "--model.lr=0")) == 0  # IoU cannot improve
+    checkpoints = root / "checkpoints"
+    assert torch.load(checkpoints / "last.ckpt", weights_only=True)["global_step"] == 8
+    best = list(checkpoints.glob("epoch*.ckpt"))
+    assert len(best) == 1 and best[0].name.startswith("epoch00")  # the best stays the first
 
 
 def test_two_process_ddp_on_cpu_runs_equal_steps(shards, tmp_path):
@@ -240,32 +248,40 @@ def test_depth_in_shards_is_float16_with_unit(shards):
     assert list(image.shape[1::-1]) == meta["size0"]
 
 
-def test_intrinsics_and_pose_follow_crops_resizes_and_swaps(shards):
+@pytest.mark.parametrize("flip", [0.0, 1.0])
+def test_intrinsics_and_pose_follow_crops_resizes_swaps_and_flips(shards, flip):
     """A surface point seen in both stored images lands where the processed K0, K1, T_0to1 say."""
-    processor = PairProcessor(128, 128, Augmentation(crop_prob=1.0, photometric_prob=0.0, swap_prob=1.0))
+    processor = PairProcessor(
+        128, 128, Augmentation(crop_prob=1.0, photometric_prob=0.0, swap_prob=1.0, flip_prob=flip)
+    )
     sample = decode_sample(_samples(shards)[0])
     record, depths = sample["record"], sample["depths"]
     out = processor(sample, random.Random(3))
+    assert bool(out["flipped"]) == bool(flip)
     # out's image 0 is the stored image 1 (swapped): take a valid depth pixel of stored image 1.
     (w, h), (wd, hd) = record.size1, record.depth_size1
     rows, cols = np.nonzero(depths[1] > 0)
     pick = len(rows) // 2
     xy_stored = np.array([(cols[pick] + 0.5) * w / wd, (rows[pick] + 0.5) * h / hd])
     z = float(depths[1][rows[pick], cols[pick]])
-    K1 = np.array(record.K1)
-    point1 = z * np.linalg.inv(K1) @ [*xy_stored, 1]  # camera-1 coordinates
-    crop, size = out["crop0"].numpy(), out["size0"].numpy()
-    scale = size / (crop[2:] - crop[:2])
-    xy_out0 = (xy_stored - crop[:2]) * scale
+    point1 = z * np.linalg.inv(np.array(record.K1)) @ [*xy_stored, 1]  # camera-1 coordinates
+    mirror = np.diag([-1.0, 1.0, 1.0]) if flip else np.eye(3)
+
+    def processed(xy_stored, k):  # stored-image pixel -> processed image k's pixel
+        crop, size = out[f"crop{k}"].numpy(), out[f"size{k}"].numpy()
+        xy = (xy_stored - crop[:2]) * size / (crop[2:] - crop[:2])
+        return np.array([size[0] - xy[0], xy[1]]) if flip else xy
+
     K_out0, K_out1, T = out["K0"].numpy(), out["K1"].numpy(), out["T_0to1"].numpy()
-    np.testing.assert_allclose(K_out0 @ point1 / point1[2], [*xy_out0, 1], atol=1e-6)
-    # Into the other processed image: through T (stored 1 -> stored 0) and K_out1, and through the
-    # stored geometry followed by image 1's crop and resize: the same pixel.
-    p = T[:3, :3] @ point1 + T[:3, 3]
-    via_out = (K_out1 @ p)[:2] / p[2]
-    stored = (np.array(record.K0) @ p)[:2] / p[2]
-    crop1, size1 = out["crop1"].numpy(), out["size1"].numpy()
-    np.testing.assert_allclose(via_out, (stored - crop1[:2]) * size1 / (crop1[2:] - crop1[:2]), atol=1e-6)
+    q = mirror @ point1  # the point in processed camera 0's (possibly mirrored) frame
+    np.testing.assert_allclose(K_out0 @ q / q[2], [*processed(xy_stored, 0), 1], atol=1e-6)
+    assert K_out0[0, 0] > 0 and np.isclose(np.linalg.det(T[:3, :3]), 1.0)
+    # Into the other processed image: through T and K_out1, and through the stored geometry
+    # followed by image 1's crop, resize and mirror: the same pixel.
+    p = T[:3, :3] @ q + T[:3, 3]
+    p_stored = (np.linalg.inv(np.array(record.T_0to1)) @ [*point1, 1])[:3]  # stored camera 0
+    stored = (np.array(record.K0) @ p_stored)[:2] / p_stored[2]
+    np.testing.assert_allclose((K_out1 @ p)[:2] / p[2], processed(stored, 1), atol=1e-6)
 
 
 def test_validation_matches_pairs_plain_and_guided(shards):

@@ -3,9 +3,10 @@
 A sample becomes: both images resized with the aspect ratio kept (long side ``resize``) and padded
 to a fixed square ``pad_to`` (with padding masks), their ground-truth boxes in those pixels, and
 (for training) augmentations: random crops, which change the overlap and its scale ratio, with the
-boxes of *both* images recomputed exactly from the depth stored in the shard; and photometric
-jitter. Under DDP every rank gets the same number of batches per epoch (resampled shards, a fixed
-epoch length), each (seed, epoch, rank, worker) draws its own reproducible stream, and a corrupt
+boxes of *both* images recomputed exactly from the depth stored in the shard; mirroring of the
+pair and swapping its images (exact, with K and the pose changed to match); photometric jitter.
+Under DDP every rank gets the same number of batches per epoch (resampled shards, a fixed epoch
+length), each (seed, epoch, rank, worker) draws its own reproducible stream, and a corrupt
 sample is skipped and counted (``batch["skipped"]``), never fatal.
 """
 
@@ -44,6 +45,8 @@ class Augmentation:
         min_crop: smallest crop side fraction.
         min_overlap: a crop leaving less overlap than this (either image) is undone.
         photometric_prob: chance of brightness/contrast/saturation/hue jitter, noise and blur.
+        flip_prob: chance of mirroring both images left-right (per pair: a mirrored world is
+            still a consistent scene, with ``K`` and ``T_0to1`` changed to match).
         swap_prob: chance of swapping the two images of the pair (both queries see both roles).
         brightness, contrast, saturation: maximum relative change; hue: maximum shift in degrees.
     """
@@ -52,6 +55,7 @@ class Augmentation:
     min_crop: float = 0.5
     min_overlap: float = 0.05
     photometric_prob: float = 0.8
+    flip_prob: float = 0.0
     swap_prob: float = 0.5
     brightness: float = 0.25
     contrast: float = 0.25
@@ -146,8 +150,9 @@ class PairProcessor:
     Per image ``k``: ``image{k}`` ``(3, S, S)`` uint8 RGB (image top-left, zero padding),
     ``mask{k}`` ``(S, S)`` bool (True on the image), ``box{k}`` ``(4,)`` xyxy and ``size{k}`` ``(W, H)``
     in those pixels, ``K{k}`` ``(3, 3)`` for them, ``crop{k}`` (the xyxy region of the stored image
-    it shows), ``overlap{k}``; per pair: ``T_0to1`` ``(4, 4)``,
-    ``key``, ``scale_ratio`` (of the stored pair), ``valid``.
+    it shows), ``overlap{k}``; per pair: ``T_0to1`` ``(4, 4)``, ``flipped`` (both images mirrored:
+    stored pixel ``x`` of the crop shows at ``w - x``), ``key``, ``scale_ratio`` (of the stored
+    pair), ``valid``.
 
     Args:
         resize: long side of each image after resizing (aspect ratio kept).
@@ -211,10 +216,32 @@ class PairProcessor:
             out[f"K{k}"] = torch.tensor(np.diag([sx, sy, 1.0]) @ K, dtype=torch.float64)
             out[f"crop{k}"] = torch.tensor(crops[k], dtype=torch.float32)  # in the stored image's pixels
         out["valid"] = True
+        out["flipped"] = aug is not None and rng.random() < aug.flip_prob
+        if out["flipped"]:
+            _mirror(out)
         if aug is not None and rng.random() < aug.swap_prob:
             out = {_swapped(name): value for name, value in out.items()}
             out["T_0to1"] = torch.linalg.inv(out["T_0to1"])
         return out
+
+
+def _mirror(out: dict) -> None:
+    """Mirror both processed images left-right in place: pixel ``x`` -> ``w - x`` (corner origin).
+
+    The camera frames are mirrored too (``X -> -X``, ``S = diag(-1, 1, 1)``), so that
+    ``K' = [[fx, -s, w - cx], [0, fy, cy], [0, 0, 1]]`` keeps a positive focal length and
+    ``T' = S T S`` stays a rotation and a translation.
+    """
+    S = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
+    out["T_0to1"] = S @ out["T_0to1"] @ S
+    for k in (0, 1):
+        w = int(out[f"size{k}"][0])
+        out[f"image{k}"][:, :, :w] = out[f"image{k}"][:, :, :w].flip(-1)
+        x0, y0, x1, y1 = out[f"box{k}"].tolist()
+        out[f"box{k}"] = torch.tensor([w - x1, y0, w - x0, y1], dtype=torch.float32)
+        K = out[f"K{k}"].clone()
+        K[0, 1], K[0, 2] = -K[0, 1], w - K[0, 2]
+        out[f"K{k}"] = K
 
 
 def _swapped(name: str) -> str:

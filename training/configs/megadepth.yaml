@@ -26,9 +26,15 @@ trainer:
         monitor: val_iou
         mode: max
         save_top_k: 3
-        save_last: true
         filename: "epoch{epoch:02d}-iou{val_iou:.3f}"
         auto_insert_metric_name: false
+    # last.ckpt: the latest weights, rewritten after every validation (for resuming). Lightning's
+    # save_last only follows the best-IoU saves, so after a validation that does not improve it is stale.
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        filename: last
+        save_top_k: 1
+        enable_version_counter: false
 model:
   model: paper
   backbone_weights: hub       # torch hub's cache file; or a path to resnet50 ImageNet weights
@@ -45,3 +51,8 @@ data:
   pad_to: 1216
   num_workers: 8
   seed: 0
+  augmentation:
+    crop_prob: 0.5            # crops change the overlap scale; both boxes recomputed from depth
+    photometric_prob: 0.8
+    flip_prob: 0.5
+    swap_prob: 0.5

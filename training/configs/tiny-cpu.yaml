@@ -21,9 +21,15 @@ trainer:
       init_args:
         monitor: val_iou
         mode: max
-        save_last: true
         filename: "epoch{epoch:02d}-iou{val_iou:.3f}"
         auto_insert_metric_name: false
+    # last.ckpt: the latest weights, rewritten after every validation (for resuming). Lightning's
+    # save_last only follows the best-IoU saves, so after a validation that does not improve it is stale.
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        filename: last
+        save_top_k: 1
+        enable_version_counter: false
 model:
   model: small
   lr: 0.001
@@ -44,4 +50,5 @@ data:
   augmentation:
     crop_prob: 0.0            # crops pay off with more data and steps than a demo has
     photometric_prob: 0.5
+    flip_prob: 0.5
     swap_prob: 0.5
