@@ -170,6 +170,11 @@ def _key(scene_id: str, i: int, j: int) -> str:
     return f"{scene_id.replace('.', '_')}__{i}__{j}"
 
 
+def _record_path(path: Path, root: Path) -> str:
+    """``path`` relative to ``root`` when it lies under it, else absolute (e.g. ``--image-dir /abs``)."""
+    return path.relative_to(root).as_posix() if path.is_relative_to(root) else path.as_posix()
+
+
 def _round(values, digits: int = 4) -> list:
     return [round(float(v), digits) for v in values]
 
@@ -303,8 +308,8 @@ def _sample(
         key=_key(scene.id, i, j),
         scene=scene.id,
         split=split,
-        image0=v0.image_path.relative_to(scene.root).as_posix(),
-        image1=v1.image_path.relative_to(scene.root).as_posix(),
+        image0=_record_path(v0.image_path, scene.root),
+        image1=_record_path(v1.image_path, scene.root),
         size0=[w0, h0],
         size1=[w1, h1],
         K0=_scaled_K(v0.K, s0[0], s0[1]).tolist(),
@@ -388,6 +393,10 @@ def run_build(
 ) -> dict:
     """Build (or resume) ``out``; returns the manifest (also written to ``out/manifest.json``)."""
     out = Path(out)
+    try:
+        overlap_edges(config.min_overlap, config.max_overlap, config.overlap_bins)
+    except ValueError as e:  # checked before any scene is read: each would fail the same way
+        raise BadInputError("--min-overlap/--max-overlap/--overlap-bins", str(e), "bad-config") from e
     source = open_source(config.source, config.root, **config.source_options)
     scene_ids = select_scenes(source.scene_ids(), config.scenes, source.root)
     config = replace(

@@ -6,6 +6,7 @@ Every command prints one clear line and exits with status 2 on bad input; detail
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -13,7 +14,7 @@ from pathlib import Path
 
 from datagen import __version__
 from datagen.errors import BadInputError, SkipCounter
-from datagen.pipelines import load_pipeline
+from datagen.pipelines import find_pipelines_file, load_pipeline
 from datagen.scene import select_scenes
 from datagen.sources import load_scenes, open_source
 from datagen.sources.synthetic import SynthConfig, write_synthetic
@@ -156,6 +157,12 @@ def cmd_build(args: argparse.Namespace) -> int:
 
     name, root, options, settings = source_settings(args)
     values = dict(settings.get("build") or {})
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(BuildConfig)})
+    if unknown:
+        file = find_pipelines_file(args.pipelines)
+        raise BadInputError(
+            file, f"pipeline {args.pipeline!r}: unknown build settings {', '.join(unknown)}", "bad-pipelines"
+        )
     values.update({k: getattr(args, k) for k in BUILD_FLAGS if getattr(args, k) is not None})
     out = args.out or settings.get("out")
     if out is None:

@@ -44,4 +44,6 @@ def overlap_edges(min_overlap: float, max_overlap: float, bins: int) -> np.ndarr
     """``bins + 1`` equally spaced bin edges over ``[min_overlap, max_overlap]``."""
     if not 0 <= min_overlap < max_overlap <= 1:
         raise ValueError(f"need 0 <= min_overlap < max_overlap <= 1, got {min_overlap}, {max_overlap}")
+    if bins < 1:
+        raise ValueError(f"need at least one overlap bin, got {bins}")
     return np.linspace(min_overlap, max_overlap, bins + 1)

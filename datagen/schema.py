@@ -40,7 +40,7 @@ class PairRecord:
     Attributes:
         key: unique sample key, no dots (``<scene>__<i>__<j>`` with view indices).
         scene, split: scene id and ``"train"`` / ``"val"``.
-        image0, image1: image paths relative to the source root.
+        image0, image1: image paths relative to the source root (absolute when outside it).
         size0, size1: ``[W, H]`` of the images as stored in the shard.
         K0, K1: ``3x3`` intrinsics of the stored images.
         T_0to1: ``4x4`` relative pose, camera 0 -> camera 1.

@@ -78,7 +78,11 @@ def draw_pair(meta: dict, image0: np.ndarray, image1: np.ndarray, height: int = 
 def show(out: str | Path, n: int = 8, split: str | None = None, seed: int = 0, path: str | Path | None = None) -> Path:
     """Draw ``n`` pairs of the build ``out`` into one PNG (default ``out/show.png``); returns its path."""
     out = Path(out)
+    if n < 1:
+        raise BadInputError(out, f"--n must be at least 1, got {n}", "bad-config")
     rows = [draw_pair(s["meta"], s["image0"], s["image1"]) for s in sample_pairs(out, n, split, seed)]
+    if not rows:
+        raise BadInputError(out, f"no pairs in the shards{f' of split {split!r}' if split else ''}", "no-pairs")
     width = max(r.shape[1] for r in rows)
     sheet = np.concatenate([np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
     path = Path(path) if path else out / "show.png"

@@ -3,9 +3,13 @@
 MegaDepth scenes that overlap the IMC2021 / PhotoTourism test data must never reach training
 (glue-factory's clean lists): ``--exclude imc2021`` drops them, and is the default for MegaDepth.
 Validation scenes (MegaDepth-1500's 0015 and 0022 by default) go to the ``val`` split.
+Both lists match scenes by their MegaDepth id (:func:`megadepth_id`): LoFTR's scene_info files
+(``0008_0.1_0.3.npz``, read as scene ``0008_0.1_0.3``) are split as the scene ``0008`` is.
 """
 
 from __future__ import annotations
+
+import re
 
 IMC2021_TEST = ("0008", "0019", "0021", "0024", "0025", "0032", "0063", "1589")
 IMC2021_DROPPED = (
@@ -38,7 +42,19 @@ def assign_splits(scene_ids: list[str], exclude: str, val_scenes: list[str]) -> 
     if exclude not in EXCLUSION_LISTS:
         raise ValueError(f"unknown exclusion list {exclude!r}; choose one of {', '.join(EXCLUSION_LISTS)}")
     excluded = set(EXCLUSION_LISTS[exclude])
-    clash = sorted(excluded & set(val_scenes))
+    clash = sorted(v for v in val_scenes if megadepth_id(v) in excluded)
     if clash:
         raise ValueError(f"validation scene(s) {', '.join(clash)} are in the {exclude} exclusion list")
-    return {s: "excluded" if s in excluded else "val" if s in set(val_scenes) else "train" for s in sorted(scene_ids)}
+    val = {megadepth_id(v) for v in val_scenes}
+
+    def split(s: str) -> str:
+        return "excluded" if megadepth_id(s) in excluded else "val" if megadepth_id(s) in val else "train"
+
+    return {s: split(s) for s in sorted(scene_ids)}
+
+
+def megadepth_id(scene_id: str) -> str:
+    """The MegaDepth scene a scene id names: ``"0008"`` for ``"0008"``, ``"0008_0.1_0.3"`` (LoFTR's
+    scene_info names) or ``"0008.0"``; other ids are returned as they are."""
+    match = re.fullmatch(r"(\d{4})(?:[._].*)?", scene_id)
+    return match.group(1) if match else scene_id

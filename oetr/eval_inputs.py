@@ -341,13 +341,19 @@ def shard_urls(spec: str | Path, split: str = "val") -> tuple[list[str], int | N
         manifest_path = path / "manifest.json"
         if not manifest_path.is_file():
             raise InputError(f"{path}: not a datagen build folder (no manifest.json); give it or a shard pattern")
+        not_manifest = f"{manifest_path}: not a datagen manifest"
         try:
             splits = json.loads(manifest_path.read_text())["splits"]
+            if not isinstance(splits, dict):
+                raise TypeError("'splits' is not an object")
         except (ValueError, KeyError, TypeError) as e:
-            raise InputError(f"{manifest_path}: not a datagen manifest ({type(e).__name__}: {e})") from e
+            raise InputError(f"{not_manifest} ({type(e).__name__}: {e})") from e
         if split not in splits:
             raise InputError(f"{manifest_path}: no {split!r} split (it has: {', '.join(sorted(splits)) or 'none'})")
-        urls, total = [str(path / shard) for shard in splits[split]["shards"]], splits[split].get("pairs")
+        try:  # a split's entry: {"shards": [paths relative to the folder], "pairs": count}
+            urls, total = [str(path / shard) for shard in splits[split]["shards"]], splits[split].get("pairs")
+        except (KeyError, TypeError, AttributeError) as e:
+            raise InputError(f"{not_manifest} ({split!r} split: {type(e).__name__}: {e})") from e
     elif "{" in str(spec):
         urls, total = list(wds.shardlists.expand_urls(str(spec))), None
     else:
@@ -373,14 +379,15 @@ def decode_shard_sample(sample: dict) -> Pair | Skipped:
         K0, K1 = np.array(meta["K0"], np.float64), np.array(meta["K1"], np.float64)
         T_0to1 = np.array(meta["T_0to1"], np.float64)
         box0, box1 = np.array(meta["box0"], np.float64), np.array(meta["box1"], np.float64)
+        sizes = [list(meta[name]) for name in ("size0", "size1")]  # [W, H] each
     except (KeyError, ValueError, TypeError) as e:
         return Skipped(key, BAD_SAMPLE, f"sample {key}: bad meta.json ({type(e).__name__}: {e})")
     if (K0.shape, K1.shape, T_0to1.shape, box0.shape, box1.shape) != ((3, 3), (3, 3), (4, 4), (4,), (4,)):
         return Skipped(key, BAD_SAMPLE, f"sample {key}: meta.json K0/K1/T_0to1/box0/box1 have wrong shapes")
     images = []
-    for field, size in zip(SHARD_IMAGE_FIELDS, (meta["size0"], meta["size1"]), strict=True):
+    for field, size in zip(SHARD_IMAGE_FIELDS, sizes, strict=True):
         image = decode_image(sample[field]) if sample.get(field) else None
-        if image is None or [image.shape[1], image.shape[0]] != list(size):
+        if image is None or [image.shape[1], image.shape[0]] != size:
             return Skipped(meta["key"], BAD_SAMPLE, f"sample {key}: {field} is missing, undecodable or not {size}")
         images.append(image)
     name0, name1 = str(meta.get("image0", "image0")), str(meta.get("image1", "image1"))

@@ -332,6 +332,29 @@ def test_cli_build_show_stats(dataset, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "pairs per scale-ratio stratum" in printed and "synth001" in printed
     assert main(["show", str(out), "--n", "3"]) == 0 and (out / "show.png").stat().st_size > 1000
+    assert main(["show", str(out), "--n", "0"]) == 2 and "--n must be at least 1" in capsys.readouterr().err
     assert main(["stats", str(out)]) == 0 and (out / "stats.png").is_file()
     assert "overlap scale ratio" in capsys.readouterr().out
     assert main(["stats", str(tmp_path / "nothing")]) == 2
+
+
+def test_bad_overlap_range_is_one_clear_error_before_any_scene_is_read(tmp_path):
+    config = BuildConfig(source="synthetic", root=str(tmp_path / "never_rendered"), min_overlap=0.8, max_overlap=0.5)
+    with pytest.raises(BadInputError, match="min_overlap < max_overlap") as err:
+        run_build(config, tmp_path / "out", progress=False)
+    assert err.value.reason == "bad-config" and not (tmp_path / "never_rendered").exists()
+
+
+def test_images_outside_the_workspace(synthetic_root, tmp_path):
+    """``--image-dir /absolute/folder`` (documented): records name such images by absolute path."""
+    ws = tmp_path / "ws"
+    (ws / "sparse").mkdir(parents=True)
+    pycolmap.Reconstruction(synthetic_root / "Undistorted_SfM/synth000/sparse").write_binary(ws / "sparse")
+    images = shutil.copytree(synthetic_root / "Undistorted_SfM/synth000/images", tmp_path / "elsewhere")
+    config = BuildConfig(
+        source="colmap", root=str(ws), source_options={"image_dir": str(images)}, min_overlap=0.0, max_overlap=1.0
+    )
+    manifest = run_build(config, tmp_path / "out", progress=False)
+    records = _records(tmp_path / "out")
+    assert manifest["pairs"] == len(records) > 0
+    assert all((images / r["image0"]).is_file() and r["image0"].startswith(str(images)) for r in records)

@@ -12,6 +12,8 @@ import numpy as np
 
 from datagen.cli import main
 from datagen.io import read_image
+from datagen.sources import open_source
+from datagen.sources.synthetic import SynthConfig, write_synthetic
 
 
 def test_synth_then_inspect(tmp_path, capsys):
@@ -133,3 +135,20 @@ def test_pipeline_settings(tmp_path, monkeypatch, capsys):
     assert main(["inspect", "--pipeline", "tiny"]) == 0
     assert "1 scene(s), 2 views" in capsys.readouterr().out
     assert main(["inspect", "--pipeline", "nope"]) == 2
+
+
+def test_unknown_build_settings_of_a_pipeline_are_one_clear_error(tmp_path, monkeypatch, capsys):
+    (tmp_path / "pipelines.yaml").write_text(
+        "tiny:\n  source: synthetic\n  root: syn\n  out: out\n  build: {pairs_per_scen: 4}\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    assert main(["build", "--pipeline", "tiny"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pipelines.yaml" in err[0] and "unknown build settings pairs_per_scen" in err[0]
+
+
+def test_hidden_leftover_folders_are_not_scenes(tmp_path):
+    root = tmp_path / "syn"
+    write_synthetic(root, SynthConfig(scenes=1, views=2, long_side=64), progress=False)
+    (root / "Undistorted_SfM" / ".synth001.tmp").mkdir()  # what an interrupted `datagen synth` leaves
+    assert open_source("synthetic", root).scene_ids() == ["synth000"]

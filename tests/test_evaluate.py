@@ -26,6 +26,7 @@ from oetr.eval_inputs import (
     open_pairs_file,
     parse_pairs_file,
     rotate_view,
+    shard_urls,
 )
 from oetr.evaluate import (
     MODEL_INPUT,
@@ -277,6 +278,16 @@ def test_bad_shard_samples_are_skipped(records):
     skipped = decode_shard_sample({**sample, "meta.json": json.dumps(no_boxes).encode()})
     assert skipped.reason == BAD_SAMPLE and "lacks box1" in skipped.message
     assert decode_shard_sample({**sample, "meta.json": b"{"}).reason == BAD_SAMPLE
+    bad_size = {**record, "size0": 640}  # not a [W, H] pair: a bad sample, not an exception
+    skipped = decode_shard_sample({**sample, "meta.json": json.dumps(bad_size).encode()})
+    assert isinstance(skipped, Skipped) and skipped.reason == BAD_SAMPLE
+
+
+@pytest.mark.parametrize("splits", [{"val": {}}, {"val": {"shards": 3}}, ["val"]])
+def test_malformed_manifests_are_input_errors(tmp_path, splits):
+    (tmp_path / "manifest.json").write_text(json.dumps({"splits": splits}))
+    with pytest.raises(InputError, match="manifest"):
+        shard_urls(tmp_path, "val")
 
 
 # --- Evaluation ------------------------------------------------------------------------------------

@@ -40,6 +40,8 @@ def test_scene_rng_is_stable_and_distinct():
 def test_overlap_edges_validation():
     with pytest.raises(ValueError):
         overlap_edges(0.7, 0.1, 6)
+    with pytest.raises(ValueError, match="bin"):
+        overlap_edges(0.1, 0.7, 0)
 
 
 def test_splits():
@@ -53,3 +55,20 @@ def test_splits():
         assign_splits(scenes, "imc2030", [])
     assert set(IMC2021_TEST) == {"0008", "0019", "0021", "0024", "0025", "0032", "0063", "1589"}
     assert default_val_scenes("synthetic", ["synth000", "synth001"]) == ["synth001"]
+
+
+def test_splits_match_loftr_scene_info_names():
+    """LoFTR names its scene_info files ``<scene>_<lo>_<hi>.npz``: 0008's must not reach train."""
+    scenes = ["0008_0.1_0.3", "0008_0.3_0.5", "0015_0.1_0.3", "0100_0.1_0.3", "00081", "synth000"]
+    splits = assign_splits(scenes, "imc2021", default_val_scenes("megadepth", scenes))
+    assert splits == {
+        "0008_0.1_0.3": "excluded",
+        "0008_0.3_0.5": "excluded",
+        "0015_0.1_0.3": "val",
+        "0100_0.1_0.3": "train",
+        "00081": "train",
+        "synth000": "train",
+    }
+    assert assign_splits(["0008.0"], "imc2021", [])["0008.0"] == "excluded"
+    with pytest.raises(ValueError, match=r"0008_0\.1_0\.3"):
+        assign_splits(scenes, "imc2021", ["0008_0.1_0.3"])

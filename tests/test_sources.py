@@ -209,3 +209,23 @@ def test_scene_selection(synthetic_root):
     assert select_scenes(source.scene_ids(), ["synth001"], source.root) == ["synth001"]
     with pytest.raises(BadInputError, match="unknown scene\\(s\\) 0015; available: synth000, synth001"):
         select_scenes(source.scene_ids(), ["0015"], source.root)
+
+
+def test_colmap_model_dir_relative_to_each_workspace(synthetic_root, tmp_path):
+    for name in ("a", "b"):
+        ws = _colmap_workspace(synthetic_root, tmp_path / "many" / name, text=False, with_depth=False)
+        (ws / "sparse").rename(ws / "recon")
+    source = open_source("colmap", tmp_path / "many", model_dir="recon")
+    assert source.scene_ids() == ["a", "b"]
+    assert len(source.load_scene("a").views) == 5
+
+
+def test_scene_info_arrays_of_different_lengths_are_one_clear_error(synthetic_root, reference, tmp_path):
+    root = _glue_factory_layout(synthetic_root, reference, tmp_path / "gf")
+    info = root / "scene_info" / f"{SCENE}.npz"
+    arrays = dict(np.load(info, allow_pickle=True))
+    arrays["poses"] = arrays["poses"][:-2]
+    np.savez(info, **arrays)
+    with pytest.raises(BadInputError, match="one entry per image") as err:
+        open_source("megadepth", root, trust_pickle=True).load_scene(SCENE)
+    assert err.value.reason == "bad-scene-info"

@@ -22,7 +22,15 @@ from datagen.sources import open_source
 from oetr.model import OETR
 from oetr.visibility import sample_depth
 from training.cli import main as train_main
-from training.data import Augmentation, PairProcessor, ShardDataModule, ShardPairs, crop_labels, decode_sample
+from training.data import (
+    Augmentation,
+    PairProcessor,
+    ShardDataModule,
+    ShardPairs,
+    crop_labels,
+    decode_sample,
+    expand_shards,
+)
 
 CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "tiny-cpu.yaml"
 
@@ -95,6 +103,20 @@ def test_validation_ranks_get_equal_batches_and_cover_every_pair(shards):
         for r in (shards / "pairs.jsonl").read_text().splitlines()
         if json.loads(r)["split"] == "val"
     )
+
+
+def test_a_rank_without_validation_pairs_pads_with_placeholders(shards):
+    """More ranks than validation pairs: the empty rank still runs the common number of batches."""
+    total = json.loads((shards / "manifest.json").read_text())["splits"]["val"]["pairs"]
+    world = total + 1
+    urls = expand_shards(str(shards), "val")
+    dataset = ShardPairs(
+        urls, PairProcessor(96, 96), 4, seed=0, rank=total, world_size=world, train=False, total_samples=total
+    )
+    batches = list(dataset)
+    assert len(batches) == 1 and batches[0]["valid"].tolist() == [False]
+    real = next(iter(ShardPairs(urls, PairProcessor(96, 96), 4, 0, 0, world, train=False, total_samples=total)))
+    assert set(batches[0]) == set(real) and all(batches[0][k].shape == real[k].shape for k in ("image0", "K1", "box0"))
 
 
 def test_boxes_recomputed_after_a_crop_match_datagen_on_the_cropped_images(shards, synthetic_root):
@@ -175,6 +197,52 @@ def test_corrupt_samples_are_skipped_and_counted(shards, tmp_path):
     batches = list(dataset)  # the skips are counted on the next batch out
     assert [b["key"] for b in batches] == [[json.loads(_samples(shards)[0]["meta.json"])["key"]]]
     assert int(batches[0]["skipped"]) == 2
+
+
+def test_report_skips_and_counts_corrupt_samples(shards, tmp_path):
+    from oetr.model import OETR
+    from training.report import predict_split
+
+    path = _shard_with_bad_samples(shards, tmp_path / "bad")
+    rows, skipped = predict_split(OETR("small").eval(), [str(path)], long_side=96, max_pairs=None)
+    assert len(rows) == 1 and sum(skipped.values()) == 2
+
+
+def test_corrupt_depth_is_a_skipped_sample(shards, tmp_path):
+    """A truncated depth map, one of another size than the record says, or a box of non-numbers
+    is skipped and counted."""
+    good = _samples(shards)[:4]
+    small = io.BytesIO()
+    np.save(small, np.ones((4, 4), np.float16))
+    meta = json.loads(good[3]["meta.json"])
+    meta["box0"][0] = None
+    bad = [
+        {**good[1], "depth0.npy": good[1]["depth0.npy"][:60]},
+        {**good[2], "depth1.npy": small.getvalue()},
+        {**good[3], "meta.json": json.dumps(meta).encode()},
+    ]
+    path = tmp_path / "bad-depth-000000.tar"
+    with wds.TarWriter(str(path), encoder=False) as writer:
+        for sample in (*bad, good[0]):
+            writer.write({k: v for k, v in sample.items() if not k.startswith("__") or k == "__key__"})
+    dataset = ShardPairs(
+        [str(path)], PairProcessor(96, 96), batch_size=1, seed=0, rank=0, world_size=1, train=False, total_samples=1
+    )
+    batches = list(dataset)
+    assert [b["key"] for b in batches] == [[json.loads(good[0]["meta.json"])["key"]]]
+    assert int(batches[0]["skipped"]) == 3
+
+
+def test_report_draws_nothing_when_no_pair_is_asked_for(shards, tmp_path):
+    from training.report import draw
+
+    manifest = json.loads((shards / "manifest.json").read_text())
+    urls = [str(shards / s) for s in manifest["splits"]["val"]["shards"]]
+    assert draw([], urls, 8, tmp_path / "none.png") is None and not (tmp_path / "none.png").exists()
+    meta = json.loads(_samples(shards, "val")[0]["meta.json"])
+    row = {"key": meta["key"], "gt0": meta["box0"], "gt1": meta["box1"], "pred0": meta["box0"], "pred1": meta["box1"]}
+    assert draw([row], urls, 0, tmp_path / "zero.png") is None
+    assert draw([row], urls, 1, tmp_path / "one.png").is_file()
 
 
 def test_fast_dev_run_fit_and_checkpoint_loads(shards, tmp_path):

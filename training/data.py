@@ -76,7 +76,7 @@ def decode_sample(sample: dict) -> dict:
     key = sample.get("__key__", "?")
     try:
         record = PairRecord.from_json(sample[META_FIELD])
-    except (KeyError, ValueError) as e:
+    except (KeyError, ValueError, TypeError) as e:
         raise BadSampleError(key, f"bad meta.json ({e})") from e
     images = []
     for k, field in enumerate(IMAGE_FIELDS):
@@ -88,10 +88,16 @@ def decode_sample(sample: dict) -> dict:
         images.append(np.ascontiguousarray(bgr[..., ::-1]))
     depths = None
     if record.gt == "dense" and all(f in sample for f in DEPTH_FIELDS):
-        depths = [
-            np.load(io.BytesIO(sample[f]), allow_pickle=False).astype(np.float32) * unit
-            for f, unit in zip(DEPTH_FIELDS, (record.depth_unit0, record.depth_unit1), strict=True)
-        ]
+        depths = []
+        units, sizes = (record.depth_unit0, record.depth_unit1), (record.depth_size0, record.depth_size1)
+        for f, unit, size in zip(DEPTH_FIELDS, units, sizes, strict=True):
+            try:
+                depth = np.load(io.BytesIO(sample[f]), allow_pickle=False)
+            except (ValueError, EOFError, OSError) as e:
+                raise BadSampleError(key, f"{f} is not a readable .npy ({e})") from e
+            if depth.ndim != 2 or size is None or [depth.shape[1], depth.shape[0]] != list(size):
+                raise BadSampleError(key, f"{f} has shape {depth.shape}, not the record's depth size {size}")
+            depths.append(depth.astype(np.float32) * unit)
     return {"record": record, "images": images, "depths": depths}
 
 
@@ -165,6 +171,10 @@ class PairProcessor:
             raise ValueError(f"pad_to must be a multiple of 32 and >= resize, got pad_to={pad_to}, resize={resize}")
         self.resize, self.pad_to, self.augmentation = resize, pad_to, augmentation
 
+    def placeholder(self) -> dict:
+        """A blank sample with every field of a processed one, marked ``valid = False``."""
+        return _placeholder_fields(self.pad_to)
+
     def __call__(self, decoded: dict, rng: random.Random) -> dict:
         record, images = decoded["record"], decoded["images"]
         boxes = [np.array(record.box0, float), np.array(record.box1, float)]
@@ -223,6 +233,21 @@ class PairProcessor:
             out = {_swapped(name): value for name, value in out.items()}
             out["T_0to1"] = torch.linalg.inv(out["T_0to1"])
         return out
+
+
+def _placeholder_fields(pad_to: int) -> dict:
+    """A blank processed sample (black square image, identity geometry): validation padding only."""
+    sample = {"key": "", "scale_ratio": 1.0, "T_0to1": torch.eye(4, dtype=torch.float64)}
+    for k in (0, 1):
+        sample[f"image{k}"] = torch.zeros((3, pad_to, pad_to), dtype=torch.uint8)
+        sample[f"mask{k}"] = torch.ones((pad_to, pad_to), dtype=torch.bool)
+        sample[f"box{k}"] = torch.tensor([0.0, 0.0, pad_to, pad_to])
+        sample[f"size{k}"] = torch.tensor([pad_to, pad_to], dtype=torch.float32)
+        sample[f"overlap{k}"] = 0.0
+        f, c = float(pad_to), pad_to / 2
+        sample[f"K{k}"] = torch.tensor([[f, 0, c], [0, f, c], [0, 0, 1]], dtype=torch.float64)
+        sample[f"crop{k}"] = torch.tensor([0.0, 0.0, pad_to, pad_to])
+    return {**sample, "valid": False, "flipped": False}
 
 
 def _mirror(out: dict) -> None:
@@ -361,10 +386,11 @@ class ShardPairs(IterableDataset):
                 batch, skipped = [], 0
         if self.train:
             return
-        # Pad this rank's share to the common count, so that every rank runs the same batches.
+        # Pad this rank's share to the common count, so that every rank runs the same batches (a rank
+        # without a single usable sample pads with blank placeholders).
         wanted = math.ceil((self.total_samples or 0) / self.world_size)
-        while first is not None and produced < wanted:
-            batch.append({**first, "valid": False})
+        while produced < wanted:
+            batch.append({**(first or self.processor.placeholder()), "valid": False})
             produced += 1
             if len(batch) == self.batch_size:
                 yield collate(batch, skipped)

@@ -160,7 +160,8 @@ class OETRModule(pl.LightningModule):
     def on_validation_epoch_end(self) -> None:
         self._log_pose_auc()
         m = self.val_metrics
-        if not m["iou"].update_called:
+        # Collective decision: a rank whose share held no valid pair must still join the metric sync.
+        if not self.trainer.strategy.reduce_boolean_decision(m["iou"].update_called, all=False):
             return
         values = {f"val/{k}": m[k].compute() for k in ("iou", "iou_whole")}
         values.update({f"val/recall@{t}": m[_recall_key(t)].compute() for t in RECALL_THRESHOLDS})

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -26,31 +27,41 @@ from datagen.schema import IMAGE_FIELDS, META_FIELD
 from oetr.boxes import SCALE_STRATA, box_metrics, scale_stratum
 from oetr.inference import CheckpointError
 from oetr.model import OETR
-from training.data import expand_shards
+from training.data import BadSampleError, decode_sample, expand_shards
+
+logger = logging.getLogger("training")
 
 
-def predict_split(model: OETR, urls: list[str], long_side: int | None, max_pairs: int | None) -> list[dict]:
-    """Per pair: key, scale ratio, image sizes, ground-truth and predicted boxes (stored-image pixels)."""
-    rows = []
+def predict_split(
+    model: OETR, urls: list[str], long_side: int | None, max_pairs: int | None
+) -> tuple[list[dict], dict[str, int]]:
+    """Per pair: key, scale ratio, image sizes, ground-truth and predicted boxes (stored-image pixels);
+    and the samples skipped (undecodable images, bad records), counted by reason."""
+    rows, skipped = [], {}
     for sample in tqdm(wds.WebDataset(urls, shardshuffle=False, empty_check=False), desc="predict", unit="pair"):
-        meta = json.loads(sample[META_FIELD])
-        images = [cv2.imdecode(np.frombuffer(sample[f], np.uint8), cv2.IMREAD_COLOR) for f in IMAGE_FIELDS]
-        boxes = model.predict(images[0], images[1], color="bgr", long_side=long_side)
+        try:
+            decoded = decode_sample(sample)
+        except BadSampleError as e:
+            logger.warning("skipped %s", e)
+            skipped[e.reason] = skipped.get(e.reason, 0) + 1
+            continue
+        record, (image0, image1) = decoded["record"], decoded["images"]
+        boxes = model.predict(image0, image1, color="rgb", long_side=long_side)
         rows.append(
             {
-                "key": meta["key"],
-                "scale_ratio": meta["scale_ratio"],
-                "size0": meta["size0"],
-                "size1": meta["size1"],
-                "gt0": meta["box0"],
-                "gt1": meta["box1"],
+                "key": record.key,
+                "scale_ratio": record.scale_ratio,
+                "size0": list(record.size0),
+                "size1": list(record.size1),
+                "gt0": list(record.box0),
+                "gt1": list(record.box1),
                 "pred0": boxes["box0"].tolist(),
                 "pred1": boxes["box1"].tolist(),
             }
         )
         if max_pairs and len(rows) >= max_pairs:
             break
-    return rows
+    return rows, skipped
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -87,12 +98,18 @@ def markdown(summary: dict, checkpoint: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path:
-    """The first ``n`` pairs with ground truth (green) and prediction (red)."""
-    wanted = {r["key"]: r for r in rows[:n]}
+def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path | None:
+    """The first ``n`` pairs with ground truth (green) and prediction (red); ``None`` (nothing
+    written) when there is no pair to draw."""
+    wanted = {r["key"]: r for r in rows[: max(n, 0)]}
+    if not wanted:
+        return None
     tiles = []
     for sample in wds.WebDataset(urls, shardshuffle=False, empty_check=False):
-        row = wanted.get(json.loads(sample[META_FIELD])["key"])
+        try:
+            row = wanted.get(json.loads(sample[META_FIELD])["key"])
+        except (KeyError, ValueError, TypeError):  # a bad sample: skipped (and counted) by predict_split
+            continue
         if row is None:
             continue
         pair = []
@@ -107,6 +124,8 @@ def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path:
         tiles.append(np.concatenate(pair, axis=1))
         if len(tiles) == len(wanted):
             break
+    if not tiles:
+        return None
     width = max(t.shape[1] for t in tiles)
     sheet = np.concatenate([np.pad(t, ((0, 4), (0, width - t.shape[1]), (0, 0))) for t in tiles], axis=0)
     cv2.imwrite(str(path), sheet)
@@ -129,10 +148,11 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    rows = predict_split(model, urls, args.long_side, args.max_pairs)
+    rows, skipped = predict_split(model, urls, args.long_side, args.max_pairs)
     summary = summarize(rows)
     args.out.mkdir(parents=True, exist_ok=True)
-    report = {"checkpoint": str(args.checkpoint), "shards": args.shards, "split": args.split, **summary}
+    report = {"checkpoint": str(args.checkpoint), "shards": args.shards, "split": args.split, "skipped": skipped}
+    report.update(summary)
     (args.out / "report.json").write_text(json.dumps(report, indent=2))
     (args.out / "pairs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     table = markdown(summary, args.checkpoint)
@@ -144,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
         f"mean IoU {overall['model']['iou']:.3f} (model) vs {overall['whole_image']['iou']:.3f} (whole image) "
         f"on {overall['pairs']} pairs; report in {args.out}"
     )
+    if skipped:
+        print(f"skipped samples: {', '.join(f'{k} {v}' for k, v in skipped.items())}")
     return 0
 
 

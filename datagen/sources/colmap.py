@@ -14,7 +14,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from datagen.colmap_model import find_model_dir, has_distortion, read_model, undistort_workspace, views_from_model
+from datagen.colmap_model import (
+    find_model_dir,
+    has_distortion,
+    is_model_dir,
+    read_model,
+    undistort_workspace,
+    views_from_model,
+)
 from datagen.errors import BadInputError, SkipCounter
 from datagen.scene import Scene
 from datagen.sources import require_dir
@@ -54,7 +61,8 @@ class ColmapSource:
 
     def _model_of(self, workspace: Path) -> Path | None:
         if self.model_dir is not None:
-            return (workspace / self.model_dir).resolve()  # an absolute model_dir wins the join
+            model_dir = (workspace / self.model_dir).resolve()  # an absolute model_dir wins the join
+            return model_dir if is_model_dir(model_dir) else None
         return find_model_dir(workspace)
 
     def scene_ids(self) -> list[str]:

@@ -57,7 +57,8 @@ class MegaDepthSource:
 
     def scene_ids(self) -> list[str]:
         sfm = self.root / SFM_DIR
-        ids = {p.name for p in sfm.iterdir() if p.is_dir()} if sfm.is_dir() else set()
+        # Hidden folders are leftovers (e.g. an interrupted `datagen synth`'s `.<scene>.tmp`), not scenes.
+        ids = {p.name for p in sfm.iterdir() if p.is_dir() and not p.name.startswith(".")} if sfm.is_dir() else set()
         ids |= set(self.scene_info_files)
         if not ids:
             raise BadInputError(
@@ -108,6 +109,11 @@ class MegaDepthSource:
                 observations = data["points3D_id_to_2D"] if "points3D_id_to_2D" in data.files else None
         except (OSError, ValueError, KeyError) as e:
             raise BadInputError(path, f"not a readable scene_info file ({e})", "bad-scene-info") from e
+        arrays = {**fields, **({"points3D_id_to_2D": observations} if observations is not None else {})}
+        lengths = {k: len(v) if v.ndim else None for k, v in arrays.items()}
+        if None in lengths.values() or len(set(lengths.values())) > 1:
+            shown = ", ".join(f"{k} {'scalar' if n is None else n}" for k, n in lengths.items())
+            raise BadInputError(path, f"scene_info arrays must be one entry per image ({shown})", "bad-scene-info")
         views = []
         for i, (image, depth, K, pose) in enumerate(zip(*fields.values(), strict=True)):
             if image is None:
