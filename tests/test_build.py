@@ -153,23 +153,15 @@ def test_rerun_is_a_noop_and_other_config_is_refused(dataset, built, tmp_path):
     assert all(s["pairs"] <= 3 for s in manifest["scenes"].values())
 
 
+def _build_args(dataset, out, pairs_per_scene: int) -> list[str]:
+    """``datagen -q build`` of the synthetic test dataset into ``out``."""
+    source = ["--source", "synthetic", "--root", str(dataset)]
+    return ["-q", "build", *source, "--out", str(out), "--pairs-per-scene", str(pairs_per_scene)]
+
+
 def test_sigkill_mid_build_then_resume_equals_uninterrupted(dataset, built, tmp_path):
     out = tmp_path / "killed"
-    command = [
-        sys.executable,
-        "-m",
-        "datagen.cli",
-        "-q",
-        "build",
-        "--source",
-        "synthetic",
-        "--root",
-        str(dataset),
-        "--out",
-        str(out),
-        "--pairs-per-scene",
-        "12",
-    ]
+    command = [sys.executable, "-m", "datagen.cli", *_build_args(dataset, out, 12)]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while not list((out / "scenes").glob("*.json")) and time.time() < deadline and process.poll() is None:
@@ -310,25 +302,7 @@ def test_frustum_fallback_without_sparse_points(dataset, tmp_path):
 
 def test_cli_build_show_stats(dataset, tmp_path, capsys):
     out = tmp_path / "out"
-    assert (
-        main(
-            [
-                "-q",
-                "build",
-                "--source",
-                "synthetic",
-                "--root",
-                str(dataset),
-                "--out",
-                str(out),
-                "--pairs-per-scene",
-                "6",
-                "--workers",
-                "2",
-            ]
-        )
-        == 0
-    )
+    assert main([*_build_args(dataset, out, 6), "--workers", "2"]) == 0
     printed = capsys.readouterr().out
     assert "pairs per scale-ratio stratum" in printed and "synth001" in printed
     assert main(["show", str(out), "--n", "3"]) == 0 and (out / "show.png").stat().st_size > 1000
