@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 
 import cv2  # noqa: F401  (imported before anything that may import pycolmap)
+import torch.distributed as dist
 from lightning.pytorch.cli import LightningCLI
 
 from training.data import ShardDataModule
@@ -23,10 +24,24 @@ class OETRTrainCLI(LightningCLI):
         parser.set_defaults({"trainer.reload_dataloaders_every_n_epochs": 1})
 
 
+def close_distributed() -> None:
+    """Waits for every rank, then destroys the process group.
+
+    Lightning destroys only NCCL groups at exit; a gloo group left to interpreter shutdown is torn
+    down in no particular order and now and then aborts the process ("terminate called without an
+    active exception", exit code -6) after a successful fit. The barrier also means that whatever a
+    rank wrote at the end of the run is on disk when rank 0 returns.
+    """
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
+
+
 def main(argv: list[str] | None = None) -> int:
     OETRTrainCLI(
         OETRModule, ShardDataModule, seed_everything_default=0, args=argv, save_config_kwargs={"overwrite": True}
     )
+    close_distributed()
     return 0
 
 
