@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
@@ -31,6 +32,7 @@ from training.data import (
     decode_sample,
     expand_shards,
 )
+from training.module import OETRModule
 
 CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "tiny-cpu.yaml"
 
@@ -82,8 +84,9 @@ def test_loader_yields_exactly_the_configured_batches_per_rank(shards, workers):
     for rank in (0, 1):
         dm = ShardDataModule(str(shards), batch_size=3, resize=96, pad_to=96, epoch_samples=20, num_workers=workers)
         dm.trainer = _FakeTrainer(rank, 2)
-        batches = list(dm.train_dataloader())
-        assert len(batches) == 4  # ceil(20 / (3 * 2))
+        loader = dm.train_dataloader()
+        batches = list(loader)
+        assert len(batches) == len(loader) == 4  # ceil(20 / (3 * 2)); the length tells Lightning
         assert all(b["image0"].shape == (3, 3, 96, 96) and b["mask0"].dtype == torch.bool for b in batches)
 
 
@@ -269,6 +272,35 @@ def test_resume_continues_the_global_step(shards, tmp_path):
     assert resumed["lr_schedulers"][0]["last_epoch"] == 8  # a per-step schedule
 
 
+class _RecordLearningRate(pl.Callback):
+    def __init__(self):
+        self.rates = []
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        self.rates.append(trainer.optimizers[0].param_groups[0]["lr"])  # the rate this step uses
+
+
+def _fit_recording_rates(shards: Path, root: Path, epochs: int, ckpt_path: Path | None = None) -> list[float]:
+    record = _RecordLearningRate()
+    trainer = pl.Trainer(
+        accelerator="cpu", max_epochs=epochs, default_root_dir=root, logger=False, enable_progress_bar=False,
+        reload_dataloaders_every_n_epochs=1, limit_val_batches=0, enable_model_summary=False, callbacks=[record],
+    )  # fmt: skip
+    module = OETRModule(lr=1e-3, warmup_steps=2, milestones=[1], gamma=0.1, panel_every_n_steps=0)
+    data = ShardDataModule(str(shards), batch_size=2, resize=96, pad_to=96, epoch_samples=8, num_workers=0)
+    trainer.fit(module, data, ckpt_path=ckpt_path)
+    return record.rates
+
+
+def test_learning_rate_follows_warmup_and_milestones_exactly_and_across_a_resume(shards, tmp_path):
+    rates = _fit_recording_rates(shards, tmp_path / "whole", epochs=2)
+    # 4 steps an epoch; warm-up over 2 steps; the milestone at epoch 1 applies from its first step.
+    np.testing.assert_allclose(rates, [5e-4, 1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4, 1e-4], rtol=1e-9)
+    _fit_recording_rates(shards, tmp_path / "part", epochs=1)
+    ckpt = next((tmp_path / "part").rglob("*.ckpt"))
+    np.testing.assert_allclose(_fit_recording_rates(shards, tmp_path / "resumed", 2, ckpt), rates[4:], rtol=1e-9)
+
+
 def test_last_checkpoint_is_the_latest_even_when_validation_does_not_improve(shards, tmp_path):
     root = tmp_path / "flat"
     assert train_main(_fit_args(shards, root, "--trainer.max_epochs=2", "--model.lr=0")) == 0  # IoU cannot improve
@@ -352,9 +384,26 @@ def test_intrinsics_and_pose_follow_crops_resizes_swaps_and_flips(shards, flip):
     np.testing.assert_allclose((K_out1 @ p)[:2] / p[2], processed(stored, 1), atol=1e-6)
 
 
-def test_validation_matches_pairs_plain_and_guided(shards):
-    from training.module import OETRModule
+def test_validation_loss_is_the_mean_over_valid_pairs_whatever_the_batching(shards):
+    module = OETRModule("small")
+    dm = ShardDataModule(str(shards), batch_size=4, resize=96, pad_to=96, num_workers=0)
+    batch = next(iter(dm.val_dataloader()))
+    valid = batch["valid"].bool()
+    with torch.no_grad():
+        expected = module.loss(module(batch), batch["box0"], batch["box1"], valid)["total"]
+        one_pair = {k: v[:1] if isinstance(v, torch.Tensor) and v.ndim else v for k, v in batch.items()}
+        placeholders = {**batch, "valid": torch.zeros_like(batch["valid"])}
+        for b in (batch, placeholders):  # a placeholder batch has no pair, so no weight in the mean
+            module.validation_step(b, batch_idx=1)
+        assert module.val_metrics["loss"].compute() == pytest.approx(float(expected), rel=1e-5)
+        module.validation_step(one_pair, batch_idx=1)
+        single = module.loss(module(one_pair), one_pair["box0"], one_pair["box1"], one_pair["valid"].bool())["total"]
+    pairs = int(valid.sum())
+    weighted = (float(expected) * pairs + float(single)) / (pairs + 1)
+    assert module.val_metrics["loss"].compute() == pytest.approx(weighted, rel=1e-5)
 
+
+def test_validation_matches_pairs_plain_and_guided(shards):
     module = OETRModule("small", guided_val_pairs=3)
     dm = ShardDataModule(str(shards), batch_size=4, resize=160, pad_to=160, num_workers=0)
     batch = next(iter(dm.val_dataloader()))

@@ -476,7 +476,9 @@ class ShardDataModule(pl.LightningDataModule):
         )
         dataset.epoch = epoch
         loader = wds.WebLoader(dataset, batch_size=None, num_workers=workers, persistent_workers=False)
-        return loader.with_epoch(self.train_batches_per_rank())
+        batches = self.train_batches_per_rank()
+        # The length lets Lightning (progress bar, step-based schedules) know the epoch it will get.
+        return loader.with_epoch(batches).with_length(batches, silent=True)
 
     def val_dataloader(self):
         spec = self.val_shards if self.val_shards is not None else self.shards

@@ -18,6 +18,7 @@ logger has ``add_image``, and to PNG files under the log folder otherwise.
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 
 import cv2
@@ -82,7 +83,7 @@ class OETRModule(pl.LightningModule):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.val_metrics = torch.nn.ModuleDict({
-            "iou": MeanMetric(), "iou_whole": MeanMetric(),
+            "loss": MeanMetric(), "iou": MeanMetric(), "iou_whole": MeanMetric(),
             **{_recall_key(t): MeanMetric() for t in RECALL_THRESHOLDS},
             "intersection": SumMetric(), "union": SumMetric(),
         })  # fmt: skip
@@ -113,7 +114,8 @@ class OETRModule(pl.LightningModule):
         pred = self(batch)
         valid = batch["valid"].bool()
         losses = self.loss(pred, batch["box0"], batch["box1"], valid)
-        self.log("val/loss", losses["total"], batch_size=int(valid.sum().clamp_min(1)), sync_dist=True)
+        if valid.any():  # weighted by valid pairs, so placeholders and uneven ranks do not bias the mean
+            self.val_metrics["loss"].update(losses["total"].detach(), weight=valid.sum())
         for k in "01":
             gt, box = batch[f"box{k}"][valid], pred[f"box{k}"][valid].float()
             if not len(gt):
@@ -163,7 +165,7 @@ class OETRModule(pl.LightningModule):
         # Collective decision: a rank whose share held no valid pair must still join the metric sync.
         if not self.trainer.strategy.reduce_boolean_decision(m["iou"].update_called, all=False):
             return
-        values = {f"val/{k}": m[k].compute() for k in ("iou", "iou_whole")}
+        values = {f"val/{k}": m[k].compute() for k in ("loss", "iou", "iou_whole")}
         values.update({f"val/recall@{t}": m[_recall_key(t)].compute() for t in RECALL_THRESHOLDS})
         values["val/oiou"] = m["intersection"].compute() / m["union"].compute().clamp_min(1e-9)
         self.log_dict(values, prog_bar=False)
@@ -183,12 +185,25 @@ class OETRModule(pl.LightningModule):
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
     def _lr_factor(self, step: int) -> float:
-        """Warm-up (per step) times the step schedule (per epoch): a pure function of step and epoch,
-        so a resumed run continues on the same curve."""
+        """Warm-up (per step) times the step schedule (per epoch) for optimizer step ``step`` (0-based,
+        LambdaLR's count): a pure function of the step, so a resumed run continues on the same curve.
+
+        The epoch is the one the step falls in, not the trainer's current epoch: LambdaLR computes the
+        rate for the next step after the current one, which for the last step of an epoch is already
+        the first step of the next, so a milestone takes effect exactly at its epoch's first step.
+        """
         warmup = min(1.0, (step + 1) / self.hparams.warmup_steps) if self.hparams.warmup_steps else 1.0
-        epoch = self.trainer.current_epoch if self._trainer is not None else 0
-        passed = sum(epoch >= m for m in self.hparams.milestones or [])
+        passed = sum(self._epoch_of_step(step) >= m for m in self.hparams.milestones or [])
         return warmup * self.hparams.gamma**passed
+
+    def _epoch_of_step(self, step: int) -> int:
+        if self._trainer is None:
+            return 0
+        batches = self.trainer.num_training_batches
+        if not math.isfinite(batches) or batches <= 0:  # loaders not set up yet (step 0 or a resume)
+            return self.trainer.current_epoch
+        steps_per_epoch = math.ceil(batches / self.trainer.accumulate_grad_batches)
+        return step // steps_per_epoch
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # What OETR.from_checkpoint needs (it strips the "model." prefix of the state dict). The
