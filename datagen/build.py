@@ -361,7 +361,8 @@ OWNED = ("train", "val", SCENES_DIR, WORK_DIR, "pairs.jsonl", "manifest.json", "
 
 
 def _prepare_out(out: Path, fingerprint: dict, overwrite: bool) -> None:
-    """Create ``out``; refuse a different configuration unless ``overwrite`` (then clear ours)."""
+    """Create ``out``; refuse a different configuration unless ``overwrite`` (then clear ours), and
+    warn when the same configuration is resumed by another package version."""
     out.mkdir(parents=True, exist_ok=True)
     build_file = out / "build.json"
     if build_file.is_file():
@@ -385,6 +386,15 @@ def _prepare_out(out: Path, fingerprint: dict, overwrite: bool) -> None:
                     shutil.rmtree(path)
                 elif path.exists():
                     path.unlink()
+        elif previous.get("version") != fingerprint["version"]:
+            # Same configuration, other code: finished scenes are kept, so labels may mix versions.
+            logger.warning(
+                "%s: resuming a build started by datagen %s with datagen %s; its finished scenes are kept "
+                "as they were (pass --overwrite to rebuild them all)",
+                build_file,
+                previous.get("version"),
+                fingerprint["version"],
+            )
     write_atomic(build_file, json.dumps(fingerprint, indent=2))
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import os
 import shutil
 import signal
@@ -151,6 +152,17 @@ def test_rerun_is_a_noop_and_other_config_is_refused(dataset, built, tmp_path):
         run_build(_config(dataset, pairs_per_scene=3), out, progress=False)
     manifest = run_build(_config(dataset, pairs_per_scene=3), out, overwrite=True, progress=False)
     assert all(s["pairs"] <= 3 for s in manifest["scenes"].values())
+
+
+def test_resume_by_another_version_warns(dataset, built, tmp_path, caplog):
+    out = tmp_path / "b"
+    shutil.copytree(built[0], out)
+    fingerprint = json.loads((out / "build.json").read_text())
+    (out / "build.json").write_text(json.dumps({**fingerprint, "version": "0.0.1"}))
+    with caplog.at_level(logging.WARNING, logger="datagen"):
+        run_build(_config(dataset), out, progress=False)
+    assert "started by datagen 0.0.1" in caplog.text and "--overwrite" in caplog.text
+    assert json.loads((out / "build.json").read_text())["version"] == fingerprint["version"]
 
 
 def _build_args(dataset, out, pairs_per_scene: int) -> list[str]:
