@@ -3,8 +3,9 @@
 MegaDepth scenes that overlap the IMC2021 / PhotoTourism test data must never reach training
 (glue-factory's clean lists): ``--exclude imc2021`` drops them, and is the default for MegaDepth.
 Validation scenes (MegaDepth-1500's 0015 and 0022 by default) go to the ``val`` split.
-Both lists match scenes by their MegaDepth id (:func:`megadepth_id`): LoFTR's scene_info files
-(``0008_0.1_0.3.npz``, read as scene ``0008_0.1_0.3``) are split as the scene ``0008`` is.
+Both lists match scenes by their MegaDepth id (:func:`megadepth_id`): a scene named
+``0008_0.1_0.3`` or ``0008.0`` (say, a COLMAP folder named after one of LoFTR's scene_info files;
+the megadepth source itself reads those as ``0008``) is split as the scene ``0008`` is.
 """
 
 from __future__ import annotations

@@ -184,6 +184,20 @@ def test_glue_factory_layout_needs_the_trust_flag(synthetic_root, reference, tmp
         assert np.array_equal(va.load_depth(), vb.load_depth())
 
 
+def test_loftr_scene_info_files_of_one_scene_are_one_scene_with_each_image_once(synthetic_root, reference, tmp_path):
+    root = _glue_factory_layout(synthetic_root, reference, tmp_path / "gf")
+    info = root / "scene_info" / f"{SCENE}.npz"
+    arrays = dict(np.load(info, allow_pickle=True))
+    info.unlink()
+    np.savez(root / "scene_info" / "0015_0.1_0.3.npz", **arrays)
+    np.savez(root / "scene_info" / "0015_0.3_0.5.npz", **{k: v[1:] for k, v in arrays.items()})  # a subset
+    source = open_source("megadepth", root, trust_pickle=True)
+    assert "0015" in source.scene_ids() and not any("_0." in s for s in source.scene_ids())
+    scene = source.load_scene("0015")
+    _same_views(scene, reference)
+    assert scene.skipped.as_dict() == {"no-image-path": 2}  # the image-less entry, in each file
+
+
 def test_scene_info_view_without_pose_is_skipped(synthetic_root, reference, tmp_path):
     dropped = reference.views[2].name
     root = _glue_factory_layout(synthetic_root, reference, tmp_path / "gf", drop_pose_of=dropped)

@@ -9,10 +9,14 @@
 Geometry comes from the COLMAP model when one is there (it also gives sparse covisibility) and
 from the scene_info file otherwise. scene_info files hold *pickled* Python objects, and unpickling
 can run arbitrary code: they are read only with ``trust_pickle=True`` (``--trust-pickle``).
+LoFTR splits each scene's scene_info into files per overlap range (``0015_0.1_0.3.npz``,
+``0015_0.3_0.5.npz``, ...) that list the same images: they are read as one scene, ``0015``, with
+each image once, so a scene's pairs are neither duplicated nor weighted by its number of files.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +34,13 @@ PICKLE_WARNING = (
     "pass --trust-pickle (trust_pickle=True) only for files from a source you trust, or provide the "
     "scene's COLMAP model under Undistorted_SfM/<scene>/sparse instead"
 )
+LOFTR_RANGE_NAME = re.compile(r"(\d{4})_\d+(?:\.\d+)?_\d+(?:\.\d+)?")
+
+
+def scene_info_scene(stem: str) -> str:
+    """The scene a scene_info file stem names: ``"0015"`` for LoFTR's ``"0015_0.1_0.3"``, else the stem."""
+    match = LOFTR_RANGE_NAME.fullmatch(stem)
+    return match.group(1) if match else stem
 
 
 class MegaDepthSource:
@@ -46,12 +57,11 @@ class MegaDepthSource:
     def __init__(self, root: str | Path, scene_info: str | Path | None = None, trust_pickle: bool = False):
         self.root = require_dir(root, "MegaDepth root")
         self.trust_pickle = trust_pickle
-        self.scene_info_files: dict[str, Path] = {}
+        self.scene_info_files: dict[str, list[Path]] = {}  # scene id -> its files, in name order
         info = Path(scene_info) if scene_info is not None else self.root / "scene_info"
-        if info.is_file():
-            self.scene_info_files[info.stem] = info.resolve()
-        elif info.is_dir():
-            self.scene_info_files = {p.stem: p.resolve() for p in sorted(info.glob("*.npz"))}
+        if info.is_file() or info.is_dir():
+            for path in [info] if info.is_file() else sorted(info.glob("*.npz")):
+                self.scene_info_files.setdefault(scene_info_scene(path.stem), []).append(path.resolve())
         elif scene_info is not None:
             raise BadInputError(info, "scene_info file or folder does not exist", "missing-scene-info")
 
@@ -82,7 +92,10 @@ class MegaDepthSource:
             )
             return Scene(scene_id, self.root, views, self.name, point_ids, xyz, skips)
         if scene_id in self.scene_info_files:
-            views = self._views_from_scene_info(self.scene_info_files[scene_id], skips)
+            views: list[View] = []
+            seen: set[str] = set()
+            for path in self.scene_info_files[scene_id]:
+                views += self._views_from_scene_info(path, skips, seen)
             return Scene(scene_id, self.root, views, self.name, skipped=skips)
         raise BadInputError(
             scene_dir, f"no COLMAP model in {SFM_DIR}/{scene_id} and no scene_info/{scene_id}.npz", "no-model"
@@ -100,7 +113,9 @@ class MegaDepthSource:
                         index.setdefault(path.stem, path)
         return index
 
-    def _views_from_scene_info(self, path: Path, skips: SkipCounter) -> list[View]:
+    def _views_from_scene_info(self, path: Path, skips: SkipCounter, seen: set[str]) -> list[View]:
+        """The views of one scene_info file, but for images in ``seen`` (read from an earlier file of
+        the scene, kept or skipped there); adds the images it reads to ``seen``."""
         if not self.trust_pickle:
             raise BadInputError(path, PICKLE_WARNING, "untrusted-pickle")
         try:
@@ -119,6 +134,9 @@ class MegaDepthSource:
             if image is None:
                 skips.add("no-image-path")  # D2-Net marks images without usable depth this way
                 continue
+            if str(image) in seen:
+                continue
+            seen.add(str(image))
             image_path = self._resolve(str(image), path)
             if pose is None or K is None:
                 skips.skip(BadInputError(image_path, "no pose or intrinsics in the scene_info file", "no-pose"))
