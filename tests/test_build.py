@@ -331,6 +331,19 @@ def test_bad_overlap_range_is_one_clear_error_before_any_scene_is_read(tmp_path)
     assert err.value.reason == "bad-config" and not (tmp_path / "never_rendered").exists()
 
 
+def test_records_of_a_folder_of_workspaces_name_the_workspace(dataset, tmp_path):
+    ws = tmp_path / "many" / "ws"
+    (ws / "sparse").mkdir(parents=True)
+    pycolmap.Reconstruction(dataset / "Undistorted_SfM/synth000/sparse").write_binary(ws / "sparse")
+    shutil.copytree(dataset / "Undistorted_SfM/synth000/images", ws / "images")
+    run_build(
+        BuildConfig(source="colmap", root=str(tmp_path / "many"), pairs_per_scene=4), tmp_path / "out", progress=False
+    )
+    records = _records(tmp_path / "out")
+    assert records and all(r["image0"].startswith("ws/images/") for r in records)
+    assert all((tmp_path / "many" / r["image1"]).is_file() for r in records)
+
+
 def test_images_outside_the_workspace(synthetic_root, tmp_path):
     """``--image-dir /absolute/folder`` (documented): records name such images by absolute path."""
     ws = tmp_path / "ws"

@@ -94,7 +94,8 @@ class ColmapSource:
             rec = read_model(model_dir)
         skips = SkipCounter()
         views, point_ids, xyz = views_from_model(rec, model_dir, image_dir, self._depth_lookup(workspace), skips)
-        return Scene(scene_id, workspace, views, self.name, point_ids, xyz, skips)
+        # The source root, not the workspace: in a folder of workspaces, record paths then name theirs.
+        return Scene(scene_id, self.root, views, self.name, point_ids, xyz, skips)
 
     def _depth_lookup(self, workspace: Path):
         kinds = () if self.depth == "none" else (self.depth, *(k for k in DEPTH_KINDS if k != self.depth))
