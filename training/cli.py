@@ -29,8 +29,8 @@ def close_distributed() -> None:
 
     Lightning destroys only NCCL groups at exit; a gloo group left to interpreter shutdown is torn
     down in no particular order and now and then aborts the process ("terminate called without an
-    active exception", exit code -6) after a successful fit. The barrier also means that whatever a
-    rank wrote at the end of the run is on disk when rank 0 returns.
+    active exception", exit code -6; pytorch/pytorch#190489) after a successful fit. The barrier also
+    means that whatever a rank wrote at the end of the run is on disk when rank 0 returns.
     """
     if dist.is_available() and dist.is_initialized():
         dist.barrier()
