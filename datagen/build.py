@@ -166,8 +166,26 @@ def _scaled_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return np.diag([sx, sy, 1.0]) @ K
 
 
+def _key_prefix(scene_id: str) -> str:
+    return scene_id.replace(".", "_")  # webdataset splits a sample's file names at the first dot
+
+
 def _key(scene_id: str, i: int, j: int) -> str:
-    return f"{scene_id.replace('.', '_')}__{i}__{j}"
+    return f"{_key_prefix(scene_id)}__{i}__{j}"
+
+
+def _check_keys_are_unique(scene_ids: list[str], root: Path) -> None:
+    """Refuse scene ids that would give the same sample keys (``0008.0`` and ``0008_0``)."""
+    by_prefix: dict[str, list[str]] = {}
+    for scene_id in scene_ids:
+        by_prefix.setdefault(_key_prefix(scene_id), []).append(scene_id)
+    clashes = [" and ".join(ids) for ids in by_prefix.values() if len(ids) > 1]
+    if clashes:
+        raise BadInputError(
+            root,
+            f"scenes {'; '.join(clashes)} would share sample keys ('.' becomes '_'); select one with --scenes",
+            "key-clash",
+        )
 
 
 def _record_path(path: Path, root: Path) -> str:
@@ -409,6 +427,7 @@ def run_build(
         raise BadInputError("--min-overlap/--max-overlap/--overlap-bins", str(e), "bad-config") from e
     source = open_source(config.source, config.root, **config.source_options)
     scene_ids = select_scenes(source.scene_ids(), config.scenes, source.root)
+    _check_keys_are_unique(scene_ids, source.root)
     config = replace(
         config,
         exclude=config.exclude or default_exclusion(config.source),

@@ -331,6 +331,17 @@ def test_bad_overlap_range_is_one_clear_error_before_any_scene_is_read(tmp_path)
     assert err.value.reason == "bad-config" and not (tmp_path / "never_rendered").exists()
 
 
+def test_scene_ids_that_would_share_sample_keys_are_refused(dataset, tmp_path):
+    for name in ("s.1", "s_1"):
+        (tmp_path / "many" / name / "sparse").mkdir(parents=True)
+        pycolmap.Reconstruction(dataset / "Undistorted_SfM/synth000/sparse").write_binary(
+            tmp_path / "many" / name / "sparse"
+        )
+    with pytest.raises(BadInputError, match=r"s\.1 and s_1 would share sample keys.*--scenes") as err:
+        run_build(BuildConfig(source="colmap", root=str(tmp_path / "many")), tmp_path / "out", progress=False)
+    assert err.value.reason == "key-clash" and not (tmp_path / "out").exists()
+
+
 def test_records_of_a_folder_of_workspaces_name_the_workspace(dataset, tmp_path):
     ws = tmp_path / "many" / "ws"
     (ws / "sparse").mkdir(parents=True)
