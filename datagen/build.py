@@ -293,6 +293,7 @@ def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, repor
         "strata": dict(Counter(scale_stratum(r.scale_ratio) for r in records)),
         "shards": shards,
         "seconds": timer.as_dict(),
+        "version": __version__,  # per scene: a resumed build may hold scenes of several versions
     }
     write_scene_done(out, scene_id, stats, records)
     return stats

@@ -160,8 +160,9 @@ def test_resume_by_another_version_warns(dataset, built, tmp_path, caplog):
     fingerprint = json.loads((out / "build.json").read_text())
     (out / "build.json").write_text(json.dumps({**fingerprint, "version": "0.0.1"}))
     with caplog.at_level(logging.WARNING, logger="datagen"):
-        run_build(_config(dataset), out, progress=False)
+        manifest = run_build(_config(dataset), out, progress=False)
     assert "started by datagen 0.0.1" in caplog.text and "--overwrite" in caplog.text
+    assert all(stats["version"] == fingerprint["version"] for stats in manifest["scenes"].values())
     assert json.loads((out / "build.json").read_text())["version"] == fingerprint["version"]
 
 

@@ -195,7 +195,7 @@ def test_loftr_scene_info_files_of_one_scene_are_one_scene_with_each_image_once(
     assert "0015" in source.scene_ids() and not any("_0." in s for s in source.scene_ids())
     scene = source.load_scene("0015")
     _same_views(scene, reference)
-    assert scene.skipped.as_dict() == {"no-image-path": 2}  # the image-less entry, in each file
+    assert scene.skipped.as_dict() == {"no-image-path": 1}  # the image-less entry, counted once
 
 
 def test_scene_info_view_without_pose_is_skipped(synthetic_root, reference, tmp_path):

@@ -280,14 +280,14 @@ class _RecordLearningRate(pl.Callback):
         self.rates.append(trainer.optimizers[0].param_groups[0]["lr"])  # the rate this step uses
 
 
-def _fit_recording_rates(shards: Path, root: Path, epochs: int, ckpt_path: Path | None = None) -> list[float]:
+def _fit_recording_rates(shards: Path, root: Path, epochs: int, ckpt_path=None, batch_size: int = 2) -> list[float]:
     record = _RecordLearningRate()
     trainer = pl.Trainer(
         accelerator="cpu", max_epochs=epochs, default_root_dir=root, logger=False, enable_progress_bar=False,
         reload_dataloaders_every_n_epochs=1, limit_val_batches=0, enable_model_summary=False, callbacks=[record],
     )  # fmt: skip
     module = OETRModule(lr=1e-3, warmup_steps=2, milestones=[1], gamma=0.1, panel_every_n_steps=0)
-    data = ShardDataModule(str(shards), batch_size=2, resize=96, pad_to=96, epoch_samples=8, num_workers=0)
+    data = ShardDataModule(str(shards), batch_size=batch_size, resize=96, pad_to=96, epoch_samples=8, num_workers=0)
     trainer.fit(module, data, ckpt_path=ckpt_path)
     return record.rates
 
@@ -299,6 +299,10 @@ def test_learning_rate_follows_warmup_and_milestones_exactly_and_across_a_resume
     _fit_recording_rates(shards, tmp_path / "part", epochs=1)
     ckpt = next((tmp_path / "part").rglob("*.ckpt"))
     np.testing.assert_allclose(_fit_recording_rates(shards, tmp_path / "resumed", 2, ckpt), rates[4:], rtol=1e-9)
+    # Epoch 0 at batch 4 (2 steps), resumed at batch 2 (4 steps): the milestone holds for all of epoch 1.
+    _fit_recording_rates(shards, tmp_path / "part4", epochs=1, batch_size=4)
+    ckpt = next((tmp_path / "part4").rglob("*.ckpt"))
+    np.testing.assert_allclose(_fit_recording_rates(shards, tmp_path / "other", 2, ckpt), [1e-4] * 4, rtol=1e-9)
 
 
 def test_last_checkpoint_is_the_latest_even_when_validation_does_not_improve(shards, tmp_path):

@@ -8,6 +8,7 @@ oetr-train fit --print_config
 from __future__ import annotations
 
 import sys
+from datetime import timedelta
 
 import cv2  # noqa: F401  (imported before anything that may import pycolmap)
 import torch.distributed as dist
@@ -30,10 +31,15 @@ def close_distributed() -> None:
     Lightning destroys only NCCL groups at exit; a gloo group left to interpreter shutdown is torn
     down in no particular order and now and then aborts the process ("terminate called without an
     active exception", exit code -6; pytorch/pytorch#190489) after a successful fit. The barrier also
-    means that whatever a rank wrote at the end of the run is on disk when rank 0 returns.
+    means that whatever a rank wrote at the end of the run is on disk when rank 0 returns; under gloo
+    it is a monitored barrier, which names a rank that never arrives instead of waiting for the
+    process group's timeout (30 min).
     """
     if dist.is_available() and dist.is_initialized():
-        dist.barrier()
+        if dist.get_backend() == "gloo":
+            dist.monitored_barrier(timeout=timedelta(minutes=5))
+        else:
+            dist.barrier()
         dist.destroy_process_group()
 
 

@@ -18,7 +18,6 @@ logger has ``add_image``, and to PNG files under the log folder otherwise.
 from __future__ import annotations
 
 import logging
-import math
 from pathlib import Path
 
 import cv2
@@ -114,8 +113,9 @@ class OETRModule(pl.LightningModule):
         pred = self(batch)
         valid = batch["valid"].bool()
         losses = self.loss(pred, batch["box0"], batch["box1"], valid)
-        if valid.any():  # weighted by valid pairs, so placeholders and uneven ranks do not bias the mean
-            self.val_metrics["loss"].update(losses["total"].detach(), weight=valid.sum())
+        counted = losses["num_valid"]  # the pairs the loss averaged over (valid, with usable boxes)
+        if counted > 0:  # weighted, so placeholders and uneven ranks do not bias the mean
+            self.val_metrics["loss"].update(losses["total"].detach(), weight=counted)
         for k in "01":
             gt, box = batch[f"box{k}"][valid], pred[f"box{k}"][valid].float()
             if not len(gt):
@@ -185,25 +185,21 @@ class OETRModule(pl.LightningModule):
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
     def _lr_factor(self, step: int) -> float:
-        """Warm-up (per step) times the step schedule (per epoch) for optimizer step ``step`` (0-based,
-        LambdaLR's count): a pure function of the step, so a resumed run continues on the same curve.
-
-        The epoch is the one the step falls in, not the trainer's current epoch: LambdaLR computes the
-        rate for the next step after the current one, which for the last step of an epoch is already
-        the first step of the next, so a milestone takes effect exactly at its epoch's first step.
-        """
+        """Warm-up (per optimizer step, ``step`` 0-based: LambdaLR's count) times the step schedule (per
+        epoch, the trainer's): a function of step and epoch only, so a resumed run continues on the same
+        curve, whatever its steps per epoch."""
         warmup = min(1.0, (step + 1) / self.hparams.warmup_steps) if self.hparams.warmup_steps else 1.0
-        passed = sum(self._epoch_of_step(step) >= m for m in self.hparams.milestones or [])
+        epoch = self.trainer.current_epoch if self._trainer is not None else 0
+        passed = sum(epoch >= m for m in self.hparams.milestones or [])
         return warmup * self.hparams.gamma**passed
 
-    def _epoch_of_step(self, step: int) -> int:
-        if self._trainer is None:
-            return 0
-        batches = self.trainer.num_training_batches
-        if not math.isfinite(batches) or batches <= 0:  # loaders not set up yet (step 0 or a resume)
-            return self.trainer.current_epoch
-        steps_per_epoch = math.ceil(batches / self.trainer.accumulate_grad_batches)
-        return step // steps_per_epoch
+    def _apply_epoch_rate(self) -> None:
+        """LambdaLR computed the rate of this epoch's first step after the last epoch's last step, while
+        the trainer was still in that epoch: recompute it now, so a milestone applies from its epoch's
+        first step (and a resumed run starts on the curve)."""
+        scheduler = self.lr_schedulers()
+        for group, base in zip(self.trainer.optimizers[0].param_groups, scheduler.base_lrs, strict=True):
+            group["lr"] = base * self._lr_factor(scheduler.last_epoch)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # What OETR.from_checkpoint needs (it strips the "model." prefix of the state dict). The
@@ -219,6 +215,7 @@ class OETRModule(pl.LightningModule):
         self._panel_dir = Path(self.trainer.log_dir or self.trainer.default_root_dir) / "panels"
 
     def on_train_epoch_start(self) -> None:
+        self._apply_epoch_rate()
         self.log("train/lr", self.trainer.optimizers[0].param_groups[0]["lr"], sync_dist=True)
 
     # ----------------------------------------------------------------------------------------------

@@ -94,8 +94,8 @@ class MegaDepthSource:
         if scene_id in self.scene_info_files:
             views: list[View] = []
             seen: set[str] = set()
-            for path in self.scene_info_files[scene_id]:
-                views += self._views_from_scene_info(path, skips, seen)
+            for k, path in enumerate(self.scene_info_files[scene_id]):
+                views += self._views_from_scene_info(path, skips, seen, first=k == 0)
             return Scene(scene_id, self.root, views, self.name, skipped=skips)
         raise BadInputError(
             scene_dir, f"no COLMAP model in {SFM_DIR}/{scene_id} and no scene_info/{scene_id}.npz", "no-model"
@@ -113,9 +113,11 @@ class MegaDepthSource:
                         index.setdefault(path.stem, path)
         return index
 
-    def _views_from_scene_info(self, path: Path, skips: SkipCounter, seen: set[str]) -> list[View]:
+    def _views_from_scene_info(self, path: Path, skips: SkipCounter, seen: set[str], first: bool) -> list[View]:
         """The views of one scene_info file, but for images in ``seen`` (read from an earlier file of
-        the scene, kept or skipped there); adds the images it reads to ``seen``."""
+        the scene, kept or skipped there); adds the images it reads to ``seen``. Entries without an
+        image path are counted in the scene's ``first`` file only: LoFTR's files of a scene list the same
+        images, so later files would count the same entries again."""
         if not self.trust_pickle:
             raise BadInputError(path, PICKLE_WARNING, "untrusted-pickle")
         try:
@@ -132,7 +134,8 @@ class MegaDepthSource:
         views = []
         for i, (image, depth, K, pose) in enumerate(zip(*fields.values(), strict=True)):
             if image is None:
-                skips.add("no-image-path")  # D2-Net marks images without usable depth this way
+                if first:
+                    skips.add("no-image-path")  # D2-Net marks images without usable depth this way
                 continue
             if str(image) in seen:
                 continue
