@@ -477,7 +477,7 @@ class ShardDataModule(pl.LightningDataModule):
         dataset.epoch = epoch
         loader = wds.WebLoader(dataset, batch_size=None, num_workers=workers, persistent_workers=False)
         batches = self.train_batches_per_rank()
-        # The length lets Lightning (progress bar, step-based schedules) know the epoch it will get.
+        # The length tells Lightning the epoch it will get (progress-bar total, estimated_stepping_batches).
         return loader.with_epoch(batches).with_length(batches, silent=True)
 
     def val_dataloader(self):
