@@ -46,3 +46,56 @@ colmap:
   build:
     pairs_per_scene: 200
     max_size: 1200
+
+# Training data for the shipped `lite` model: worlds textured with real photographs (BSDS500, the
+# training four fifths by datagen/synth/photos.py; ../shared/data/photos_bsds500 here, any folder of
+# photos elsewhere). Six scenes in ten are planar photo-mosaic walls seen with zooms up to 8, tilts up
+# to 50 degrees and rolls up to 45 (the extreme-view case, exact homographies); the rest are street
+# worlds (parallax, occlusion). Overlaps down to 0.015 keep the 8x zooms (their wide view's overlap
+# is about 1/64), up to 0.95 so that near-identical views teach the whole-image answer too.
+#   datagen synth --pipeline photos --workers 2 && datagen build --pipeline photos --workers 2
+photos:
+  source: synthetic
+  root: data/photos
+  out: data/shards/photos
+  synth:
+    scenes: 320
+    views: 10
+    seed: 1
+    long_side: 512
+    textures: ../shared/data/photos_bsds500
+    photo_split: train
+    planar_share: 0.6
+    photometric: 0.35
+    points_per_view: 300
+  build:
+    pairs_per_scene: 40
+    min_overlap: 0.015
+    max_overlap: 0.95
+    depth_size: 192
+    seed: 0
+    val_scenes: [synth312, synth313, synth314, synth315, synth316, synth317, synth318, synth319]
+
+# The same kinds of worlds made from the held-out fifth of the photos, never seen in training: every
+# scene is in the val split, for evaluation only (`oetr evaluate`, `python -m training.report`).
+photos-heldout:
+  source: synthetic
+  root: data/photos-heldout
+  out: data/shards/photos-heldout
+  synth:
+    scenes: 20
+    views: 10
+    seed: 2
+    long_side: 512
+    textures: ../shared/data/photos_bsds500
+    photo_split: heldout
+    planar_share: 0.5
+    photometric: 0.35
+    points_per_view: 300
+  build:
+    pairs_per_scene: 40
+    min_overlap: 0.015
+    max_overlap: 0.95
+    depth_size: 192
+    seed: 0
+    val_scenes: [synth000, synth001, synth002, synth003, synth004, synth005, synth006, synth007, synth008, synth009, synth010, synth011, synth012, synth013, synth014, synth015, synth016, synth017, synth018, synth019]

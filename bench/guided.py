@@ -1,6 +1,13 @@
 """Time guided vs plain matching per pair, side by side in one run, for SIFT and DISK+LightGlue.
 
     python bench/guided.py [--pairs 6] [--long-side 640] [--repeats 3] [--matchers sift disk+lightglue]
+        [--model shipped|CKPT] [--model-threads 1 2]
+
+With ``--model``, also what model-guided matching costs as ``oetr evaluate --overlap model`` runs it
+(the network's prediction *plus* guided matching) against plain matching, for each torch thread
+count of ``--model-threads``, on an idle machine and on a busy one (another process keeping one core
+busy, as a second job or a data loader would): the thread setting ``oetr evaluate`` uses is chosen
+from this table.
 
 Pairs: views of freshly rendered synthetic scenes (in a temporary folder) and, when present, the
 real MegaDepth pair of ``../shared/data/megadepth_sample``; ground-truth boxes come from depth
@@ -15,10 +22,12 @@ from __future__ import annotations
 import argparse
 import itertools
 import logging
+import multiprocessing as mp
 import os
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -31,9 +40,11 @@ import numpy as np  # noqa: E402
 from datagen.overlap import PairScorer  # noqa: E402
 from datagen.sources import open_source  # noqa: E402
 from oetr.boxes import scale_ratio  # noqa: E402
+from oetr.evaluate import EvaluationSettings  # noqa: E402
 from oetr.guided import match_pair  # noqa: E402
 from oetr.matchers import make_matcher  # noqa: E402
 from oetr.metrics import evaluate_pair  # noqa: E402
+from oetr.model import OETR  # noqa: E402
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
@@ -123,6 +134,51 @@ def bench(matcher_name: str, pairs: list[Pair], long_side: int, max_keypoints: i
     print(f"{'total':34s} {'':5s} {totals[0]:8.3f} {totals[1]:8.3f} {totals[1] / totals[0]:6.2f}")
 
 
+def _spin() -> None:
+    while True:
+        pass
+
+
+@contextmanager
+def busy_core(busy: bool):
+    """Keep one core busy with another process for the duration of the block (when ``busy``)."""
+    if not busy:
+        yield
+        return
+    process = mp.get_context("spawn").Process(target=_spin, daemon=True)
+    process.start()
+    time.sleep(0.5)
+    try:
+        yield
+    finally:
+        process.terminate()
+        process.join()
+
+
+def bench_model(model: OETR, matcher_name: str, pairs: list[Pair], long_side: int, max_keypoints: int,
+                repeats: int, threads: list[int]) -> None:  # fmt: skip
+    """Plain matching vs prediction + model-guided matching, per thread count, idle and busy."""
+    matcher = make_matcher(matcher_name, max_keypoints=max_keypoints)
+    match_pair(matcher, pairs[0].image0, pairs[0].image1, long_side=long_side)  # warm-up
+    print(f"\n{matcher_name}: plain vs model-guided (prediction + guided matching), seconds over {len(pairs)} pairs")
+    print(f"{'load':6s} {'threads':>7s} {'plain':>8s} {'predict':>8s} {'guided':>8s} {'ratio':>6s}")
+    for busy in (False, True):
+        with busy_core(busy):
+            for n in threads:
+                totals = np.zeros(3)
+                for pair in pairs:
+                    plain, _ = best_time(partial(match_pair, matcher, pair.image0, pair.image1, long_side=long_side),
+                                         repeats)  # fmt: skip
+                    predict, boxes = best_time(partial(model.predict, pair.image0, pair.image1, threads=n), repeats)
+                    run = partial(match_pair, matcher, pair.image0, pair.image1, boxes["box0"], boxes["box1"],
+                                  long_side=long_side, box_margin=EvaluationSettings.box_margin)  # fmt: skip
+                    guided, _ = best_time(run, repeats)
+                    totals += (plain, predict, guided)
+                ratio = (totals[1] + totals[2]) / totals[0]
+                print(f"{'busy' if busy else 'idle':6s} {n:7d} {totals[0]:8.3f} {totals[1]:8.3f} {totals[2]:8.3f} "
+                      f"{ratio:6.2f}", flush=True)  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pairs", type=int, default=6, help="synthetic pairs")
@@ -130,6 +186,8 @@ def main() -> None:
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--matchers", nargs="+", default=["sift", "disk+lightglue"])
+    parser.add_argument("--model", help="also time model-guided matching: 'shipped' or a checkpoint")
+    parser.add_argument("--model-threads", nargs="+", type=int, default=[1, 2], help="torch threads to compare")
     args = parser.parse_args()
     logging.getLogger("datagen").setLevel(logging.ERROR)  # the sample's scene_info lists 1763 absent images
     with tempfile.TemporaryDirectory() as tmp:
@@ -138,6 +196,10 @@ def main() -> None:
     pairs += [real] if real is not None else []
     for name in args.matchers:
         bench(name, pairs, args.long_side, args.max_keypoints, args.repeats)
+    if args.model:
+        model = OETR.pretrained() if args.model == "shipped" else OETR.from_checkpoint(args.model)
+        for name in args.matchers:
+            bench_model(model, name, pairs, args.long_side, args.max_keypoints, args.repeats, args.model_threads)
 
 
 if __name__ == "__main__":

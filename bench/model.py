@@ -1,43 +1,43 @@
-"""Forward and forward+backward time and peak memory of the OETR network, fp32 vs bf16 autocast.
+"""Inference time and peak memory of the OETR presets, beside the official network as its code runs it.
 
-    python bench/model.py                        # small@320, paper@640, paper@1216, batch 2
-    python bench/model.py --cases paper@640 --memory-format contiguous
+    python bench/model.py                                   # the default cases below, fp32
+    python bench/model.py --cases paper@1216x912 official@1216x912 --repeats 3
+    python bench/model.py --train --cases small@320x320 paper@640x480 --dtypes fp32 bf16
 
-Runs on CUDA when available, else on the CPU (all its threads). Inputs are random ``[B, 3, S, S]``
-pairs without padding. "fwd" is inference (eval mode, no grad); "fwd+bwd" a training step without
-the optimiser (train mode, OETRLoss, backward). Each timing is the median of its repeats after
-one warm-up step. Peak memory is ``torch.cuda.max_memory_allocated`` on a GPU; on the CPU it is the
-growth of the process's resident-set high-water mark (``VmHWM``, reset through
-``/proc/self/clear_refs`` before each measurement) over the resident size before it; glibc is told
-to hand every block of 128 KiB or more straight back to the system when freed, so that the
-resident size follows the live tensors instead of what the allocator keeps cached.
+Cases are ``NETWORK@WxH`` for one image pair of that size:
+
+* ``official``: the paper network run the way the official code runs it: each image through the
+  ResNet-50 trunk in its own call, contiguous tensors, no padding masks (its inference resizes every
+  image to a size the network takes), ``torch.no_grad``. Same modules and parameter count as ours, so
+  the difference to ``paper`` is how it is run: ``predict`` uses channels-last weights on a CPU and
+  ``torch.inference_mode``, and includes the normalisation of the uint8 images.
+* ``paper``, ``small``: :meth:`oetr.model.OETR.predict` on uint8 images of that size, at that size, as
+  a user calls it (normalisation included);
+* ``lite``, ``shipped`` (the shipped ``lite`` model, the default case): the same, at the network's own
+  long side (320 px for ``lite``: it resizes the pair), correspondence evidence included.
+
+Every case runs in a fresh process with the default allocator and torch's default threads, as a
+user's process would (no allocator tuning: glibc's defaults are what users get). Time is the median
+of ``--repeats`` calls after one warm-up call; peak memory is the growth of the process's
+resident-set high-water mark (``VmHWM``, reset through ``/proc/self/clear_refs``) over its resident
+size before the timed calls, on the CPU, or ``torch.cuda.max_memory_allocated`` on a GPU. With
+``--train`` it is a training step instead (train mode, OETRLoss, backward) on random tensors.
 """
 
 from __future__ import annotations
 
 import argparse
-import ctypes
+import multiprocessing as mp
 import statistics
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from oetr.losses import OETRLoss
-from oetr.model import OETR
-
-REPEATS = {320: 5, 640: 2, 1216: 1}  # by input size; fewer for the slow ones
-
-
-def _release_freed_memory_to_os() -> None:
-    """glibc: serve blocks >= 128 KiB by mmap (unmapped on free) and stop trimming lazily."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:  # not glibc: the CPU figure then includes cached memory
-        return
-    m_trim_threshold, m_mmap_threshold = -1, -3
-    libc.mallopt(m_mmap_threshold, 128 * 1024)
-    libc.mallopt(m_trim_threshold, 128 * 1024)
+CASE_TIMEOUT_S = 900
+DEFAULT_CASES = ("official@640x480", "paper@640x480", "official@1216x912", "paper@1216x912", "small@320x240",
+                 "shipped@640x480")  # fmt: skip
 
 
 def _status_kib(field: str) -> int:
@@ -74,79 +74,118 @@ class PeakMemory:
             self.value = (_status_kib("VmHWM") * 1024 - self.start) / 2**20
 
 
-def _sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize()
+def official_forward(model, x0: torch.Tensor, x1: torch.Tensor) -> dict:
+    """The official data flow: each image alone through the trunk, no masks (both unpadded), the two
+    boxes only (no swapped centres, which only the loss uses)."""
+    return model(x0, x1, swapped=False)
 
 
-def measure(model, loss_fn, size: int, batch: int, dtype, device, channels_last: bool, repeats: int):
-    """Returns ``(fwd_ms, fwd_peak_mib, step_ms, step_peak_mib)``."""
-    fmt = torch.channels_last if channels_last else torch.contiguous_format
-    x0 = torch.randn(batch, 3, size, size, device=device).contiguous(memory_format=fmt)
-    x1 = torch.randn(batch, 3, size, size, device=device).contiguous(memory_format=fmt)
-    gt = torch.tensor([[0.2, 0.25, 0.7, 0.8]], device=device).repeat(batch, 1) * size
+def _images(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(0)
+    # Smooth random images with structure, so that the lite network's SIFT pass has work to do.
+    base = rng.integers(0, 256, (height // 8 + 1, width // 8 + 1, 3), dtype=np.uint8)
+    image = np.ascontiguousarray(np.kron(base, np.ones((8, 8, 1), np.uint8))[:height, :width])
+    shifted = np.ascontiguousarray(np.roll(image, (height // 10, width // 10), axis=(0, 1)))
+    return image, shifted
+
+
+def run_case(case: str, dtype: str, repeats: int, train: bool, queue) -> None:
+    """Measure one case in this (fresh) process and put ``(params, ms, mib)`` on ``queue``."""
+    from oetr.inference import normalize_image
+    from oetr.losses import OETRLoss
+    from oetr.model import OETR
+
+    network, size = case.split("@")
+    width, height = (int(v) for v in size.split("x"))
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(0)
+    if network == "shipped":
+        model = OETR.pretrained(map_location=device)
+    else:
+        model = OETR("paper" if network == "official" else network).to(device)
+    params = sum(p.numel() for p in model.parameters()) / 1e6
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == "bf16")
+    image0, image1 = _images(width, height)
+    if train:
+        x0, x1 = (normalize_image(im)[None].repeat(2, 1, 1, 1).to(device) for im in (image0, image1))
+        gt = torch.tensor([[0.2 * width, 0.25 * height, 0.7 * width, 0.8 * height]], device=device).repeat(2, 1)
+        loss_fn = OETRLoss()
 
-    def forward():
+        def call():
+            model.train()
+            model.zero_grad(set_to_none=True)
+            with autocast:
+                loss = loss_fn(model(x0, x1), gt, gt)["total"]
+            loss.backward()
+    elif network == "official":
+        x0, x1 = (normalize_image(im)[None].to(device) for im in (image0, image1))
         model.eval()
-        with torch.no_grad(), autocast:
-            model(x0, x1)
 
-    def step():
-        model.train()
-        model.zero_grad(set_to_none=True)
-        with autocast:
-            loss = loss_fn(model(x0, x1), gt, gt)["total"]
-        loss.backward()
+        def call():
+            with torch.no_grad(), autocast:
+                official_forward(model, x0, x1)
+    else:
+        model.eval()
 
-    results = []
-    for fn in (forward, step):
-        fn()  # warm-up: kernel selection, allocator pools
-        times = []
-        with PeakMemory(device) as peak:
-            for _ in range(repeats):
-                _sync(device)
-                t = time.perf_counter()
-                fn()
-                _sync(device)
-                times.append(time.perf_counter() - t)
-        results += [1000 * statistics.median(times), peak.value]
-    model.zero_grad(set_to_none=True)
-    return results
+        long_side = max(width, height) if model.conf.backbone == "resnet50" else None
+
+        def call():
+            with autocast:
+                model.predict(image0, image1, long_side=long_side)
+
+    def synced():
+        call()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    synced()  # warm-up: kernel selection, allocator pools
+    times = []
+    with PeakMemory(device) as peak:
+        for _ in range(repeats):
+            start = time.perf_counter()
+            synced()
+            times.append(time.perf_counter() - start)
+    queue.put((params, 1000 * statistics.median(times), peak.value))
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cases", default="small@320,paper@640,paper@1216", help="PRESET@SIZE,...")
-    parser.add_argument("--batch", type=int, default=2)
-    parser.add_argument("--dtypes", default="fp32,bf16")
-    parser.add_argument("--memory-format", choices=("channels_last", "contiguous"), default="channels_last")
-    parser.add_argument("--repeats", type=int, help="timed repeats (default: 5 / 2 / 1 by size)")
+    parser.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), help="NETWORK@WxH ...")
+    parser.add_argument("--dtypes", nargs="+", default=["fp32"], choices=["fp32", "bf16"])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--train", action="store_true", help="time a training step (batch 2) instead")
     args = parser.parse_args(argv)
 
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.type == "cpu":
-        _release_freed_memory_to_os()
-    name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
-    memory = "cuda.max_memory_allocated" if device.type == "cuda" else "RSS high-water growth (VmHWM)"
-    print(f"# torch {torch.__version__} on {name}; batch {args.batch}; {args.memory_format}; peak memory: {memory}")
-    print(f"{'case':<12} {'params':>7} {'dtype':<5} {'fwd ms':>9} {'fwd MiB':>8} {'fwd+bwd ms':>11} {'f+b MiB':>8}")
-    loss_fn = OETRLoss()
-    for case in args.cases.split(","):
-        preset, size = case.split("@")
-        size = int(size)
-        torch.manual_seed(0)
-        model = OETR(preset).to(device)
-        if args.memory_format == "channels_last":
-            model = model.to(memory_format=torch.channels_last)
-        params = sum(p.numel() for p in model.parameters()) / 1e6
-        for dtype in args.dtypes.split(","):
-            repeats = args.repeats or REPEATS.get(size, 2)
-            fwd, fwd_mib, step, step_mib = measure(
-                model, loss_fn, size, args.batch, dtype, device, args.memory_format == "channels_last", repeats
-            )
-            mib = [f"{v:8.0f}" if v is not None else f"{'n/a':>8}" for v in (fwd_mib, step_mib)]
-            print(f"{case:<12} {params:6.1f}M {dtype:<5} {fwd:9.1f} {mib[0]} {step:11.1f} {mib[1]}", flush=True)
+    cuda = torch.cuda.is_available()
+    device = f"CUDA {torch.cuda.get_device_name()}" if cuda else f"CPU, {torch.get_num_threads()} threads"
+    memory = "cuda.max_memory_allocated" if torch.cuda.is_available() else "RSS high-water growth (VmHWM)"
+    what = "training step, batch 2" if args.train else "inference, one pair"
+    print(f"# torch {torch.__version__} on {device}; {what}; median of {args.repeats}; peak memory: {memory}")
+    print(f"{'case':<20} {'params':>7} {'dtype':<5} {'ms':>9} {'MiB':>7}  vs official")
+    context = mp.get_context("spawn")  # a fresh process per case: no allocator state carried over
+    official: dict[tuple[str, str], tuple[float, float]] = {}
+    for case in args.cases:
+        for dtype in args.dtypes:
+            queue = context.Queue()
+            process = context.Process(target=run_case, args=(case, dtype, args.repeats, args.train, queue))
+            process.start()
+            process.join(CASE_TIMEOUT_S)
+            if queue.empty():
+                process.kill()
+                process.join()
+                print(f"{case:<20} failed (exit code {process.exitcode}); see its traceback above", flush=True)
+                continue
+            params, ms, mib = queue.get()
+            queue.close()
+            size = case.split("@")[1]
+            if case.startswith("official@"):
+                official[(size, dtype)] = (ms, mib)
+            ratio = ""
+            if (size, dtype) in official and not case.startswith("official@"):
+                base_ms, base_mib = official[(size, dtype)]
+                ratio = f"time {ms / base_ms:.2f}x, memory {mib / base_mib:.2f}x" if mib and base_mib else ""
+            mib_text = f"{mib:7.0f}" if mib is not None else f"{'n/a':>7}"
+            print(f"{case:<20} {params:6.2f}M {dtype:<5} {ms:9.1f} {mib_text}  {ratio}", flush=True)
 
 
 if __name__ == "__main__":

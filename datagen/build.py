@@ -28,6 +28,7 @@ from datagen import __version__
 from datagen.covisibility import candidate_pairs
 from datagen.errors import BadInputError, SkipCounter, logger
 from datagen.overlap import Overlap, PairScorer, sparse_overlap
+from datagen.processes import set_parent_death_signal
 from datagen.progress import ProgressBoard
 from datagen.sampling import balanced_sample, overlap_edges, scene_rng
 from datagen.scene import Scene, select_scenes
@@ -355,17 +356,6 @@ def _sample(
 # The whole build
 
 
-def _set_parent_death_signal() -> None:
-    """Make a worker die with the build (Linux): a killed build must not leave writers behind."""
-    try:
-        import ctypes
-        import signal
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
 def _scene_task(config: BuildConfig, scene_id: str, split: str, out: Path, messages) -> tuple[str, dict | str]:
     def report(scene: str, stage: str, done: int, total: int) -> None:
         messages.put((scene, stage, done, total))
@@ -482,7 +472,7 @@ def _run_parallel(config, todo, splits, out, workers, board, results, failed) ->
     context = mp.get_context("spawn")  # fork is unsafe with open3d/BLAS threads
     with (
         context.Manager() as manager,
-        ProcessPoolExecutor(workers, mp_context=context, initializer=_set_parent_death_signal) as pool,
+        ProcessPoolExecutor(workers, mp_context=context, initializer=set_parent_death_signal) as pool,
     ):
         messages = manager.Queue()
         pending = {pool.submit(_scene_task, config, s, splits[s], out, messages) for s in todo}

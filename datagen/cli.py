@@ -82,14 +82,19 @@ def source_from_arguments(args: argparse.Namespace):
 def cmd_synth(args: argparse.Namespace) -> int:
     settings = load_pipeline(args.pipeline, args.pipelines) if args.pipeline else {}
     config = dict(settings.get("synth") or {})
-    for key in ("scenes", "views", "seed", "long_side", "textures", "supersample"):
+    for key in ("scenes", "views", "seed", "long_side", "textures", "supersample", "photo_split", "planar_share",
+                "photometric"):  # fmt: skip
         value = getattr(args, key)
         if value is not None:
             config[key] = str(value) if key == "textures" else value
     out = args.out or (Path(settings["root"]) if "root" in settings else None)
     if out is None:
         raise SystemExit("error: give --out DIR (or --pipeline NAME)")
-    ids = write_synthetic(out, SynthConfig(**config), progress=not args.quiet)
+    try:
+        synth_config = SynthConfig(**config)
+    except (TypeError, ValueError) as e:  # an unknown or out-of-range setting (a pipeline's `synth:`)
+        raise SystemExit(f"error: synth settings: {e}") from None
+    ids = write_synthetic(out, synth_config, progress=not args.quiet, workers=args.workers)
     print(
         f"{len(ids)} synthetic scenes in {out} (MegaDepth layout); read them with "
         f"`datagen inspect --source synthetic --root {out}`"
@@ -268,6 +273,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--long-side", dest="long_side", type=int, help="long image side in pixels (default 640)")
     p.add_argument("--textures", type=Path, help="folder of photos to texture surfaces with (default: procedural)")
     p.add_argument("--supersample", type=int, help="colour rays per pixel side (default 2)")
+    p.add_argument(
+        "--photo-split",
+        dest="photo_split",
+        choices=["train", "heldout", "all"],
+        help="which --textures photos: the training set, the held-out fifth (for evaluation), or all (default)",
+    )
+    p.add_argument(
+        "--planar-share",
+        dest="planar_share",
+        type=float,
+        help="share of scenes that are planar photo-mosaic worlds (zooms up to 8, rotation; default 0)",
+    )
+    p.add_argument("--photometric", type=float, help="per-view exposure change: gain within 1 +- this (default 0.15)")
+    p.add_argument("--workers", type=int, default=1, help="processes rendering scenes in parallel (default 1)")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser(

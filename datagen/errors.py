@@ -22,6 +22,10 @@ class BadInputError(Exception):
         self.problem = problem
         self.reason = reason
 
+    def __reduce__(self):
+        # Raised in a worker process, it must unpickle in the parent (the default passes args only).
+        return type(self), (self.path, self.problem, self.reason)
+
 
 class SkipCounter:
     """Counts skipped items by reason and logs them.

@@ -1,8 +1,9 @@
 """The ``oetr`` command line.
 
-    oetr predict --checkpoint C IMG0 IMG1 [--out vis.png] [--color R,G,B] [--long-side N] [--device D]
+    oetr predict [--checkpoint C] IMG0 IMG1 [--out vis.png] [--color R,G,B] [--long-side N] [--device D]
     oetr evaluate (--shards SPEC [--split val] | --pairs FILE --images DIR) --out DIR
-        [--overlap none,gt,model] [--checkpoint C] [--matcher sift] [--max-keypoints N] [--long-side N|native]
+        [--overlap none,gt,model,matches] [--checkpoint C] [--matcher sift] [--max-keypoints N] [--long-side N|native]
+        [--matches-matcher sift] [--matches-long-side PX] [--box-margin F] [--model-threads N]
         [--ransac ransac|magsac] [--ransac-threshold PX] [--min-matches N] [--max-pairs N]
         [--match-pictures N] [--device D] [-q]
 
@@ -26,13 +27,15 @@ import torch
 
 from .eval_inputs import open_pairs_file, open_shards
 from .eval_report import markdown_report
-from .evaluate import MODEL, NONE, OVERLAP_MODES, RANSAC_METHODS, EvaluationSettings, run_evaluation
+from .evaluate import MATCHES, MODEL, NONE, OVERLAP_MODES, RANSAC_METHODS, EvaluationSettings, run_evaluation
 from .inference import CheckpointError
 from .matchers import MATCHERS, Matcher, make_matcher
+from .matches_overlap import MatchesOverlap
 from .metrics import RANSAC_THRESHOLD
 from .model import OETR
 
 VIS_HEIGHT = 480  # px, height of each image in the drawing
+MIN_LONG_SIDE = 32  # px: the coarsest network stride
 
 
 class CommandError(Exception):
@@ -76,7 +79,7 @@ def _rgb_color(text: str) -> tuple[int, int, int]:
 
 def add_predict(subparsers) -> None:
     p = subparsers.add_parser("predict", help="estimate the overlap boxes of an image pair")
-    p.add_argument("--checkpoint", required=True, type=Path, help="an OETR checkpoint (.ckpt / .pt)")
+    p.add_argument("--checkpoint", type=Path, help="an OETR checkpoint (.ckpt / .pt); default: the shipped lite model")
     p.add_argument("image0", type=Path)
     p.add_argument("image1", type=Path)
     p.add_argument("--out", type=Path, help="draw the boxes into this image (PNG or JPEG)")
@@ -94,10 +97,10 @@ def run_predict(args) -> int:
         raise CommandError(f"--device {args.device}: not a torch device") from e
     if device.type == "cuda" and not torch.cuda.is_available():
         raise CommandError(f"--device {args.device}: CUDA is not available")
-    if args.long_side is not None and args.long_side < OETR.stride:
-        raise CommandError(f"--long-side must be at least {OETR.stride}")
+    if args.long_side is not None and args.long_side < MIN_LONG_SIDE:
+        raise CommandError(f"--long-side must be at least {MIN_LONG_SIDE}")
     image0, image1 = read_image(args.image0), read_image(args.image1)
-    model = OETR.from_checkpoint(args.checkpoint, map_location=device)
+    model = load_model(args.checkpoint, device)
     boxes = model.predict(image0, image1, color="bgr", long_side=args.long_side)
     result = {
         "image0": str(args.image0),
@@ -117,6 +120,13 @@ def run_predict(args) -> int:
         if not written:
             raise CommandError(f"{args.out}: cannot write the drawing (unknown image suffix or unwritable folder)")
     return 0
+
+
+def load_model(checkpoint: Path | None, device: torch.device) -> OETR:
+    """The network of ``checkpoint``, or the shipped lite model (:meth:`OETR.pretrained`) when ``None``."""
+    if checkpoint is None:
+        return OETR.pretrained(map_location=device)
+    return OETR.from_checkpoint(checkpoint, map_location=device)
 
 
 def _overlap_modes(text: str) -> list[str]:
@@ -140,8 +150,9 @@ def add_evaluate(subparsers) -> None:
         "evaluate",
         help="match image pairs with and without overlap guidance and measure the relative poses",
         description="Match every pair with each --overlap mode side by side (none: whole images; gt: "
-        "guided by ground-truth boxes; model: guided by an OETR checkpoint's boxes) and write report.json, "
-        "report.md, pairs.jsonl, pose_error.png and matches/*.png into --out.",
+        "guided by ground-truth boxes; model: guided by an OETR network's boxes; matches: guided by the tight "
+        "boxes of the RANSAC inliers of a low-resolution first matching pass, the baseline to beat) and write "
+        "report.json, report.md, pairs.jsonl, pose_error.png and matches/*.png into --out.",
     )
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument(
@@ -163,9 +174,27 @@ def add_evaluate(subparsers) -> None:
         action="append",
         type=_overlap_modes,
         metavar="MODES",
-        help="none, gt, model: repeat or comma-separate to compare them on the same pairs (default none)",
+        help="none, gt, model, matches: repeat or comma-separate to compare them on the same pairs (default none)",
     )
-    p.add_argument("--checkpoint", type=Path, metavar="FILE", help="the OETR checkpoint of --overlap model")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        metavar="FILE",
+        help="the OETR checkpoint of --overlap model (default: the shipped lite model)",
+    )
+    p.add_argument(
+        "--matches-matcher",
+        choices=list(MATCHERS),
+        default="sift",
+        help="--overlap matches: matcher of the first pass (default sift)",
+    )
+    p.add_argument(
+        "--matches-long-side",
+        type=int,
+        default=MatchesOverlap.long_side,
+        metavar="PX",
+        help=f"--overlap matches: long side of the first pass (default {MatchesOverlap.long_side})",
+    )
     p.add_argument("--matcher", choices=list(MATCHERS), default="sift", help="local features (default sift)")
     p.add_argument("--max-keypoints", type=int, metavar="N", help="keypoints per image (default: the matcher's)")
     p.add_argument(
@@ -186,6 +215,21 @@ def add_evaluate(subparsers) -> None:
     )
     p.add_argument(
         "--min-matches", type=int, default=20, metavar="N", help="guided results with fewer fall back (default 20)"
+    )
+    p.add_argument(
+        "--box-margin",
+        type=float,
+        default=EvaluationSettings.box_margin,
+        metavar="F",
+        help="widen estimated boxes (model, matches) by this fraction of their size on every side before "
+        f"guiding (default {EvaluationSettings.box_margin:g}; ground-truth boxes never)",
+    )
+    p.add_argument(
+        "--model-threads",
+        type=int,
+        default=1,
+        metavar="N",
+        help="torch threads of --overlap model's predictions (default 1: fastest between matching calls)",
     )
     p.add_argument("--max-pairs", type=int, metavar="N", help="evaluate the first N pairs of the input only")
     p.add_argument(
@@ -227,10 +271,10 @@ def _check_evaluate_args(args, modes: list[str]) -> None:
         raise CommandError("--images goes with --pairs; shards hold their images")
     if args.split is not None and not (args.shards is not None and Path(args.shards).is_dir()):
         raise CommandError("--split goes with --shards on a build folder (it picks one of its splits)")
-    if MODEL in modes and args.checkpoint is None:
-        raise CommandError("--overlap model needs --checkpoint")
     if args.checkpoint is not None and MODEL not in modes:
         raise CommandError("--checkpoint is only used by --overlap model; add it to --overlap")
+    if args.matches_long_side < MIN_LONG_SIDE:
+        raise CommandError(f"--matches-long-side must be at least {MIN_LONG_SIDE}")
     for name in ("max_pairs", "max_keypoints"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise CommandError(f"--{name.replace('_', '-')} must be at least 1")
@@ -248,19 +292,28 @@ def run_evaluate(args) -> int:
         ransac=args.ransac,
         ransac_threshold=args.ransac_threshold,
         min_matches=args.min_matches,
+        box_margin=args.box_margin,
+        model_threads=args.model_threads,
     )
     if args.shards is not None:
         pair_input = open_shards(args.shards, args.split or "val")
     else:
         pair_input = open_pairs_file(args.pairs, args.images)
     device = _torch_device(args.device)
-    model = OETR.from_checkpoint(args.checkpoint, map_location=device) if MODEL in modes else None
+    model = load_model(args.checkpoint, device) if MODEL in modes else None
     matcher = _matcher(args.matcher, args.max_keypoints, device)
+    first_pass = None
+    if MATCHES in modes:
+        try:
+            first_pass = MatchesOverlap(args.matches_matcher, args.matches_long_side).load()
+        except FileNotFoundError as e:  # a learned first pass without its weights
+            raise CommandError(str(e)) from e
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise CommandError(f"{args.out}: cannot create the output folder ({e.strerror or e})") from e
-    info = {"matcher": args.matcher, "max_keypoints": args.max_keypoints, "checkpoint": args.checkpoint}
+    checkpoint = args.checkpoint if args.checkpoint is not None or MODEL not in modes else "shipped lite"
+    info = {"matcher": args.matcher, "max_keypoints": args.max_keypoints, "checkpoint": checkpoint}
     report = run_evaluation(
         pair_input,
         matcher,
@@ -272,6 +325,7 @@ def run_evaluate(args) -> int:
         match_pictures=args.match_pictures,
         progress=not args.quiet,
         info={k: str(v) if isinstance(v, Path) else v for k, v in info.items()},
+        first_pass=first_pass,
     )
     print(markdown_report(report))
     print(f"wrote report.json, report.md, pairs.jsonl, pose_error.png and matches/ into {args.out}")

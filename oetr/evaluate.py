@@ -5,7 +5,9 @@ in all of them):
 
 * ``none``: plain matching of the whole images;
 * ``gt``: matching guided by the ground-truth boxes (the upper bound of guidance);
-* ``model``: matching guided by the boxes an OETR checkpoint predicts.
+* ``model``: matching guided by the boxes an OETR checkpoint predicts;
+* ``matches``: matching guided by the boxes of a cheap first matching pass (the baseline users try
+  first, :mod:`oetr.matches_overlap`).
 
 Each pair is matched with :func:`oetr.guided.match_pair` (plain matching resizes each image to
 ``long_side``; guided matching crops and rescales, falling back to plain matching for degenerate
@@ -28,7 +30,7 @@ import itertools
 import json
 import time
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 # cv2 before anything that may import pycolmap (see oetr.cli).
@@ -52,10 +54,11 @@ from oetr.eval_report import (
 )
 from oetr.guided import PairMatches, Window, match_pair
 from oetr.matchers import Matcher
+from oetr.matches_overlap import MatchesOverlap
 from oetr.metrics import EPIPOLAR_THRESHOLD, RANSAC_THRESHOLD, PairResult, epipolar_errors, evaluate_pair
 
-NONE, GT, MODEL = "none", "gt", "model"
-OVERLAP_MODES = (NONE, GT, MODEL)
+NONE, GT, MODEL, MATCHES = "none", "gt", "model", "matches"
+OVERLAP_MODES = (NONE, GT, MODEL, MATCHES)
 RANSAC_METHODS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}
 MODEL_INPUT = "model-input"  # skip reason: the network cannot take one of the images
 
@@ -73,6 +76,11 @@ class EvaluationSettings:
         ransac: ``"ransac"`` (the field's protocol) or ``"magsac"`` (OpenCV's USAC MAGSAC++).
         ransac_threshold: RANSAC inlier threshold in pixels at the plain matching resolution.
         min_matches, min_box_side: guided matching's fallback rules (see :func:`oetr.guided.match_pair`).
+        box_margin: estimated boxes (``model``, ``matches``) are widened by this fraction of their size
+            on every side before guiding (:func:`oetr.guided.widen_box`); ground-truth boxes are not.
+        model_threads: torch threads of the model's predictions (``None``: torch's setting). One by
+            default: between matching calls, with the cores busy, more threads wait for each other
+            (``bench/guided.py`` measures it).
     """
 
     long_side: int | None = 640
@@ -80,6 +88,8 @@ class EvaluationSettings:
     ransac_threshold: float = RANSAC_THRESHOLD
     min_matches: int = 20
     min_box_side: float = 8.0
+    box_margin: float = 0.1
+    model_threads: int | None = 1
 
     def __post_init__(self):
         if self.ransac not in RANSAC_METHODS:
@@ -88,6 +98,10 @@ class EvaluationSettings:
             raise ValueError(f"the RANSAC threshold must be positive, got {self.ransac_threshold}")
         if self.long_side is not None and self.long_side < 8:
             raise ValueError(f"the long side must be at least 8 px, got {self.long_side}")
+        if not 0 <= self.box_margin <= 1:
+            raise ValueError(f"the box margin must lie in [0, 1], got {self.box_margin}")
+        if self.model_threads is not None and self.model_threads < 1:
+            raise ValueError(f"the model needs at least one thread, got {self.model_threads}")
 
 
 @dataclass
@@ -135,11 +149,15 @@ def original_pixel_threshold(
     return float(threshold * focal / resized)
 
 
-def overlap_boxes(mode: str, pair: Pair, model=None) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """The boxes that guide matching in ``mode``: none, the ground truth, or the model's prediction.
+def overlap_boxes(
+    mode: str, pair: Pair, model=None, first_pass: MatchesOverlap | None = None, model_threads: int | None = None
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The boxes that guide matching in ``mode``: none, the ground truth, the model's prediction, or
+    the first matching pass's (``first_pass``).
 
     Raises:
-        ValueError: ``gt`` for a pair without boxes, ``model`` without a model, an unknown mode;
+        ValueError: ``gt`` for a pair without boxes, ``model`` without a model, ``matches`` without a
+            first pass, an unknown mode;
             ModelInputError: an image the model cannot take.
     """
     if mode == NONE:
@@ -152,15 +170,24 @@ def overlap_boxes(mode: str, pair: Pair, model=None) -> tuple[np.ndarray | None,
         if model is None:
             raise ValueError("--overlap model needs a model (a checkpoint)")
         try:
-            boxes = model.predict(pair.image0, pair.image1, color="rgb")
+            boxes = model.predict(pair.image0, pair.image1, color="rgb", threads=model_threads)
         except (TypeError, ValueError) as e:
             raise ModelInputError(f"pair {pair.key}: {e}") from e
         return boxes["box0"], boxes["box1"]
+    if mode == MATCHES:
+        if first_pass is None:
+            raise ValueError("--overlap matches needs a first-pass estimator (MatchesOverlap)")
+        return first_pass(pair.image0, pair.image1)
     raise ValueError(f"unknown overlap mode {mode!r}; choose from {', '.join(OVERLAP_MODES)}")
 
 
 def evaluate_pair_modes(
-    pair: Pair, matcher: Matcher, modes: Sequence[str], settings: EvaluationSettings, model=None
+    pair: Pair,
+    matcher: Matcher,
+    modes: Sequence[str],
+    settings: EvaluationSettings,
+    model=None,
+    first_pass: MatchesOverlap | None = None,
 ) -> PairOutcome:
     """Match and measure one pair in every mode (see the module docstring)."""
     plain0 = Window.whole(pair.image0.shape[1], pair.image0.shape[0], settings.long_side)
@@ -170,7 +197,7 @@ def evaluate_pair_modes(
     outcomes = {}
     for mode in modes:
         start = time.perf_counter()
-        box0, box1 = overlap_boxes(mode, pair, model)
+        box0, box1 = overlap_boxes(mode, pair, model, first_pass, settings.model_threads)
         matched = match_pair(
             matcher,
             pair.image0,
@@ -180,6 +207,7 @@ def evaluate_pair_modes(
             long_side=settings.long_side,
             min_matches=settings.min_matches,
             min_box_side=settings.min_box_side,
+            box_margin=0.0 if mode == GT else settings.box_margin,
         )
         seconds = time.perf_counter() - start
         m = matched.matches
@@ -207,6 +235,7 @@ def evaluate_pairs(
     modes: Sequence[str],
     settings: EvaluationSettings,
     model=None,
+    first_pass: MatchesOverlap | None = None,
 ) -> Iterator[PairOutcome | Skipped]:
     """:func:`evaluate_pair_modes` over a stream of pairs; skips pass through, and a pair whose images
     the model cannot take becomes one (:data:`MODEL_INPUT`)."""
@@ -215,7 +244,7 @@ def evaluate_pairs(
             yield pair
             continue
         try:
-            yield evaluate_pair_modes(pair, matcher, modes, settings, model)
+            yield evaluate_pair_modes(pair, matcher, modes, settings, model, first_pass)
         except ModelInputError as e:
             yield Skipped(pair.key, MODEL_INPUT, str(e))
 
@@ -244,6 +273,10 @@ def pair_record(pair: Pair, outcome: ModeOutcome) -> dict:
     }
 
 
+def _first_pass_settings(first_pass: MatchesOverlap) -> dict:
+    return {f.name: getattr(first_pass, f.name) for f in fields(first_pass) if f.init}
+
+
 def match_picture(pair: Pair, outcome: ModeOutcome) -> np.ndarray:
     """The match picture of one mode: correct matches (epipolar test of :mod:`oetr.metrics`) in green,
     wrong ones in red, the guiding boxes thick and the ground-truth boxes thin; BGR."""
@@ -266,6 +299,7 @@ def run_evaluation(
     match_pictures: int = 3,
     progress: bool = True,
     info: dict | None = None,
+    first_pass: MatchesOverlap | None = None,
 ) -> dict:
     """Evaluate the first ``max_pairs`` pairs of an input (all by default) in every mode and write the
     outputs of the module docstring into ``out``; returns the report (``report.json``).
@@ -273,6 +307,7 @@ def run_evaluation(
     Args:
         modes: overlap modes (:data:`OVERLAP_MODES`), in the order of the report's rows.
         model: an :class:`oetr.model.OETR` for the ``model`` mode.
+        first_pass: the estimator of the ``matches`` mode (default: :class:`MatchesOverlap`'s defaults).
         match_pictures: pairs to draw (the first ones), every mode each.
         info: extra settings to record in the report (e.g. the matcher's name and options).
     Raises:
@@ -301,7 +336,9 @@ def run_evaluation(
     results: dict[str, list[PairResult]] = {mode: [] for mode in modes}
     seconds: dict[str, list[float]] = {mode: [] for mode in modes}
     skipped: list[Skipped] = []
-    bar = tqdm(evaluate_pairs(pairs, matcher, modes, settings, model), total=total, unit="pair", disable=not progress)
+    first_pass = first_pass or MatchesOverlap()
+    outcomes = evaluate_pairs(pairs, matcher, modes, settings, model, first_pass)
+    bar = tqdm(outcomes, total=total, unit="pair", disable=not progress)
     with open(out / "pairs.jsonl", "w") as lines:
         for item in bar:
             if isinstance(item, Skipped):
@@ -320,7 +357,11 @@ def run_evaluation(
     report = {
         "oetr_version": __version__,
         "input": pair_input.description,
-        "settings": {**(info or {}), **asdict(settings)},
+        "settings": {
+            **(info or {}),
+            **asdict(settings),
+            **({"matches": _first_pass_settings(first_pass)} if MATCHES in modes else {}),
+        },
         "overlap_modes": modes,
         "pairs": len(results[modes[0]]),
         "skipped": skipped_summary(skipped),

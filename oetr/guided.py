@@ -19,6 +19,12 @@ and ``h' / h``. In COLMAP's pixel convention (which OpenCV's resize follows: pix
 pixel centres) a crop point ``p`` lies at ``p / (w' / w, h' / h) + (x0, y0)`` in the original image,
 exactly (see :class:`Window`; tested by resampling an image of its own pixel coordinates).
 
+Margin: an *estimated* box (a network's, a first matching pass's) is never exact, and a box that cuts
+off part of the overlap costs the matches there, while one a little too large costs almost nothing.
+``box_margin`` widens each box by that fraction of its width and height on every side (clipped to the
+image) before cropping; a box that then covers its whole image is matched whole, as it should be.
+Ground-truth boxes need none.
+
 Fallback: boxes that are missing, not finite, outside the image or thinner than ``min_box_side``
 pixels give the plain result instead; so does a guided match with fewer than ``min_matches``
 matches, when plain matching finds more. :attr:`PairMatches.path` records which happened.
@@ -122,6 +128,18 @@ def box_window(box: ArrayLike | None, width: int, height: int, min_side: float =
     return Window(left, top, right - left, bottom - top, right - left, bottom - top)
 
 
+def widen_box(box: ArrayLike | None, margin: float, width: int, height: int) -> np.ndarray | None:
+    """``(4,)`` xyxy box widened by ``margin`` times its width and height on every side, clipped to the
+    ``width x height`` image; ``None``, non-finite boxes and ``margin = 0`` pass through unchanged."""
+    if box is None or margin == 0:
+        return box
+    box = np.asarray(box, np.float64)
+    if box.shape != (4,) or not np.isfinite(box).all():
+        return box
+    w, h = box[2] - box[0], box[3] - box[1]
+    return clip_boxes(box + margin * np.array([-w, -h, w, h]), width, height)
+
+
 def plan_windows(
     size0: tuple[int, int],
     size1: tuple[int, int],
@@ -168,6 +186,7 @@ def match_pair(
     long_side: int | None = None,
     min_matches: int = 20,
     min_box_side: float = 8.0,
+    box_margin: float = 0.0,
 ) -> PairMatches:
     """Match two RGB uint8 images ``(H, W, 3)``, guided by their overlap boxes when given.
 
@@ -179,11 +198,14 @@ def match_pair(
         min_matches: a guided result with fewer matches falls back to plain matching (kept if
             plain matching does not find more).
         min_box_side: boxes thinner than this (pixels) are degenerate and fall back to plain matching.
+        box_margin: widen the boxes by this fraction of their size on every side first (for estimated
+            boxes; see the module docstring).
     """
     size0, size1 = (image0.shape[1], image0.shape[0]), (image1.shape[1], image1.shape[0])
     plain = (Window.whole(*size0, long_side), Window.whole(*size1, long_side))
     if box0 is None and box1 is None:
         return PairMatches(match_windows(matcher, image0, image1, plain), PLAIN, plain)
+    box0, box1 = widen_box(box0, box_margin, *size0), widen_box(box1, box_margin, *size1)
     guided = plan_windows(size0, size1, box0, box1, long_side, min_box_side)
     if guided is None:
         return PairMatches(match_windows(matcher, image0, image1, plain), FALLBACK_DEGENERATE, plain)

@@ -15,6 +15,8 @@ whose keys may carry a ``"model."`` prefix (a Lightning module holding the netwo
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,6 +62,25 @@ class PreparedImage:
         return np.clip(boxes, 0.0, np.array([w, h, w, h], dtype=np.float64))
 
 
+@contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """Run the block with ``threads`` intra-op threads (``None``: leave torch's setting as it is).
+
+    Small networks between matching calls are fastest with one thread when the cores are busy: with
+    two on a busy 2-core machine, OpenMP threads wait for each other and a 20 ms forward can take
+    seconds (``bench/guided.py`` measures it).
+    """
+    if threads is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def to_rgb(image: np.ndarray, color: str = "rgb") -> np.ndarray:
     """Check an image and return it as ``(H, W, 3)`` uint8 RGB (see the module docstring).
 
@@ -99,9 +120,9 @@ def resize_long_side(rgb: np.ndarray, long_side: int) -> tuple[np.ndarray, tuple
 
 def normalize_image(rgb: np.ndarray) -> torch.Tensor:
     """``(H, W, 3)`` uint8 RGB -> ``[3, H, W]`` float32, ImageNet mean/std normalised."""
-    x = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255)
+    x = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float().div_(255)  # contiguous: fast
     mean, std = torch.tensor(IMAGENET_MEAN)[:, None, None], torch.tensor(IMAGENET_STD)[:, None, None]
-    return (x - mean) / std
+    return x.sub_(mean).div_(std)
 
 
 def pad_batch(images: list[torch.Tensor], multiple: int = 32) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -120,8 +141,14 @@ def pad_batch(images: list[torch.Tensor], multiple: int = 32) -> tuple[torch.Ten
     return batch, None if bool(mask.all()) else mask
 
 
-def prepare_image(image: np.ndarray, long_side: int, multiple: int, color: str = "rgb") -> PreparedImage:
+def prepare_image(
+    image: np.ndarray, long_side: int, multiple: int, color: str = "rgb", pad: bool = True
+) -> PreparedImage:
     """Check, convert, resize, normalise and pad one image for the network.
+
+    ``pad=False`` leaves the image at its resized size (``mask`` None): the network takes any size of at
+    least ``multiple`` pixels a side, and a padded image gives exactly the boxes of the unpadded one, so
+    padding only matters for batching images of other sizes.
 
     Raises:
         TypeError, ValueError: see :func:`to_rgb`; ValueError also for an image whose short side is
@@ -137,6 +164,8 @@ def prepare_image(image: np.ndarray, long_side: int, multiple: int, color: str =
             f"image is {w}x{h}: resized to a long side of {long_side} px its short side falls under "
             f"{multiple} px; use a larger long side"
         )
+    if not pad:
+        return PreparedImage(normalize_image(rgb), None, scale, (w, h))
     tensor, mask = pad_batch([normalize_image(rgb)], multiple)
     return PreparedImage(tensor[0], None if mask is None else mask[0], scale, (w, h))
 

@@ -3,7 +3,6 @@ matching resolution, outputs of every mode side by side, skips and one-line erro
 
 from __future__ import annotations
 
-import itertools
 import json
 import shutil
 
@@ -38,6 +37,7 @@ from oetr.evaluate import (
 from oetr.guided import Window
 from oetr.matchers import Matches
 from oetr.model import OETR
+from oetr.strecha import write_pairs_file
 
 STRATA = ["[1,2)", "[2,3)", "[3,4)", "[4,inf)", "unknown"]
 METRICS = {"pairs", "auc@5", "auc@10", "auc@20", "maa@10", "precision", "matching_score", "num_matches", "failures"}
@@ -84,13 +84,25 @@ def superglue_line(record: dict, rot0: int = 0, rot1: int = 0) -> str:
 
 def test_cli_compares_every_mode_on_shards(build, records, checkpoint, tmp_path, capsys):
     out = tmp_path / "eval"
-    args = ["evaluate", "--shards", str(build), "--split", "train", "--overlap", "none,gt", "--overlap", "model"]
+    modes = ["none", "gt", "model", "matches"]
+    args = [
+        "evaluate",
+        "--shards",
+        str(build),
+        "--split",
+        "train",
+        "--overlap",
+        "none,gt",
+        "--overlap",
+        "model,matches",
+    ]
     args += ["--checkpoint", str(checkpoint), "--long-side", "320", "--max-pairs", "4", "--match-pictures", "2"]
-    assert main([*args, "--out", str(out), "-q"]) == 0
+    assert main([*args, "--matches-long-side", "200", "--out", str(out), "-q"]) == 0
     printed = capsys.readouterr().out
 
     report = json.loads((out / "report.json").read_text())
-    assert report["overlap_modes"] == ["none", "gt", "model"] and list(report["modes"]) == ["none", "gt", "model"]
+    assert report["overlap_modes"] == modes and list(report["modes"]) == modes
+    assert report["settings"]["matches"]["long_side"] == 200 and report["settings"]["matches"]["matcher"] == "sift"
     assert report["pairs"] == 4 and report["skipped"]["count"] == 0
     assert report["settings"]["matcher"] == "sift" and report["settings"]["long_side"] == 320
     for summary in report["modes"].values():
@@ -101,7 +113,7 @@ def test_cli_compares_every_mode_on_shards(build, records, checkpoint, tmp_path,
     assert report["modes"]["none"]["paths"] == {"plain": 4}
 
     lines = [json.loads(line) for line in (out / "pairs.jsonl").read_text().splitlines()]
-    assert [line["mode"] for line in lines] == ["none", "gt", "model"] * 4
+    assert [line["mode"] for line in lines] == modes * 4
     truth = {r["key"]: r for r in records}
     for line in lines:
         record = truth[line["key"]]
@@ -117,13 +129,13 @@ def test_cli_compares_every_mode_on_shards(build, records, checkpoint, tmp_path,
 
     markdown = (out / "report.md").read_text()
     assert "| overlap | pairs | AUC@5 | AUC@10 | AUC@20 | mAA@10 | P | MS | matches | guided | s/pair |" in markdown
-    assert all(f"| {mode} | 4 |" in markdown for mode in ("none", "gt", "model"))
+    assert all(f"| {mode} | 4 |" in markdown for mode in modes)
     assert "| overlap | [1,2) (" in markdown and "unknown" not in markdown  # every pair has boxes
     assert markdown.splitlines()[0] in printed
     curves = cv2.imread(str(out / "pose_error.png"))
     assert curves is not None and curves.std() > 0
     pictures = sorted(p.name for p in (out / "matches").iterdir())
-    assert pictures == sorted(f"{line['key']}_{line['mode']}.png" for line in lines[:6])
+    assert pictures == sorted(f"{line['key']}_{line['mode']}.png" for line in lines[:8])
     assert cv2.imread(str(out / "matches" / pictures[0])) is not None
 
 
@@ -158,7 +170,7 @@ def test_cli_errors_are_one_line(build, records, checkpoint, synthetic_root, tmp
         "--pairs needs --images": ["--pairs", str(good)],
         "no such images folder": ["--pairs", str(good), "--images", str(tmp_path / "none")],
         "--overlap gt needs ground-truth boxes": [*pairs, "--overlap", "gt"],
-        "--overlap model needs --checkpoint": [*pairs, "--overlap", "none,model"],
+        "--matches-long-side must be at least 32": [*pairs, "--overlap", "matches", "--matches-long-side", "8"],
         "not a PyTorch checkpoint": [*pairs, "--overlap", "model", "--checkpoint", str(tmp_path / "notes.ckpt")],
         "only used by --overlap model": [*pairs, "--checkpoint", str(checkpoint)],
         "not a datagen build folder": ["--shards", str(tmp_path)],
@@ -171,6 +183,22 @@ def test_cli_errors_are_one_line(build, records, checkpoint, synthetic_root, tmp
         assert main(["evaluate", *args, "--out", str(tmp_path / "out"), "-q"]) == 2, message
         err = capsys.readouterr().err
         assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
+
+
+def test_a_first_pass_without_its_weights_fails_before_any_work(records, synthetic_root, tmp_path, capsys, monkeypatch):
+    import importlib.metadata
+
+    def not_installed(name):
+        raise importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr("oetr.wheels.importlib.metadata.distribution", not_installed)
+    good = tmp_path / "good.txt"
+    good.write_text(superglue_line(records[0]) + "\n")
+    args = ["--pairs", str(good), "--images", str(synthetic_root), "--overlap", "matches", "--matches-matcher", "disk"]
+    assert main(["evaluate", *args, "--out", str(tmp_path / "out"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "wheel is not installed" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "out").exists()
 
 
 # --- Inputs ----------------------------------------------------------------------------------------
@@ -341,7 +369,7 @@ def test_every_mode_gets_the_threshold_of_the_plain_resolution(monkeypatch):
 
 def test_pairs_the_model_cannot_take_are_skipped():
     class TooSmall:
-        def predict(self, image0, image1, color):
+        def predict(self, image0, image1, color, **settings):
             raise ValueError("image is 20x20: both sides must be at least the network stride (32 px)")
 
     stream = [Skipped("x", UNREADABLE_IMAGE, "x: not a decodable image"), _pair(64, 48)]
@@ -395,28 +423,12 @@ def test_megadepth_sample_plain_and_guided_by_depth_boxes(shared_data, tmp_path)
     assert none["auc@20"] > 0.8 and gt["auc@20"] > 0.8
 
 
-def _strecha_camera(path):
-    """``K`` (3 rows), distortion, ``R`` camera-to-world (3 rows), centre ``C``, size: x ~ K R^T (X - C)."""
-    rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
-    K, R, C = np.array(rows[0:3], float), np.array(rows[4:7], float), np.array(rows[7], float)
-    cam_from_world = np.eye(4)
-    cam_from_world[:3, :3], cam_from_world[:3, 3] = R.T, -R.T @ C
-    return K, cam_from_world
-
-
 @pytest.mark.slow
 @pytest.mark.shared_data
 def test_strecha_ground_truth_as_a_superglue_pairs_file(shared_data, tmp_path):
     """Strecha's cameras -> a SuperGlue pairs file of consecutive views -> ``oetr evaluate``."""
     root = shared_data / "strecha"
-    lines = []
-    for scene in ("fountain-P11", "Herz-Jesus-P8"):
-        cameras = sorted((root / scene / "gt_dense_cameras").glob("*.jpg.camera"))
-        for a, b in itertools.pairwise(cameras):
-            (K0, T0), (K1, T1) = _strecha_camera(a), _strecha_camera(b)
-            names = [f"{scene}/images/{c.name[: -len('.camera')]}" for c in (a, b)]
-            lines.append(" ".join([*names, "0", "0", _numbers(K0), _numbers(K1), _numbers(T1 @ np.linalg.inv(T0))]))
-    (tmp_path / "strecha.txt").write_text("\n".join(lines) + "\n")
+    write_pairs_file(root, tmp_path / "strecha.txt")
     out = tmp_path / "strecha"
     args = ["evaluate", "--pairs", str(tmp_path / "strecha.txt"), "--images", str(root), "--long-side", "1024"]
     assert main([*args, "--overlap", "none", "--out", str(out), "--match-pictures", "1", "-q"]) == 0

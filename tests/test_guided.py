@@ -16,6 +16,7 @@ from oetr.guided import (
     box_window,
     match_pair,
     plan_windows,
+    widen_box,
 )
 from oetr.matchers import Matches, make_matcher
 from oetr.metrics import aggregate, evaluate_pair
@@ -240,3 +241,21 @@ def test_megadepth_sample_guided_by_depth_boxes(shared_data):
     # swings with RANSAC: at other long sides either may win; the matches do not.)
     assert guided.num_correct > 2 * plain.num_correct and guided.precision > plain.precision
     assert guided.error_pose < 2.0
+
+
+def test_widen_box_grows_each_side_by_the_margin_and_stays_in_the_image():
+    np.testing.assert_allclose(widen_box([100, 50, 200, 150], 0.1, 640, 480), [90, 40, 210, 160])
+    np.testing.assert_allclose(widen_box([5, 0, 600, 470], 0.1, 640, 480), [0, 0, 640, 480])
+    assert widen_box(None, 0.1, 640, 480) is None
+    np.testing.assert_array_equal(widen_box([1, 2, 3, 4], 0.0, 640, 480), [1, 2, 3, 4])
+
+
+def test_a_margin_turns_near_whole_boxes_into_plain_matching_windows():
+    """Boxes covering 95 % of each side become the whole images: guidance then matches what plain matching
+    does (the crop would only have thrown matches away)."""
+    image0, image1, _ = zoom_pair()
+    box0 = [8, 8, image0.shape[1] - 8, image0.shape[0] - 8]
+    box1 = [6, 6, image1.shape[1] - 6, image1.shape[0] - 6]
+    result = match_pair(make_matcher("sift"), image0, image1, box0, box1, box_margin=0.1)
+    for window, image in zip(result.windows, (image0, image1), strict=True):
+        assert (window.x0, window.y0, window.width, window.height) == (0, 0, image.shape[1], image.shape[0])

@@ -16,8 +16,8 @@ from oetr.matchers import (
     hamming_distances,
     make_matcher,
     mutual_nearest_neighbours,
-    wheel_weights,
 )
+from oetr.wheels import wheel_weights
 
 
 def _has_weights_wheel() -> bool:

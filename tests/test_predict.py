@@ -46,24 +46,23 @@ def test_predict_gives_boxes_inside_the_original_images(model, pair):
         assert 0 <= box[0] <= box[2] <= w and 0 <= box[1] <= box[3] <= h
 
 
-def test_predict_resizes_pads_and_maps_boxes_back(model, monkeypatch):
-    """300x200 at long side 320 -> 320x213 (padded to 320x224); 150x260 -> 185x320 (-> 192x320)."""
+def test_predict_resizes_and_maps_boxes_back(model, monkeypatch):
+    """300x200 at long side 320 -> 320x213; 150x260 -> 185x320. Not padded: a single image needs no
+    padding, and a padded one gives the same boxes (test_model)."""
     seen = {}
 
-    def forward(image0, image1, mask0=None, mask1=None):
-        seen.update(image0=image0, image1=image1, mask0=mask0, mask1=mask1)
+    def forward(image0, image1, mask0=None, mask1=None, swapped=True):
+        seen.update(image0=image0, image1=image1, mask0=mask0, mask1=mask1, swapped=swapped)
         return {"box0": torch.tensor([[32.0, 16.0, 160.0, 106.5]]), "box1": torch.tensor([[0.0, 0.0, 185.0, 320.0]])}
 
     monkeypatch.setattr(model, "forward", forward)
     image0, image1 = np.zeros((200, 300, 3), np.uint8), np.zeros((260, 150, 3), np.uint8)
     boxes = model.predict(image0, image1, long_side=320)
-    assert seen["image0"].shape == (1, 3, 224, 320) and seen["image1"].shape == (1, 3, 320, 192)
-    assert seen["mask0"][0].sum(0).max() == 213 and seen["mask0"][0].sum(1).max() == 320
-    assert seen["mask1"][0].sum(0).max() == 320 and seen["mask1"][0].sum(1).max() == 185
+    assert seen["image0"].shape == (1, 3, 213, 320) and seen["image1"].shape == (1, 3, 320, 185)
+    assert seen["mask0"] is None and seen["mask1"] is None and not seen["swapped"]  # only boxes wanted
     np.testing.assert_allclose(boxes["box0"], [30.0, 16 * 200 / 213, 150.0, 106.5 * 200 / 213])
     np.testing.assert_allclose(boxes["box1"], [0.0, 0.0, 150.0, 260.0])
-    # Zero pixels normalise to -mean/std; the padding stays exactly zero.
-    assert seen["image0"][0, :, 213:].abs().max() == 0 and seen["image0"][0, 0, 0, 0] == pytest.approx(-0.485 / 0.229)
+    assert seen["image0"][0, 0, 0, 0] == pytest.approx(-0.485 / 0.229)  # zero pixels normalised
 
 
 def test_colour_orders_grey_and_alpha(model, pair):

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import pickle
 
 import numpy as np
 import pytest
 
+from datagen.errors import BadInputError
 from datagen.sources import open_source
 from datagen.sources.synthetic import SynthConfig, write_synthetic
 from datagen.synth.cameras import intrinsics, look_at
@@ -87,10 +89,26 @@ def test_same_seed_same_files(tmp_path):
 
 def test_other_config_in_same_folder_is_refused(tmp_path):
     write_synthetic(tmp_path, SynthConfig(scenes=1, views=2, long_side=96, points_per_view=20), progress=False)
-    from datagen.errors import BadInputError
-
     with pytest.raises(BadInputError, match="another configuration"):
         write_synthetic(tmp_path, SynthConfig(scenes=1, views=3, long_side=96), progress=False)
+
+
+def test_bad_settings_and_empty_texture_folders_fail_before_rendering(tmp_path):
+    with pytest.raises(ValueError, match="planar_share"):
+        SynthConfig(planar_share=1.5)
+    with pytest.raises(ValueError, match="photometric"):
+        SynthConfig(photometric=1.0)
+    (tmp_path / "photos").mkdir()
+    with pytest.raises(BadInputError, match="holds no images"):
+        write_synthetic(tmp_path / "out", SynthConfig(textures=str(tmp_path / "photos")), progress=False, workers=2)
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_input_errors_survive_a_worker_process():
+    """Raised in a rendering worker, the error reaches the parent as itself (and the CLI prints one line)."""
+    error = pickle.loads(pickle.dumps(BadInputError("textures/a.jpg", "not a decodable image", "unreadable")))
+    assert isinstance(error, BadInputError) and error.reason == "unreadable"
+    assert str(error) == "textures/a.jpg: not a decodable image"
 
 
 def test_dataset_reads_back_with_exact_geometry(synthetic_root):

@@ -416,3 +416,26 @@ def test_validation_matches_pairs_plain_and_guided(shards):
     module._match_pairs(batch, pred, batch["valid"].bool())
     assert len(module._pose_errors["plain"]) == len(module._pose_errors["guided"]) == 3
     assert all(e >= 0 for e in module._pose_errors["plain"])
+
+
+def test_loader_evidence_is_what_the_network_computes_itself(shards):
+    """The lite network's correspondence evidence from the loader's workers (augmented images, square
+    padding) = the evidence the network computes from the batch itself: same boxes either way."""
+    processor = PairProcessor(160, 192, Augmentation(crop_prob=0.5, photometric_prob=1.0, flip_prob=0.5), True)
+    samples = [processor(decode_sample(raw), random.Random(k)) for k, raw in enumerate(_samples(shards)[:3])]
+    for sample in samples:
+        assert sample["evidence0"].shape == (6, 24, 24) and sample["evidence1"].shape == (6, 24, 24)
+        w = int(sample["size0"][0])
+        assert (sample["evidence0"][:, :, -(-w // 8) :] == 0).all()  # nothing outside the image's cells
+    assert sum(float(s["evidence0"][0].sum()) for s in samples) > 0  # the pairs match: evidence exists
+    torch.manual_seed(0)
+    module = OETRModule(model="lite").eval()
+    batch = {
+        k: torch.stack([s[k] for s in samples])
+        for k in ("image0", "image1", "mask0", "mask1", "evidence0", "evidence1")
+    }
+    with torch.no_grad():
+        given = module(batch)
+        computed = module({k: v for k, v in batch.items() if not k.startswith("evidence")})
+    torch.testing.assert_close(given["box0"], computed["box0"])
+    torch.testing.assert_close(given["box1"], computed["box1"])

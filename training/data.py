@@ -30,6 +30,7 @@ from torch.utils.data import IterableDataset
 
 from datagen.schema import DEPTH_FIELDS, IMAGE_FIELDS, META_FIELD, PairRecord
 from oetr.boxes import box_size
+from oetr.model.evidence import CELL, EVIDENCE_CHANNELS, MatchEvidence, pair_evidence
 from oetr.visibility import depth_overlap
 
 logger = logging.getLogger("training")
@@ -158,22 +159,30 @@ class PairProcessor:
     in those pixels, ``K{k}`` ``(3, 3)`` for them, ``crop{k}`` (the xyxy region of the stored image
     it shows), ``overlap{k}``; per pair: ``T_0to1`` ``(4, 4)``, ``flipped`` (both images mirrored:
     stored pixel ``x`` of the crop shows at ``w - x``), ``key``, ``scale_ratio`` (of the stored
-    pair), ``valid``.
+    pair), ``valid``; with ``evidence``, ``evidence{k}`` ``(C, S/8, S/8)``: the correspondence
+    evidence of the final images (:mod:`oetr.model.evidence`), computed here in the loader's workers
+    so that the training step need not.
 
     Args:
         resize: long side of each image after resizing (aspect ratio kept).
         pad_to: side of the square both images are padded to (>= resize, a multiple of 32).
         augmentation: training augmentations, or ``None`` (validation).
+        evidence: compute the correspondence evidence (for a network with ``conf.evidence``).
     """
 
-    def __init__(self, resize: int, pad_to: int, augmentation: Augmentation | None = None):
+    def __init__(self, resize: int, pad_to: int, augmentation: Augmentation | None = None, evidence: bool = False):
         if pad_to < resize or pad_to % 32:
             raise ValueError(f"pad_to must be a multiple of 32 and >= resize, got pad_to={pad_to}, resize={resize}")
         self.resize, self.pad_to, self.augmentation = resize, pad_to, augmentation
+        self.evidence = MatchEvidence() if evidence else None
 
     def placeholder(self) -> dict:
         """A blank sample with every field of a processed one, marked ``valid = False``."""
-        return _placeholder_fields(self.pad_to)
+        sample = _placeholder_fields(self.pad_to)
+        if self.evidence is not None:
+            for k in (0, 1):
+                sample[f"evidence{k}"] = torch.zeros(EVIDENCE_CHANNELS, self.pad_to // CELL, self.pad_to // CELL)
+        return sample
 
     def __call__(self, decoded: dict, rng: random.Random) -> dict:
         record, images = decoded["record"], decoded["images"]
@@ -232,7 +241,19 @@ class PairProcessor:
         if aug is not None and rng.random() < aug.swap_prob:
             out = {_swapped(name): value for name, value in out.items()}
             out["T_0to1"] = torch.linalg.inv(out["T_0to1"])
+        if self.evidence is not None:
+            cells = (self.pad_to // CELL,) * 2
+            out["evidence0"], out["evidence1"] = pair_evidence(self.evidence, *_valid_rgb(out), cells, cells)
         return out
+
+
+def _valid_rgb(out: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The two processed images without their padding, ``(h, w, 3)`` uint8 RGB."""
+    images = []
+    for k in (0, 1):
+        w, h = (int(v) for v in out[f"size{k}"])
+        images.append(np.ascontiguousarray(out[f"image{k}"][:, :h, :w].permute(1, 2, 0).numpy()))
+    return images[0], images[1]
 
 
 def _placeholder_fields(pad_to: int) -> dict:
@@ -368,6 +389,7 @@ class ShardPairs(IterableDataset):
         return True
 
     def __iter__(self):
+        # No cv2.setNumThreads here: in a forked worker of a process whose OpenCV pool has run, it hangs.
         worker, _ = self._worker()
         rng = random.Random(f"{self.seed}-{self.epoch}-{self.rank}-{worker}")
         batch, skipped, produced, first = [], 0, 0, None
@@ -411,6 +433,7 @@ class ShardDataModule(pl.LightningDataModule):
         num_workers: loader processes per rank.
         seed: data seed (shards, shuffling, augmentation).
         augmentation: training augmentations.
+        evidence: compute the correspondence evidence in the loader (for the ``lite`` network).
     """
 
     def __init__(
@@ -425,8 +448,10 @@ class ShardDataModule(pl.LightningDataModule):
         seed: int = 0,
         augmentation: Augmentation | None = None,
         shuffle_buffer: int = 256,
+        evidence: bool = False,
     ):
         super().__init__()
+        self.evidence = evidence
         self.shards, self.val_shards = shards, val_shards
         self.batch_size, self.resize, self.pad_to = batch_size, resize, pad_to
         self.epoch_samples, self.num_workers, self.seed = epoch_samples, num_workers, seed
@@ -466,7 +491,7 @@ class ShardDataModule(pl.LightningDataModule):
         epoch = self.trainer.current_epoch if self.trainer is not None else 0
         dataset = ShardPairs(
             urls,
-            PairProcessor(self.resize, self.pad_to, self.augmentation),
+            PairProcessor(self.resize, self.pad_to, self.augmentation, self.evidence),
             self.batch_size,
             self.seed,
             rank,
@@ -489,7 +514,7 @@ class ShardDataModule(pl.LightningDataModule):
             total = sum(1 for _ in wds.tarfile_to_samples()({"url": u} for u in urls))
         dataset = ShardPairs(
             urls,
-            PairProcessor(self.resize, self.pad_to),
+            PairProcessor(self.resize, self.pad_to, evidence=self.evidence),
             self.batch_size,
             self.seed,
             rank,

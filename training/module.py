@@ -27,6 +27,7 @@ import torch
 from torchmetrics import MeanMetric, SumMetric
 
 from oetr.boxes import RECALL_THRESHOLDS, box_area, box_iou, intersection
+from oetr.evaluate import EvaluationSettings
 from oetr.guided import match_pair
 from oetr.inference import IMAGENET_MEAN, IMAGENET_STD
 from oetr.losses import LossWeights, OETRLoss
@@ -35,6 +36,7 @@ from oetr.metrics import AUC_THRESHOLDS, evaluate_pair, pose_auc
 from oetr.model import OETR
 
 logger = logging.getLogger("training")
+GUIDE_BOX_MARGIN = EvaluationSettings.box_margin  # predicted boxes are widened as `oetr evaluate` does
 
 
 def _recall_key(threshold: float) -> str:
@@ -45,9 +47,10 @@ class OETRModule(pl.LightningModule):
     """Trains :class:`oetr.model.OETR`.
 
     Args:
-        model: a preset name (``"paper"``, ``"small"``) or an ``OETRConfig`` dict.
-        backbone_weights: torchvision ResNet-50 ImageNet weights file (``None``: none, or torch
-            hub's cache file ``"hub"``).
+        model: a preset name (``"paper"``, ``"small"``, ``"lite"``) or an ``OETRConfig`` dict.
+        backbone_weights: pretrained backbone weights: a file, or ``"pretrained"`` for where they are
+            found offline (torch hub's cache for ResNet-50, ``"hub"`` is the same; the wheels for XFeat
+            and EfficientNet-Lite0), or ``None`` for none (a backbone trained from scratch).
         lr, weight_decay: AdamW (paper: 1e-4 and 1e-4).
         milestones, gamma: the learning rate is multiplied by ``gamma`` at each of these epochs.
         warmup_steps: linear learning-rate warm-up over the first steps (0: none).
@@ -76,7 +79,8 @@ class OETRModule(pl.LightningModule):
         self.save_hyperparameters()
         self.model = OETR(model)
         if backbone_weights:
-            used = self.model.load_backbone_weights(None if backbone_weights == "hub" else backbone_weights)
+            default = backbone_weights in ("hub", "pretrained")
+            used = self.model.load_backbone_weights(None if default else backbone_weights)
             logger.info("backbone weights loaded from %s", used)
         self.loss = OETRLoss(LossWeights(**(loss_weights or {})))
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -94,7 +98,12 @@ class OETRModule(pl.LightningModule):
 
     def forward(self, batch: dict) -> dict:
         return self.model(
-            self._normalize(batch["image0"]), self._normalize(batch["image1"]), batch["mask0"], batch["mask1"]
+            self._normalize(batch["image0"]),
+            self._normalize(batch["image1"]),
+            batch["mask0"],
+            batch["mask1"],
+            batch.get("evidence0"),
+            batch.get("evidence1"),
         )
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
@@ -148,7 +157,7 @@ class OETRModule(pl.LightningModule):
                 boxes.append(pred[f"box{k}"][b].detach().float().cpu().numpy())
             K0, K1, T = (batch[name][b].cpu().numpy() for name in ("K0", "K1", "T_0to1"))
             for mode, guide in (("plain", (None, None)), ("guided", tuple(boxes))):
-                m = match_pair(matcher, images[0], images[1], *guide).matches
+                m = match_pair(matcher, images[0], images[1], *guide, box_margin=GUIDE_BOX_MARGIN).matches
                 result = evaluate_pair(m.mkpts0, m.mkpts1, K0, K1, T, len(m.kpts0), len(m.kpts1))
                 self._pose_errors[mode].append(result.error_pose)
 
@@ -180,7 +189,8 @@ class OETRModule(pl.LightningModule):
         self.on_validation_epoch_end()
 
     def configure_optimizers(self):
-        optimizer = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
+        trainable = [p for p in self.parameters() if p.requires_grad]  # a frozen backbone has none
+        optimizer = torch.optim.AdamW(trainable, lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, self._lr_factor)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 

@@ -5,9 +5,11 @@
 For every pair of the split, the checkpoint's boxes come from the public inference path
 (:meth:`oetr.model.OETR.predict` on the images as stored in the shards) and are compared with the
 ground truth (:func:`oetr.boxes.box_metrics`: mean IoU, recall at IoU 0.5/0.75/0.9, overall IoU),
-overall and per scale-ratio stratum, beside the baseline that predicts the whole image. Writes
-``report.json``, ``report.md`` and ``pairs.png`` (ground truth green, prediction red, whole image
-nothing to draw) into ``--out`` and prints the table.
+overall and per scale-ratio stratum, beside two baselines: the whole image, and the tight boxes of
+the RANSAC inliers of a low-resolution SIFT pass (:mod:`oetr.matches_overlap`, what users try first).
+``--reference`` adds a second network (e.g. the shipped model beside a freshly trained one). Writes
+``report.json``, ``report.md`` and ``pairs.png`` (ground truth green, prediction red, the reference
+blue) into ``--out`` and prints the table.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from tqdm import tqdm
 from datagen.schema import IMAGE_FIELDS, META_FIELD
 from oetr.boxes import SCALE_STRATA, box_metrics, scale_stratum
 from oetr.inference import CheckpointError
+from oetr.matches_overlap import MatchesOverlap
 from oetr.model import OETR
 from training.data import BadSampleError, decode_sample, expand_shards
 
@@ -33,11 +36,18 @@ logger = logging.getLogger("training")
 
 
 def predict_split(
-    model: OETR, urls: list[str], long_side: int | None, max_pairs: int | None
+    model: OETR,
+    urls: list[str],
+    long_side: int | None,
+    max_pairs: int | None,
+    reference: OETR | None = None,
+    first_pass: MatchesOverlap | None = None,
 ) -> tuple[list[dict], dict[str, int]]:
-    """Per pair: key, scale ratio, image sizes, ground-truth and predicted boxes (stored-image pixels);
-    and the samples skipped (undecodable images, bad records), counted by reason."""
+    """Per pair: key, scale ratio, image sizes, ground-truth, predicted (``pred``), reference network
+    (``ref``) and first-pass (``matches``) boxes, stored-image pixels; and the samples skipped
+    (undecodable images, bad records), counted by reason."""
     rows, skipped = [], {}
+    first_pass = first_pass or MatchesOverlap()
     for sample in tqdm(wds.WebDataset(urls, shardshuffle=False, empty_check=False), desc="predict", unit="pair"):
         try:
             decoded = decode_sample(sample)
@@ -47,18 +57,23 @@ def predict_split(
             continue
         record, (image0, image1) = decoded["record"], decoded["images"]
         boxes = model.predict(image0, image1, color="rgb", long_side=long_side)
-        rows.append(
-            {
-                "key": record.key,
-                "scale_ratio": record.scale_ratio,
-                "size0": list(record.size0),
-                "size1": list(record.size1),
-                "gt0": list(record.box0),
-                "gt1": list(record.box1),
-                "pred0": boxes["box0"].tolist(),
-                "pred1": boxes["box1"].tolist(),
-            }
-        )
+        matches = first_pass(image0, image1)
+        row = {
+            "key": record.key,
+            "scale_ratio": record.scale_ratio,
+            "size0": list(record.size0),
+            "size1": list(record.size1),
+            "gt0": list(record.box0),
+            "gt1": list(record.box1),
+            "pred0": boxes["box0"].tolist(),
+            "pred1": boxes["box1"].tolist(),
+            "matches0": matches[0].tolist(),
+            "matches1": matches[1].tolist(),
+        }
+        if reference is not None:
+            ref = reference.predict(image0, image1, color="rgb")
+            row.update(ref0=ref["box0"].tolist(), ref1=ref["box1"].tolist())
+        rows.append(row)
         if max_pairs and len(rows) >= max_pairs:
             break
     return rows, skipped
@@ -69,9 +84,12 @@ def summarize(rows: list[dict]) -> dict:
 
     def metrics(subset: list[dict]) -> dict:
         gt = [r[f"gt{k}"] for r in subset for k in "01"]
-        pred = [r[f"pred{k}"] for r in subset for k in "01"]
-        whole = [[0, 0, *r[f"size{k}"]] for r in subset for k in "01"]
-        return {"pairs": len(subset), "model": box_metrics(pred, gt), "whole_image": box_metrics(whole, gt)}
+        out = {"pairs": len(subset), "model": box_metrics([r[f"pred{k}"] for r in subset for k in "01"], gt)}
+        if subset and "ref0" in subset[0]:
+            out["reference"] = box_metrics([r[f"ref{k}"] for r in subset for k in "01"], gt)
+        out["matches"] = box_metrics([r[f"matches{k}"] for r in subset for k in "01"], gt)
+        out["whole_image"] = box_metrics([[0, 0, *r[f"size{k}"]] for r in subset for k in "01"], gt)
+        return out
 
     strata = {
         scale_stratum(lo): [r for r in rows if scale_stratum(r["scale_ratio"]) == scale_stratum(lo)]
@@ -80,19 +98,24 @@ def summarize(rows: list[dict]) -> dict:
     return {"overall": metrics(rows), "strata": {name: metrics(rs) for name, rs in strata.items() if rs}}
 
 
-def markdown(summary: dict, checkpoint: str) -> str:
+ESTIMATORS = ("model", "reference", "matches", "whole_image")
+
+
+def markdown(summary: dict, checkpoint: str, reference: str | None = None) -> str:
     names = list(summary["overall"]["model"])
     lines = [
         f"# Overlap boxes of `{checkpoint}`",
         "",
-        f"{summary['overall']['pairs']} held-out pairs, both images each.",
+        f"{summary['overall']['pairs']} held-out pairs, both images each. Baselines: the whole image, and "
+        f"`matches` (tight boxes of the RANSAC inliers of a {MatchesOverlap.long_side}-px SIFT pass)"
+        + (f"; reference: `{reference}`." if reference else "."),
         "",
         "| | pairs | " + " | ".join(names) + " |",
         "|---|---|" + "---|" * len(names),
     ]
     groups = [("all", summary["overall"]), *summary["strata"].items()]
     for label, group in groups:
-        for who in ("model", "whole_image"):
+        for who in (w for w in ESTIMATORS if w in group):
             values = " | ".join(f"{group[who][n]:.3f}" for n in names)
             lines.append(f"| {label} {who.replace('_', ' ')} | {group['pairs']} | {values} |")
     return "\n".join(lines) + "\n"
@@ -117,7 +140,10 @@ def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path | None:
             image = cv2.imdecode(np.frombuffer(sample[field], np.uint8), cv2.IMREAD_COLOR)
             s = 240 / image.shape[0]
             image = cv2.resize(image, (round(image.shape[1] * s), 240), interpolation=cv2.INTER_AREA)
-            for box, colour in ((row[f"gt{k}"], (0, 200, 0)), (row[f"pred{k}"], (0, 0, 255))):
+            drawn = [(row[f"gt{k}"], (0, 200, 0)), (row[f"pred{k}"], (0, 0, 255))]
+            if f"ref{k}" in row:
+                drawn.append((row[f"ref{k}"], (255, 128, 0)))
+            for box, colour in drawn:
                 x0, y0, x1, y1 = (round(v * s) for v in box)
                 cv2.rectangle(image, (x0, y0), (x1 - 1, y1 - 1), colour, 2)
             pair += [image, np.zeros((240, 4, 3), np.uint8)]
@@ -135,6 +161,11 @@ def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path | None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training.report", description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", required=True, help="an OETR or Lightning checkpoint")
+    parser.add_argument(
+        "--reference",
+        help="a second network to show beside it (at its own long side): a checkpoint, or 'shipped' for the "
+        "shipped lite model",
+    )
     parser.add_argument("--shards", required=True, help="a datagen build folder, or shard URLs/patterns")
     parser.add_argument("--split", default="val", help="split of a build folder (default: val)")
     parser.add_argument("--out", type=Path, required=True, help="report folder")
@@ -144,26 +175,28 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         model = OETR.from_checkpoint(args.checkpoint)
+        reference = None
+        if args.reference is not None:
+            reference = OETR.pretrained() if args.reference == "shipped" else OETR.from_checkpoint(args.reference)
         urls = expand_shards(args.shards, args.split)
     except (CheckpointError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    rows, skipped = predict_split(model, urls, args.long_side, args.max_pairs)
+    rows, skipped = predict_split(model, urls, args.long_side, args.max_pairs, reference)
     summary = summarize(rows)
     args.out.mkdir(parents=True, exist_ok=True)
     report = {"checkpoint": str(args.checkpoint), "shards": args.shards, "split": args.split, "skipped": skipped}
     report.update(summary)
     (args.out / "report.json").write_text(json.dumps(report, indent=2))
     (args.out / "pairs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    table = markdown(summary, args.checkpoint)
+    table = markdown(summary, args.checkpoint, args.reference)
     (args.out / "report.md").write_text(table)
     draw(rows, urls, args.pictures, args.out / "pairs.png")
     print(table)
     overall = summary["overall"]
-    print(
-        f"mean IoU {overall['model']['iou']:.3f} (model) vs {overall['whole_image']['iou']:.3f} (whole image) "
-        f"on {overall['pairs']} pairs; report in {args.out}"
-    )
+    others = ", ".join(f"{overall[w]['iou']:.3f} ({w.replace('_', ' ')})" for w in ESTIMATORS[1:] if w in overall)
+    model_iou = overall["model"]["iou"]
+    print(f"mean IoU {model_iou:.3f} (model) vs {others} on {overall['pairs']} pairs; report in {args.out}")
     if skipped:
         print(f"skipped samples: {', '.join(f'{k} {v}' for k, v in skipped.items())}")
     return 0

@@ -8,6 +8,10 @@
 * ``phoenix/S6/zl548/MegaDepth_v1/<scene>/dense0/depths/<view>.h5`` (z-depth, 0 = sky),
 * ``Undistorted_SfM/<scene>/world.json`` (the primitives, so that exact geometry can be rebuilt),
 
+A scene is a *street* world (ground, facades and objects: parallax and occlusion) or, for a share
+``planar_share`` of the scenes, a *planar* world: one plane covered by a mosaic of photos, seen with
+zooms up to 8, strong perspective and in-plane rotation (views related by homographies).
+
 and ``synthetic.json`` at the root last, as the mark of a complete dataset. The same config and
 seed give the same files.
 """
@@ -15,7 +19,9 @@ seed give the same files.
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import shutil
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -26,14 +32,17 @@ from datagen import __version__
 from datagen.colmap_model import write_model
 from datagen.errors import BadInputError
 from datagen.io import write_depth_h5, write_image
+from datagen.processes import set_parent_death_signal
 from datagen.scene import Scene
 from datagen.sources.megadepth import SFM_DIR, MegaDepthSource
-from datagen.synth.cameras import Camera, random_cameras
+from datagen.synth.cameras import Camera, planar_cameras, random_cameras
+from datagen.synth.photos import PHOTO_SPLITS, photo_files
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
-from datagen.synth.world import World, random_world
+from datagen.synth.world import World, planar_world, random_world
 
 MARKER = "synthetic.json"
+SCENE_STAMP = "synth_config.json"  # in each finished scene folder: the configuration that rendered it
 DEPTH_ROOT = "phoenix/S6/zl548/MegaDepth_v1"
 
 
@@ -46,9 +55,13 @@ class SynthConfig:
         seed: master seed; scene ``i`` uses ``(seed, i)``.
         long_side: long image side in pixels (aspect ratios and orientations vary per view).
         textures: folder of photos to texture surfaces with; procedural textures when ``None``.
+        photo_split: which of those photos to use: ``train``, ``heldout`` or ``all`` (see
+            :mod:`datagen.synth.photos`).
         supersample: colour rays per pixel side.
         points_per_view: sparse points seeded from each view (kept if seen by two views or more).
-        distance: camera distance range to the scene focus (world units; log-uniform).
+        distance: camera distance range to the scene focus (world units; log-uniform; street worlds).
+        planar_share: chance of a scene being a planar world instead of a street world.
+        photometric: per-view exposure change: gain in ``[1 - p, 1 + p]`` and a colour cast of a third of that.
     """
 
     scenes: int = 3
@@ -59,6 +72,19 @@ class SynthConfig:
     supersample: int = 2
     points_per_view: int = 400
     distance: tuple[float, float] = (3.0, 24.0)
+    photo_split: str = "all"
+    planar_share: float = 0.0
+    photometric: float = 0.15
+
+    def __post_init__(self):
+        if self.photo_split not in PHOTO_SPLITS:
+            raise ValueError(f"photo_split must be one of {', '.join(PHOTO_SPLITS)}, got {self.photo_split!r}")
+        if not 0 <= self.planar_share <= 1:
+            raise ValueError(f"planar_share must be in [0, 1], got {self.planar_share}")
+        if not 0 <= self.photometric < 1:
+            raise ValueError(f"photometric must be in [0, 1) (exposure gains 1 -/+ it), got {self.photometric}")
+        if self.scenes < 1 or self.views < 2:
+            raise ValueError(f"need at least 1 scene and 2 views a scene, got {self.scenes} and {self.views}")
 
     def to_json(self) -> dict:
         return {**asdict(self), "distance": list(self.distance)}
@@ -68,11 +94,14 @@ def scene_name(index: int) -> str:
     return f"synth{index:03d}"
 
 
-def write_synthetic(out: str | Path, config: SynthConfig, progress: bool = True) -> list[str]:
+def write_synthetic(out: str | Path, config: SynthConfig, progress: bool = True, workers: int = 1) -> list[str]:
     """Render and write ``config.scenes`` scenes under ``out``; returns their ids.
 
     A folder that already holds the same dataset is left as is; one holding a different
-    configuration is refused (``BadInputError``), so nothing written is silently replaced.
+    configuration is refused (``BadInputError``), so nothing written is silently replaced. Scenes
+    are independent (scene ``i`` draws from ``(seed, i)``), so ``workers`` processes render them in
+    parallel into the same files as one process would, and an interrupted run keeps the scenes it
+    finished.
     """
     out = Path(out)
     marker = out / MARKER
@@ -85,21 +114,68 @@ def write_synthetic(out: str | Path, config: SynthConfig, progress: bool = True)
                 "config-mismatch",
             )
         return existing["scenes"]
+    if config.textures is not None:
+        photo_files(config.textures, config.photo_split)  # an empty folder fails here, not in every worker
     ids = [scene_name(i) for i in range(config.scenes)]
-    for i, scene_id in enumerate(tqdm(ids, desc="render scenes", unit="scene", disable=not progress)):
-        _write_scene(out, scene_id, np.random.default_rng([config.seed, i]), config)
+    todo = [i for i, scene_id in enumerate(ids) if not _scene_done(out, scene_id, config)]
+    bar = tqdm(total=len(ids), initial=len(ids) - len(todo), desc="render scenes", unit="scene", disable=not progress)
+    try:
+        if workers > 1 and len(todo) > 1:
+            _render_in_parallel(out, [(ids[i], i) for i in todo], config, workers, bar)
+        else:
+            for i in todo:
+                _render_scene(out, ids[i], i, config)
+                bar.update()
+    finally:
+        bar.close()
     marker.write_text(json.dumps({"config": config.to_json(), "scenes": ids, "version": __version__}, indent=2))
     return ids
 
 
+def _render_in_parallel(out: Path, scenes: list[tuple[str, int]], config: SynthConfig, workers: int, bar) -> None:
+    """Render ``(scene_id, index)`` scenes in ``workers`` processes; the first that fails cancels the
+    scenes not started yet and is raised (its folders are not in place, the finished scenes are kept)."""
+    context = mp.get_context("spawn")  # fork is unsafe with open3d's threads
+    pool = ProcessPoolExecutor(min(workers, len(scenes)), mp_context=context, initializer=set_parent_death_signal)
+    try:
+        for future in as_completed([pool.submit(_render_scene, out, sid, i, config) for sid, i in scenes]):
+            future.result()
+            bar.update()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _scene_done(out: Path, scene_id: str, config: SynthConfig) -> bool:
+    """A scene of an interrupted run that is complete (its folders are renamed into place last)
+    and was rendered with the same configuration."""
+    stamp = out / SFM_DIR / scene_id / SCENE_STAMP
+    return stamp.is_file() and json.loads(stamp.read_text()) == config.to_json()
+
+
+def _render_scene(out: Path, scene_id: str, index: int, config: SynthConfig) -> None:
+    _write_scene(out, scene_id, np.random.default_rng([config.seed, index]), config)
+
+
+MOSAIC_TILE = 320  # texels of one photo of a planar world's mosaic (BSDS500 photos are 481 x 321)
+
+
 def _write_scene(out: Path, scene_id: str, rng: np.random.Generator, config: SynthConfig) -> None:
-    if config.textures is not None:
-        textures = TextureBank.from_photos(config.textures, 24, rng)
+    planar = config.planar_share > 0 and rng.random() < config.planar_share
+    if planar:
+        grid = int(rng.integers(3, 6))
+        if config.textures is not None:
+            textures = TextureBank.mosaic(config.textures, grid, rng, MOSAIC_TILE, config.photo_split)
+        else:
+            textures = TextureBank.procedural(1, rng, grid * MOSAIC_TILE)
+        world = planar_world(grid * MOSAIC_TILE)
     else:
-        textures = TextureBank.procedural(12, rng)
-    world = random_world(rng, len(textures))
+        if config.textures is not None:
+            textures = TextureBank.from_photos(config.textures, 24, rng, split=config.photo_split)
+        else:
+            textures = TextureBank.procedural(12, rng)
+        world = random_world(rng, len(textures))
     renderer = Renderer(world, textures)
-    cameras = _usable_cameras(rng, world, renderer, config)
+    cameras = _usable_cameras(rng, world, renderer, config, planar)
     # Write into temporary folders and rename: an interrupted run leaves no half scene behind.
     scene_tmp = out / SFM_DIR / f".{scene_id}.tmp"
     depth_tmp = out / DEPTH_ROOT / f".{scene_id}.tmp"
@@ -110,7 +186,9 @@ def _write_scene(out: Path, scene_id: str, rng: np.random.Generator, config: Syn
     names, depths = [], []
     for k, cam in enumerate(cameras):
         name = f"{scene_id}_{k:04d}.jpg"
-        rgb, depth = renderer.render(cam.K, cam.cam_from_world, cam.width, cam.height, config.supersample, rng)
+        rgb, depth = renderer.render(
+            cam.K, cam.cam_from_world, cam.width, cam.height, config.supersample, rng, config.photometric
+        )
         write_image(scene_tmp / "images" / name, rgb)
         write_depth_h5(depth_tmp / "dense0" / "depths" / f"{Path(name).stem}.h5", depth)
         names.append(name)
@@ -123,24 +201,30 @@ def _write_scene(out: Path, scene_id: str, rng: np.random.Generator, config: Syn
         points,
     )
     (scene_tmp / "world.json").write_text(json.dumps(world.to_json()))
+    (scene_tmp / SCENE_STAMP).write_text(json.dumps(config.to_json()))
     for tmp in (depth_tmp, scene_tmp):
         final = tmp.with_name(scene_id)
         shutil.rmtree(final, ignore_errors=True)
         tmp.rename(final)
 
 
-def _usable_cameras(rng, world: World, renderer: Renderer, config: SynthConfig) -> list[Camera]:
-    """Cameras that see mostly scene (not sky) and are not inside a solid."""
-    boxes = [p.mesh().get_axis_aligned_bounding_box() for p in world.primitives[1:]]
+def _usable_cameras(rng, world: World, renderer: Renderer, config: SynthConfig, planar: bool) -> list[Camera]:
+    """Cameras that see mostly scene (not sky; on a planar world, nothing but the plane) and are
+    not inside a solid."""
+    boxes = [] if planar else [p.mesh().get_axis_aligned_bounding_box() for p in world.primitives[1:]]
+    min_coverage = 0.98 if planar else 0.6
     cameras: list[Camera] = []
     while len(cameras) < config.views:
-        (cam,) = random_cameras(rng, world, 1, config.long_side, config.distance)
+        if planar:
+            (cam,) = planar_cameras(rng, world, 1, config.long_side)
+        else:
+            (cam,) = random_cameras(rng, world, 1, config.long_side, config.distance)
         eye = -cam.cam_from_world[:3, :3].T @ cam.cam_from_world[:3, 3]
         if any(np.all(eye > b.get_min_bound() - 0.3) and np.all(eye < b.get_max_bound() + 0.3) for b in boxes):
             continue
         small = np.diag([0.1, 0.1, 1.0]) @ cam.K
         coverage = (renderer.depth(small, cam.cam_from_world, cam.width // 10, cam.height // 10) > 0).mean()
-        if coverage >= 0.6:
+        if coverage >= min_coverage:
             cameras.append(cam)
     return cameras
 

@@ -70,3 +70,36 @@ def random_cameras(
         K = intrinsics(width, height, float(rng.uniform(35, 75)))
         cameras.append(Camera(K, look_at(eye, target, roll=float(rng.normal(0, 0.05))), width, height))
     return cameras
+
+
+def planar_cameras(
+    rng: np.random.Generator,
+    world: World,
+    n: int,
+    long_side: int = 640,
+    distance: tuple[float, float] = (0.7, 5.6),
+    max_tilt_deg: float = 50.0,
+    max_roll_deg: float = 45.0,
+) -> list[Camera]:
+    """``n`` cameras facing the plane of :func:`datagen.synth.world.planar_world`.
+
+    Each looks at a random point of the plane's central region from a distance log-uniform in
+    ``distance`` (a ratio of 8 by default: zooms up to 8 between views), with its axis tilted from
+    the plane's normal by up to ``max_tilt_deg`` (strong perspective) and rolled about it by up to
+    ``max_roll_deg`` either way (in-plane rotation).
+    """
+    cameras = []
+    half = world.radius
+    for _ in range(n):
+        d = float(np.exp(rng.uniform(*np.log(distance))))
+        target = np.array([rng.uniform(-0.5, 0.5) * half, 0.0, rng.uniform(-0.5, 0.5) * half])
+        tilt, azimuth = np.radians(rng.uniform(0, max_tilt_deg)), rng.uniform(0, 2 * np.pi)
+        # The plane faces -y: straight on, a camera sits at target - d * y.
+        direction = np.array([np.sin(tilt) * np.cos(azimuth), -np.cos(tilt), np.sin(tilt) * np.sin(azimuth)])
+        aspect = IMAGE_SHAPES[int(rng.integers(len(IMAGE_SHAPES)))]
+        scale = long_side / max(aspect)
+        width, height = round(aspect[0] * scale), round(aspect[1] * scale)
+        K = intrinsics(width, height, float(rng.uniform(40, 65)))
+        roll = np.radians(rng.uniform(-max_roll_deg, max_roll_deg))
+        cameras.append(Camera(K, look_at(target + d * direction, target, roll=roll), width, height))
+    return cameras

@@ -73,7 +73,14 @@ class Renderer:
         return np.where(np.isfinite(t), t, 0).astype(np.float32)
 
     def render(
-        self, K, cam_from_world, width: int, height: int, supersample: int = 2, rng: np.random.Generator | None = None
+        self,
+        K,
+        cam_from_world,
+        width: int,
+        height: int,
+        supersample: int = 2,
+        rng: np.random.Generator | None = None,
+        photometric: float = 0.15,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Render one view.
 
@@ -81,6 +88,7 @@ class Renderer:
             K, cam_from_world: ``(3, 3)`` intrinsics and ``(4, 4)`` world-to-camera pose.
             supersample: colour rays per pixel side (anti-aliasing); depth uses pixel centres.
             rng: when given, a per-view exposure gain, colour cast and sensor noise are applied.
+            photometric: the exposure gain lies in ``[1 - p, 1 + p]``, the colour cast in a third of that.
         Returns:
             rgb ``(H, W, 3)`` uint8 and depth ``(H, W)`` float32 (z-depth, 0 = sky).
         """
@@ -119,7 +127,8 @@ class Renderer:
         if s > 1:
             image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
         if rng is not None:
-            gain = rng.uniform(0.85, 1.15) * rng.uniform(0.95, 1.05, 3)
+            p = photometric
+            gain = rng.uniform(1 - p, 1 + p) * rng.uniform(1 - p / 3, 1 + p / 3, 3)
             image = image * gain.astype(np.float32) + rng.normal(0, 1.5 / 255, image.shape).astype(np.float32)
         rgb = np.clip(image * 255 + 0.5, 0, 255).astype(np.uint8)
         return rgb, self.depth(K, cam_from_world, width, height)

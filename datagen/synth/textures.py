@@ -1,7 +1,9 @@
-"""Texture banks for synthetic worlds: crops of real photos, or procedural patterns.
+"""Texture banks for synthetic worlds: crops of real photos, mosaics of photos, or procedural patterns.
 
-Textures are float32 RGB in [0, 1], square, and seamless when tiled (mirror-tiled), with a mip
-pyramid so that distant surfaces are filtered rather than aliased.
+Textures are float32 RGB in [0, 1], square, with a mip pyramid so that distant surfaces are filtered
+rather than aliased. Photo crops and procedural patterns are mirror-tiled (seamless when they
+repeat); a mosaic is a grid of distinct photos at their own resolution, meant to cover one surface
+once (a poster wall), so that nothing in it repeats.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import cv2
 import numpy as np
 
 from datagen.errors import BadInputError, logger
-from datagen.io import IMAGE_SUFFIXES
+from datagen.synth.photos import photo_files
 
 
 class TextureBank:
@@ -36,22 +38,27 @@ class TextureBank:
         return len(self.pyramids)
 
     @classmethod
-    def from_photos(cls, folder: str | Path, n: int, rng: np.random.Generator, size: int = 512) -> TextureBank:
-        """``n`` textures from random photos of ``folder``, each a random crop, mirror-tiled to 2*size."""
-        folder = Path(folder)
-        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES) if folder.is_dir() else []
-        if not files:
-            raise BadInputError(folder, "texture folder holds no images", "no-textures")
-        textures = []
-        for index in rng.choice(len(files), size=min(n, len(files)), replace=False):
-            bgr = cv2.imread(str(files[index]), cv2.IMREAD_COLOR)
-            if bgr is None:
-                logger.warning("skipped texture %s: not a decodable image", files[index])
-                continue
-            textures.append(_mirror_tile(_random_square(bgr[..., ::-1], rng, size)))
-        if not textures:
-            raise BadInputError(folder, "no texture image could be decoded", "no-textures")
+    def from_photos(
+        cls, folder: str | Path, n: int, rng: np.random.Generator, size: int = 512, split: str = "all"
+    ) -> TextureBank:
+        """``n`` textures from random photos of ``folder`` (of photo ``split``, see
+        :mod:`datagen.synth.photos`), each a random square crop resized to ``size``, mirror-tiled."""
+        files = photo_files(folder, split)
+        textures = [_mirror_tile(_random_square(rgb, rng, size)) for rgb in _read_photos(files, n, rng)]
         return cls(textures)
+
+    @classmethod
+    def mosaic(
+        cls, folder: str | Path, grid: int, rng: np.random.Generator, tile: int = 320, split: str = "all"
+    ) -> TextureBank:
+        """One texture: a ``grid x grid`` mosaic of distinct photos of ``folder`` (of photo ``split``),
+        each a random square crop of ``tile`` pixels, so ``grid * tile`` texels a side."""
+        files = photo_files(folder, split)
+        tiles = [_random_square(rgb, rng, tile) for rgb in _read_photos(files, grid * grid, rng)]
+        distinct = len(tiles)
+        tiles += [tiles[i % distinct] for i in range(grid * grid - distinct)]  # fewer photos than cells: repeat
+        rows = [np.concatenate(tiles[r * grid : (r + 1) * grid], axis=1) for r in range(grid)]
+        return cls([np.ascontiguousarray(np.concatenate(rows, axis=0))])
 
     @classmethod
     def procedural(cls, n: int, rng: np.random.Generator, size: int = 512) -> TextureBank:
@@ -86,12 +93,33 @@ class TextureBank:
         return out
 
 
+def _read_photos(files: list[Path], n: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Up to ``n`` distinct photos of ``files`` picked at random, decoded to RGB; undecodable ones are
+    logged and skipped.
+
+    Raises:
+        BadInputError: not a single one could be decoded.
+    """
+    photos = []
+    for index in rng.choice(len(files), size=min(n, len(files)), replace=False):
+        bgr = cv2.imread(str(files[index]), cv2.IMREAD_COLOR)
+        if bgr is None:
+            logger.warning("skipped texture %s: not a decodable image", files[index])
+            continue
+        photos.append(np.ascontiguousarray(bgr[..., ::-1]))
+    if not photos:
+        raise BadInputError(files[0].parent, "no texture image could be decoded", "no-textures")
+    return photos
+
+
 def _random_square(rgb: np.ndarray, rng: np.random.Generator, size: int) -> np.ndarray:
     h, w = rgb.shape[:2]
     side = min(h, w)
     y, x = int(rng.integers(h - side + 1)), int(rng.integers(w - side + 1))
     crop = np.ascontiguousarray(rgb[y : y + side, x : x + side])
-    return cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    if side != size:
+        crop = cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA if side > size else cv2.INTER_LINEAR)
+    return crop.astype(np.float32) / 255.0
 
 
 def _mirror_tile(tex: np.ndarray) -> np.ndarray:

@@ -147,3 +147,16 @@ def random_world(rng: np.random.Generator, n_textures: int, n_objects: tuple[int
         if p.kind in ("box", "cylinder"):
             p.center = (p.center[0], p.center[1], p.size[2] / 2)
     return World(prims, focus=(0.0, 1.0, 1.5), radius=5.0)
+
+
+PLANE_SIDE = 8.0  # world units of a planar world's square plane
+
+
+def planar_world(texels: int) -> World:
+    """A single vertical square plane of side :data:`PLANE_SIDE`, centred at the origin and facing -y
+    (towards the cameras), covered by one texture of ``texels`` a side exactly once (texture 0: e.g. a
+    photo mosaic). Views of it are related by homographies: the extreme-viewpoint case."""
+    plane = Primitive(
+        "plane", (PLANE_SIDE, PLANE_SIDE, 0.0), (0.0, 0.0, 0.0), pitch=np.pi / 2, texels_per_unit=texels / PLANE_SIDE
+    )
+    return World([plane], focus=(0.0, 0.0, 0.0), radius=PLANE_SIDE / 2, meta={"kind": "planar"})

@@ -2,14 +2,19 @@
 
 Given an image pair, one box per image around the region both images see. The network:
 
-    ResNet-50 to layer3 (stride 16) -> 1x1 projection -> MSF (stride 32)
+    backbone (each image alone) -> projection (1x1, or stride 2) -> MSF (stride x 2)
     -> sine positional encoding, added in every layer -> N x (self, cross) linear attention
     -> one learned query per image, decoded against its image's features
     -> WS-centerness (expected centre) + box head (sides t, l, b, r)  ->  box.
 
+Backbones: the paper's ResNet-50 to layer3 (stride 16, so the transformer works at stride 32), or a
+frozen pretrained stride-8 trunk (:mod:`oetr.model.trunks`: XFeat, EfficientNet-Lite0; transformer at
+stride 16, or 32 with ``downsample`` as in ``lite``). With ``evidence`` the stride-8 features also carry
+the verified correspondences of :mod:`oetr.model.evidence` (the ``lite`` preset).
+
 Example:
 
-    model = OETR.from_checkpoint("oetr.ckpt")
+    model = OETR.pretrained()  # the shipped lite model; or OETR.from_checkpoint("oetr.ckpt")
     boxes = model.predict(image0, image1, color="rgb")  # numpy uint8 images
     boxes["box0"], boxes["box1"]                          # xyxy in each image's own pixels
 """
@@ -17,6 +22,9 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import functools
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,9 +35,15 @@ from torch import nn
 from .. import inference
 from .attention import CorrelationEncoder, sine_positional_encoding
 from .backbone import ResNetTrunk, load_imagenet_weights
+from .evidence import CELL, EVIDENCE_CHANNELS, MatchEvidence
 from .heads import BoxHead, CenterHead, QueryDecoder, clip_to_image, sides_to_xyxy
 from .msf import MultiScaleFeatures
-from .padding import extent_from_mask, extent_mask
+from .padding import extent_from_mask, extent_mask, strided_extent
+from .trunks import TRUNKS, unnormalize
+
+RESNET = "resnet50"
+SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "oetr-lite.pt"  # see weights/MODEL_CARD.md
+BACKBONES = (RESNET, *TRUNKS)
 
 
 @dataclass(frozen=True)
@@ -37,10 +51,16 @@ class OETRConfig:
     """Widths and depths of the network, and its inference resolution.
 
     Attributes:
+        backbone: ``"resnet50"`` (a ResNet trunk to layer3 of the two sizes below), ``"xfeat"`` or
+            ``"efficientnet-lite0"`` (frozen pretrained stride-8 trunks, :mod:`oetr.model.trunks`).
+        evidence: add the correspondence evidence maps (:mod:`oetr.model.evidence`) to the
+            stride-8 features (a stride-8 backbone only).
+        downsample: project the backbone features with a stride-2 3x3 convolution (padding 1, and a
+            ReLU) instead of a 1x1 one: the transformer then works at 4x the backbone's stride, not 2x.
         backbone_width: ResNet stem width (64 = ResNet-50; layer3 has ``16 * width`` channels).
         backbone_blocks: bottleneck blocks in layer1..3 (ResNet-50: 3, 4, 6).
         frozen_bn: BatchNorm always in eval mode (for ImageNet weights; see ``ResNetTrunk``).
-        dim: transformer width (the 1x1 projection of layer3 and everything after it).
+        dim: transformer width (the projection of the backbone features and everything after it).
         msf_kernels, msf_channels: MSF kernel sizes (even) and their output channels.
         heads: attention heads.
         encoder_layers: (self, cross) attention pairs.
@@ -50,6 +70,9 @@ class OETRConfig:
         long_side: long side in pixels that ``predict`` resizes images to.
     """
 
+    backbone: str = RESNET
+    evidence: bool = False
+    downsample: bool = False
     backbone_width: int = 64
     backbone_blocks: tuple[int, int, int] = (3, 4, 6)
     frozen_bn: bool = True
@@ -80,6 +103,12 @@ class OETRConfig:
             raise ValueError(f"unknown OETR config fields {unknown}; known: {sorted(names)}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
+    def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
+        if self.evidence and self.backbone == RESNET:
+            raise ValueError("correspondence evidence needs a stride-8 backbone (xfeat or efficientnet-lite0)")
+
 
 PRESETS: dict[str, OETRConfig] = {
     # The paper's network: ResNet-50 (ImageNet weights expected, hence frozen BatchNorm), 256-wide
@@ -100,17 +129,33 @@ PRESETS: dict[str, OETRConfig] = {
         head_groups=16,
         long_side=320,
     ),
+    # The shipped CPU model: frozen XFeat descriptors (stride 8) with verified SIFT correspondences
+    # (evidence maps), a stride-2 projection and MSF to stride 32, a 128-wide transformer of 3
+    # (self, cross) pairs, 4 heads, 2 decoder layers. Only the backbone is frozen.
+    "lite": OETRConfig(
+        backbone="xfeat",
+        evidence=True,
+        downsample=True,
+        dim=128,
+        msf_kernels=(2, 4, 8),
+        msf_channels=(64, 32, 32),
+        heads=4,
+        encoder_layers=3,
+        decoder_layers=2,
+        head_groups=16,
+        long_side=384,
+    ),
 }
 
 
 class OETR(nn.Module):
-    """The overlap estimator. ``OETR("paper")``, ``OETR("small")`` or ``OETR(OETRConfig(...))``.
+    """The overlap estimator. ``OETR("paper")``, ``OETR("small")``, ``OETR("lite")`` or
+    ``OETR(OETRConfig(...))``; ``OETR.pretrained()`` is the trained ``lite`` network shipped with the package.
 
     Pixel convention: ``(0, 0)`` is the top-left corner of the top-left pixel; boxes are
     ``[x0, y0, x1, y1]``.
     """
 
-    stride = 32  # input pixels per cell of the correlated feature maps
     default_conf = PRESETS["paper"]
 
     def __init__(self, conf: OETRConfig | str | dict = "paper"):
@@ -122,8 +167,20 @@ class OETR(nn.Module):
         elif isinstance(conf, dict):
             conf = OETRConfig.from_dict(conf)
         self.conf = conf
-        self.backbone = ResNetTrunk(conf.backbone_width, conf.backbone_blocks, conf.frozen_bn)
-        self.input_proj = nn.Conv2d(self.backbone.out_channels, conf.dim, 1)
+        if conf.backbone == RESNET:
+            self.backbone = ResNetTrunk(conf.backbone_width, conf.backbone_blocks, conf.frozen_bn)
+            backbone_stride = 16
+        else:
+            self.backbone = TRUNKS[conf.backbone]()
+            backbone_stride = self.backbone.stride
+        # Input pixels per cell of the correlated feature maps (MSF halves the resolution, so may the projection).
+        self.stride = backbone_stride * (4 if conf.downsample else 2)
+        self.evidence = MatchEvidence() if conf.evidence else None
+        channels = self.backbone.out_channels + (EVIDENCE_CHANNELS if conf.evidence else 0)
+        if conf.downsample:
+            self.input_proj = nn.Sequential(nn.Conv2d(channels, conf.dim, 3, stride=2, padding=1), nn.ReLU())
+        else:
+            self.input_proj = nn.Conv2d(channels, conf.dim, 1)
         self.msf = MultiScaleFeatures(conf.dim, conf.dim, conf.msf_kernels, conf.msf_channels)
         self.encoder = CorrelationEncoder(conf.dim, conf.heads, conf.encoder_layers, conf.mlp_ratio)
         self.query0 = nn.Parameter(torch.randn(1, 1, conf.dim))
@@ -133,11 +190,17 @@ class OETR(nn.Module):
         self.box_head = BoxHead(conf.dim)
 
     def load_backbone_weights(self, path: str | Path | None = None) -> Path:
-        """Load torchvision ResNet-50 ImageNet weights from ``path`` (or torch hub's cache); see
-        :func:`oetr.model.backbone.load_imagenet_weights`. Returns the file used."""
-        return load_imagenet_weights(self.backbone, path)
+        """Load the backbone's pretrained weights from ``path``, or by default from where they are
+        found offline: torchvision ResNet-50 ImageNet weights from torch hub's cache
+        (:func:`oetr.model.backbone.load_imagenet_weights`), XFeat and EfficientNet-Lite0 weights from
+        their wheels (:mod:`oetr.wheels`). Returns the file used."""
+        if self.conf.backbone == RESNET:
+            return load_imagenet_weights(self.backbone, path)
+        return self.backbone.load_pretrained(path)
 
-    def forward(self, image0, image1, mask0=None, mask1=None) -> dict[str, torch.Tensor]:
+    def forward(
+        self, image0, image1, mask0=None, mask1=None, evidence0=None, evidence1=None, swapped: bool = True
+    ) -> dict[str, torch.Tensor]:
         """
         Args:
             image0: ``[B, 3, H0, W0]`` ImageNet-normalised RGB (``oetr.inference.normalize_image``).
@@ -146,21 +209,28 @@ class OETR(nn.Module):
                 rectangle (padding at the bottom and right); ``None``: nothing padded. Padded pixels
                 take no part: a padded image gives the boxes of the unpadded one (BatchNorm in eval
                 mode or frozen).
+            evidence0, evidence1: with ``conf.evidence``, the ``[B, EVIDENCE_CHANNELS, ceil(H/8),
+                ceil(W/8)]`` maps of :func:`oetr.model.evidence.pair_evidence` for these images (zero
+                outside each image), when computed beforehand (in a data loader's workers); ``None``:
+                computed here.
+            swapped: compute ``center{i}_swapped`` (the training loss needs them, inference does not).
         Returns:
             float32 tensors, in input pixels; ``i`` is 0 or 1:
             ``box{i}``: ``[B, 4]`` xyxy, clipped to the image;
             ``center{i}``: ``[B, 2]`` WS-centerness centre ``(x, y)``;
             ``center{i}_swapped``: ``[B, 2]`` the centre in image ``i`` found with the *other*
-            image's query (for the symmetric centre-consistency loss);
+            image's query (for the symmetric centre-consistency loss; only with ``swapped``);
             ``sides{i}``: ``[B, 4]`` ``(t, l, b, r)`` as fractions of the image height / width;
             ``size{i}``: ``[B, 2]`` image size ``(W, H)`` without the padding;
-            ``heatmap{i}``: ``[B, h, w]`` centre probabilities on the stride-32 grid (0 on padding).
+            ``heatmap{i}``: ``[B, h, w]`` centre probabilities on the grid of the correlated features
+            (stride :attr:`stride`: 32 for the presets), 0 on padding.
         """
         b = image0.shape[0]
         size0, extent0 = _check_image(image0, mask0, b, self.stride, "0")
         size1, extent1 = _check_image(image1, mask1, b, self.stride, "1")
 
-        (f0, e0), (f1, e1) = self._features(image0, extent0, image1, extent1)  # [B, C, h, w], [B, 2]
+        evidence = None if evidence0 is None or evidence1 is None else (evidence0, evidence1)
+        (f0, e0), (f1, e1) = self._features(image0, extent0, image1, extent1, evidence)  # [B, C, h, w], [B, 2]
         (h0, w0), (h1, w1) = f0.shape[-2:], f1.shape[-2:]
         pos0 = sine_positional_encoding(h0, w0, self.conf.dim, f0.device)  # [1, N0, C]
         pos1 = sine_positional_encoding(h1, w1, self.conf.dim, f1.device)
@@ -172,16 +242,12 @@ class OETR(nn.Module):
         q1 = self.decoder(self.query1.expand(b, -1, -1), f1, pos1, m1)
         center0, heatmap0 = self.center_head(f0, q0, (h0, w0), e0)
         center1, heatmap1 = self.center_head(f1, q1, (h1, w1), e1)
-        center0_swapped, _ = self.center_head(f0, q1, (h0, w0), e0)
-        center1_swapped, _ = self.center_head(f1, q0, (h1, w1), e1)
         sides0, sides1 = self.box_head(q0), self.box_head(q1)
-        return {
+        out = {
             "box0": clip_to_image(sides_to_xyxy(center0, sides0, size0), size0),
             "box1": clip_to_image(sides_to_xyxy(center1, sides1, size1), size1),
             "center0": center0,
             "center1": center1,
-            "center0_swapped": center0_swapped,
-            "center1_swapped": center1_swapped,
             "sides0": sides0,
             "sides1": sides1,
             "size0": size0,
@@ -189,30 +255,69 @@ class OETR(nn.Module):
             "heatmap0": heatmap0,
             "heatmap1": heatmap1,
         }
+        if swapped:
+            out["center0_swapped"], _ = self.center_head(f0, q1, (h0, w0), e0)
+            out["center1_swapped"], _ = self.center_head(f1, q0, (h1, w1), e1)
+        return out
 
-    def _features(self, image0, extent0, image1, extent1):
-        """Backbone -> projection -> MSF for both images, in one batch when their shapes agree."""
-        if image0.shape == image1.shape:
-            extent = None
-            if extent0 is not None or extent1 is not None:
-                full = image0.new_tensor(image0.shape[-2:], dtype=torch.long).expand(image0.shape[0], 2)
-                extent = torch.cat([full if e is None else e for e in (extent0, extent1)])
-            f, e = self._image_features(torch.cat([image0, image1]), extent)
-            b = image0.shape[0]
-            return (f[:b], None if e is None else e[:b]), (f[b:], None if e is None else e[b:])
-        return self._image_features(image0, extent0), self._image_features(image1, extent1)
+    def _features(self, image0, extent0, image1, extent1, evidence=None):
+        """Backbone (each image in its own call: as fast as a batch of both on a CPU, with half the peak
+        memory), evidence maps, projection and MSF: ``((f0, e0), (f1, e1))``, ``[B, C, h, w]`` and ``[B, 2]``."""
+        pending = None
+        if self.evidence is not None and evidence is None:
+            # OpenCV computes the evidence in a thread of its own while torch runs the backbone; the
+            # thread gets numpy images only (torch's inference and autograd modes are per thread).
+            shapes = [(-(-x.shape[-2] // CELL), -(-x.shape[-1] // CELL)) for x in (image0, image1)]
+            rgb = _rgb_uint8(image0, extent0), _rgb_uint8(image1, extent1)
+            pending = _evidence_thread().submit(self._evidence_arrays, *rgb, *shapes)
+        (x0, c0), (x1, c1) = self._backbone(image0, extent0), self._backbone(image1, extent1)
+        if self.evidence is not None:
+            if pending is not None:
+                evidence = [torch.from_numpy(m).to(x) for m, x in zip(pending.result(), (image0, image1), strict=True)]
+            for x, ev, k in ((x0, evidence[0], 0), (x1, evidence[1], 1)):
+                if ev.shape != (x.shape[0], EVIDENCE_CHANNELS, *x.shape[-2:]):
+                    wanted = [x.shape[0], EVIDENCE_CHANNELS, *x.shape[-2:]]
+                    raise ValueError(f"evidence{k} must be a {wanted} tensor, got {list(ev.shape)}")
+            x0, x1 = torch.cat([x0, evidence[0].to(x0)], dim=1), torch.cat([x1, evidence[1].to(x1)], dim=1)
+        return self._project(x0, c0), self._project(x1, c1)
 
-    def _image_features(self, image, extent):
-        if self.backbone.conv1.weight.is_contiguous(memory_format=torch.channels_last):
+    def _project(self, x, extent):
+        """Projection (outside the extent the backbone features and evidence are zero, as padding is) and MSF."""
+        if self.conf.downsample:
+            return self.msf(self.input_proj(x), strided_extent(extent, self.input_proj[0]))
+        return self.msf(self.input_proj(x), extent)
+
+    def _backbone(self, image, extent):
+        if _layout_probe(self.backbone).is_contiguous(memory_format=torch.channels_last):
             # model.to(memory_format=torch.channels_last): feed the convolutions what they expect
             # (on CPU, bf16 convolutions are several times faster this way).
             image = image.contiguous(memory_format=torch.channels_last)
-        x, extent = self.backbone(image, extent)
-        return self.msf(self.input_proj(x), extent)
+        return self.backbone(image, extent)
+
+    def _evidence_maps(self, image0, extent0, image1, extent1, shape0, shape1):
+        """``[B, EVIDENCE_CHANNELS, h, w]`` evidence of each pair of the batch, from its valid pixels only."""
+        maps = self._evidence_arrays(_rgb_uint8(image0, extent0), _rgb_uint8(image1, extent1), shape0, shape1)
+        return torch.from_numpy(maps[0]).to(image0), torch.from_numpy(maps[1]).to(image1)
+
+    def _evidence_arrays(self, rgb0, rgb1, shape0, shape1) -> tuple[np.ndarray, np.ndarray]:
+        """The evidence of lists of ``(h, w, 3)`` uint8 images as ``float32 [B, EVIDENCE_CHANNELS, *shape]``
+        arrays (zero beyond each image's cells). Numpy and OpenCV only: it runs in the evidence thread."""
+        maps0 = np.zeros((len(rgb0), EVIDENCE_CHANNELS, *shape0), np.float32)
+        maps1 = np.zeros((len(rgb1), EVIDENCE_CHANNELS, *shape1), np.float32)
+        for b, (image0, image1) in enumerate(zip(rgb0, rgb1, strict=True)):
+            m0, m1 = self.evidence(image0, image1)
+            maps0[b, :, : m0.shape[1], : m0.shape[2]] = m0.numpy()
+            maps1[b, :, : m1.shape[1], : m1.shape[2]] = m1.numpy()
+        return maps0, maps1
 
     @torch.inference_mode()
     def predict(
-        self, image0: np.ndarray, image1: np.ndarray, color: str = "rgb", long_side: int | None = None
+        self,
+        image0: np.ndarray,
+        image1: np.ndarray,
+        color: str = "rgb",
+        long_side: int | None = None,
+        threads: int | None = None,
     ) -> dict[str, np.ndarray]:
         """Overlap boxes of two numpy images, in each image's original pixels.
 
@@ -221,19 +326,33 @@ class OETR(nn.Module):
                 ``"bgr"``, e.g. from ``cv2.imread``); grey and 4-channel images are accepted (see
                 :mod:`oetr.inference`). Each side must be at least 32 px.
             long_side: resize so that the long side has this many pixels (default: the config's).
+            threads: torch intra-op threads for this call (see :func:`oetr.inference.torch_threads`).
+                Default: 1 on a CPU for a network with correspondence evidence (the evidence runs in
+                OpenCV beside the backbone; more torch threads wait for it: 125 vs 160-175 ms per
+                640x480 pair on 2 cores), torch's setting otherwise.
         Returns:
             ``{"box0": (4,), "box1": (4,)}`` float64 xyxy boxes inside the original images.
+
+        On a CPU, the network's weights are switched to channels-last memory format at the first call
+        (same values; faster convolutions).
         Raises:
             TypeError / ValueError: an input that is not a usable image (message says why).
         """
         long_side = long_side or self.conf.long_side
-        p0 = inference.prepare_image(image0, long_side, self.stride, color)
-        p1 = inference.prepare_image(image1, long_side, self.stride, color)
+        # Unpadded: a padded image gives exactly the same boxes, and the masks would only cost time.
+        p0 = inference.prepare_image(image0, long_side, self.stride, color, pad=False)
+        p1 = inference.prepare_image(image1, long_side, self.stride, color, pad=False)
         device = next(self.parameters()).device
+        if device.type == "cpu":
+            with torch.inference_mode(False):  # weights made here must stay usable for training
+                self._to_channels_last()
+            if threads is None and self.evidence is not None:
+                threads = 1
         was_training = self.training
         self.eval()
         try:
-            out = self(*(p.tensor[None].to(device) for p in (p0, p1)), *(_batch_mask(p, device) for p in (p0, p1)))
+            with inference.torch_threads(threads):
+                out = self(p0.tensor[None].to(device), p1.tensor[None].to(device), swapped=False)
         finally:
             self.train(was_training)
         return {
@@ -241,9 +360,24 @@ class OETR(nn.Module):
             "box1": p1.to_original(out["box1"][0].cpu().numpy()),
         }
 
+    def _to_channels_last(self) -> None:
+        """Store the convolution weights channels-last (values unchanged), once: on a CPU the backbones
+        run faster so than in the default layout, which the official code uses (``bench/model.py``)."""
+        if not _layout_probe(self.backbone).is_contiguous(memory_format=torch.channels_last):
+            self.to(memory_format=torch.channels_last)
+
     def save_checkpoint(self, path: str | Path) -> None:
         """Write ``{"oetr_config", "state_dict"}`` (see :mod:`oetr.inference`) to ``path``."""
         inference.write_checkpoint(path, self.conf.to_dict(), self.state_dict())
+
+    @classmethod
+    def pretrained(cls, map_location: str | torch.device = "cpu") -> OETR:
+        """The ``lite`` model shipped inside the package (``oetr/weights/``, see its model card), in eval mode.
+
+        Raises:
+            oetr.inference.CheckpointError: the package was installed without its weights.
+        """
+        return cls.from_checkpoint(SHIPPED_WEIGHTS, map_location)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, map_location: str | torch.device = "cpu") -> OETR:
@@ -272,8 +406,29 @@ class OETR(nn.Module):
         return model.to(map_location).eval()
 
 
-def _batch_mask(p: inference.PreparedImage, device) -> torch.Tensor | None:
-    return None if p.mask is None else p.mask[None].to(device)
+@functools.cache
+def _evidence_thread() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="oetr-evidence")
+
+
+# A forked child (a data-loader worker) does not inherit the thread: it makes its own.
+os.register_at_fork(after_in_child=_evidence_thread.cache_clear)
+
+
+def _layout_probe(module: nn.Module) -> torch.Tensor:
+    """The weight of the first convolution in ``module`` whose memory format is observable (more than one
+    input channel per group and a kernel wider than 1x1: other weights are contiguous in both layouts)."""
+    return next(m.weight for m in module.modules() if isinstance(m, nn.Conv2d) and min(m.weight.shape[1:]) > 1)
+
+
+def _rgb_uint8(image: torch.Tensor, extent: torch.Tensor | None) -> list[np.ndarray]:
+    """The valid pixels of each ImageNet-normalised ``[B, 3, H, W]`` image as ``(h, w, 3)`` uint8 RGB:
+    the pixels the network was given, recovered exactly (the normalisation's error is far below 0.5)."""
+    rgb = unnormalize(image.detach().float()).mul(255).round().clamp(0, 255).to(torch.uint8)
+    rgb = rgb.permute(0, 2, 3, 1).cpu().numpy()
+    h, w = image.shape[-2:]
+    sizes = [(h, w)] * len(rgb) if extent is None else [tuple(int(v) for v in e) for e in extent]
+    return [np.ascontiguousarray(x[:eh, :ew]) for x, (eh, ew) in zip(rgb, sizes, strict=True)]
 
 
 def _check_image(image, mask, batch: int, stride: int, name: str):

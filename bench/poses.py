@@ -1,0 +1,62 @@
+"""Relative-pose accuracy of plain vs overlap-guided matching on the real pose benchmarks of ../shared/data.
+
+    python bench/poses.py [--matcher sift] [--checkpoint CKPT] [--long-side 640] [--out bench_out/poses]
+
+Sets: Strecha's fountain-P11 and Herz-Jesus-P8 (laser-scan-grade cameras; every pair of consecutive
+views, converted to a SuperGlue pairs file) and the ScanNet sample's pairs file. Each set is run
+through :func:`oetr.evaluate.run_evaluation` with the overlap modes ``none`` (whole images),
+``model`` (the shipped ``lite`` network, or ``--checkpoint``) and ``matches`` (the first-pass
+baseline), side by side on the same pairs; AUC@5/10/20 and precision are printed per set and mode,
+and each set's full report is written under ``--out``. Skipped when ../shared/data is absent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from oetr.eval_inputs import open_pairs_file
+from oetr.evaluate import EvaluationSettings, run_evaluation
+from oetr.matchers import make_matcher
+from oetr.model import OETR
+from oetr.strecha import write_pairs_file
+
+SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+MODES = ("none", "model", "matches")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--matcher", default="sift")
+    parser.add_argument("--checkpoint", type=Path, help="the network of --overlap model (default: the shipped one)")
+    parser.add_argument("--long-side", type=int, default=640)
+    parser.add_argument("--out", type=Path, default=Path("bench_out/poses"))
+    args = parser.parse_args()
+    if not SHARED_DATA.is_dir():
+        print(f"{SHARED_DATA} is absent: nothing to evaluate")
+        return
+    model = OETR.from_checkpoint(args.checkpoint) if args.checkpoint else OETR.pretrained()
+    matcher = make_matcher(args.matcher)
+    strecha, scannet = SHARED_DATA / "strecha", SHARED_DATA / "scannet_sample"
+    sets = {}
+    if strecha.is_dir():
+        sets["strecha"] = (write_pairs_file(strecha, args.out / "strecha_pairs.txt"), strecha)
+    if (scannet / "pairs_with_gt.txt").is_file():
+        sets["scannet"] = (scannet / "pairs_with_gt.txt", scannet / "images")
+    for name in {"strecha", "scannet"} - set(sets):
+        print(f"{name}: absent from {SHARED_DATA}, skipped")
+    settings = EvaluationSettings(long_side=args.long_side)
+    print(f"{args.matcher}, long side {args.long_side}; AUC@5 / @10 / @20 (%), precision (%), seconds per pair")
+    for name, (pairs, images) in sets.items():
+        report = run_evaluation(open_pairs_file(pairs, images), matcher, MODES, args.out / name, settings,
+                                model=model, match_pictures=2, progress=False)  # fmt: skip
+        for mode in MODES:
+            s = report["modes"][mode]
+            aucs = " / ".join(f"{100 * s[f'auc@{t}']:5.1f}" for t in (5, 10, 20))
+            print(f"{name:8s} {report['pairs']:3d} pairs  {mode:8s} {aucs}   P {100 * s['precision']:5.1f}   "
+                  f"{s['seconds_per_pair']:.3f} s", flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,118 @@
+"""Correspondence evidence: where two images verifiably match, as maps on each image's stride-8 grid.
+
+A network that must find the overlap of two images from their appearance alone learns it slowly:
+on a CPU budget it learns the prior ("about the whole image") and little of the correspondence. So
+the ``lite`` network is also given explicit, geometrically verified correspondences, computed
+without parameters and without gradients: SIFT keypoints (scale and rotation invariant, which the
+extreme-zoom and rotated pairs need), nearest neighbours passing Lowe's ratio test, and the
+RANSAC inliers of the two-view model that explains them (:func:`oetr.two_view.verified_inliers`: a
+fundamental matrix, or a homography for a planar scene). Each inlier marks the stride-8 cell of
+its keypoint in both images with ``EVIDENCE_CHANNELS`` values:
+
+0. 1 where a cell holds an inlier (0 elsewhere: absence of evidence, not evidence of absence);
+1. 2. where the match lies in the *other* image, ``x / W`` and ``y / H`` in ``[0, 1]``;
+3. ``log(scale_other / scale_self)`` of the two SIFT keypoints (the local zoom between the images);
+4. 5. ``cos`` and ``sin`` of the keypoint orientation change towards the other image (the local roll).
+
+Cells with several inliers hold their mean. The network learns from these where the overlap extends
+(an inlier matched near the other image's border marks the border of the overlap) and how large it
+is (the zoom), and falls back to appearance where there are none. Computed on the images as the
+network sees them, so the result depends on the image content only, never on padding.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from ..two_view import verified_inliers
+
+EVIDENCE_CHANNELS = 6
+CELL = 8  # pixels of a grid cell (the stride-8 feature maps)
+
+
+class MatchEvidence:
+    """SIFT + ratio test + verified inliers -> ``[EVIDENCE_CHANNELS, ceil(H/8), ceil(W/8)]`` maps per image.
+
+    Args:
+        max_keypoints: SIFT keypoints per image.
+        ratio: Lowe's ratio test threshold.
+        threshold: RANSAC inlier threshold in pixels of the images given.
+        min_inliers: fewer inliers than this count as no evidence at all.
+    """
+
+    def __init__(self, max_keypoints: int = 1024, ratio: float = 0.8, threshold: float = 2.0, min_inliers: int = 8):
+        self.max_keypoints, self.ratio, self.threshold, self.min_inliers = max_keypoints, ratio, threshold, min_inliers
+        self._sift = None  # made on first use: OpenCV objects cannot be pickled (loader workers, deep copies)
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_sift": None}
+
+    def __call__(self, image0: np.ndarray, image1: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(H, W, 3)`` uint8 RGB images -> their ``[EVIDENCE_CHANNELS, ceil(H/8), ceil(W/8)]`` evidence
+        maps (float32 CPU tensors)."""
+        maps = [np.zeros((EVIDENCE_CHANNELS, -(-g.shape[0] // CELL), -(-g.shape[1] // CELL)), np.float32)
+                for g in (image0, image1)]  # fmt: skip
+        inliers = self.inliers(cv2.cvtColor(image0, cv2.COLOR_RGB2GRAY), cv2.cvtColor(image1, cv2.COLOR_RGB2GRAY))
+        if inliers is not None:
+            (kp0, kp1), sizes = inliers, (image0.shape[1::-1], image1.shape[1::-1])
+            for k, (mine, other) in enumerate(((kp0, kp1), (kp1, kp0))):
+                _splat(maps[k], mine, other, sizes[1 - k])
+        return torch.from_numpy(maps[0]), torch.from_numpy(maps[1])
+
+    def inliers(self, image0: np.ndarray, image1: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Verified matches of two ``(H, W)`` uint8 grey images: ``(K, 4)`` inlier keypoints ``(x, y, size,
+        angle)`` of each (x, y in OpenCV's pixel-centre coordinates, angle in degrees), row k of one matching
+        row k of the other; ``None`` when there are fewer than ``min_inliers``."""
+        if self._sift is None:
+            # Without precise upscaling (oetr.matchers): its quarter-pixel bias is nothing at 8-px cells.
+            self._sift = cv2.SIFT_create(nfeatures=self.max_keypoints)
+        features = [self._sift.detectAndCompute(g, None) for g in (image0, image1)]
+        (k0, d0), (k1, d1) = features
+        if d0 is None or d1 is None or min(len(k0), len(k1)) < max(2, self.min_inliers):
+            return None
+        pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
+        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < self.ratio * p[1].distance]
+        if len(good) < self.min_inliers:
+            return None
+        kp0 = np.array([(*k0[m.queryIdx].pt, k0[m.queryIdx].size, k0[m.queryIdx].angle) for m in good], np.float64)
+        kp1 = np.array([(*k1[m.trainIdx].pt, k1[m.trainIdx].size, k1[m.trainIdx].angle) for m in good], np.float64)
+        keep = verified_inliers(kp0[:, :2], kp1[:, :2], self.threshold, self.min_inliers)
+        return None if keep is None else (kp0[keep], kp1[keep])
+
+
+def pair_evidence(
+    evidence: MatchEvidence, image0: np.ndarray, image1: np.ndarray, shape0: tuple[int, int], shape1: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:class:`MatchEvidence` of two ``(h, w, 3)`` uint8 RGB images, zero-padded to ``[C, *shape0]`` and
+    ``[C, *shape1]`` cells (the stride-8 grids of padded network inputs): what a data loader hands to
+    :meth:`oetr.model.OETR.forward` so that the network need not compute it."""
+    maps = []
+    for m, shape in zip(evidence(image0, image1), (shape0, shape1), strict=True):
+        padded = torch.zeros(EVIDENCE_CHANNELS, *shape)
+        padded[:, : m.shape[1], : m.shape[2]] = m
+        maps.append(padded)
+    return maps[0], maps[1]
+
+
+def _splat(target: np.ndarray, mine: np.ndarray, other: np.ndarray, other_size: tuple[int, int]) -> None:
+    """Write the evidence of inliers ``mine`` (matched to ``other`` in an image of ``other_size``
+    ``(W, H)``) into ``target`` ``[C, h, w]``, averaging cells that hold several."""
+    _, h, w = target.shape
+    cols = np.clip(((mine[:, 0] + 0.5) // CELL).astype(int), 0, w - 1)  # +0.5: OpenCV centres -> corners
+    rows = np.clip(((mine[:, 1] + 0.5) // CELL).astype(int), 0, h - 1)
+    turn = np.radians(other[:, 3] - mine[:, 3])
+    values = np.stack([
+        np.ones(len(mine)),
+        (other[:, 0] + 0.5) / other_size[0],
+        (other[:, 1] + 0.5) / other_size[1],
+        np.log(other[:, 2] / mine[:, 2]),
+        np.cos(turn),
+        np.sin(turn),
+    ])  # fmt: skip
+    flat = rows * w + cols
+    count = np.bincount(flat, minlength=h * w).astype(np.float32)
+    for c in range(EVIDENCE_CHANNELS):
+        sums = np.bincount(flat, weights=values[c], minlength=h * w)
+        target[c] = (sums / np.maximum(count, 1)).reshape(h, w)
