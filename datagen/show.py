@@ -12,6 +12,7 @@ import webdataset as wds
 from datagen.errors import BadInputError
 from datagen.io import write_image
 from datagen.schema import IMAGE_FIELDS, META_FIELD
+from oetr.drawing import draw_box, fit_height
 
 ROW_HEIGHT = 280
 
@@ -52,12 +53,8 @@ def draw_pair(meta: dict, image0: np.ndarray, image1: np.ndarray, height: int = 
     """One row: both images scaled to ``height``, boxes in green, overlaps and scale ratio on top."""
     tiles = []
     for image, box, overlap in ((image0, meta["box0"], meta["overlap0"]), (image1, meta["box1"], meta["overlap1"])):
-        s = height / image.shape[0]
-        tile = np.ascontiguousarray(
-            cv2.resize(image, (max(1, round(image.shape[1] * s)), height), interpolation=cv2.INTER_AREA)
-        )
-        x0, y0, x1, y1 = (round(v * s) for v in box)
-        cv2.rectangle(tile, (x0, y0), (x1 - 1, y1 - 1), (0, 255, 0), 2, cv2.LINE_AA)
+        tile, s = fit_height(image, height)
+        draw_box(tile, box, (0, 255, 0), s)
         cv2.putText(
             tile,
             f"overlap {overlap:.2f}",

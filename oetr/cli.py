@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 import torch
 
+from .drawing import draw_box, fit_height
 from .eval_inputs import open_pairs_file, open_shards
 from .eval_report import markdown_report
 from .evaluate import MATCHES, MODEL, NONE, OVERLAP_MODES, RANSAC_METHODS, EvaluationSettings, run_evaluation
@@ -60,10 +61,8 @@ def draw_boxes(image0: np.ndarray, image1: np.ndarray, box0, box1, color_bgr, he
     """Both BGR images side by side at a common height, each with its box drawn."""
     panels = []
     for image, box in ((image0, box0), (image1, box1)):
-        s = height / image.shape[0]
-        panel = cv2.resize(image, (max(1, round(image.shape[1] * s)), height), interpolation=cv2.INTER_AREA)
-        x0, y0, x1, y1 = (round(v * s) for v in box)
-        cv2.rectangle(panel, (x0, y0), (max(x0, x1 - 1), max(y0, y1 - 1)), color_bgr, 2)
+        panel, s = fit_height(image, height)
+        draw_box(panel, box, color_bgr, s)
         panels.append(panel)
     gap = np.full((height, 8, 3), 255, np.uint8)
     return np.concatenate([panels[0], gap, panels[1]], axis=1)

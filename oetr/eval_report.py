@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from oetr.drawing import draw_box
 from oetr.metrics import PairResult, aggregate, summarize
 
 UNKNOWN_STRATUM = "unknown"
@@ -172,10 +173,8 @@ def draw_matches(
             cv2.circle(canvas, tuple(b), 2 << 4, colour, -1, cv2.LINE_AA, shift=4)
     for box0, box1, colour, thickness in boxes:
         for box, s, dx in ((box0, scales[0], 0), (box1, scales[1], int(offset[0]))):
-            if box is None:
-                continue
-            x0, y0, x1, y1 = (round(v * s) for v in box)
-            cv2.rectangle(canvas, (x0 + dx, y0), (max(x0, x1 - 1) + dx, max(y0, y1 - 1)), colour, thickness)
+            if box is not None:
+                draw_box(canvas, box, colour, s, (dx, 0), thickness)
     band = np.zeros((CAPTION_HEIGHT, canvas.shape[1], 3), np.uint8)
     cv2.putText(band, caption, (6, CAPTION_HEIGHT - 9), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     return np.concatenate([band, canvas], axis=0)

@@ -27,6 +27,7 @@ import torch
 from torchmetrics import MeanMetric, SumMetric
 
 from oetr.boxes import RECALL_THRESHOLDS, box_area, box_iou, intersection
+from oetr.drawing import draw_box, fit_height
 from oetr.evaluate import EvaluationSettings
 from oetr.guided import match_pair
 from oetr.inference import IMAGENET_MEAN, IMAGENET_STD
@@ -250,11 +251,9 @@ def draw_panel(batch: dict, pred: dict, pairs: int = 4, height: int = 200) -> np
         for k in "01":
             w, h = (int(v) for v in batch[f"size{k}"][b])
             image = np.ascontiguousarray(batch[f"image{k}"][b, :, :h, :w].permute(1, 2, 0).cpu().numpy())
-            s = height / h
-            image = np.ascontiguousarray(cv2.resize(image, (max(1, round(w * s)), height)))
+            image, s = fit_height(image, height)
             for box, colour in ((batch[f"box{k}"][b], (0, 255, 0)), (pred[f"box{k}"][b], (255, 0, 0))):
-                x0, y0, x1, y1 = (round(float(v) * s) for v in box)
-                cv2.rectangle(image, (x0, y0), (x1 - 1, y1 - 1), colour, 2)
+                draw_box(image, box.tolist(), colour, s)
             tiles += [image, np.zeros((height, 4, 3), np.uint8)]
         rows.append(np.concatenate(tiles, axis=1))
     width = max(r.shape[1] for r in rows)

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from datagen.schema import IMAGE_FIELDS, META_FIELD
 from oetr.boxes import SCALE_STRATA, box_metrics, scale_stratum
+from oetr.drawing import draw_box, fit_height
 from oetr.inference import CheckpointError
 from oetr.matches_overlap import MatchesOverlap
 from oetr.model import OETR
@@ -138,14 +139,12 @@ def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path | None:
         pair = []
         for k, field in zip("01", IMAGE_FIELDS, strict=True):
             image = cv2.imdecode(np.frombuffer(sample[field], np.uint8), cv2.IMREAD_COLOR)
-            s = 240 / image.shape[0]
-            image = cv2.resize(image, (round(image.shape[1] * s), 240), interpolation=cv2.INTER_AREA)
+            image, s = fit_height(image, 240)
             drawn = [(row[f"gt{k}"], (0, 200, 0)), (row[f"pred{k}"], (0, 0, 255))]
             if f"ref{k}" in row:
                 drawn.append((row[f"ref{k}"], (255, 128, 0)))
             for box, colour in drawn:
-                x0, y0, x1, y1 = (round(v * s) for v in box)
-                cv2.rectangle(image, (x0, y0), (x1 - 1, y1 - 1), colour, 2)
+                draw_box(image, box, colour, s)
             pair += [image, np.zeros((240, 4, 3), np.uint8)]
         tiles.append(np.concatenate(pair, axis=1))
         if len(tiles) == len(wanted):
