@@ -33,7 +33,7 @@ demo: setup
 	$(BIN)/datagen stats $(DEMO)/shards
 	$(BIN)/oetr-train fit -c training/configs/tiny-cpu.yaml --data.shards $(DEMO)/shards \
 		--trainer.default_root_dir $(DEMO)/train --trainer.logger.init_args.save_dir $(DEMO)/train
-	$(BIN)/python -m training.report --checkpoint $(DEMO)/train/checkpoints/last.ckpt --shards $(DEMO)/shards \
+	$(BIN)/python -m oetr.box_report --checkpoint $(DEMO)/train/checkpoints/last.ckpt --shards $(DEMO)/shards \
 		--reference shipped --out $(DEMO)/report
 	$(BIN)/oetr evaluate --shards $(DEMO)/shards --split val --overlap none,gt,model,matches \
 		--checkpoint $(DEMO)/train/checkpoints/last.ckpt --long-side native --out $(DEMO)/evaluate

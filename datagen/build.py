@@ -32,7 +32,6 @@ from datagen.processes import set_parent_death_signal
 from datagen.progress import ProgressBoard
 from datagen.sampling import balanced_sample, overlap_edges, scene_rng
 from datagen.scene import Scene, select_scenes
-from datagen.schema import DEPTH_FIELDS, IMAGE_FIELDS, PairRecord
 from datagen.shards import (
     SCENES_DIR,
     WORK_DIR,
@@ -47,6 +46,7 @@ from datagen.splits import assign_splits, default_exclusion, default_val_scenes
 from datagen.timing import StageTimer
 from oetr.boxes import box_size, scale_ratio, scale_stratum
 from oetr.geometry import relative_pose
+from oetr.records import DEPTH_FIELDS, IMAGE_FIELDS, PairRecord
 
 Report = Callable[[str, str, int, int], None]
 PRESAMPLE_BINS = 10

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import webdataset as wds
 
-from datagen.schema import META_FIELD, PairRecord
+from oetr.records import META_FIELD, PairRecord
 
 WORK_DIR = ".work"
 SCENES_DIR = "scenes"

@@ -21,18 +21,13 @@ from datagen.overlap import dense_overlap
 from datagen.scene import View
 from datagen.sources import open_source
 from oetr.model import OETR
+from oetr.shard_reader import decode_sample, resolve_shards
 from oetr.visibility import sample_depth
+from training.augment import Augmentation
 from training.cli import main as train_main
-from training.data import (
-    Augmentation,
-    PairProcessor,
-    ShardDataModule,
-    ShardPairs,
-    crop_labels,
-    decode_sample,
-    expand_shards,
-)
+from training.data import ShardDataModule, ShardPairs
 from training.module import OETRModule
+from training.processing import PairProcessor, crop_labels
 
 CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "tiny-cpu.yaml"
 
@@ -112,7 +107,7 @@ def test_a_rank_without_validation_pairs_pads_with_placeholders(shards):
     """More ranks than validation pairs: the empty rank still runs the common number of batches."""
     total = json.loads((shards / "manifest.json").read_text())["splits"]["val"]["pairs"]
     world = total + 1
-    urls = expand_shards(str(shards), "val")
+    urls = resolve_shards(str(shards), "val").urls
     dataset = ShardPairs(
         urls, PairProcessor(96, 96), 4, seed=0, rank=total, world_size=world, train=False, total_samples=total
     )
@@ -129,7 +124,7 @@ def test_boxes_recomputed_after_a_crop_match_datagen_on_the_cropped_images(shard
     checked = 0
     for sample in _samples(shards)[:6]:
         decoded = decode_sample(sample)
-        record = decoded["record"]
+        record = decoded.record
         if record.scene != "synth000":
             continue
         _, i, j = record.key.split("__")
@@ -137,7 +132,7 @@ def test_boxes_recomputed_after_a_crop_match_datagen_on_the_cropped_images(shard
         crops = [[rng.randrange(0, 40), rng.randrange(0, 30), 0, 0] for _ in views]
         for crop, view in zip(crops, views, strict=True):
             crop[2], crop[3] = view.width - rng.randrange(0, 40), view.height - rng.randrange(0, 30)
-        box0, box1, o0, o1 = crop_labels(record, decoded["depths"], crops)
+        box0, box1, o0, o1 = crop_labels(record, decoded.depths, crops)
         # Truth: datagen on views whose image *is* the crop (shifted K, cropped full-resolution depth).
         cropped, depths = [], []
         for (x0, y0, x1, y1), view in zip(crops, views, strict=True):
@@ -173,7 +168,7 @@ def test_crops_change_the_labels_consistently(shards):
             x0, y0, x1, y1 = out[f"box{k}"].tolist()
             assert 0 <= x0 < x1 <= w + 1e-3 and 0 <= y0 < y1 <= h + 1e-3
             assert out[f"mask{k}"][: int(h), : int(w)].all() and not out[f"mask{k}"].sum() > w * h
-        changed += abs(out["overlap0"] - decoded["record"].overlap0) > 1e-3
+        changed += abs(out["overlap0"] - decoded.record.overlap0) > 1e-3
     assert changed > 0
 
 
@@ -203,8 +198,8 @@ def test_corrupt_samples_are_skipped_and_counted(shards, tmp_path):
 
 
 def test_report_skips_and_counts_corrupt_samples(shards, tmp_path):
+    from oetr.box_report import predict_split
     from oetr.model import OETR
-    from training.report import predict_split
 
     path = _shard_with_bad_samples(shards, tmp_path / "bad")
     rows, skipped = predict_split(OETR("small").eval(), [str(path)], long_side=96, max_pairs=None)
@@ -237,7 +232,7 @@ def test_corrupt_depth_is_a_skipped_sample(shards, tmp_path):
 
 
 def test_report_draws_nothing_when_no_pair_is_asked_for(shards, tmp_path):
-    from training.report import draw
+    from oetr.box_report import draw
 
     manifest = json.loads((shards / "manifest.json").read_text())
     urls = [str(shards / s) for s in manifest["splits"]["val"]["shards"]]
@@ -359,7 +354,7 @@ def test_intrinsics_and_pose_follow_crops_resizes_swaps_and_flips(shards, flip):
         128, 128, Augmentation(crop_prob=1.0, photometric_prob=0.0, swap_prob=1.0, flip_prob=flip)
     )
     sample = decode_sample(_samples(shards)[0])
-    record, depths = sample["record"], sample["depths"]
+    record, depths = sample.record, sample.depths
     out = processor(sample, random.Random(3))
     assert bool(out["flipped"]) == bool(flip)
     # out's image 0 is the stored image 1 (swapped): take a valid depth pixel of stored image 1.

@@ -1,4 +1,4 @@
-"""The pair record and the shard sample layout: the contract between datagen and training.
+"""The pair record and the shard sample layout: the contract between datagen, training and evaluation.
 
 A **pair record** is one JSON object: a line of ``OUT/pairs.jsonl`` and the ``meta.json`` of the
 shard sample with the same ``key``. A **shard sample** holds::
@@ -20,6 +20,10 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from oetr.cameras import Camera, PairGeometry, Pose
 
 IMAGE_FIELDS = ("image0.jpg", "image1.jpg")
 DEPTH_FIELDS = ("depth0.npy", "depth1.npy")
@@ -85,6 +89,13 @@ class PairRecord:
     stride: int | None = None
     schema: int = SCHEMA_VERSION
 
+    @property
+    def geometry(self) -> PairGeometry:
+        """Both cameras (of the stored images) and ``T_0to1``."""
+        return PairGeometry(
+            Camera(self.K0, *self.size0), Camera(self.K1, *self.size1), Pose(np.array(self.T_0to1, np.float64))
+        )
+
     def to_json(self) -> str:
         """One line of JSON, keys in a fixed order (byte-identical for identical records)."""
         return json.dumps(asdict(self), separators=(",", ":"))
@@ -114,6 +125,10 @@ class PairRecord:
             box = getattr(self, name)
             if not (isinstance(box, list) and len(box) == 4 and box[0] < box[2] and box[1] < box[3]):
                 raise ValueError(f"{name} {box!r} is not a non-empty [x0, y0, x1, y1] box")
+        for name in ("size0", "size1"):
+            size = getattr(self, name)
+            if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+                raise ValueError(f"{name} {size!r} is not a [W, H] pair of positive integers")
         for name in ("K0", "K1"):
             if len(getattr(self, name)) != 3:
                 raise ValueError(f"{name} is not 3x3")

@@ -1,6 +1,6 @@
 """Box-accuracy report of a trained checkpoint on held-out shards, against the trivial baseline.
 
-    python -m training.report --checkpoint runs/tiny-cpu/.../last.ckpt --shards demo/shards --out demo/report
+    python -m oetr.box_report --checkpoint runs/tiny-cpu/.../last.ckpt --shards demo/shards --out demo/report
 
 For every pair of the split, the checkpoint's boxes come from the public inference path
 (:meth:`oetr.model.OETR.predict` on the images as stored in the shards) and are compared with the
@@ -25,15 +25,15 @@ import numpy as np
 import webdataset as wds
 from tqdm import tqdm
 
-from datagen.schema import IMAGE_FIELDS, META_FIELD
 from oetr.boxes import SCALE_STRATA, box_metrics, scale_stratum
 from oetr.drawing import draw_box, fit_height
 from oetr.inference import CheckpointError
 from oetr.matches_overlap import MatchesOverlap
 from oetr.model import OETR
-from training.data import BadSampleError, decode_sample, expand_shards
+from oetr.records import IMAGE_FIELDS, META_FIELD
+from oetr.shard_reader import BadSampleError, ShardSpecError, decode_sample, resolve_shards
 
-logger = logging.getLogger("training")
+logger = logging.getLogger("oetr")
 
 
 def predict_split(
@@ -51,12 +51,12 @@ def predict_split(
     first_pass = first_pass or MatchesOverlap()
     for sample in tqdm(wds.WebDataset(urls, shardshuffle=False, empty_check=False), desc="predict", unit="pair"):
         try:
-            decoded = decode_sample(sample)
+            decoded = decode_sample(sample, depth=False)
         except BadSampleError as e:
             logger.warning("skipped %s", e)
             skipped[e.reason] = skipped.get(e.reason, 0) + 1
             continue
-        record, (image0, image1) = decoded["record"], decoded["images"]
+        record, (image0, image1) = decoded.record, decoded.images
         boxes = model.predict(image0, image1, color="rgb", long_side=long_side)
         matches = first_pass(image0, image1)
         row = {
@@ -158,7 +158,7 @@ def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m training.report", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m oetr.box_report", description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", required=True, help="an OETR or Lightning checkpoint")
     parser.add_argument(
         "--reference",
@@ -177,8 +177,8 @@ def main(argv: list[str] | None = None) -> int:
         reference = None
         if args.reference is not None:
             reference = OETR.pretrained() if args.reference == "shipped" else OETR.from_checkpoint(args.reference)
-        urls = expand_shards(args.shards, args.split)
-    except (CheckpointError, FileNotFoundError) as e:
+        urls = resolve_shards(args.shards, args.split).urls
+    except (CheckpointError, ShardSpecError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     rows, skipped = predict_split(model, urls, args.long_side, args.max_pairs, reference)
