@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from datagen import __version__
+from datagen.build_config import BuildConfig, add_build_arguments, flag_values
 from datagen.errors import BadInputError, SkipCounter
 from datagen.pipelines import find_pipelines_file, load_pipeline
 from datagen.scene import select_scenes
@@ -137,28 +138,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0 if rows else 2
 
 
-BUILD_FLAGS = (
-    "min_overlap",
-    "max_overlap",
-    "overlap_bins",
-    "pairs_per_scene",
-    "candidates_per_pair",
-    "min_covisible",
-    "seed",
-    "exclude",
-    "val_scenes",
-    "max_size",
-    "depth_size",
-    "stride",
-    "depth_tolerance",
-    "min_box",
-    "jpeg_quality",
-    "shard_size",
-)
-
-
 def cmd_build(args: argparse.Namespace) -> int:
-    from datagen.build import BuildConfig, run_build
+    from datagen.build import run_build
 
     name, root, options, settings = source_settings(args)
     values = dict(settings.get("build") or {})
@@ -168,7 +149,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         raise BadInputError(
             file, f"pipeline {args.pipeline!r}: unknown build settings {', '.join(unknown)}", "bad-pipelines"
         )
-    values.update({k: getattr(args, k) for k in BUILD_FLAGS if getattr(args, k) is not None})
+    values.update(flag_values(args))
     out = args.out or settings.get("out")
     if out is None:
         raise SystemExit("error: give --out DIR (or a pipeline with an 'out' entry)")
@@ -318,38 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_source_arguments(p)
     p.add_argument("--out", type=Path, help="output folder")
-    g = p.add_argument_group("pairs")
-    g.add_argument("--min-overlap", type=float, help="lowest pair overlap kept (default 0.1, as the paper)")
-    g.add_argument("--max-overlap", type=float, help="highest pair overlap kept (default 0.7)")
-    g.add_argument("--overlap-bins", type=int, help="bins the kept pairs are balanced over (default 6)")
-    g.add_argument("--pairs-per-scene", type=int, help="at most this many pairs per scene (default 200; 0: all)")
-    g.add_argument(
-        "--candidates-per-pair", type=float, help="dense-score at most this many candidates per pair kept (default 4)"
-    )
-    g.add_argument("--min-covisible", type=int, help="candidates share at least this many sparse points (default 10)")
-    g.add_argument("--seed", type=int, help="random seed (default 0); same seed, byte-identical pairs.jsonl")
-    g = p.add_argument_group("splits")
-    g.add_argument(
-        "--exclude",
-        choices=["imc2021", "none"],
-        help="scene list kept out of every split (default: imc2021 for megadepth, none otherwise)",
-    )
-    g.add_argument(
-        "--val-scenes",
-        nargs="*",
-        metavar="ID",
-        help="validation scenes (default: 0015 0022 for megadepth, the last synthetic scene, none for colmap)",
-    )
-    g = p.add_argument_group("labels and storage")
-    g.add_argument("--depth-tolerance", type=float, help="relative depth tolerance of visibility (default 0.02)")
-    g.add_argument(
-        "--stride", type=int, help="labelling grid stride in pixels (default: ~200 samples on the long side)"
-    )
-    g.add_argument("--min-box", type=float, help="boxes smaller than this many pixels are degenerate (default 8)")
-    g.add_argument("--max-size", type=int, help="long side of stored images (default: keep)")
-    g.add_argument("--depth-size", type=int, help="long side of stored float16 depth (default 256)")
-    g.add_argument("--jpeg-quality", type=int, help="JPEG quality of stored images (default 95)")
-    g.add_argument("--shard-size", type=int, help="samples per shard (default 500)")
+    add_build_arguments(p)
     p.add_argument("--workers", type=int, default=1, help="scenes built in parallel (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace a build made with another configuration")
     p.set_defaults(func=cmd_build)

@@ -19,6 +19,7 @@ import io
 import json
 import os
 import shutil
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -116,7 +117,7 @@ def scene_done_path(out: Path, scene_id: str) -> Path:
 
 def write_scene_done(out: Path, scene_id: str, stats: dict, records: list[PairRecord]) -> None:
     (out / SCENES_DIR).mkdir(parents=True, exist_ok=True)
-    payload = {"stats": stats, "records": [json.loads(r.to_json()) for r in records]}
+    payload = {"stats": stats, "records": [asdict(r) for r in records]}
     write_atomic(scene_done_path(out, scene_id), json.dumps(payload))
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.errors import BadInputError
-from oetr.boxes import SCALE_STRATA, scale_stratum
+from oetr.boxes import SCALE_STRATUM_NAMES, scale_stratum
 
 OVERLAP_BINS = np.linspace(0.0, 1.0, 11)
 
@@ -42,7 +42,7 @@ def summarize(records: list[dict]) -> str:
         labels = [f"[{a:.1f},{b:.1f})" for a, b in itertools.pairwise(OVERLAP_BINS)]
         lines += _bars(counts, labels)
         strata = Counter(scale_stratum(r["scale_ratio"]) for r in rs)
-        names = [scale_stratum(lo) for lo, _ in SCALE_STRATA]
+        names = SCALE_STRATUM_NAMES
         lines.append(" overlap scale ratio (paper Eq. 5)")
         lines += _bars([strata.get(s, 0) for s in names], names)
     return "\n".join(lines)

@@ -25,7 +25,7 @@ import numpy as np
 import webdataset as wds
 from tqdm import tqdm
 
-from oetr.boxes import SCALE_STRATA, box_metrics, scale_stratum
+from oetr.boxes import SCALE_STRATUM_NAMES, box_metrics, scale_stratum
 from oetr.drawing import draw_box, fit_height
 from oetr.inference import CheckpointError
 from oetr.matches_overlap import MatchesOverlap
@@ -92,10 +92,7 @@ def summarize(rows: list[dict]) -> dict:
         out["whole_image"] = box_metrics([[0, 0, *r[f"size{k}"]] for r in subset for k in "01"], gt)
         return out
 
-    strata = {
-        scale_stratum(lo): [r for r in rows if scale_stratum(r["scale_ratio"]) == scale_stratum(lo)]
-        for lo, _ in SCALE_STRATA
-    }
+    strata = {name: [r for r in rows if scale_stratum(r["scale_ratio"]) == name] for name in SCALE_STRATUM_NAMES}
     return {"overall": metrics(rows), "strata": {name: metrics(rs) for name, rs in strata.items() if rs}}
 
 

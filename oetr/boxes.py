@@ -148,6 +148,9 @@ def scale_stratum(ratio: float) -> str:
     return "[4,inf)"  # ratio == inf (degenerate box)
 
 
+SCALE_STRATUM_NAMES = tuple(scale_stratum(lo) for lo, _ in SCALE_STRATA)  # "[1,2)", ..., "[4,inf)"
+
+
 def normalize_boxes(boxes, width, height):
     """Pixels -> fractions of the image size (``[0, 1]`` inside the image)."""
     return _stack([boxes[..., 0] / width, boxes[..., 1] / height, boxes[..., 2] / width, boxes[..., 3] / height])

@@ -37,6 +37,11 @@ REQUIRED_FIELDS = (
 )  # fmt: skip
 
 
+def record_line(fields: dict) -> str:
+    """A record's fields (as :func:`dataclasses.asdict` gives them) as one line of compact JSON."""
+    return json.dumps(fields, separators=(",", ":"))
+
+
 @dataclass
 class PairRecord:
     """One training/validation pair and its ground truth.
@@ -98,7 +103,7 @@ class PairRecord:
 
     def to_json(self) -> str:
         """One line of JSON, keys in a fixed order (byte-identical for identical records)."""
-        return json.dumps(asdict(self), separators=(",", ":"))
+        return record_line(asdict(self))
 
     @classmethod
     def from_json(cls, text: str | bytes) -> PairRecord:
