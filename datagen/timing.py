@@ -21,9 +21,5 @@ class StageTimer:
         finally:
             self.seconds[stage] += time.perf_counter() - start
 
-    def update(self, other: dict[str, float]) -> None:
-        for stage, seconds in other.items():
-            self.seconds[stage] += seconds
-
     def as_dict(self) -> dict[str, float]:
         return {stage: round(s, 3) for stage, s in sorted(self.seconds.items())}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import types
 
@@ -293,12 +294,39 @@ def test_config_presets_and_round_trip():
         assert OETRConfig.from_dict(conf.to_dict()) == conf, name
         assert OETR(name).conf == conf
     assert OETR(PRESETS["small"].to_dict()).conf == PRESETS["small"]
-    assert OETR.default_conf == PRESETS["paper"]
-    assert OETRConfig.from_dict({"dim": 128}).dim == 128
+    assert OETR().conf == PRESETS["paper"]
+    assert OETRConfig.from_dict({"dim": 128}) == dataclasses.replace(PRESETS["paper"], dim=128)
     with pytest.raises(ValueError, match="unknown OETR config fields"):
         OETRConfig.from_dict({"dimension": 128})
     with pytest.raises(ValueError, match="unknown OETR preset"):
         OETR("large")
+
+
+def test_paper_preset_is_the_papers_network():
+    """The hyper-parameters the paper states (shared/paper/oetr-aaai22.tex) and, where it does not, the
+    official code's (width 256, 8 heads, 2 decoder layers)."""
+    paper = PRESETS["paper"]
+    model = OETR("paper")
+    # "three kernel operators in parallel on layer3 from ResNet50, with stride of 2 ... 4x4, 8x8, 16x16"
+    assert (paper.backbone, paper.backbone_width, paper.backbone_blocks) == ("resnet50", 64, (3, 4, 6))
+    assert model.backbone.out_channels == 1024 and paper.msf_kernels == (4, 8, 16)
+    assert model.stride == 32  # layer3 (stride 16) then the stride-2 MSF: "1216 (can be divided by 32)"
+    assert paper.long_side == 1200  # "resized to have their longer side being 1200"
+    assert len(model.encoder.self_layers) == len(model.encoder.cross_layers) == 4  # "interleaved by 4 times"
+    assert (paper.dim, paper.heads, paper.decoder_layers, sum(paper.msf_channels)) == (256, 8, 2, 512)
+
+
+def test_checkpoint_config_without_a_field_takes_the_paper_value(tmp_path):
+    """A checkpoint written before a config field existed loads with that field's ``paper`` value."""
+    torch.manual_seed(0)
+    small = OETR("small")
+    config = small.conf.to_dict()
+    del config["mlp_ratio"], config["downsample"]  # the paper's values (2, False) are small's too
+    torch.save({"oetr_config": config, "state_dict": small.state_dict()}, tmp_path / "old.ckpt")
+    assert OETR.from_checkpoint(tmp_path / "old.ckpt").conf == PRESETS["small"]
+    del config["long_side"]  # small's is 320: the paper's 1200 takes its place
+    torch.save({"oetr_config": config, "state_dict": small.state_dict()}, tmp_path / "older.ckpt")
+    assert OETR.from_checkpoint(tmp_path / "older.ckpt").conf.long_side == PRESETS["paper"].long_side == 1200
 
 
 def test_frozen_batchnorm_stays_in_eval_mode():

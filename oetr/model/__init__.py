@@ -1,6 +1,7 @@
 """The OETR network: ``OETR("paper")`` or ``OETR("small")``, ``OETR.from_checkpoint(path)``."""
 
 from .backbone import load_imagenet_weights
-from .oetr import OETR, PRESETS, OETRConfig
+from .config import PRESETS, OETRConfig
+from .oetr import OETR
 
 __all__ = ["OETR", "PRESETS", "OETRConfig", "load_imagenet_weights"]

@@ -34,6 +34,20 @@ def sine_positional_encoding(height: int, width: int, dim: int, device=None) -> 
     return torch.cat([x.sin(), x.cos(), y.sin(), y.cos()], dim=1)[None]
 
 
+def qkv_projections(dim: int) -> tuple[nn.Linear, nn.Linear, nn.Linear]:
+    """The bias-free ``dim -> dim`` query, key and value projections of one attention layer.
+
+    Returned rather than wrapped in a module: the layers hold them as ``q_proj``, ``k_proj`` and
+    ``v_proj``, the names (and the parameter order) of the shipped weights and of training checkpoints.
+    """
+    return nn.Linear(dim, dim, bias=False), nn.Linear(dim, dim, bias=False), nn.Linear(dim, dim, bias=False)
+
+
+def split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
+    """``[B, N, C]`` -> ``[B, N, heads, C / heads]``."""
+    return x.unflatten(-1, (heads, -1))
+
+
 def linear_attention(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -75,9 +89,7 @@ class AttentionLayer(nn.Module):
         self.heads = heads
         self.norm_x = nn.LayerNorm(dim)
         self.norm_source = nn.LayerNorm(dim)
-        self.q_proj = nn.Linear(dim, dim, bias=False)
-        self.k_proj = nn.Linear(dim, dim, bias=False)
-        self.v_proj = nn.Linear(dim, dim, bias=False)
+        self.q_proj, self.k_proj, self.v_proj = qkv_projections(dim)
         self.merge = nn.Linear(dim, dim, bias=False)
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(
@@ -98,9 +110,8 @@ class AttentionLayer(nn.Module):
         Returns the updated ``x``, ``[B, N, C]``.
         """
         src = self.norm_source(source) + pos_source
-        q = self.q_proj(self.norm_x(x) + pos_x).unflatten(-1, (self.heads, -1))
-        k = self.k_proj(src).unflatten(-1, (self.heads, -1))
-        v = self.v_proj(src).unflatten(-1, (self.heads, -1))
+        q = split_heads(self.q_proj(self.norm_x(x) + pos_x), self.heads)
+        k, v = split_heads(self.k_proj(src), self.heads), split_heads(self.v_proj(src), self.heads)
         message = linear_attention(q, k, v, mask_x, mask_source).flatten(-2)
         x = x + self.merge(message)
         return x + self.mlp(self.norm_mlp(x))

@@ -22,6 +22,10 @@ network sees them, so the result depends on the image content only, never on pad
 
 from __future__ import annotations
 
+import functools
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
 import torch
@@ -116,3 +120,13 @@ def _splat(target: np.ndarray, mine: np.ndarray, other: np.ndarray, other_size: 
     for c in range(EVIDENCE_CHANNELS):
         sums = np.bincount(flat, weights=values[c], minlength=h * w)
         target[c] = (sums / np.maximum(count, 1)).reshape(h, w)
+
+
+@functools.cache
+def evidence_thread() -> ThreadPoolExecutor:
+    """The one worker thread in which :class:`oetr.model.OETR` computes evidence beside its backbone."""
+    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="oetr-evidence")
+
+
+# A forked child (a data-loader worker) does not inherit the thread: it makes its own.
+os.register_at_fork(after_in_child=evidence_thread.cache_clear)

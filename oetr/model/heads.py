@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the usual name)
 from torch import nn
 
+from .attention import qkv_projections, split_heads
 from .padding import extent_mask, zero_outside
 
 
@@ -26,9 +27,7 @@ class CrossAttentionLayer(nn.Module):
         super().__init__()
         self.heads = heads
         self.norm = nn.LayerNorm(dim)
-        self.q_proj = nn.Linear(dim, dim, bias=False)
-        self.k_proj = nn.Linear(dim, dim, bias=False)
-        self.v_proj = nn.Linear(dim, dim, bias=False)
+        self.q_proj, self.k_proj, self.v_proj = qkv_projections(dim)
         self.merge = nn.Linear(dim, dim, bias=False)
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, mlp_ratio * dim), nn.ReLU(), nn.Linear(mlp_ratio * dim, dim))
@@ -38,9 +37,9 @@ class CrossAttentionLayer(nn.Module):
 
         Returns the updated query, ``[B, 1, C]``.
         """
-        q = self.q_proj(self.norm(query)).unflatten(-1, (self.heads, -1)).transpose(1, 2)  # [B, H, 1, D]
-        k = self.k_proj(memory + pos).unflatten(-1, (self.heads, -1)).transpose(1, 2)  # [B, H, N, D]
-        v = self.v_proj(memory).unflatten(-1, (self.heads, -1)).transpose(1, 2)
+        q = split_heads(self.q_proj(self.norm(query)), self.heads).transpose(1, 2)  # [B, H, 1, D]
+        k = split_heads(self.k_proj(memory + pos), self.heads).transpose(1, 2)  # [B, H, N, D]
+        v = split_heads(self.v_proj(memory), self.heads).transpose(1, 2)
         attn_mask = None if mask is None else mask[:, None, None, :]
         message = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask).transpose(1, 2).flatten(-2)
         query = query + self.merge(message)

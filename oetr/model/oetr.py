@@ -10,7 +10,8 @@ Given an image pair, one box per image around the region both images see. The ne
 Backbones: the paper's ResNet-50 to layer3 (stride 16, so the transformer works at stride 32), or a
 frozen pretrained stride-8 trunk (:mod:`oetr.model.trunks`: XFeat, EfficientNet-Lite0; transformer at
 stride 16, or 32 with ``downsample`` as in ``lite``). With ``evidence`` the stride-8 features also carry
-the verified correspondences of :mod:`oetr.model.evidence` (the ``lite`` preset).
+the verified correspondences of :mod:`oetr.model.evidence` (the ``lite`` preset). Configs and presets
+are in :mod:`oetr.model.config`, the checks on checkpoint contents in :mod:`oetr.model.checkpoint`.
 
 Example:
 
@@ -21,11 +22,6 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
-import functools
-import os
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -35,117 +31,14 @@ from torch import nn
 from .. import inference
 from .attention import CorrelationEncoder, sine_positional_encoding
 from .backbone import ResNetTrunk, load_imagenet_weights
-from .evidence import CELL, EVIDENCE_CHANNELS, MatchEvidence
+from .checkpoint import SHIPPED_WEIGHTS, checkpoint_config, load_weights
+from .config import PRESETS, RESNET, OETRConfig
+from .evidence import CELL, EVIDENCE_CHANNELS, MatchEvidence, evidence_thread
 from .heads import BoxHead, CenterHead, QueryDecoder, clip_to_image, sides_to_xyxy
+from .inputs import check_image, rgb_uint8
 from .msf import MultiScaleFeatures
-from .padding import extent_from_mask, extent_mask, strided_extent
-from .trunks import TRUNKS, unnormalize
-
-RESNET = "resnet50"
-SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "oetr-lite.pt"  # see weights/MODEL_CARD.md
-BACKBONES = (RESNET, *TRUNKS)
-
-
-@dataclass(frozen=True)
-class OETRConfig:
-    """Widths and depths of the network, and its inference resolution.
-
-    Attributes:
-        backbone: ``"resnet50"`` (a ResNet trunk to layer3 of the two sizes below), ``"xfeat"`` or
-            ``"efficientnet-lite0"`` (frozen pretrained stride-8 trunks, :mod:`oetr.model.trunks`).
-        evidence: add the correspondence evidence maps (:mod:`oetr.model.evidence`) to the
-            stride-8 features (a stride-8 backbone only).
-        downsample: project the backbone features with a stride-2 3x3 convolution (padding 1, and a
-            ReLU) instead of a 1x1 one: the transformer then works at 4x the backbone's stride, not 2x.
-        backbone_width: ResNet stem width (64 = ResNet-50; layer3 has ``16 * width`` channels).
-        backbone_blocks: bottleneck blocks in layer1..3 (ResNet-50: 3, 4, 6).
-        frozen_bn: BatchNorm always in eval mode (for ImageNet weights; see ``ResNetTrunk``).
-        dim: transformer width (the projection of the backbone features and everything after it).
-        msf_kernels, msf_channels: MSF kernel sizes (even) and their output channels.
-        heads: attention heads.
-        encoder_layers: (self, cross) attention pairs.
-        decoder_layers: query decoder layers.
-        mlp_ratio: hidden width of the transformer MLPs, in multiples of ``dim``.
-        head_groups: GroupNorm groups of the centre head.
-        long_side: long side in pixels that ``predict`` resizes images to.
-    """
-
-    backbone: str = RESNET
-    evidence: bool = False
-    downsample: bool = False
-    backbone_width: int = 64
-    backbone_blocks: tuple[int, int, int] = (3, 4, 6)
-    frozen_bn: bool = True
-    dim: int = 256
-    msf_kernels: tuple[int, ...] = (4, 8, 16)
-    msf_channels: tuple[int, ...] = (256, 128, 128)
-    heads: int = 8
-    encoder_layers: int = 4
-    decoder_layers: int = 2
-    mlp_ratio: int = 2
-    head_groups: int = 32
-    long_side: int = 1200
-
-    def to_dict(self) -> dict:
-        """A JSON-able dict (tuples as lists) that :meth:`from_dict` reads back."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> OETRConfig:
-        """Build from a (possibly partial) dict; missing fields take the ``paper`` defaults.
-
-        Raises:
-            ValueError: unknown fields.
-        """
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown OETR config fields {unknown}; known: {sorted(names)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-
-    def __post_init__(self):
-        if self.backbone not in BACKBONES:
-            raise ValueError(f"unknown backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
-        if self.evidence and self.backbone == RESNET:
-            raise ValueError("correspondence evidence needs a stride-8 backbone (xfeat or efficientnet-lite0)")
-
-
-PRESETS: dict[str, OETRConfig] = {
-    # The paper's network: ResNet-50 (ImageNet weights expected, hence frozen BatchNorm), 256-wide
-    # transformer, 4 (self, cross) pairs, 8 heads, 2 decoder layers; 1200 px long side (1216 padded).
-    "paper": OETRConfig(),
-    # A fast CPU network for tests and demos (~30 ms per 256 px pair on one core): ResNet width 16
-    # with one block per stage (trained from scratch, so BatchNorm learns), 64-wide transformer,
-    # 2 (self, cross) pairs, 4 heads, 1 decoder layer; 320 px long side.
-    "small": OETRConfig(
-        backbone_width=16,
-        backbone_blocks=(1, 1, 1),
-        frozen_bn=False,
-        dim=64,
-        msf_channels=(64, 32, 32),
-        heads=4,
-        encoder_layers=2,
-        decoder_layers=1,
-        head_groups=16,
-        long_side=320,
-    ),
-    # The shipped CPU model: frozen XFeat descriptors (stride 8) with verified SIFT correspondences
-    # (evidence maps), a stride-2 projection and MSF to stride 32, a 128-wide transformer of 3
-    # (self, cross) pairs, 4 heads, 2 decoder layers. Only the backbone is frozen.
-    "lite": OETRConfig(
-        backbone="xfeat",
-        evidence=True,
-        downsample=True,
-        dim=128,
-        msf_kernels=(2, 4, 8),
-        msf_channels=(64, 32, 32),
-        heads=4,
-        encoder_layers=3,
-        decoder_layers=2,
-        head_groups=16,
-        long_side=384,
-    ),
-}
+from .padding import extent_mask, strided_extent
+from .trunks import TRUNKS
 
 
 class OETR(nn.Module):
@@ -155,8 +48,6 @@ class OETR(nn.Module):
     Pixel convention: ``(0, 0)`` is the top-left corner of the top-left pixel; boxes are
     ``[x0, y0, x1, y1]``.
     """
-
-    default_conf = PRESETS["paper"]
 
     def __init__(self, conf: OETRConfig | str | dict = "paper"):
         super().__init__()
@@ -226,8 +117,8 @@ class OETR(nn.Module):
             (stride :attr:`stride`: 32 for the presets), 0 on padding.
         """
         b = image0.shape[0]
-        size0, extent0 = _check_image(image0, mask0, b, self.stride, "0")
-        size1, extent1 = _check_image(image1, mask1, b, self.stride, "1")
+        size0, extent0 = check_image(image0, mask0, b, self.stride, "0")
+        size1, extent1 = check_image(image1, mask1, b, self.stride, "1")
 
         evidence = None if evidence0 is None or evidence1 is None else (evidence0, evidence1)
         (f0, e0), (f1, e1) = self._features(image0, extent0, image1, extent1, evidence)  # [B, C, h, w], [B, 2]
@@ -268,8 +159,8 @@ class OETR(nn.Module):
             # OpenCV computes the evidence in a thread of its own while torch runs the backbone; the
             # thread gets numpy images only (torch's inference and autograd modes are per thread).
             shapes = [(-(-x.shape[-2] // CELL), -(-x.shape[-1] // CELL)) for x in (image0, image1)]
-            rgb = _rgb_uint8(image0, extent0), _rgb_uint8(image1, extent1)
-            pending = _evidence_thread().submit(self._evidence_arrays, *rgb, *shapes)
+            rgb = rgb_uint8(image0, extent0), rgb_uint8(image1, extent1)
+            pending = evidence_thread().submit(self._evidence_arrays, *rgb, *shapes)
         (x0, c0), (x1, c1) = self._backbone(image0, extent0), self._backbone(image1, extent1)
         if self.evidence is not None:
             if pending is not None:
@@ -296,7 +187,7 @@ class OETR(nn.Module):
 
     def _evidence_maps(self, image0, extent0, image1, extent1, shape0, shape1):
         """``[B, EVIDENCE_CHANNELS, h, w]`` evidence of each pair of the batch, from its valid pixels only."""
-        maps = self._evidence_arrays(_rgb_uint8(image0, extent0), _rgb_uint8(image1, extent1), shape0, shape1)
+        maps = self._evidence_arrays(rgb_uint8(image0, extent0), rgb_uint8(image1, extent1), shape0, shape1)
         return torch.from_numpy(maps[0]).to(image0), torch.from_numpy(maps[1]).to(image1)
 
     def _evidence_arrays(self, rgb0, rgb1, shape0, shape1) -> tuple[np.ndarray, np.ndarray]:
@@ -389,67 +280,12 @@ class OETR(nn.Module):
             oetr.inference.CheckpointError: a missing file, or one that is not an OETR checkpoint.
         """
         config, state = inference.read_checkpoint(path, map_location)
-        try:
-            model = cls(OETRConfig.from_dict(config))
-        except (TypeError, ValueError) as e:
-            raise inference.CheckpointError(path, f"bad 'oetr_config': {e}") from e
-        missing, unexpected = model.state_dict().keys() - state.keys(), state.keys() - model.state_dict().keys()
-        if missing or unexpected:
-            raise inference.CheckpointError(
-                path,
-                f"weights do not fit the config (missing {sorted(missing)[:3]}, unexpected {sorted(unexpected)[:3]})",
-            )
-        try:
-            model.load_state_dict(state)
-        except RuntimeError as e:  # shape mismatches
-            raise inference.CheckpointError(path, f"weights do not fit the config: {e}") from e
+        model = cls(checkpoint_config(path, config))
+        load_weights(model, state, path)
         return model.to(map_location).eval()
-
-
-@functools.cache
-def _evidence_thread() -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="oetr-evidence")
-
-
-# A forked child (a data-loader worker) does not inherit the thread: it makes its own.
-os.register_at_fork(after_in_child=_evidence_thread.cache_clear)
 
 
 def _layout_probe(module: nn.Module) -> torch.Tensor:
     """The weight of the first convolution in ``module`` whose memory format is observable (more than one
     input channel per group and a kernel wider than 1x1: other weights are contiguous in both layouts)."""
     return next(m.weight for m in module.modules() if isinstance(m, nn.Conv2d) and min(m.weight.shape[1:]) > 1)
-
-
-def _rgb_uint8(image: torch.Tensor, extent: torch.Tensor | None) -> list[np.ndarray]:
-    """The valid pixels of each ImageNet-normalised ``[B, 3, H, W]`` image as ``(h, w, 3)`` uint8 RGB:
-    the pixels the network was given, recovered exactly (the normalisation's error is far below 0.5)."""
-    rgb = unnormalize(image.detach().float()).mul(255).round().clamp(0, 255).to(torch.uint8)
-    rgb = rgb.permute(0, 2, 3, 1).cpu().numpy()
-    h, w = image.shape[-2:]
-    sizes = [(h, w)] * len(rgb) if extent is None else [tuple(int(v) for v in e) for e in extent]
-    return [np.ascontiguousarray(x[:eh, :ew]) for x, (eh, ew) in zip(rgb, sizes, strict=True)]
-
-
-def _check_image(image, mask, batch: int, stride: int, name: str):
-    """Validate one network input; returns its ``[B, 2]`` size ``(W, H)`` and extent (``None`` if unpadded)."""
-    if not isinstance(image, torch.Tensor) or image.ndim != 4 or image.shape[1] != 3:
-        shape = tuple(image.shape) if isinstance(image, torch.Tensor) else type(image).__name__
-        raise ValueError(f"image{name} must be a [B, 3, H, W] tensor, got {shape}")
-    if not image.is_floating_point():
-        raise TypeError(f"image{name} must be a normalised floating-point tensor, got {image.dtype}")
-    if image.shape[0] != batch:
-        raise ValueError(f"image0 and image1 have different batch sizes ({batch} and {image.shape[0]})")
-    h, w = image.shape[-2:]
-    if min(h, w) < stride:
-        raise ValueError(f"image{name} is {w}x{h}: both sides must be at least {stride} px (the network stride)")
-    if mask is None:
-        return image.new_tensor([[w, h]], dtype=torch.float32).repeat(batch, 1), None
-    if mask.shape != (batch, h, w) or mask.dtype != torch.bool:
-        got = f"{mask.dtype} {tuple(mask.shape)}"
-        raise ValueError(f"mask{name} must be a [B, H, W] = {[batch, h, w]} bool tensor, got {got}")
-    extent = extent_from_mask(mask)
-    if extent.min() < stride:
-        raise ValueError(f"mask{name}: every image must be at least {stride} px on each side")
-    size = extent.flip(-1).float()
-    return size, None if bool((extent == extent.new_tensor([h, w])).all()) else extent

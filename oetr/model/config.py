@@ -1,0 +1,116 @@
+"""The OETR network's configuration: :class:`OETRConfig` and the named presets ``paper``, ``small``, ``lite``.
+
+A config is all a checkpoint needs besides the weights (:meth:`OETRConfig.to_dict` is stored in it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from .trunks import TRUNKS
+
+RESNET = "resnet50"
+BACKBONES = (RESNET, *TRUNKS)
+
+
+@dataclass(frozen=True)
+class OETRConfig:
+    """Widths and depths of the network, and its inference resolution.
+
+    Attributes:
+        backbone: ``"resnet50"`` (a ResNet trunk to layer3 of the two sizes below), ``"xfeat"`` or
+            ``"efficientnet-lite0"`` (frozen pretrained stride-8 trunks, :mod:`oetr.model.trunks`).
+        evidence: add the correspondence evidence maps (:mod:`oetr.model.evidence`) to the
+            stride-8 features (a stride-8 backbone only).
+        downsample: project the backbone features with a stride-2 3x3 convolution (padding 1, and a
+            ReLU) instead of a 1x1 one: the transformer then works at 4x the backbone's stride, not 2x.
+        backbone_width: ResNet stem width (64 = ResNet-50; layer3 has ``16 * width`` channels).
+        backbone_blocks: bottleneck blocks in layer1..3 (ResNet-50: 3, 4, 6).
+        frozen_bn: BatchNorm always in eval mode (for ImageNet weights; see ``ResNetTrunk``).
+        dim: transformer width (the projection of the backbone features and everything after it).
+        msf_kernels, msf_channels: MSF kernel sizes (even) and their output channels.
+        heads: attention heads.
+        encoder_layers: (self, cross) attention pairs.
+        decoder_layers: query decoder layers.
+        mlp_ratio: hidden width of the transformer MLPs, in multiples of ``dim``.
+        head_groups: GroupNorm groups of the centre head.
+        long_side: long side in pixels that ``predict`` resizes images to.
+    """
+
+    backbone: str = RESNET
+    evidence: bool = False
+    downsample: bool = False
+    backbone_width: int = 64
+    backbone_blocks: tuple[int, int, int] = (3, 4, 6)
+    frozen_bn: bool = True
+    dim: int = 256
+    msf_kernels: tuple[int, ...] = (4, 8, 16)
+    msf_channels: tuple[int, ...] = (256, 128, 128)
+    heads: int = 8
+    encoder_layers: int = 4
+    decoder_layers: int = 2
+    mlp_ratio: int = 2
+    head_groups: int = 32
+    long_side: int = 1200
+
+    def to_dict(self) -> dict:
+        """A JSON-able dict (tuples as lists) that :meth:`from_dict` reads back."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> OETRConfig:
+        """Build from a (possibly partial) dict; missing fields take the ``paper`` defaults.
+
+        Raises:
+            ValueError: unknown fields.
+        """
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown OETR config fields {unknown}; known: {sorted(names)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+    def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
+        if self.evidence and self.backbone == RESNET:
+            raise ValueError("correspondence evidence needs a stride-8 backbone (xfeat or efficientnet-lite0)")
+
+
+PRESETS: dict[str, OETRConfig] = {
+    # The paper's network: ResNet-50 (ImageNet weights expected, hence frozen BatchNorm), 256-wide
+    # transformer, 4 (self, cross) pairs, 8 heads, 2 decoder layers; 1200 px long side (1216 padded).
+    "paper": OETRConfig(),
+    # A fast CPU network for tests and demos (~30 ms per 256 px pair on one core): ResNet width 16
+    # with one block per stage (trained from scratch, so BatchNorm learns), 64-wide transformer,
+    # 2 (self, cross) pairs, 4 heads, 1 decoder layer; 320 px long side.
+    "small": OETRConfig(
+        backbone_width=16,
+        backbone_blocks=(1, 1, 1),
+        frozen_bn=False,
+        dim=64,
+        msf_channels=(64, 32, 32),
+        heads=4,
+        encoder_layers=2,
+        decoder_layers=1,
+        head_groups=16,
+        long_side=320,
+    ),
+    # The shipped CPU model: frozen XFeat descriptors (stride 8) with verified SIFT correspondences
+    # (evidence maps), a stride-2 projection and MSF to stride 32, a 128-wide transformer of 3
+    # (self, cross) pairs, 4 heads, 2 decoder layers. Only the backbone is frozen.
+    "lite": OETRConfig(
+        backbone="xfeat",
+        evidence=True,
+        downsample=True,
+        dim=128,
+        msf_kernels=(2, 4, 8),
+        msf_channels=(64, 32, 32),
+        heads=4,
+        encoder_layers=3,
+        decoder_layers=2,
+        head_groups=16,
+        long_side=384,
+    ),
+}
