@@ -27,23 +27,19 @@ import itertools
 import json
 import logging
 import os
-import sys
 import time
 from pathlib import Path
 
-# bench/datagen.py, beside this script, would shadow the datagen package: keep this folder off the path.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+import cv2
+import numpy as np
+import torch
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from datagen.synth.photos import photo_files  # noqa: E402
-from oetr.boxes import box_metrics  # noqa: E402
-from oetr.homography import from_centre_convention, homography_boxes, to_centre_convention  # noqa: E402
-from oetr.matches_overlap import MatchesOverlap  # noqa: E402
-from oetr.model import OETR  # noqa: E402
-from oetr.visibility import depth_overlap  # noqa: E402
+from datagen.synth.photos import photo_files
+from oetr.boxes import box_metrics
+from oetr.homography import from_centre_convention, homography_boxes, to_centre_convention
+from oetr.matches_overlap import MatchesOverlap
+from oetr.model import OETR
+from oetr.visibility import depth_overlap
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 SEVEN_SCENES_RGB_K = np.array([[525.0, 0, 320], [0, 525.0, 240], [0, 0, 1]])

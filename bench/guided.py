@@ -24,7 +24,6 @@ import itertools
 import logging
 import multiprocessing as mp
 import os
-import sys
 import tempfile
 import time
 from contextlib import contextmanager
@@ -32,19 +31,16 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-# bench/datagen.py, beside this script, would shadow the datagen package: keep this folder off the path.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from datagen.overlap import PairScorer  # noqa: E402
-from datagen.sources import open_source  # noqa: E402
-from oetr.boxes import scale_ratio  # noqa: E402
-from oetr.evaluate import EvaluationSettings  # noqa: E402
-from oetr.guided import match_pair  # noqa: E402
-from oetr.matchers import make_matcher  # noqa: E402
-from oetr.metrics import evaluate_pair  # noqa: E402
-from oetr.model import OETR  # noqa: E402
+from datagen.overlap import PairScorer
+from datagen.sources import open_source
+from oetr.boxes import scale_ratio
+from oetr.evaluate import EvaluationSettings
+from oetr.guided import match_pair
+from oetr.matchers import make_matcher
+from oetr.metrics import evaluate_pair
+from oetr.model import OETR
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 

@@ -14,21 +14,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-# bench/datagen.py is named like the package: keep this folder off the import path.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+import torch
+import yaml
 
-import torch  # noqa: E402
-import yaml  # noqa: E402
-
-from datagen.build import BuildConfig, run_build  # noqa: E402
-from datagen.sources.synthetic import SynthConfig, write_synthetic  # noqa: E402
-from training.data import Augmentation, ShardDataModule  # noqa: E402
-from training.module import OETRModule  # noqa: E402
+from datagen.build import BuildConfig, run_build
+from datagen.sources.synthetic import SynthConfig, write_synthetic
+from training.data import Augmentation, ShardDataModule
+from training.module import OETRModule
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "tiny-cpu.yaml"
 

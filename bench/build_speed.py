@@ -5,28 +5,24 @@ reproject every valid pixel at full resolution, in both directions. Both sides h
 visibility test, so the box IoU between them measures what the sampling grid costs in accuracy.
 Then a full scene build, with the time per stage (reading depth, scoring, images, writing).
 
-    python bench/datagen.py [--long-side 960] [--views 10] [--pairs 30]
+    python bench/build_speed.py [--long-side 960] [--views 10] [--pairs 30]
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-# This script is named like the package it measures: keep its own folder off the import path.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from datagen.build import BuildConfig, run_build  # noqa: E402
-from datagen.overlap import PairScorer, dense_overlap  # noqa: E402
-from datagen.sources import open_source  # noqa: E402
-from datagen.sources.synthetic import SynthConfig, write_synthetic  # noqa: E402
-from oetr.boxes import box_iou  # noqa: E402
-from oetr.visibility import sample_depth  # noqa: E402
+from datagen.build import BuildConfig, run_build
+from datagen.overlap import PairScorer, dense_overlap
+from datagen.sources import open_source
+from datagen.sources.synthetic import SynthConfig, write_synthetic
+from oetr.boxes import box_iou
+from oetr.visibility import sample_depth
 
 
 def naive_scores(views, pairs, rel_tol):
