@@ -14,16 +14,16 @@ of the shared points.
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 
+from datagen.cache import ByteLRU
 from datagen.errors import BadInputError
 from datagen.scene import View
 from datagen.timing import StageTimer
 from oetr.geometry import relative_pose
-from oetr.visibility import DepthSamples, sample_depth, tight_box, visible_in
+from oetr.visibility import DepthSamples, sample_depth, samples_overlap
 
 DEFAULT_GRID_SAMPLES = 200  # samples along the long side when the stride is automatic
 
@@ -62,21 +62,15 @@ def dense_overlap(
     region0=None,
     region1=None,
 ) -> Overlap:
-    """Overlap of a pair from dense depth, in both directions (see the module docstring).
+    """Overlap of a pair from dense depth, in both directions (see the module docstring): the views'
+    :func:`oetr.visibility.samples_overlap`, with their intrinsics and relative pose.
 
     ``region0``/``region1`` (xyxy, depth pixels) restrict each view to a crop; the samples must
     then have been made with the same region.
     """
     T01 = relative_pose(view0.cam_from_world, view1.cam_from_world)
-    keep0 = visible_in(samples0, T01, view1.K, depth1, rel_tol, region1)
-    keep1 = visible_in(samples1, np.linalg.inv(T01), view0.K, depth0, rel_tol, region0)
-    return Overlap(
-        float(keep0.mean()) if samples0.count else 0.0,
-        float(keep1.mean()) if samples1.count else 0.0,
-        tight_box(samples0.cells, keep0),
-        tight_box(samples1.cells, keep1),
-        "dense",
-    )
+    result = samples_overlap(samples0, samples1, depth0, view0.K, depth1, view1.K, T01, rel_tol, region0, region1)
+    return Overlap(*result, "dense")
 
 
 def sparse_overlap(view0: View, view1: View) -> Overlap:
@@ -107,6 +101,9 @@ class PairScorer:
         views: the scene's views.
         stride: grid stride in pixels, or ``None`` for :func:`auto_stride` per view.
         rel_tol: relative depth tolerance.
+        cache_bytes: budget of the depth cache (:class:`datagen.cache.ByteLRU`; the two maps of the
+            pair being scored stay whatever their size).
+        timer: where the seconds of reading and scoring are added (a new one by default).
     """
 
     def __init__(
@@ -120,9 +117,8 @@ class PairScorer:
         self.views = views
         self.stride = stride
         self.rel_tol = rel_tol
-        self.cache_bytes = cache_bytes
         self.timer = timer or StageTimer()
-        self._depths: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._depths: ByteLRU[np.ndarray] = ByteLRU(cache_bytes, size_of=lambda depth: depth.nbytes)
         self._samples: dict[int, DepthSamples] = {}
         self._bad: dict[int, BadInputError] = {}
 
@@ -136,21 +132,18 @@ class PairScorer:
         return self.stride or auto_stride(view.width, view.height)
 
     def depth(self, i: int) -> np.ndarray:
+        """``(H, W)`` depth map of view ``i``, read at most once while it stays in the cache."""
         if i in self._bad:
             raise self._bad[i]
-        if i in self._depths:
-            self._depths.move_to_end(i)
-            return self._depths[i]
+        return self._depths.get_or_compute(i, lambda: self._read_depth(i))
+
+    def _read_depth(self, i: int) -> np.ndarray:
         try:
             with self.timer("read_depth"):
-                depth = self.views[i].load_depth()
+                return self.views[i].load_depth()
         except BadInputError as e:
             self._bad[i] = e
             raise
-        self._depths[i] = depth
-        while sum(d.nbytes for d in self._depths.values()) > self.cache_bytes and len(self._depths) > 2:
-            self._depths.popitem(last=False)
-        return depth
 
     def samples(self, i: int) -> DepthSamples:
         if i not in self._samples:

@@ -166,6 +166,42 @@ def tight_box(cells: np.ndarray, keep: np.ndarray) -> np.ndarray | None:
     return np.array([kept[:, 0].min(), kept[:, 1].min(), kept[:, 2].max(), kept[:, 3].max()])
 
 
+def samples_overlap(
+    samples0: DepthSamples,
+    samples1: DepthSamples,
+    depth0: np.ndarray,
+    K0: np.ndarray,
+    depth1: np.ndarray,
+    K1: np.ndarray,
+    T_0to1: np.ndarray,
+    rel_tol: float,
+    region0=None,
+    region1=None,
+) -> tuple[float, float, np.ndarray | None, np.ndarray | None]:
+    """Overlap of two views in both directions, from samples made beforehand: the one implementation of
+    the ground truth (:func:`depth_overlap` samples and calls it; ``datagen`` calls it with cached samples).
+
+    Args:
+        samples0, samples1: :func:`sample_depth` of ``depth0`` and ``depth1`` (with ``region0`` / ``region1``).
+        depth0, depth1: ``(H_k, W_k)`` z-depth, 0 = invalid; K0, K1: their ``(3, 3)`` intrinsics.
+        T_0to1: ``(4, 4)`` camera-0 -> camera-1 transform.
+        rel_tol: relative depth tolerance.
+        region0, region1: xyxy regions (depth pixels) the views are restricted to (crops), or ``None``.
+    Returns:
+        ``(overlap0, overlap1, box0, box1)``: shares of each view's valid samples visible in the
+        other (0 for a view without samples), and ``(4,)`` float64 xyxy boxes in depth pixels
+        (``None`` when nothing is visible).
+    """
+    keep0 = visible_in(samples0, T_0to1, K1, depth1, rel_tol, region1)
+    keep1 = visible_in(samples1, np.linalg.inv(T_0to1), K0, depth0, rel_tol, region0)
+    return (
+        float(keep0.mean()) if samples0.count else 0.0,
+        float(keep1.mean()) if samples1.count else 0.0,
+        tight_box(samples0.cells, keep0),
+        tight_box(samples1.cells, keep1),
+    )
+
+
 def depth_overlap(
     depth0: np.ndarray,
     K0: np.ndarray,
@@ -177,23 +213,8 @@ def depth_overlap(
     region0=None,
     region1=None,
 ):
-    """Overlap of two views from their z-depth maps, in both directions.
-
-    Args:
-        depth0, depth1: ``(H_k, W_k)`` z-depth, 0 = invalid; K0, K1: their ``(3, 3)`` intrinsics.
-        T_0to1: ``(4, 4)`` camera-0 -> camera-1 transform.
-        region0, region1: xyxy regions (depth pixels) the views are restricted to (crops).
-    Returns:
-        ``(overlap0, overlap1, box0, box1)``: shares of each view's valid samples visible in the
-        other, and xyxy boxes in depth pixels (``None`` when nothing is visible).
-    """
+    """Overlap of two views from their z-depth maps, in both directions: :func:`samples_overlap` on
+    the views' samples at ``stride`` (arguments and result as there)."""
     samples0 = sample_depth(depth0, K0, stride, region0)
     samples1 = sample_depth(depth1, K1, stride, region1)
-    keep0 = visible_in(samples0, T_0to1, K1, depth1, rel_tol, region1)
-    keep1 = visible_in(samples1, np.linalg.inv(T_0to1), K0, depth0, rel_tol, region0)
-    return (
-        float(keep0.mean()) if samples0.count else 0.0,
-        float(keep1.mean()) if samples1.count else 0.0,
-        tight_box(samples0.cells, keep0),
-        tight_box(samples1.cells, keep1),
-    )
+    return samples_overlap(samples0, samples1, depth0, K0, depth1, K1, T_0to1, rel_tol, region0, region1)
