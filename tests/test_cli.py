@@ -46,35 +46,31 @@ def test_synth_then_inspect(tmp_path, capsys):
 
 
 def test_synth_with_photo_textures(tmp_path):
-    photos = tmp_path / "photos"
-    photos.mkdir()
-    rng = np.random.default_rng(0)
+    """Green photos (and an unreadable file, skipped): the surfaces of the rendered views are green,
+    those of a run without ``--textures`` are not."""
     import cv2
 
+    photos = tmp_path / "photos"
+    photos.mkdir()
     for i in range(3):
-        cv2.imwrite(str(photos / f"{i}.jpg"), rng.integers(0, 255, (60, 80, 3), dtype=np.uint8))
+        photo = np.zeros((60, 80, 3), np.uint8)
+        photo[..., 1] = 200 + 20 * i  # BGR: green only
+        photo[::7, :, 1] = 90  # some structure
+        cv2.imwrite(str(photos / f"{i}.jpg"), photo)
     (photos / "broken.jpg").write_bytes(b"nope")
-    out = tmp_path / "syn"
-    assert (
-        main(
-            [
-                "-q",
-                "synth",
-                "--out",
-                str(out),
-                "--scenes",
-                "1",
-                "--views",
-                "2",
-                "--long-side",
-                "64",
-                "--textures",
-                str(photos),
-            ]
-        )
-        == 0
-    )
-    assert len(list((out / "Undistorted_SfM" / "synth000" / "images").glob("*.jpg"))) == 2
+
+    def green_share(textures: list[str]) -> list[float]:
+        out = tmp_path / ("textured" if textures else "procedural")
+        args = ["-q", "synth", "--out", str(out), "--scenes", "1", "--views", "2", "--long-side", "64", *textures]
+        assert main(args) == 0
+        images = sorted((out / "Undistorted_SfM" / "synth000" / "images").glob("*.jpg"))
+        assert len(images) == 2
+        rgb = [read_image(path).astype(int) for path in images]
+        return [float((x[..., 1] > 2 * np.maximum(x[..., 0], x[..., 2]) + 10).mean()) for x in rgb]
+
+    # Observed: 0.96 and 1.0 of the pixels green with the photos, none without.
+    assert min(green_share(["--textures", str(photos)])) > 0.8
+    assert max(green_share([])) < 0.2
 
 
 def test_inspect_counts_bad_scenes_and_views(synthetic_root, tmp_path, capsys):

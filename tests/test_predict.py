@@ -14,6 +14,7 @@ import pytest
 import torch
 from overlap_pairs import overlap_pair, texture
 
+from oetr import inference
 from oetr.cli import main
 from oetr.inference import CheckpointError
 from oetr.model import OETR
@@ -38,12 +39,42 @@ def checkpoint(tmp_path, model):
     return path
 
 
-def test_predict_gives_boxes_inside_the_original_images(model, pair):
-    boxes = model.predict(pair.image0, pair.image1)
-    for box, image in ((boxes["box0"], pair.image0), (boxes["box1"], pair.image1)):
-        h, w = image.shape[:2]
-        assert box.shape == (4,) and box.dtype == np.float64
-        assert 0 <= box[0] <= box[2] <= w and 0 <= box[1] <= box[3] <= h
+@pytest.mark.parametrize(
+    ("size", "long_side"),
+    [((300, 200), 320), ((150, 260), 320), ((333, 101), 320), ((97, 64), 320), ((640, 480), 97)],
+)
+def test_predict_maps_network_boxes_to_original_pixels(model, monkeypatch, size, long_side):
+    """A network that answers fixed fractions of the input it is given: ``predict`` must return the
+    same fractions of the original image, whatever the resizing (down, up, with each side rounded to
+    whole pixels, so sx != sy), and clip what lies outside the image to its border."""
+    fractions = {"box0": [0.125, 0.25, 0.75, 0.875], "box1": [-0.5, 0.1, 0.6, 1.5]}
+
+    def forward(image0, image1, mask0=None, mask1=None, swapped=True):
+        out = {}
+        for key, image in (("box0", image0), ("box1", image1)):
+            h, w = image.shape[-2:]
+            out[key] = torch.tensor([fractions[key]], dtype=torch.float64) * torch.tensor([w, h, w, h])
+        return out
+
+    monkeypatch.setattr(model, "forward", forward)
+    w, h = size
+    image = np.zeros((h, w, 3), np.uint8)
+    boxes = model.predict(image, image, long_side=long_side)
+    scale = np.array([w, h, w, h], np.float64)
+    np.testing.assert_allclose(boxes["box0"], np.array(fractions["box0"]) * scale, rtol=1e-12)
+    np.testing.assert_allclose(boxes["box1"], [0.0, 0.1 * h, 0.6 * w, h], rtol=1e-12)  # clipped at 0 and H
+    assert boxes["box0"].dtype == boxes["box1"].dtype == np.float64
+
+
+def test_padded_input_maps_boxes_back_from_its_image_pixels():
+    """Padding (bottom and right) moves no pixel: fractions of the unpadded extent, not of the padded
+    tensor, are fractions of the original image."""
+    prepared = inference.prepare_image(np.zeros((101, 333, 3), np.uint8), 320, 32, pad=True)
+    assert prepared.tensor.shape == (3, 128, 320) and prepared.mask is not None
+    rows, cols = prepared.mask.any(1).sum().item(), prepared.mask.any(0).sum().item()
+    assert (cols, rows) == (320, 97)
+    box = np.array([0.25 * cols, 0.5 * rows, 0.75 * cols, 1.0 * rows])
+    np.testing.assert_allclose(prepared.to_original(box), [0.25 * 333, 0.5 * 101, 0.75 * 333, 101], rtol=1e-12)
 
 
 def test_predict_resizes_and_maps_boxes_back(model, monkeypatch):

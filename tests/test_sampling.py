@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from datagen.sampling import balanced_sample, overlap_edges, scene_rng
-from datagen.splits import IMC2021_TEST, assign_splits, default_val_scenes
+from datagen.splits import assign_splits, default_val_scenes
+
+# glue-factory's clean lists, as the design notes give them.
+GLUE_FACTORY_TEST = "0008 0019 0021 0024 0025 0032 0063 1589"
+GLUE_FACTORY_DROPPED = (
+    "0000 0002 0011 0020 0033 0050 0092 0103 0105 0121 0133 0143 0168 0176 0177 0178 0209 0229 0265 "
+    "0349 0366 0412 0430 0443 0474 0494 0860 1001 4541 5014 5015 5016"
+)
 
 
 def test_balanced_sample_water_fills_sparse_bins():
@@ -53,8 +60,19 @@ def test_splits():
         assign_splits(scenes, "imc2021", ["0008"])
     with pytest.raises(ValueError, match="unknown exclusion"):
         assign_splits(scenes, "imc2030", [])
-    assert set(IMC2021_TEST) == {"0008", "0019", "0021", "0024", "0025", "0032", "0063", "1589"}
     assert default_val_scenes("synthetic", ["synth000", "synth001"]) == ["synth001"]
+
+
+def test_imc2021_exclusion_drops_glue_factorys_test_and_dropped_scenes():
+    """Every MegaDepth scene that overlaps IMC2021 / PhotoTourism (glue-factory's lists, as in the design
+    notes) is excluded, under its own id or a LoFTR scene_info name; the scenes around them are not."""
+    test, dropped = GLUE_FACTORY_TEST.split(), GLUE_FACTORY_DROPPED.split()
+    kept = ["0001", "0015", "0022", "0100", "1590", "5017"]
+    scenes = test + dropped + [f"{s}_0.1_0.3" for s in test] + kept
+    splits = assign_splits(scenes, "imc2021", default_val_scenes("megadepth", scenes))
+    assert sorted(s for s, split in splits.items() if split == "excluded") == sorted(scenes[: -len(kept)])
+    assert [splits[s] for s in kept] == ["train", "val", "val", "train", "train", "train"]
+    assert set(assign_splits(scenes, "none", [kept[1]]).values()) == {"train", "val"}  # nothing excluded
 
 
 def test_splits_match_loftr_scene_info_names():

@@ -415,7 +415,21 @@ def test_validation_matches_pairs_plain_and_guided(shards):
         pred = module(batch)
     module._match_pairs(batch, pred, batch["valid"].bool())
     assert len(module._pose_errors["plain"]) == len(module._pose_errors["guided"]) == 3
-    assert all(e >= 0 for e in module._pose_errors["plain"])
+    errors = {mode: np.array(e) for mode, e in module._pose_errors.items()}
+    for e in errors.values():  # degrees, or inf where no pose could be estimated
+        assert ((e >= 0) & (e <= 180) | np.isinf(e)).all(), e
+    good = errors["plain"] < 30
+    assert good.any(), errors["plain"]  # observed: one of the three pairs at 13.6 degrees at 160 px
+    # Measured against the batch's ground truth: against a pose turned 30 degrees further, the rotation
+    # error of the same estimate is at least 30 - e (triangle inequality), and so is the pose error.
+    turn = np.eye(4)
+    turn[:3, :3] = cv2.Rodrigues(np.array([0.0, np.deg2rad(30.0), 0.0]))[0]
+    turned = {**batch, "T_0to1": torch.as_tensor(turn, dtype=batch["T_0to1"].dtype) @ batch["T_0to1"]}
+    module._pose_errors = {"plain": [], "guided": []}
+    module._match_pairs(turned, pred, batch["valid"].bool())
+    wrong = np.array(module._pose_errors["plain"])
+    assert (wrong[good] >= 30 - errors["plain"][good] - 1e-6).all(), (errors["plain"], wrong)
+    assert (wrong[good] != errors["plain"][good]).all()  # an error blind to the ground truth fails here
 
 
 def test_loader_evidence_is_what_the_network_computes_itself(shards):
