@@ -180,18 +180,19 @@ def shard_pairs(build: Path, count: int) -> list[dict]:
         return []
     import webdataset as wds
 
-    from training.data import BadSampleError, decode_sample, expand_shards
+    from oetr.shard_reader import BadSampleError, decode_sample, resolve_shards
 
-    samples = list(wds.WebDataset(expand_shards(str(build), "val"), shardshuffle=False, empty_check=False))
+    urls = resolve_shards(str(build), "val").urls
+    samples = list(wds.WebDataset(urls, shardshuffle=False, empty_check=False))
     picks = np.unique(np.linspace(0, len(samples) - 1, min(count, len(samples))).round().astype(int))
     pairs = []
     for i in picks:
         try:
-            decoded = decode_sample(samples[i])
+            decoded = decode_sample(samples[i], depth=False)
         except BadSampleError:
             continue
-        record = decoded["record"]
-        pairs.append({"key": record.key, "image0": decoded["images"][0], "image1": decoded["images"][1],
+        record = decoded.record
+        pairs.append({"key": record.key, "image0": decoded.images[0], "image1": decoded.images[1],
                       "gt0": np.array(record.box0), "gt1": np.array(record.box1)})  # fmt: skip
     return pairs
 

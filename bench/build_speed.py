@@ -30,7 +30,7 @@ def naive_scores(views, pairs, rel_tol):
     out = []
     for i, j in pairs:
         d0, d1 = views[i].load_depth(), views[j].load_depth()
-        s0, s1 = sample_depth(d0, views[i].K, 1), sample_depth(d1, views[j].K, 1)
+        s0, s1 = sample_depth(d0, views[i].camera.K, 1), sample_depth(d1, views[j].camera.K, 1)
         out.append(dense_overlap(views[i], views[j], s0, s1, d0, d1, rel_tol))
     return out
 
@@ -70,7 +70,7 @@ def main() -> None:
                 if box_a is not None and box_b is not None:
                     ious.append(float(box_iou(box_a, box_b)))
             gaps += [abs(a.overlap0 - b.overlap0), abs(a.overlap1 - b.overlap1)]
-        w, h = scene.views[0].size
+        w, h = scene.views[0].camera.size
         print(f"\npair scoring, {len(pairs)} pairs, images ~{w}x{h}, stride {scorer.stride_of(0)} (ours) vs 1 (naive)")
         print(f"  naive per-pair full resolution: {t_naive:8.3f} s  ({1000 * t_naive / len(pairs):7.1f} ms/pair)")
         print(f"  ours (grid, cached depth):      {t_ours:8.3f} s  ({1000 * t_ours / len(pairs):7.1f} ms/pair)")

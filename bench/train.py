@@ -23,7 +23,8 @@ import yaml
 
 from datagen.build import BuildConfig, run_build
 from datagen.sources.synthetic import SynthConfig, write_synthetic
-from training.data import Augmentation, ShardDataModule
+from training.augment import Augmentation
+from training.data import ShardDataModule
 from training.module import OETRModule
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "tiny-cpu.yaml"

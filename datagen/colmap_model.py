@@ -16,6 +16,7 @@ import pycolmap
 from datagen.errors import BadInputError, SkipCounter
 from datagen.io import IMAGE_SUFFIXES
 from datagen.scene import View
+from oetr.cameras import Camera, Pose
 
 DepthLookup = Callable[[str], "tuple[Path, str] | None"]
 
@@ -91,15 +92,16 @@ def write_model(out_dir: Path, cameras, images, points) -> None:
     """Write a binary model.
 
     Args:
-        cameras: list of ``(K (3, 3), width, height)``, one per image (camera id = index + 1).
-        images: list of ``(name, cam_from_world (4, 4), keypoints (N, 2))``; image id = index + 1.
+        cameras: one :class:`~oetr.cameras.Camera` per image (camera id = index + 1).
+        images: list of ``(name, cam_from_world (Pose), keypoints (N, 2))``; image id = index + 1.
         points: list of ``(xyz (3,), [(image_index, keypoint_index), ...])``.
     """
     rec = pycolmap.Reconstruction()
-    for i, (K, width, height) in enumerate(cameras):
+    for i, camera in enumerate(cameras):
+        K = camera.K
         params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
         rec.add_camera_with_trivial_rig(
-            pycolmap.Camera(model="PINHOLE", width=width, height=height, params=params, camera_id=i + 1)
+            pycolmap.Camera(model="PINHOLE", width=camera.width, height=camera.height, params=params, camera_id=i + 1)
         )
     for i, (name, T, keypoints) in enumerate(images):
         image = pycolmap.Image(
@@ -108,7 +110,7 @@ def write_model(out_dir: Path, cameras, images, points) -> None:
             image_id=i + 1,
             points2D=[pycolmap.Point2D(np.asarray(xy, float)) for xy in keypoints],
         )
-        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3])
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(T.R), T.t)
         rec.add_image_with_trivial_frame(image, pose)
     for xyz, observations in points:
         track = pycolmap.Track()
@@ -149,10 +151,8 @@ def views_from_model(
             View(
                 name=image.name,
                 image_path=path,
-                K=pinhole_K(camera, model_dir),
-                cam_from_world=np.vstack([image.cam_from_world().matrix(), [0, 0, 0, 1]]),  # 3x4 -> 4x4
-                width=int(camera.width),
-                height=int(camera.height),
+                camera=Camera(pinhole_K(camera, model_dir), int(camera.width), int(camera.height)),
+                cam_from_world=Pose(np.vstack([image.cam_from_world().matrix(), [0, 0, 0, 1]])),  # 3x4 -> 4x4
                 depth_path=depth[0] if depth else None,
                 depth_format=depth[1] if depth else None,
                 keypoints=np.array([xy for xy, _ in observed], dtype=np.float64).reshape(-1, 2),

@@ -69,13 +69,15 @@ def frustum_candidates(scene: Scene, skips: SkipCounter) -> Candidates:
         except BadInputError as e:
             skips.skip(e)
             continue
-        stride = max(1, max(view.width, view.height) // FRUSTUM_SAMPLES)
-        points = sample_depth(depth, view.K, stride).points.astype(np.float64)
-        world[i] = (points - view.t) @ view.R  # x_world = R^T (x_cam - t), row-vector form
-    R = np.stack([v.R for v in scene.views])
-    t = np.stack([v.t for v in scene.views])
-    K = np.stack([v.K for v in scene.views])
-    size = np.array([v.size for v in scene.views], np.float64)
+        stride = max(1, max(view.camera.size) // FRUSTUM_SAMPLES)
+        points = sample_depth(depth, view.camera.K, stride).points.astype(np.float64)
+        pose = view.cam_from_world
+        world[i] = (points - pose.t) @ pose.R  # x_world = R^T (x_cam - t), row-vector form
+    # Every view at once (one matrix product per source view): stacked poses and cameras.
+    R = np.stack([v.cam_from_world.R for v in scene.views])
+    t = np.stack([v.cam_from_world.t for v in scene.views])
+    K = np.stack([v.camera.K for v in scene.views])
+    size = np.array([v.camera.size for v in scene.views], np.float64)
     has = np.zeros(len(scene.views), bool)
     has[list(world)] = True
     inside = np.zeros((len(scene.views), len(scene.views)))

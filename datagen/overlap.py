@@ -22,7 +22,6 @@ from datagen.cache import ByteLRU
 from datagen.errors import BadInputError
 from datagen.scene import View
 from datagen.timing import StageTimer
-from oetr.geometry import relative_pose
 from oetr.visibility import DepthSamples, sample_depth, samples_overlap
 
 DEFAULT_GRID_SAMPLES = 200  # samples along the long side when the stride is automatic
@@ -68,8 +67,9 @@ def dense_overlap(
     ``region0``/``region1`` (xyxy, depth pixels) restrict each view to a crop; the samples must
     then have been made with the same region.
     """
-    T01 = relative_pose(view0.cam_from_world, view1.cam_from_world)
-    result = samples_overlap(samples0, samples1, depth0, view0.K, depth1, view1.K, T01, rel_tol, region0, region1)
+    T01 = (view1.cam_from_world @ view0.cam_from_world.inv()).matrix
+    K0, K1 = view0.camera.K, view1.camera.K
+    result = samples_overlap(samples0, samples1, depth0, K0, depth1, K1, T01, rel_tol, region0, region1)
     return Overlap(*result, "dense")
 
 
@@ -129,7 +129,7 @@ class PairScorer:
 
     def stride_of(self, i: int) -> int:
         view = self.views[i]
-        return self.stride or auto_stride(view.width, view.height)
+        return self.stride or auto_stride(*view.camera.size)
 
     def depth(self, i: int) -> np.ndarray:
         """``(H, W)`` depth map of view ``i``, read at most once while it stays in the cache."""
@@ -149,7 +149,7 @@ class PairScorer:
         if i not in self._samples:
             depth = self.depth(i)
             with self.timer("score"):
-                self._samples[i] = sample_depth(depth, self.views[i].K, self.stride_of(i))
+                self._samples[i] = sample_depth(depth, self.views[i].camera.K, self.stride_of(i))
         return self._samples[i]
 
     def score(self, i: int, j: int) -> Overlap:

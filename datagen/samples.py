@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from datagen.build_config import BuildConfig
+from datagen.cache import ByteLRU
 from datagen.errors import BadInputError
 from datagen.overlap import PairScorer
 from datagen.scene import Scene
@@ -17,7 +17,6 @@ from datagen.selection import ScoredPair
 from datagen.shards import npy_bytes
 from datagen.timing import StageTimer
 from oetr.boxes import scale_ratio
-from oetr.cameras import Camera, Pose
 from oetr.records import DEPTH_FIELDS, IMAGE_FIELDS, PairRecord
 
 FLOAT16_HEADROOM = 32768.0  # stored depth stays below this (float16 max is 65504)
@@ -32,21 +31,20 @@ class StoredViews:
 
     def __init__(self, scene: Scene, config: BuildConfig, timer: StageTimer, cache_bytes: int = 1 << 29):
         self.scene, self.config, self.timer = scene, config, timer
-        self.cache_bytes = cache_bytes
-        self._images: OrderedDict[int, tuple[bytes, tuple[int, int]]] = OrderedDict()
+        self._images: ByteLRU[bytes] = ByteLRU(cache_bytes, size_of=len)  # view index -> JPEG bytes
         self._bad: dict[int, BadInputError] = {}
 
     def stored_size(self, i: int) -> tuple[int, int]:
-        w, h = self.scene.views[i].size
+        w, h = self.scene.views[i].camera.size
         s = min(1.0, self.config.max_size / max(w, h)) if self.config.max_size else 1.0
         return max(1, round(w * s)), max(1, round(h * s))
 
     def image(self, i: int) -> bytes:
         if i in self._bad:
             raise self._bad[i]
-        if i in self._images:
-            self._images.move_to_end(i)
-            return self._images[i][0]
+        cached = self._images.get(i)
+        if cached is not None:
+            return cached
         try:
             with self.timer("read_images"):
                 rgb = self.scene.views[i].load_image()
@@ -61,9 +59,7 @@ class StoredViews:
         if not ok:
             raise BadInputError(self.scene.views[i].image_path, "cannot encode the image as JPEG", "encode-failed")
         encoded = data.tobytes()
-        self._images[i] = (encoded, size)
-        while sum(len(b) for b, _ in self._images.values()) > self.cache_bytes and len(self._images) > 2:
-            self._images.popitem(last=False)
+        self._images.put(i, encoded)
         return encoded
 
     def depth(self, i: int, depth: np.ndarray) -> tuple[bytes, list[int], float]:
@@ -108,10 +104,9 @@ def pair_sample(
     i, j, overlap = pair.i, pair.j, pair.overlap
     v0, v1 = scene.views[i], scene.views[j]
     files = {IMAGE_FIELDS[0]: stored.image(i), IMAGE_FIELDS[1]: stored.image(j)}
-    camera0 = Camera(v0.K, v0.width, v0.height).resized(*stored.stored_size(i))
-    camera1 = Camera(v1.K, v1.width, v1.height).resized(*stored.stored_size(j))
-    s0 = np.array([camera0.width / v0.width, camera0.height / v0.height] * 2)
-    s1 = np.array([camera1.width / v1.width, camera1.height / v1.height] * 2)
+    camera0, camera1 = v0.camera.resized(*stored.stored_size(i)), v1.camera.resized(*stored.stored_size(j))
+    s0 = np.array([camera0.width / v0.camera.width, camera0.height / v0.camera.height] * 2)
+    s1 = np.array([camera1.width / v1.camera.width, camera1.height / v1.camera.height] * 2)
     box0, box1 = overlap.box0 * s0, overlap.box1 * s1
     depth_fields: dict = {}
     if scorer is not None:
@@ -129,7 +124,7 @@ def pair_sample(
         size1=list(camera1.size),
         K0=camera0.K.tolist(),
         K1=camera1.K.tolist(),
-        T_0to1=(Pose(v1.cam_from_world) @ Pose(v0.cam_from_world).inv()).matrix.tolist(),
+        T_0to1=(v1.cam_from_world @ v0.cam_from_world.inv()).matrix.tolist(),
         box0=_round(box0),
         box1=_round(box1),
         overlap0=round(overlap.overlap0, 4),
@@ -138,8 +133,8 @@ def pair_sample(
         scale_ratio=round(float(scale_ratio(box0, box1)), 4),
         gt=overlap.gt,
         covisible_points=int(pair.covisible),
-        source_size0=list(v0.size),
-        source_size1=list(v1.size),
+        source_size0=list(v0.camera.size),
+        source_size1=list(v1.camera.size),
         depth_tolerance=config.depth_tolerance if overlap.gt == "dense" else None,
         stride=max(scorer.stride_of(i), scorer.stride_of(j)) if scorer is not None else None,
         **depth_fields,

@@ -2,11 +2,8 @@
 
 Conventions (the same in the whole package):
 
-* pixels: COLMAP's, ``(0, 0)`` is the top-left corner of the top-left pixel; the centre of pixel
-  ``(col u, row v)`` is ``(u + 0.5, v + 0.5)``;
-* ``K`` maps camera coordinates to those pixels: ``[u, v, 1]^T ~ K @ x_cam``;
-* ``cam_from_world`` is the world-to-camera rigid transform: ``x_cam = R @ x_world + t`` with
-  ``R = cam_from_world[:3, :3]``, ``t = cam_from_world[:3, 3]``; cameras look down +z, y down;
+* cameras and poses are :mod:`oetr.cameras`' (COLMAP pixels, ``K`` to those pixels, a view's
+  ``cam_from_world`` maps world to camera coordinates; cameras look down +z, y down);
 * depth is z-depth in scene units (arbitrary SfM scale), float32, ``0`` = invalid.
 """
 
@@ -21,6 +18,7 @@ import scipy.sparse as sp
 
 from datagen.errors import BadInputError, SkipCounter
 from datagen.io import read_colmap_depth, read_depth_h5, read_image
+from oetr.cameras import Camera, Pose
 
 DEPTH_READERS = {"h5": read_depth_h5, "colmap": read_colmap_depth}
 
@@ -32,9 +30,8 @@ class View:
     Attributes:
         name: image name, unique within the scene (e.g. ``"1234_abcd_o.jpg"``).
         image_path: absolute path of the image file.
-        K: ``(3, 3)`` float64 intrinsics, pinhole (no distortion), pixels as in the module doc.
-        cam_from_world: ``(4, 4)`` float64 world-to-camera transform.
-        width, height: image size in pixels.
+        camera: its pinhole camera (no distortion) and image size, pixels as in the module doc.
+        cam_from_world: the world-to-camera transform.
         depth_path: dense depth map for this image, or ``None`` (sparse-only scene).
         depth_format: ``"h5"`` (MegaDepth) or ``"colmap"`` (``stereo/depth_maps/*.bin``).
         keypoints: ``(N, 2)`` float64 pixel positions of the sparse 3D points seen in this view.
@@ -43,10 +40,8 @@ class View:
 
     name: str
     image_path: Path
-    K: np.ndarray
-    cam_from_world: np.ndarray
-    width: int
-    height: int
+    camera: Camera
+    cam_from_world: Pose
     depth_path: Path | None = None
     depth_format: str | None = None
     keypoints: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
@@ -56,35 +51,15 @@ class View:
     def has_depth(self) -> bool:
         return self.depth_path is not None
 
-    @property
-    def size(self) -> tuple[int, int]:
-        """``(W, H)`` in pixels."""
-        return self.width, self.height
-
-    @property
-    def R(self) -> np.ndarray:
-        """``(3, 3)`` world-to-camera rotation."""
-        return self.cam_from_world[:3, :3]
-
-    @property
-    def t(self) -> np.ndarray:
-        """``(3,)`` world-to-camera translation."""
-        return self.cam_from_world[:3, 3]
-
-    @property
-    def center(self) -> np.ndarray:
-        """``(3,)`` camera centre in world coordinates, ``-R^T t``."""
-        return -self.R.T @ self.t
-
     def load_image(self) -> np.ndarray:
         """``(H, W, 3)`` uint8 RGB; raises ``BadInputError`` on a bad or wrongly sized file."""
-        return read_image(self.image_path, expected_size=self.size)
+        return read_image(self.image_path, expected_size=self.camera.size)
 
     def load_depth(self) -> np.ndarray:
         """``(H, W)`` float32 z-depth, 0 = invalid; raises ``BadInputError`` on a bad file."""
         if self.depth_path is None:
             raise BadInputError(self.image_path, "this view has no dense depth", "no-depth")
-        return DEPTH_READERS[self.depth_format](self.depth_path, expected_hw=(self.height, self.width))
+        return DEPTH_READERS[self.depth_format](self.depth_path, expected_hw=(self.camera.height, self.camera.width))
 
 
 @dataclass(eq=False)

@@ -51,11 +51,6 @@ def project(points_cam: np.ndarray, K: np.ndarray, eps: float = 1e-12) -> tuple[
     return xy, z
 
 
-def relative_pose(cam0_from_world: np.ndarray, cam1_from_world: np.ndarray) -> np.ndarray:
-    """``(4, 4)`` ``T_0to1`` mapping camera-0 coordinates to camera-1 coordinates."""
-    return cam1_from_world @ np.linalg.inv(cam0_from_world)
-
-
 # --- Epipolar geometry and relative pose ---------------------------------------------------------
 
 

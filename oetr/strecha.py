@@ -12,16 +12,19 @@ from pathlib import Path
 
 import numpy as np
 
+from oetr.cameras import Camera, PairGeometry, Pose
+
 SCENES = ("fountain-P11", "Herz-Jesus-P8")
 
 
-def read_camera(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """``(K, cam_from_world)``: ``(3, 3)`` intrinsics and the ``(4, 4)`` world-to-camera pose of a ``.camera`` file."""
+def read_camera(path: str | Path) -> tuple[Camera, Pose]:
+    """The camera and the world-to-camera pose of a ``.camera`` file."""
     rows = [line.split() for line in Path(path).read_text().splitlines() if line.strip()]
     K, R, C = np.array(rows[0:3], float), np.array(rows[4:7], float), np.array(rows[7], float)
     cam_from_world = np.eye(4)
     cam_from_world[:3, :3], cam_from_world[:3, 3] = R.T, -R.T @ C
-    return K, cam_from_world
+    width, height = (int(float(v)) for v in rows[8][:2])
+    return Camera(K, width, height), Pose(cam_from_world)
 
 
 def write_pairs_file(root: str | Path, out: str | Path, scenes=SCENES) -> Path:
@@ -36,9 +39,10 @@ def write_pairs_file(root: str | Path, out: str | Path, scenes=SCENES) -> Path:
     for scene in scenes:
         cameras = sorted((root / scene / "gt_dense_cameras").glob("*.jpg.camera"))
         for a, b in itertools.pairwise(cameras):
-            (K0, T0), (K1, T1) = read_camera(a), read_camera(b)
+            geometry = PairGeometry.from_views(*read_camera(a), *read_camera(b))
             names = [f"{scene}/images/{c.name[: -len('.camera')]}" for c in (a, b)]
-            lines.append(" ".join([*names, "0", "0", numbers(K0), numbers(K1), numbers(T1 @ np.linalg.inv(T0))]))
+            K0, K1, T = geometry.camera0.K, geometry.camera1.K, geometry.T_0to1.matrix
+            lines.append(" ".join([*names, "0", "0", numbers(K0), numbers(K1), numbers(T)]))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines) + "\n")
     return out

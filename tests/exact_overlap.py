@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from datagen.synth.render import Renderer, pixel_rays
-from oetr.geometry import project, transform
 
 EDGE_ON_COS = 0.05  # cos(87 degrees)
 
@@ -28,14 +27,14 @@ class ExactOverlap:
 
 def exact_overlap(renderer: Renderer, view_i, view_j) -> ExactOverlap:
     """Exact overlap of ``view_i`` with ``view_j`` at pixel resolution."""
-    origin, dirs = pixel_rays(view_i.K, view_i.cam_from_world, view_i.width, view_i.height)
+    origin, dirs = pixel_rays(view_i.camera, view_i.cam_from_world)
     t = renderer.cast(origin, dirs)["t_hit"].astype(np.float64)
     hit = np.isfinite(t)
     points = origin + dirs.reshape(-1, 3) * np.where(hit, t, 0)[:, None]
-    xy, z = project(transform(view_j.cam_from_world, points), view_j.K)
-    inside = hit & (z > 0) & (xy[:, 0] >= 0) & (xy[:, 0] < view_j.width) & (xy[:, 1] >= 0) & (xy[:, 1] < view_j.height)
+    xy, z = view_j.camera.project(view_j.cam_from_world.transform(points))
+    inside = hit & (z > 0) & view_j.camera.contains(xy)
     idx = np.flatnonzero(inside)
-    centre_j = view_j.center
+    centre_j = view_j.cam_from_world.center
     to_point = points[idx] - centre_j
     hits = renderer.cast(centre_j, to_point)
     unoccluded = hits["t_hit"] >= 1 - 1e-4
@@ -46,6 +45,6 @@ def exact_overlap(renderer: Renderer, view_i, view_j) -> ExactOverlap:
     n = max(hit.sum(), 1)
     box = None
     if strict.any():
-        rows, cols = np.divmod(np.flatnonzero(strict), view_i.width)
+        rows, cols = np.divmod(np.flatnonzero(strict), view_i.camera.width)
         box = np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1], float)
     return ExactOverlap(strict.sum() / n, loose.sum() / n, box)

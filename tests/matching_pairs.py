@@ -3,8 +3,6 @@ views with exact depth and ground-truth overlap boxes from depth reprojection.""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
@@ -12,7 +10,8 @@ from datagen.synth.cameras import intrinsics, look_at
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import random_world
-from oetr.geometry import relative_pose
+from oetr.cameras import Camera, PairGeometry, Pose
+from oetr.eval_pairs import Pair
 from oetr.visibility import depth_overlap
 
 
@@ -36,20 +35,9 @@ def zoom_pair(size: int = 640, window: tuple[int, int] = (320, 240), factor: int
     return image0, image1, offset
 
 
-@dataclass
-class RenderedPair:
-    image0: np.ndarray
-    image1: np.ndarray
-    K0: np.ndarray
-    K1: np.ndarray
-    T_0to1: np.ndarray
-    box0: np.ndarray | None
-    box1: np.ndarray | None
-
-
 def render_scale_pair(
     seed: int, distance_ratio: float = 5.0, size: tuple[int, int] = (480, 360), near: float = 5.0
-) -> RenderedPair:
+) -> Pair:
     """Two views of a random synthetic world aimed at one point, the second ``distance_ratio`` times
     farther away and 10-25 degrees around it, so that the overlap scale ratio is about that ratio."""
     rng = np.random.default_rng(seed)
@@ -65,12 +53,11 @@ def render_scale_pair(
         direction = [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
         return target + distance * np.array(direction)
 
-    width, height = size
-    K = intrinsics(width, height, 50.0)
+    camera = Camera(intrinsics(*size, 50.0), *size)
     T0, T1 = look_at(eye(near, azimuth0), target), look_at(eye(near * distance_ratio, azimuth1), target)
-    image0, depth0 = renderer.render(K, T0, width, height, rng=rng)
-    image1, depth1 = renderer.render(K, T1, width, height, rng=rng)
-    T_0to1 = relative_pose(T0, T1)
+    image0, depth0 = renderer.render(camera, Pose(T0), rng=rng)
+    image1, depth1 = renderer.render(camera, Pose(T1), rng=rng)
+    geometry = PairGeometry.from_views(camera, Pose(T0), camera, Pose(T1))
     # The package's own ground truth (the test pairs then have the boxes datagen would write).
-    _, _, box0, box1 = depth_overlap(depth0, K, depth1, K, T_0to1, rel_tol=0.02)
-    return RenderedPair(image0, image1, K, K, T_0to1, box0, box1)
+    _, _, box0, box1 = depth_overlap(depth0, camera.K, depth1, camera.K, geometry.T_0to1.matrix, rel_tol=0.02)
+    return Pair(f"scale-{seed}", "image0", "image1", image0, image1, geometry, box0, box1)

@@ -32,6 +32,7 @@ from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import Primitive, World
 from oetr.boxes import box_iou
+from oetr.cameras import Camera, Pose
 from oetr.visibility import sample_depth
 
 
@@ -70,7 +71,7 @@ def test_boxes_and_overlaps_match_exact_covisibility(dataset, built):
         for r in (r for r in records if r["scene"] == scene_id):
             _, i, j = r["key"].split("__")
             v0, v1 = scene.views[int(i)], scene.views[int(j)]
-            mixed += (v0.width > v0.height) != (v1.width > v1.height)
+            mixed += (v0.camera.width > v0.camera.height) != (v1.camera.width > v1.camera.height)
             for view, other, box, overlap in ((v0, v1, r["box0"], r["overlap0"]), (v1, v0, r["box1"], r["overlap1"])):
                 truth = exact_overlap(renderer, view, other)
                 ious.append(float(box_iou(np.array(box), truth.box)))
@@ -91,9 +92,9 @@ def test_occluded_pixels_are_not_covisible():
     results = {}
     for name, prims in (("open", [ground]), ("occluded", [ground, wall])):
         renderer = Renderer(World(prims), TextureBank.procedural(1, np.random.default_rng(0), size=16))
-        d0, d1 = renderer.depth(K0, T0, 200, 150), renderer.depth(K1, T1, 120, 160)
-        v0 = View("a", None, K0, T0, 200, 150)
-        v1 = View("b", None, K1, T1, 120, 160)
+        v0 = View("a", None, Camera(K0, 200, 150), Pose(T0))
+        v1 = View("b", None, Camera(K1, 120, 160), Pose(T1))
+        d0, d1 = renderer.depth(v0.camera, v0.cam_from_world), renderer.depth(v1.camera, v1.cam_from_world)
         ours = dense_overlap(v0, v1, sample_depth(d0, K0, 1), sample_depth(d1, K1, 1), d0, d1, 0.02)
         truth = exact_overlap(renderer, v0, v1)
         results[name] = ours
@@ -244,7 +245,7 @@ def test_stored_depth_recomputes_the_labels(dataset, tmp_path):
             (w, h), (wd, hd) = meta[f"size{k}"], meta[f"depth_size{k}"]
             K = np.diag([wd / w, hd / h, 1.0]) @ np.array(meta[f"K{k}"])
             T = np.eye(4) if k == "0" else np.array(meta["T_0to1"])
-            views.append(View(k, None, K, T, wd, hd))
+            views.append(View(k, None, Camera(K, wd, hd), Pose(T)))
             depths.append(depth)
             samples.append(sample_depth(depth, K, 1))
         o = dense_overlap(views[0], views[1], samples[0], samples[1], depths[0], depths[1], meta["depth_tolerance"])
@@ -302,8 +303,8 @@ def test_frustum_fallback_without_sparse_points(dataset, tmp_path):
     fields = {
         "image_paths": [f"Undistorted_SfM/s/images/{v.name}" for v in scene.views],
         "depth_paths": [f"depth_undistorted/s/{v.name[:-4]}.h5" for v in scene.views],
-        "intrinsics": [v.K for v in scene.views],
-        "poses": [v.cam_from_world for v in scene.views],
+        "intrinsics": [v.camera.K for v in scene.views],
+        "poses": [v.cam_from_world.matrix for v in scene.views],
     }
     np.savez(root / "scene_info/s.npz", **{k: np.array([*v, 0], dtype=object)[:-1] for k, v in fields.items()})
     config = BuildConfig(

@@ -11,6 +11,7 @@ import pytest
 from datagen.build import BuildConfig, run_build
 from datagen.overlap import dense_overlap
 from datagen.scene import View
+from oetr.cameras import Camera, Pose
 from oetr.visibility import sample_depth
 
 pytestmark = pytest.mark.shared_data
@@ -50,14 +51,15 @@ def _seven_scenes(root):
         stem = pose.name.replace(".pose.txt", "")
         depth = cv2.imread(str(pose.with_name(f"{stem}.depth.png")), cv2.IMREAD_UNCHANGED).astype(np.float32)
         depth[depth == 65535] = 0  # invalid
-        views.append(View(f"{pose.parent.name}/{stem}", None, K, np.linalg.inv(np.loadtxt(pose)), 640, 480))
+        camera, cam_from_world = Camera(K, 640, 480), Pose(np.loadtxt(pose)).inv()  # the files hold world_from_cam
+        views.append(View(f"{pose.parent.name}/{stem}", None, camera, cam_from_world))
         depths.append(depth / 1000.0)  # millimetres -> metres
     return views, depths
 
 
 def test_seven_scenes_rgbd(shared_data):
     views, depths = _seven_scenes(shared_data / "7scenes_stairs")
-    samples = [sample_depth(d, v.K, 4) for v, d in zip(views, depths, strict=True)]
+    samples = [sample_depth(d, v.camera.K, 4) for v, d in zip(views, depths, strict=True)]
     overlap = np.eye(len(views))
     for i in range(len(views)):
         for j in range(len(views)):

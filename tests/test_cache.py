@@ -11,6 +11,7 @@ from datagen.cache import ByteLRU
 from datagen.errors import BadInputError
 from datagen.overlap import PairScorer
 from datagen.scene import DEPTH_READERS, View
+from oetr.cameras import Camera, Pose
 
 
 def test_drops_the_least_recently_used_beyond_the_budget():
@@ -84,7 +85,7 @@ def depth_reads(monkeypatch) -> dict[str, int]:
 
 def counted_view(name: str, size: int = 16) -> View:
     K = np.array([[50.0, 0, size / 2], [0, 50.0, size / 2], [0, 0, 1]])
-    return View(name, Path(name), K, np.eye(4), size, size, Path(name), "counted")
+    return View(name, Path(name), Camera(K, size, size), Pose.identity(), Path(name), "counted")
 
 
 def test_pair_scorer_reads_depth_once_within_its_budget(depth_reads):

@@ -229,12 +229,13 @@ def test_megadepth_sample_guided_by_depth_boxes(shared_data):
     i, j = names.index("5122787062_7ef463a806_o.jpg"), names.index("8583256543_96562c14f2_o.jpg")
     overlap = PairScorer(scene.views).score(i, j)
     v0, v1 = scene.views[i], scene.views[j]
-    T = v1.cam_from_world @ np.linalg.inv(v0.cam_from_world)
+    T = (v1.cam_from_world @ v0.cam_from_world.inv()).matrix
     sift = make_matcher("sift")
     results = []
     for boxes in ((), (overlap.box0, overlap.box1)):
         m = match_pair(sift, v0.load_image(), v1.load_image(), *boxes, long_side=640).matches
-        results.append(evaluate_pair(m.mkpts0, m.mkpts1, v0.K, v1.K, T, len(m.kpts0), len(m.kpts1)))
+        K0, K1 = v0.camera.K, v1.camera.K
+        results.append(evaluate_pair(m.mkpts0, m.mkpts1, K0, K1, T, len(m.kpts0), len(m.kpts1)))
     plain, guided = results
     # Observed plain -> guided (scale ratio 3.0): correct matches 191 -> 664, precision 0.88 -> 0.99,
     # matching score 0.10 -> 0.35, pose error 4.1 -> 0.4 degrees. (The pose error of a single pair

@@ -17,8 +17,8 @@ from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import planar_world
 from oetr.boxes import box_iou
+from oetr.cameras import Pose
 from oetr.cli import main
-from oetr.geometry import relative_pose
 from oetr.homography import from_centre_convention, homography_boxes, to_centre_convention
 from oetr.inference import normalize_image, pad_batch
 from oetr.matches_overlap import MatchesOverlap
@@ -109,7 +109,7 @@ def plane_homography(K0, T0, K1, T1) -> np.ndarray:
     """Homography of the plane ``y = 0`` (world) from view 0 to view 1: ``K1 (R + t n^T / d) K0^-1``."""
     n0 = T0[:3, :3] @ np.array([0.0, -1.0, 0.0])  # plane normal in camera 0
     d = n0 @ T0[:3, 3]  # the plane is n0 . X = d in camera 0
-    T = relative_pose(T0, T1)
+    T = (Pose(T1) @ Pose(T0).inv()).matrix
     return K1 @ (T[:3, :3] + np.outer(T[:3, 3], n0) / d) @ np.linalg.inv(K0)
 
 
@@ -121,15 +121,15 @@ def test_planar_world_views_are_related_by_the_plane_homography():
     renderer = Renderer(world, textures)
     ious, checked = [], 0
     while checked < 3:
-        cam0, cam1 = planar_cameras(rng, world, 2, long_side=160)
-        _, depth0 = renderer.render(cam0.K, cam0.cam_from_world, cam0.width, cam0.height, rng=rng)
-        _, depth1 = renderer.render(cam1.K, cam1.cam_from_world, cam1.width, cam1.height, rng=rng)
+        (cam0, pose0), (cam1, pose1) = planar_cameras(rng, world, 2, long_side=160)
+        _, depth0 = renderer.render(cam0, pose0, rng=rng)
+        _, depth1 = renderer.render(cam1, pose1, rng=rng)
         if (depth0 == 0).any() or (depth1 == 0).any():
             continue  # a view that sees past the plane: the homography would claim its sky too
-        T = relative_pose(cam0.cam_from_world, cam1.cam_from_world)
+        T = (pose1 @ pose0.inv()).matrix
         _, _, box0, box1 = depth_overlap(depth0, cam0.K, depth1, cam1.K, T, 0.02)
-        H = plane_homography(cam0.K, cam0.cam_from_world, cam1.K, cam1.cam_from_world)
-        h0, h1 = homography_boxes(H, (cam0.width, cam0.height), (cam1.width, cam1.height))
+        H = plane_homography(cam0.K, pose0.matrix, cam1.K, pose1.matrix)
+        h0, h1 = homography_boxes(H, cam0.size, cam1.size)
         if box0 is None or h0 is None:
             assert box0 is None and h0 is None
             continue

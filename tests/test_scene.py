@@ -9,13 +9,15 @@ import pytest
 
 from datagen.errors import BadInputError
 from datagen.scene import Scene, View
+from oetr.cameras import Camera, Pose
 
 
 def _view(name, ids, t=(0.0, 0.0, 0.0)):
     T = np.eye(4)
     T[:3, 3] = t
+    ids = np.asarray(ids, np.int64)
     return View(
-        name, Path(name), np.eye(3), T, 10, 10, point3D_ids=np.asarray(ids, np.int64), keypoints=np.zeros((len(ids), 2))
+        name, Path(name), Camera(np.eye(3), 10, 10), Pose(T), point3D_ids=ids, keypoints=np.zeros((len(ids), 2))
     )
 
 
@@ -35,7 +37,7 @@ def test_covisibility_without_sparse_points():
 def test_views_are_sorted_and_camera_centre():
     scene = Scene("s", Path("."), [_view("b", []), _view("a", [], t=(1.0, 2.0, 3.0))], "test")
     assert [v.name for v in scene.views] == ["a", "b"]
-    np.testing.assert_allclose(scene.view("a").center, [-1, -2, -3])
+    np.testing.assert_allclose(scene.view("a").cam_from_world.center, [-1, -2, -3])
     with pytest.raises(KeyError):
         scene.view("zzz")
 

@@ -42,9 +42,9 @@ def _colmap_workspace(synthetic_root, dest, text: bool, with_depth: bool = True)
 def _same_views(a, b):
     assert [v.name for v in a.views] == [v.name for v in b.views]
     for va, vb in zip(a.views, b.views, strict=True):
-        np.testing.assert_allclose(va.K, vb.K, atol=1e-9)
-        np.testing.assert_allclose(va.cam_from_world, vb.cam_from_world, atol=1e-9)
-        assert va.size == vb.size
+        np.testing.assert_allclose(va.camera.K, vb.camera.K, atol=1e-9)
+        np.testing.assert_allclose(va.cam_from_world.matrix, vb.cam_from_world.matrix, atol=1e-9)
+        assert va.camera.size == vb.camera.size
 
 
 @pytest.mark.parametrize("text", [False, True], ids=["binary", "text"])
@@ -93,7 +93,7 @@ def test_zero_distortion_is_a_pinhole(synthetic_root, reference, tmp_path):
     ws = _colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
     _distort(ws, 0.0)
     scene = open_source("colmap", ws).load_scene("ws")
-    assert np.allclose([v.K[0, 0] for v in scene.views], [v.K[0, 0] for v in reference.views])
+    assert np.allclose([v.camera.K[0, 0] for v in scene.views], [v.camera.K[0, 0] for v in reference.views])
 
 
 def test_undistort_to(synthetic_root, tmp_path):
@@ -103,7 +103,7 @@ def test_undistort_to(synthetic_root, tmp_path):
     assert len(scene.views) == 5
     assert (tmp_path / "undistorted" / "ws" / "images" / scene.views[0].name).is_file()
     for view in scene.views:
-        assert view.K[0, 1] == 0 and view.load_image().shape[:2] == (view.height, view.width)
+        assert view.camera.K[0, 1] == 0 and view.load_image().shape[:2] == (view.camera.height, view.camera.width)
 
 
 def test_missing_and_unregistered_images_are_counted(synthetic_root, tmp_path):
@@ -150,8 +150,8 @@ def _glue_factory_layout(synthetic_root, reference, dest, drop_pose_of=None):
         write_depth_h5(dest / "depth_undistorted" / SCENE / f"{stem}.h5", view.load_depth())
         image_paths.append(f"Undistorted_SfM/{SCENE}/images/{view.name}")
         depth_paths.append(f"depth_undistorted/{SCENE}/{stem}.h5")
-        intrinsics.append(view.K)
-        poses.append(None if view.name == drop_pose_of else view.cam_from_world)
+        intrinsics.append(view.camera.K)
+        poses.append(None if view.name == drop_pose_of else view.cam_from_world.matrix)
     image_paths.append(None)  # D2-Net marks images without usable depth like this
     depth_paths.append(None)
     intrinsics.append(None)

@@ -16,7 +16,8 @@ from datagen.synth.cameras import intrinsics, look_at
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import Primitive, World
-from oetr.geometry import pixel_centers, project, relative_pose, transform, unproject
+from oetr.cameras import Camera, Pose
+from oetr.geometry import pixel_centers, project, transform, unproject
 
 PLANE_NORMAL_PITCH = 0.3  # radians; tilted, so that depth varies across the image
 
@@ -37,7 +38,7 @@ def test_depth_matches_analytic_ray_plane_intersection():
     world, normal = _plane_world()
     renderer = Renderer(world, TextureBank.procedural(1, np.random.default_rng(0), size=64))
     for K, T, w, h in _cameras():
-        depth = renderer.depth(K, T, w, h)
+        depth = renderer.depth(Camera(K, w, h), Pose(T))
         # Ray through each pixel centre: o + s * d with d = R^T K^-1 [x, y, 1] (camera z = 1),
         # so s is the z-depth. Plane: n . X = 0.
         origin = -T[:3, :3].T @ T[:3, 3]
@@ -53,14 +54,14 @@ def test_pixel_through_depth_and_pose_lands_on_the_plane_homography():
     world, normal = _plane_world()
     renderer = Renderer(world, TextureBank.procedural(1, np.random.default_rng(0), size=64))
     (K0, T0, w0, h0), (K1, T1, _, _) = _cameras()
-    depth0 = renderer.depth(K0, T0, w0, h0)
+    depth0 = renderer.depth(Camera(K0, w0, h0), Pose(T0))
     xy0 = pixel_centers(w0, h0, stride=7)
     d0 = depth0[xy0[..., 1].astype(int), xy0[..., 0].astype(int)]
     assert (d0 > 0).all()
-    xy1, z1 = project(transform(relative_pose(T0, T1), unproject(xy0, d0, K0)), K1)
+    xy1, z1 = project(transform((Pose(T1) @ Pose(T0).inv()).matrix, unproject(xy0, d0, K0)), K1)
     # Analytic: the plane n.X = 0 is n0 . x_cam = d0 in camera 0 (n0 = R0 n, d0 = n0 . t0), so
     # x1 = R x + t = (R + t n0^T / d0) x and H = K1 (R + t n0^T / d0) K0^-1.
-    T01 = relative_pose(T0, T1)
+    T01 = (Pose(T1) @ Pose(T0).inv()).matrix
     n0 = T0[:3, :3] @ normal
     dist0 = n0 @ T0[:3, 3]
     H = K1 @ (T01[:3, :3] + np.outer(T01[:3, 3], n0) / dist0) @ np.linalg.inv(K0)
@@ -121,7 +122,7 @@ def test_dataset_reads_back_with_exact_geometry(synthetic_root):
     xyz = dict(zip(scene.point3D_ids.tolist(), scene.points3D, strict=True))
     for view in scene.views:
         pts = np.array([xyz[i] for i in view.point3D_ids])
-        xy, z = project(transform(view.cam_from_world, pts), view.K)
+        xy, z = view.camera.project(view.cam_from_world.transform(pts))
         assert (z > 0).all()
         np.testing.assert_allclose(xy, view.keypoints, atol=1e-6)
         # Depth at the observation agrees with the point's z (to the float32 depth precision).
@@ -135,7 +136,7 @@ def test_views_vary_in_size_orientation_and_scale(tmp_path):
     root = tmp_path / "s"
     write_synthetic(root, SynthConfig(scenes=1, views=14, seed=1, long_side=160, points_per_view=150), progress=False)
     scene = open_source("synthetic", root).load_scene("synth000")
-    assert {v.width > v.height for v in scene.views} == {True, False}
+    assert {v.camera.width > v.camera.height for v in scene.views} == {True, False}
     # Scale ratio of paper Eq. 5 on the boxes of the points two views share: some pairs reach 4.
     ratios = []
     pairs, _ = scene.covisibility()

@@ -131,18 +131,17 @@ def test_boxes_recomputed_after_a_crop_match_datagen_on_the_cropped_images(shard
         views = [scene.views[int(i)], scene.views[int(j)]]
         crops = [[rng.randrange(0, 40), rng.randrange(0, 30), 0, 0] for _ in views]
         for crop, view in zip(crops, views, strict=True):
-            crop[2], crop[3] = view.width - rng.randrange(0, 40), view.height - rng.randrange(0, 30)
+            crop[2], crop[3] = view.camera.width - rng.randrange(0, 40), view.camera.height - rng.randrange(0, 30)
         box0, box1, o0, o1 = crop_labels(record, decoded.depths, crops)
         # Truth: datagen on views whose image *is* the crop (shifted K, cropped full-resolution depth).
         cropped, depths = [], []
         for (x0, y0, x1, y1), view in zip(crops, views, strict=True):
-            K = view.K.copy()
-            K[:2, 2] -= [x0, y0]
-            cropped.append(View(view.name, view.image_path, K, view.cam_from_world, x1 - x0, y1 - y0))
+            camera = view.camera.cropped(x0, y0, x1, y1)
+            cropped.append(View(view.name, view.image_path, camera, view.cam_from_world))
             depths.append(view.load_depth()[y0:y1, x0:x1])
         truth = dense_overlap(
             *cropped,
-            *(sample_depth(d, v.K, 1) for d, v in zip(depths, cropped, strict=True)),
+            *(sample_depth(d, v.camera.K, 1) for d, v in zip(depths, cropped, strict=True)),
             *depths,
             record.depth_tolerance,
         )

@@ -12,7 +12,7 @@ from datagen.synth.cameras import intrinsics, look_at
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import Primitive, World
-from oetr.geometry import relative_pose
+from oetr.cameras import Camera, Pose
 from oetr.visibility import depth_overlap, sample_depth, samples_overlap
 
 K = np.array([[100.0, 0, 100], [0, 100.0, 50], [0, 0, 1]])  # 200 x 100 px
@@ -64,12 +64,12 @@ def test_datagen_and_oetr_give_the_same_overlap(stride, crops):
     K0, K1 = intrinsics(200, 150, 60.0), intrinsics(120, 160, 60.0)
     T0 = look_at(np.array([0.0, -0.5, 12.0]), np.array([0.0, 0.0, 0.0]), up=(0.0, 1.0, 0.0))
     T1 = look_at(np.array([2.0, -7.0, 2.0]), np.array([0.0, 0.0, 0.0]))
-    d0, d1 = renderer.depth(K0, T0, 200, 150), renderer.depth(K1, T1, 120, 160)
-    v0, v1 = View("a", None, K0, T0, 200, 150), View("b", None, K1, T1, 120, 160)
+    v0, v1 = View("a", None, Camera(K0, 200, 150), Pose(T0)), View("b", None, Camera(K1, 120, 160), Pose(T1))
+    d0, d1 = renderer.depth(v0.camera, v0.cam_from_world), renderer.depth(v1.camera, v1.cam_from_world)
     region0, region1 = ((20, 10, 180, 140), (0, 30, 100, 160)) if crops else (None, None)
     s0, s1 = sample_depth(d0, K0, stride, region0), sample_depth(d1, K1, stride, region1)
     ours = dense_overlap(v0, v1, s0, s1, d0, d1, 0.02, region0, region1)
-    T01 = relative_pose(T0, T1)
+    T01 = (v1.cam_from_world @ v0.cam_from_world.inv()).matrix
     theirs = depth_overlap(d0, K0, d1, K1, T01, 0.02, stride, region0, region1)
     core = samples_overlap(s0, s1, d0, K0, d1, K1, T01, 0.02, region0, region1)
     assert 0.05 < ours.overlap0 < 0.95 and ours.gt == "dense"

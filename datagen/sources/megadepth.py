@@ -26,6 +26,7 @@ from datagen.errors import BadInputError, SkipCounter
 from datagen.io import image_size
 from datagen.scene import Scene, View
 from datagen.sources import require_dir
+from oetr.cameras import Camera, Pose
 
 SFM_DIR = "Undistorted_SfM"
 DEPTH_DIRS = ("phoenix/S6/zl548/MegaDepth_v1/{scene}", "depth_undistorted/{scene}")
@@ -161,10 +162,8 @@ class MegaDepthSource:
                 View(
                     name=Path(str(image)).name,
                     image_path=image_path,
-                    K=np.asarray(K, dtype=np.float64).reshape(3, 3),
-                    cam_from_world=np.asarray(pose, dtype=np.float64).reshape(4, 4),
-                    width=width,
-                    height=height,
+                    camera=Camera(np.asarray(K, dtype=np.float64).reshape(3, 3), width, height),
+                    cam_from_world=Pose(np.asarray(pose, dtype=np.float64).reshape(4, 4)),
                     depth_path=depth_path,
                     depth_format="h5",
                     keypoints=np.array(list(obs.values()), dtype=np.float64).reshape(-1, 2),

@@ -35,11 +35,12 @@ from datagen.io import write_depth_h5, write_image
 from datagen.processes import set_parent_death_signal
 from datagen.scene import Scene
 from datagen.sources.megadepth import SFM_DIR, MegaDepthSource
-from datagen.synth.cameras import Camera, planar_cameras, random_cameras
+from datagen.synth.cameras import planar_cameras, random_cameras
 from datagen.synth.photos import PHOTO_SPLITS, photo_files
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import World, planar_world, random_world
+from oetr.cameras import Camera, Pose
 
 MARKER = "synthetic.json"
 SCENE_STAMP = "synth_config.json"  # in each finished scene folder: the configuration that rendered it
@@ -184,11 +185,9 @@ def _write_scene(out: Path, scene_id: str, rng: np.random.Generator, config: Syn
     (scene_tmp / "images").mkdir(parents=True)
     (depth_tmp / "dense0" / "depths").mkdir(parents=True)
     names, depths = [], []
-    for k, cam in enumerate(cameras):
+    for k, (camera, cam_from_world) in enumerate(cameras):
         name = f"{scene_id}_{k:04d}.jpg"
-        rgb, depth = renderer.render(
-            cam.K, cam.cam_from_world, cam.width, cam.height, config.supersample, rng, config.photometric
-        )
+        rgb, depth = renderer.render(camera, cam_from_world, config.supersample, rng, config.photometric)
         write_image(scene_tmp / "images" / name, rgb)
         write_depth_h5(depth_tmp / "dense0" / "depths" / f"{Path(name).stem}.h5", depth)
         names.append(name)
@@ -196,8 +195,8 @@ def _write_scene(out: Path, scene_id: str, rng: np.random.Generator, config: Syn
     keypoints, points = _sparse_points(rng, cameras, depths, config.points_per_view)
     write_model(
         scene_tmp / "sparse",
-        [(c.K, c.width, c.height) for c in cameras],
-        [(n, c.cam_from_world, kp) for n, c, kp in zip(names, cameras, keypoints, strict=True)],
+        [camera for camera, _ in cameras],
+        [(n, pose, kp) for n, (_, pose), kp in zip(names, cameras, keypoints, strict=True)],
         points,
     )
     (scene_tmp / "world.json").write_text(json.dumps(world.to_json()))
@@ -208,28 +207,33 @@ def _write_scene(out: Path, scene_id: str, rng: np.random.Generator, config: Syn
         tmp.rename(final)
 
 
-def _usable_cameras(rng, world: World, renderer: Renderer, config: SynthConfig, planar: bool) -> list[Camera]:
+def _usable_cameras(
+    rng, world: World, renderer: Renderer, config: SynthConfig, planar: bool
+) -> list[tuple[Camera, Pose]]:
     """Cameras that see mostly scene (not sky; on a planar world, nothing but the plane) and are
     not inside a solid."""
     boxes = [] if planar else [p.mesh().get_axis_aligned_bounding_box() for p in world.primitives[1:]]
     min_coverage = 0.98 if planar else 0.6
-    cameras: list[Camera] = []
+    cameras: list[tuple[Camera, Pose]] = []
     while len(cameras) < config.views:
         if planar:
-            (cam,) = planar_cameras(rng, world, 1, config.long_side)
+            (view,) = planar_cameras(rng, world, 1, config.long_side)
         else:
-            (cam,) = random_cameras(rng, world, 1, config.long_side, config.distance)
-        eye = -cam.cam_from_world[:3, :3].T @ cam.cam_from_world[:3, 3]
+            (view,) = random_cameras(rng, world, 1, config.long_side, config.distance)
+        camera, cam_from_world = view
+        eye = cam_from_world.center
         if any(np.all(eye > b.get_min_bound() - 0.3) and np.all(eye < b.get_max_bound() + 0.3) for b in boxes):
             continue
-        small = np.diag([0.1, 0.1, 1.0]) @ cam.K
-        coverage = (renderer.depth(small, cam.cam_from_world, cam.width // 10, cam.height // 10) > 0).mean()
+        small = camera.scaled(0.1, 0.1, camera.width // 10, camera.height // 10)
+        coverage = (renderer.depth(small, cam_from_world) > 0).mean()
         if coverage >= min_coverage:
-            cameras.append(cam)
+            cameras.append(view)
     return cameras
 
 
-def _sparse_points(rng, cameras: list[Camera], depths: list[np.ndarray], per_view: int, rel_tol: float = 0.005):
+def _sparse_points(
+    rng, cameras: list[tuple[Camera, Pose]], depths: list[np.ndarray], per_view: int, rel_tol: float = 0.005
+):
     """Sparse points with exact observations, as an SfM model would hold them.
 
     Points are seeded at random valid pixels of every view and observed in every view where they
@@ -238,22 +242,21 @@ def _sparse_points(rng, cameras: list[Camera], depths: list[np.ndarray], per_vie
     seen at least twice.
     """
     seeds = []
-    for cam, depth in zip(cameras, depths, strict=True):
+    for (camera, cam_from_world), depth in zip(cameras, depths, strict=True):
         v, u = np.nonzero(depth > 0)
         pick = rng.choice(v.size, size=min(per_view, v.size), replace=False)
         pix = np.stack([u[pick] + 0.5, v[pick] + 0.5, np.ones(pick.size)], axis=1)
-        cam_pts = (pix @ np.linalg.inv(cam.K).T) * depth[v[pick], u[pick], None]
-        R, t = cam.cam_from_world[:3, :3], cam.cam_from_world[:3, 3]
-        seeds.append((cam_pts - t) @ R)  # world = R^T (x_cam - t)
+        cam_pts = (pix @ np.linalg.inv(camera.K).T) * depth[v[pick], u[pick], None]
+        seeds.append((cam_pts - cam_from_world.t) @ cam_from_world.R)  # world = R^T (x_cam - t)
     xyz = np.concatenate(seeds)
     keypoints: list[list[np.ndarray]] = [[] for _ in cameras]
     tracks: list[list[tuple[int, int]]] = [[] for _ in range(len(xyz))]
-    for j, (cam, depth) in enumerate(zip(cameras, depths, strict=True)):
-        x_cam = xyz @ cam.cam_from_world[:3, :3].T + cam.cam_from_world[:3, 3]
+    for j, ((camera, cam_from_world), depth) in enumerate(zip(cameras, depths, strict=True)):
+        x_cam = xyz @ cam_from_world.R.T + cam_from_world.t
         z = x_cam[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            uv = (x_cam @ cam.K.T)[:, :2] / z[:, None]
-        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+            uv = (x_cam @ camera.K.T)[:, :2] / z[:, None]
+        inside = (z > 0) & camera.contains(uv)
         idx = np.flatnonzero(inside)
         d = depth[uv[idx, 1].astype(int), uv[idx, 0].astype(int)]
         visible = idx[(d > 0) & (np.abs(d - z[idx]) < rel_tol * z[idx])]

@@ -2,24 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from datagen.synth.world import World
+from oetr.cameras import Camera, Pose
 
 # (W, H) choices: landscape and portrait, as in photo collections.
 IMAGE_SHAPES = ((4, 3), (3, 4), (3, 2), (2, 3), (16, 9), (1, 1))
-
-
-@dataclass
-class Camera:
-    """A pinhole camera: ``K`` (3x3), ``cam_from_world`` (4x4), size in pixels."""
-
-    K: np.ndarray
-    cam_from_world: np.ndarray
-    width: int
-    height: int
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0), roll: float = 0.0) -> np.ndarray:
@@ -46,8 +35,8 @@ def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
 
 def random_cameras(
     rng: np.random.Generator, world: World, n: int, long_side: int = 640, distance: tuple[float, float] = (3.0, 24.0)
-) -> list[Camera]:
-    """``n`` cameras around the world's focus, facing it from the open (-y) side.
+) -> list[tuple[Camera, Pose]]:
+    """``n`` cameras (with their ``cam_from_world``) around the world's focus, facing it from the open (-y) side.
 
     Distances are log-uniform in ``distance`` (a ratio of 8 by default) and fields of view vary
     from 35 to 75 degrees, so the same surface appears at very different scales in different views.
@@ -68,7 +57,7 @@ def random_cameras(
         scale = long_side / max(aspect)
         width, height = round(aspect[0] * scale), round(aspect[1] * scale)
         K = intrinsics(width, height, float(rng.uniform(35, 75)))
-        cameras.append(Camera(K, look_at(eye, target, roll=float(rng.normal(0, 0.05))), width, height))
+        cameras.append((Camera(K, width, height), Pose(look_at(eye, target, roll=float(rng.normal(0, 0.05))))))
     return cameras
 
 
@@ -80,8 +69,8 @@ def planar_cameras(
     distance: tuple[float, float] = (0.7, 5.6),
     max_tilt_deg: float = 50.0,
     max_roll_deg: float = 45.0,
-) -> list[Camera]:
-    """``n`` cameras facing the plane of :func:`datagen.synth.world.planar_world`.
+) -> list[tuple[Camera, Pose]]:
+    """``n`` cameras (with their ``cam_from_world``) facing the plane of :func:`datagen.synth.world.planar_world`.
 
     Each looks at a random point of the plane's central region from a distance log-uniform in
     ``distance`` (a ratio of 8 by default: zooms up to 8 between views), with its axis tilted from
@@ -101,5 +90,5 @@ def planar_cameras(
         width, height = round(aspect[0] * scale), round(aspect[1] * scale)
         K = intrinsics(width, height, float(rng.uniform(40, 65)))
         roll = np.radians(rng.uniform(-max_roll_deg, max_roll_deg))
-        cameras.append(Camera(K, look_at(target + d * direction, target, roll=roll), width, height))
+        cameras.append((Camera(K, width, height), Pose(look_at(target + d * direction, target, roll=roll))))
     return cameras

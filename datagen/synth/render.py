@@ -14,12 +14,13 @@ import open3d as o3d
 
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import World
+from oetr.cameras import Camera, Pose
 
 SKY_HORIZON = np.array([0.86, 0.88, 0.92], np.float32)
 SKY_ZENITH = np.array([0.45, 0.62, 0.90], np.float32)
 
 
-def pixel_rays(K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int, supersample: int = 1):
+def pixel_rays(camera: Camera, cam_from_world: Pose, supersample: int = 1):
     """World-frame rays through the (sub-)pixel centres of a pinhole camera.
 
     Returns:
@@ -27,12 +28,12 @@ def pixel_rays(K: np.ndarray, cam_from_world: np.ndarray, width: int, height: in
         directions: ``(H * s, W * s, 3)`` float64 world directions whose camera-frame z is 1.
     """
     s = supersample
-    u = (np.arange(width * s) + 0.5) / s
-    v = (np.arange(height * s) + 0.5) / s
+    u = (np.arange(camera.width * s) + 0.5) / s
+    v = (np.arange(camera.height * s) + 0.5) / s
     uu, vv = np.meshgrid(u, v)
     pix = np.stack([uu, vv, np.ones_like(uu)], axis=-1)
-    cam_dirs = pix @ np.linalg.inv(K).T
-    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    cam_dirs = pix @ np.linalg.inv(camera.K).T
+    R, t = cam_from_world.R, cam_from_world.t
     return -R.T @ t, cam_dirs @ R  # row-vector form of R^T @ d
 
 
@@ -66,18 +67,16 @@ class Renderer:
         hits = self.scene.cast_rays(o3d.core.Tensor(rays))
         return {k: v.numpy() for k, v in hits.items()}
 
-    def depth(self, K, cam_from_world, width: int, height: int) -> np.ndarray:
+    def depth(self, camera: Camera, cam_from_world: Pose) -> np.ndarray:
         """``(H, W)`` float32 z-depth at pixel centres, 0 where the ray hits nothing."""
-        origin, dirs = pixel_rays(K, cam_from_world, width, height)
-        t = self.cast(origin, dirs)["t_hit"].reshape(height, width)
+        origin, dirs = pixel_rays(camera, cam_from_world)
+        t = self.cast(origin, dirs)["t_hit"].reshape(camera.height, camera.width)
         return np.where(np.isfinite(t), t, 0).astype(np.float32)
 
     def render(
         self,
-        K,
-        cam_from_world,
-        width: int,
-        height: int,
+        camera: Camera,
+        cam_from_world: Pose,
         supersample: int = 2,
         rng: np.random.Generator | None = None,
         photometric: float = 0.15,
@@ -85,7 +84,7 @@ class Renderer:
         """Render one view.
 
         Args:
-            K, cam_from_world: ``(3, 3)`` intrinsics and ``(4, 4)`` world-to-camera pose.
+            camera, cam_from_world: the camera and its world-to-camera pose.
             supersample: colour rays per pixel side (anti-aliasing); depth uses pixel centres.
             rng: when given, a per-view exposure gain, colour cast and sensor noise are applied.
             photometric: the exposure gain lies in ``[1 - p, 1 + p]``, the colour cast in a third of that.
@@ -93,7 +92,7 @@ class Renderer:
             rgb ``(H, W, 3)`` uint8 and depth ``(H, W)`` float32 (z-depth, 0 = sky).
         """
         s = supersample
-        origin, dirs = pixel_rays(K, cam_from_world, width, height, s)
+        origin, dirs = pixel_rays(camera, cam_from_world, s)
         flat_dirs = dirs.reshape(-1, 3)
         hits = self.cast(origin, dirs)
         t = hits["t_hit"].astype(np.float64)
@@ -107,7 +106,7 @@ class Renderer:
         normals = hits["primitive_normals"][idx].astype(np.float64)
         cos_view = np.maximum(np.abs(np.sum(normals * unit[idx], axis=1)), 0.15)
         shade = 0.45 + 0.55 * np.abs(normals @ self.light)
-        focal = float(np.sqrt(K[0, 0] * K[1, 1]))
+        focal = float(np.sqrt(camera.K[0, 0] * camera.K[1, 1]))
         geometry = hits["geometry_ids"][idx]
         triangles = hits["primitive_ids"][idx]
         for g in np.unique(geometry):
@@ -123,6 +122,7 @@ class Renderer:
             colour[idx[sel]] = self.textures.sample(prim.texture % len(self.textures), level, u, v)
         colour[idx] *= shade[:, None].astype(np.float32)
 
+        width, height = camera.size
         image = colour.reshape(height * s, width * s, 3)
         if s > 1:
             image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
@@ -131,4 +131,4 @@ class Renderer:
             gain = rng.uniform(1 - p, 1 + p) * rng.uniform(1 - p / 3, 1 + p / 3, 3)
             image = image * gain.astype(np.float32) + rng.normal(0, 1.5 / 255, image.shape).astype(np.float32)
         rgb = np.clip(image * 255 + 0.5, 0, 255).astype(np.uint8)
-        return rgb, self.depth(K, cam_from_world, width, height)
+        return rgb, self.depth(camera, cam_from_world)
