@@ -19,6 +19,7 @@ from datagen.pipelines import find_pipelines_file, load_pipeline
 from datagen.scene import select_scenes
 from datagen.sources import load_scenes, open_source
 from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.tables import print_build_summary, print_scene_table
 
 SOURCE_OPTION_FLAGS = {  # CLI flag -> source constructor option
     "trust_pickle": "megadepth",
@@ -116,7 +117,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
                 continue
         rows.append(scene.summary())
         scenes.append(scene)
-    _print_table(rows)
+    print_scene_table(rows)
     if scene_skips.total:
         print(f"{scene_skips.total} scene(s) skipped: {scene_skips.as_dict()}")
     report = {
@@ -155,38 +156,10 @@ def cmd_build(args: argparse.Namespace) -> int:
         raise SystemExit("error: give --out DIR (or a pipeline with an 'out' entry)")
     config = BuildConfig(source=name, root=root, source_options=options, scenes=args.scenes, **values)
     manifest = run_build(config, out, workers=args.workers, overwrite=args.overwrite, progress=not args.quiet)
-    _print_build_summary(manifest)
+    print_build_summary(manifest)
     shards = ", ".join(f"{split}/ {len(info['shards'])} shard(s)" for split, info in sorted(manifest["splits"].items()))
     print(f"{manifest['pairs']} pairs in {out} (pairs.jsonl, manifest.json, {shards})")
     return 0 if manifest["pairs"] else 2
-
-
-def _print_build_summary(manifest: dict) -> None:
-    rows = []
-    for scene, st in manifest["scenes"].items():
-        skipped = {**{f"view:{k}": v for k, v in st["views_skipped"].items()}, **st["pairs_skipped"]}
-        rows.append(
-            {
-                "scene": scene,
-                "split": st["split"],
-                "gt": st["gt"],
-                "views": st["views"],
-                "candidates": st["candidates"],
-                "scored": st["scored"],
-                "in_range": st["in_range"],
-                "pairs": st["pairs"],
-                **{k: st["strata"].get(k, 0) for k in ("[1,2)", "[2,3)", "[3,4)", "[4,inf)")},
-                "skipped": ", ".join(f"{k}={v}" for k, v in skipped.items()) or "-",
-                "seconds": round(sum(st["seconds"].values()), 1),
-            }
-        )
-    _print_rows(rows)
-    if manifest["excluded_scenes"]:
-        print(f"excluded from every split ({manifest['config']['exclude']}): {', '.join(manifest['excluded_scenes'])}")
-    if manifest["skipped_scenes"]:
-        print(f"skipped scenes: {', '.join(f'{k} ({v})' for k, v in manifest['skipped_scenes'].items())}")
-    strata = "  ".join(f"{k}: {v}" for k, v in manifest["strata"].items())
-    print(f"pairs per scale-ratio stratum: {strata}")
 
 
 def cmd_show(args: argparse.Namespace) -> int:
@@ -204,32 +177,6 @@ def cmd_stats(args: argparse.Namespace) -> int:
     if not args.no_plot:
         print(f"histograms plotted to {plot(records, args.png or args.out / 'stats.png')}")
     return 0
-
-
-def _print_rows(rows: list[dict]) -> None:
-    if not rows:
-        print("(nothing)")
-        return
-    headers = list(rows[0])
-    cells = [[str(r[h]) for h in headers] for r in rows]
-    widths = [max(len(h), *(len(c[i]) for c in cells)) for i, h in enumerate(headers)]
-    print("  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True)))
-    for c in cells:
-        print("  ".join(x.ljust(w) for x, w in zip(c, widths, strict=True)))
-
-
-def _print_table(rows: list[dict]) -> None:
-    headers = ["scene", "views", "with_depth", "points3D", "covisible_pairs", "skipped"]
-    cells = [
-        [str(r[h]) if h != "skipped" else (", ".join(f"{k}={v}" for k, v in r[h].items()) or "-") for h in headers]
-        for r in rows
-    ]
-    widths = [max(len(h), *(len(c[i]) for c in cells)) if cells else len(h) for i, h in enumerate(headers)]
-    print("  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True)))
-    for c in cells:
-        print("  ".join(x.ljust(w) for x, w in zip(c, widths, strict=True)))
-    total_views = sum(r["views"] for r in rows)
-    print(f"{len(rows)} scene(s), {total_views} views")
 
 
 def build_parser() -> argparse.ArgumentParser:
