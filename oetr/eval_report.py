@@ -1,8 +1,10 @@
-"""What ``oetr evaluate`` writes: the report (JSON and markdown), the pose-error curves and match pictures.
+"""What ``oetr evaluate`` writes: the report (JSON and markdown), the per-pair lines, the pose-error
+curves and match pictures.
 
 The report holds, for each overlap mode, every metric of :mod:`oetr.metrics` over all pairs and per
 scale-ratio stratum of the paper's Table 2, plus the stratum ``"unknown"`` for pairs without
-ground-truth boxes (their scale ratio is not known), and the mean seconds per pair.
+ground-truth boxes (their scale ratio is not known), and the mean seconds per pair; and for each mode
+and pose estimator the AUC at the best threshold of the sweep (:func:`sweep_summary`).
 """
 
 from __future__ import annotations
@@ -10,12 +12,18 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
+from oetr.boxes import scale_stratum
 from oetr.drawing import draw_box
-from oetr.metrics import PairResult, aggregate, summarize
+from oetr.metrics import AUC_THRESHOLDS, EPIPOLAR_THRESHOLD, PairResult, aggregate, epipolar_errors, pose_auc, summarize
+
+if TYPE_CHECKING:
+    from oetr.eval_inputs import Pair
+    from oetr.evaluate import ModeOutcome
 
 UNKNOWN_STRATUM = "unknown"
 PICTURE_HEIGHT = 480  # px, height of each image in a match picture
@@ -32,6 +40,26 @@ def mode_summary(results: Sequence[PairResult], seconds: Sequence[float]) -> dic
     summary = aggregate(results)
     summary["strata"][UNKNOWN_STRATUM] = summarize([r for r in results if r.scale_ratio is None])
     summary["seconds_per_pair"] = float(np.mean(seconds)) if len(seconds) else 0.0
+    return summary
+
+
+def sweep_summary(errors: dict[str, dict[float, Sequence[float]]]) -> dict:
+    """Each estimator's pose AUC at the best threshold of the sweep, as glue-factory reports it: the
+    threshold with the largest mean of AUC@5/10/20 (the smallest of equals).
+
+    Args:
+        errors: ``{estimator: {threshold px: pose errors of the pairs (degrees)}}``.
+    Returns:
+        ``{estimator: {"best_threshold", "auc@5", "auc@10", "auc@20", "thresholds": {"<px>": [AUC@5, @10, @20]}}}``.
+    """
+    summary = {}
+    for estimator, by_threshold in errors.items():
+        aucs = {t: pose_auc(e, AUC_THRESHOLDS) for t, e in sorted(by_threshold.items())}
+        best = max(aucs, key=lambda t: np.mean(aucs[t]))  # max keeps the first of equals
+        entry = {"best_threshold": best}
+        entry.update({f"auc@{a:g}": v for a, v in zip(AUC_THRESHOLDS, aucs[best], strict=True)})
+        entry["thresholds"] = {f"{t:g}": v for t, v in aucs.items()}
+        summary[estimator] = entry
     return summary
 
 
@@ -55,7 +83,8 @@ def _percent(value: float) -> str:
 def _settings_line(settings: dict) -> str:
     long_side = settings.get("long_side") or "native"
     parts = [f"matcher {settings.get('matcher', '?')}", f"long side {long_side}"]
-    parts.append(f"{settings.get('ransac', 'ransac').upper()} at {settings.get('ransac_threshold', '?')} px")
+    estimator = (settings.get("estimators") or ["ransac"])[0]
+    parts.append(f"pose by {estimator} at {settings.get('ransac_threshold', '?')} px")
     if settings.get("checkpoint"):
         parts.append(f"checkpoint {settings['checkpoint']}")
     return ", ".join(parts)
@@ -103,6 +132,21 @@ def markdown_report(report: dict) -> str:
         for mode, s in modes.items():
             cells = [_percent(s["strata"][n]["auc@10"]) if s["strata"][n]["pairs"] else "-" for n in strata]
             lines.append(f"| {mode} | " + " | ".join(cells) + " |")
+    if report.get("poses"):
+        lines += [
+            "",
+            "Pose AUC@5/10/20 (%) per estimator at the best threshold of the sweep (px at the plain resolution):",
+        ]
+        lines += [
+            "",
+            "| overlap | estimator | AUC@5 | AUC@10 | AUC@20 | best px | thresholds |",
+            "|---|---|---:|---:|---:|---:|---|",
+        ]
+        for mode, by_estimator in report["poses"].items():
+            for estimator, s in by_estimator.items():
+                cells = [mode, estimator, *(_percent(s[f"auc@{a:g}"]) for a in AUC_THRESHOLDS)]
+                cells += [f"{s['best_threshold']:g}", ", ".join(s["thresholds"])]
+                lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -110,8 +154,6 @@ def plot_pose_errors(errors_by_mode: dict[str, Sequence[float]], path, max_error
     """Cumulative pose-error curves, one line per mode: the share of pairs with error <= x degrees
     (failures never count), for x in ``[0, max_error]``; written as an image to ``path``."""
     from matplotlib.figure import Figure
-
-    from oetr.metrics import pose_auc
 
     x = np.linspace(0.0, max_error, 601)
     figure = Figure(figsize=(6, 4.2), layout="constrained")
@@ -184,3 +226,41 @@ def match_caption(key: str, mode: str, result: PairResult) -> str:
     """``"<key> | <mode>: c/m correct, pose error e deg (path)"``."""
     error = f"{result.error_pose:.1f} deg" if math.isfinite(result.error_pose) else "failed"
     return f"{key} | {mode}: {result.num_correct}/{result.num_matches} correct, pose error {error} ({result.path})"
+
+
+def _box(box: np.ndarray | None) -> list[float] | None:
+    return None if box is None else [round(float(v), 2) for v in box]
+
+
+def pair_record(pair: Pair, outcome: ModeOutcome) -> dict:
+    """One line of ``pairs.jsonl``: the mode, the image names, the :class:`PairResult` fields (errors in
+    degrees, ``Infinity`` on failure), the stratum, the boxes used, the windows the matcher saw
+    (``[x0, y0, width, height, out_width, out_height]`` each), the seconds, whether the matches came from
+    the cache, and ``pose_errors``: ``{estimator: {"<threshold px>": pose error}}``."""
+    result = outcome.result
+    stratum = UNKNOWN_STRATUM if result.scale_ratio is None else scale_stratum(result.scale_ratio)
+    windows = [[w.x0, w.y0, w.width, w.height, w.out_width, w.out_height] for w in outcome.matched.windows]
+    poses = {e: {f"{t:g}": p.error_pose for t, p in by_t.items()} for e, by_t in outcome.poses.items()}
+    return {
+        "mode": outcome.mode,
+        "image0": pair.name0,
+        "image1": pair.name1,
+        **result.to_dict(),
+        "stratum": stratum,
+        "box0": _box(outcome.box0),
+        "box1": _box(outcome.box1),
+        "windows": windows,
+        "seconds": round(outcome.seconds, 4),
+        "cached": outcome.cached,
+        "pose_errors": poses,
+    }
+
+
+def match_picture(pair: Pair, outcome: ModeOutcome) -> np.ndarray:
+    """The match picture of one mode: correct matches (epipolar test of :mod:`oetr.metrics`) in green,
+    wrong ones in red, the guiding boxes thick and the ground-truth boxes thin; BGR."""
+    m = outcome.matched.matches
+    correct = epipolar_errors(m.mkpts0, m.mkpts1, pair.K0, pair.K1, pair.T_0to1) < EPIPOLAR_THRESHOLD
+    boxes = [(pair.box0, pair.box1, GT_BOX_BGR, 1), (outcome.box0, outcome.box1, GUIDE_BOX_BGR, 2)]
+    caption = match_caption(pair.key, outcome.mode, outcome.result)
+    return draw_matches(pair.image0, pair.image1, m.mkpts0, m.mkpts1, correct, boxes, caption)

@@ -1,27 +1,24 @@
 """What overlap guidance buys: match every pair with and without boxes and measure the poses.
 
-Overlap modes, run side by side over the same pairs (a pair that cannot run in one mode is skipped
-in all of them):
+The overlap modes (:mod:`oetr.overlap_modes`) run side by side over the same pairs (a pair that
+cannot run in one mode is skipped in all of them). Each pair is matched once per mode with
+:func:`oetr.guided.match_pair` (plain matching resizes each image to ``long_side``; guided matching
+crops and rescales, falling back to plain matching for degenerate boxes or too few matches), the
+matches optionally cached (:mod:`oetr.match_cache`), and then measured with every pose estimator of
+:attr:`EvaluationSettings.estimators` (:mod:`oetr.estimators`) at every threshold of the sweep.
 
-* ``none``: plain matching of the whole images;
-* ``gt``: matching guided by the ground-truth boxes (the upper bound of guidance);
-* ``model``: matching guided by the boxes an OETR checkpoint predicts;
-* ``matches``: matching guided by the boxes of a cheap first matching pass (the baseline users try
-  first, :mod:`oetr.matches_overlap`).
-
-Each pair is matched with :func:`oetr.guided.match_pair` (plain matching resizes each image to
-``long_side``; guided matching crops and rescales, falling back to plain matching for degenerate
-boxes or too few matches) and measured with :func:`oetr.metrics.evaluate_pair` against the true
-pose. The RANSAC threshold is given in pixels at the plain matching resolution, the field's protocol
-(e.g. 1 px at 640 px), and converted for the original-pixel keypoints by the plain resize ratios
-(:func:`original_pixel_threshold`), the same for every mode: modes then differ in their matches only.
-A pair's scale ratio (for the strata of the paper's Table 2) is Eq. 5 of its ground-truth boxes,
-unknown without them.
+Thresholds are given in pixels at the plain matching resolution, the field's protocol (e.g. 1 px at
+640 px), and passed to the estimators in normalised units (:func:`oetr.estimators.normalized_threshold`),
+the same for every mode: modes then differ in their matches only. The report's main metrics are those
+of the first estimator at :attr:`EvaluationSettings.ransac_threshold`; its ``"poses"`` section gives
+each estimator's AUC at the best threshold of the sweep, as glue-factory reports it. A pair's scale
+ratio (for the strata of the paper's Table 2) is Eq. 5 of its ground-truth boxes, unknown without them.
 
 :func:`run_evaluation` writes into its output folder: ``report.json`` (every metric of
-:mod:`oetr.metrics`, overall and per stratum, per mode; the skipped pairs), ``pairs.jsonl`` (one line
-per pair and mode: the :class:`~oetr.metrics.PairResult` plus the boxes used, what the matcher saw
-and the time), ``report.md``, ``pose_error.png`` and ``matches/<key>_<mode>.png`` for the first pairs.
+:mod:`oetr.metrics`, overall and per stratum, per mode; the sweep; the skipped pairs), ``pairs.jsonl``
+(one line per pair and mode: the :class:`~oetr.metrics.PairResult` plus the boxes used, what the
+matcher saw, the time and every estimator's pose error), ``report.md``, ``pose_error.png`` and
+``matches/<key>_<mode>.png`` for the first pairs.
 """
 
 from __future__ import annotations
@@ -30,7 +27,7 @@ import itertools
 import json
 import time
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 # cv2 before anything that may import pycolmap (see oetr.cli).
@@ -39,32 +36,32 @@ import numpy as np
 from tqdm import tqdm
 
 from oetr import __version__
-from oetr.boxes import scale_stratum
+from oetr.estimators import ESTIMATORS, make_estimator, normalized_threshold
 from oetr.eval_inputs import Pair, PairInput, Skipped
 from oetr.eval_report import (
-    GT_BOX_BGR,
-    GUIDE_BOX_BGR,
-    UNKNOWN_STRATUM,
-    draw_matches,
     markdown_report,
-    match_caption,
+    match_picture,
     mode_summary,
+    pair_record,
     plot_pose_errors,
     skipped_summary,
+    sweep_summary,
 )
 from oetr.guided import PairMatches, Window, match_pair
+from oetr.match_cache import CachedMatches, MatchCache, entry_identity, image_digest, matcher_settings, model_digest
 from oetr.matchers import Matcher
 from oetr.matches_overlap import MatchesOverlap
-from oetr.metrics import EPIPOLAR_THRESHOLD, RANSAC_THRESHOLD, PairResult, epipolar_errors, evaluate_pair
-
-NONE, GT, MODEL, MATCHES = "none", "gt", "model", "matches"
-OVERLAP_MODES = (NONE, GT, MODEL, MATCHES)
-RANSAC_METHODS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC}
-MODEL_INPUT = "model-input"  # skip reason: the network cannot take one of the images
-
-
-class ModelInputError(ValueError):
-    """The model cannot take a pair's images (e.g. one is smaller than the network stride)."""
+from oetr.metrics import RANSAC_THRESHOLD, PairResult, PoseErrors, pair_result, pose_errors
+from oetr.overlap_modes import (
+    GT,
+    MATCHES,
+    MODEL,
+    MODEL_INPUT,
+    ModelInputError,
+    OverlapSources,
+    check_modes,
+    overlap_boxes,
+)
 
 
 @dataclass(frozen=True)
@@ -73,8 +70,10 @@ class EvaluationSettings:
 
     Attributes:
         long_side: plain matching resizes each image to this long side (``None``: native size).
-        ransac: ``"ransac"`` (the field's protocol) or ``"magsac"`` (OpenCV's USAC MAGSAC++).
-        ransac_threshold: RANSAC inlier threshold in pixels at the plain matching resolution.
+        estimators: pose estimators (:data:`oetr.estimators.ESTIMATORS`); the first gives the main metrics.
+        ransac_threshold: inlier threshold of the main metrics, pixels at the plain matching resolution.
+        threshold_sweep: more thresholds (same units) every estimator is run at; the report gives each
+            estimator's best (:func:`oetr.eval_report.sweep_summary`).
         min_matches, min_box_side: guided matching's fallback rules (see :func:`oetr.guided.match_pair`).
         box_margin: estimated boxes (``model``, ``matches``) are widened by this fraction of their size
             on every side before guiding (:func:`oetr.guided.widen_box`); ground-truth boxes are not.
@@ -84,24 +83,46 @@ class EvaluationSettings:
     """
 
     long_side: int | None = 640
-    ransac: str = "ransac"
+    estimators: tuple[str, ...] = ("ransac",)
     ransac_threshold: float = RANSAC_THRESHOLD
+    threshold_sweep: tuple[float, ...] = ()
     min_matches: int = 20
     min_box_side: float = 8.0
     box_margin: float = 0.1
     model_threads: int | None = 1
 
     def __post_init__(self):
-        if self.ransac not in RANSAC_METHODS:
-            raise ValueError(f"unknown RANSAC method {self.ransac!r}; choose one of {', '.join(RANSAC_METHODS)}")
-        if not self.ransac_threshold > 0:
-            raise ValueError(f"the RANSAC threshold must be positive, got {self.ransac_threshold}")
+        unknown = [e for e in self.estimators if e not in ESTIMATORS]
+        if unknown or not self.estimators or len(set(self.estimators)) != len(self.estimators):
+            raise ValueError(
+                f"pose estimators must be distinct ones of {', '.join(ESTIMATORS)}, got {list(self.estimators)}"
+            )
+        if not all(t > 0 for t in (self.ransac_threshold, *self.threshold_sweep)):
+            raise ValueError(
+                f"the RANSAC threshold must be positive, got {self.ransac_threshold}, "
+                f"sweep {list(self.threshold_sweep)}"
+            )
         if self.long_side is not None and self.long_side < 8:
             raise ValueError(f"the long side must be at least 8 px, got {self.long_side}")
         if not 0 <= self.box_margin <= 1:
             raise ValueError(f"the box margin must lie in [0, 1], got {self.box_margin}")
         if self.model_threads is not None and self.model_threads < 1:
             raise ValueError(f"the model needs at least one thread, got {self.model_threads}")
+
+    @property
+    def thresholds(self) -> list[float]:
+        """Every threshold the estimators run at: the main one and the sweep, ascending."""
+        return sorted({self.ransac_threshold, *self.threshold_sweep})
+
+    def matching(self, mode: str) -> dict:
+        """The settings that shape ``mode``'s matches (part of their cache identity)."""
+        margin = 0.0 if mode == GT else self.box_margin
+        return {
+            "long_side": self.long_side,
+            "min_matches": self.min_matches,
+            "min_box_side": self.min_box_side,
+            "box_margin": margin,
+        }
 
 
 @dataclass
@@ -111,7 +132,10 @@ class ModeOutcome:
     Attributes:
         box0, box1: the boxes that guided matching (xyxy, image pixels), ``None`` for ``none``.
         matched: keypoints and matches (original pixels), the matching path and windows.
-        result: the pair's metrics; seconds: wall time of boxes (model prediction) plus matching.
+        result: the pair's metrics (first estimator, main threshold).
+        poses: every estimator's pose at every threshold: ``{estimator: {threshold px: PoseErrors}}``.
+        seconds: wall time of boxes (model prediction) plus matching, when they were computed.
+        cached: the matches came from the cache.
     """
 
     mode: str
@@ -119,7 +143,9 @@ class ModeOutcome:
     box1: np.ndarray | None
     matched: PairMatches
     result: PairResult
+    poses: dict[str, dict[float, PoseErrors]]
     seconds: float
+    cached: bool = False
 
 
 @dataclass
@@ -130,55 +156,11 @@ class PairOutcome:
     modes: dict[str, ModeOutcome]
 
 
-def original_pixel_threshold(
-    threshold: float, K0: np.ndarray, K1: np.ndarray, scale0: Sequence[float], scale1: Sequence[float]
-) -> float:
-    """A RANSAC threshold in pixels at the matching resolution -> pixels of the original images.
-
-    :func:`oetr.metrics.evaluate_pair` divides its threshold by the mean focal length of ``K0``,
-    ``K1`` (original pixels); RANSAC on the resized images would divide ``threshold`` by the mean
-    focal length of the resized cameras, ``mean(sx0 fx0, sy0 fy0, sx1 fx1, sy1 fy1)``. The returned
-    threshold makes the two equal: ``threshold / s`` when both images are resized by ``s``.
-
-    Args:
-        K0, K1: ``(3, 3)`` intrinsics of the original images.
-        scale0, scale1: ``(sx, sy)`` resized / original pixels of each image (:attr:`oetr.guided.Window.scale`).
-    """
-    focal = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
-    resized = np.mean([scale0[0] * K0[0, 0], scale0[1] * K0[1, 1], scale1[0] * K1[0, 0], scale1[1] * K1[1, 1]])
-    return float(threshold * focal / resized)
-
-
-def overlap_boxes(
-    mode: str, pair: Pair, model=None, first_pass: MatchesOverlap | None = None, model_threads: int | None = None
-) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """The boxes that guide matching in ``mode``: none, the ground truth, the model's prediction, or
-    the first matching pass's (``first_pass``).
-
-    Raises:
-        ValueError: ``gt`` for a pair without boxes, ``model`` without a model, ``matches`` without a
-            first pass, an unknown mode;
-            ModelInputError: an image the model cannot take.
-    """
-    if mode == NONE:
-        return None, None
-    if mode == GT:
-        if pair.box0 is None or pair.box1 is None:
-            raise ValueError(f"pair {pair.key}: no ground-truth boxes for --overlap gt")
-        return pair.box0, pair.box1
-    if mode == MODEL:
-        if model is None:
-            raise ValueError("--overlap model needs a model (a checkpoint)")
-        try:
-            boxes = model.predict(pair.image0, pair.image1, color="rgb", threads=model_threads)
-        except (TypeError, ValueError) as e:
-            raise ModelInputError(f"pair {pair.key}: {e}") from e
-        return boxes["box0"], boxes["box1"]
-    if mode == MATCHES:
-        if first_pass is None:
-            raise ValueError("--overlap matches needs a first-pass estimator (MatchesOverlap)")
-        return first_pass(pair.image0, pair.image1)
-    raise ValueError(f"unknown overlap mode {mode!r}; choose from {', '.join(OVERLAP_MODES)}")
+def _match_mode(pair: Pair, mode: str, matcher: Matcher, settings: EvaluationSettings, sources: OverlapSources):
+    start = time.perf_counter()
+    box0, box1 = overlap_boxes(mode, pair, sources, settings.model_threads)
+    matched = match_pair(matcher, pair.image0, pair.image1, box0, box1, **settings.matching(mode))
+    return CachedMatches(box0, box1, matched, time.perf_counter() - start)
 
 
 def evaluate_pair_modes(
@@ -186,32 +168,40 @@ def evaluate_pair_modes(
     matcher: Matcher,
     modes: Sequence[str],
     settings: EvaluationSettings,
-    model=None,
-    first_pass: MatchesOverlap | None = None,
+    sources: OverlapSources | None = None,
+    cache: MatchCache | None = None,
 ) -> PairOutcome:
-    """Match and measure one pair in every mode (see the module docstring)."""
+    """Match (or load from ``cache``) and measure one pair in every mode (see the module docstring);
+    ``sources`` has what the estimated modes need."""
+    sources = sources or OverlapSources()
     plain0 = Window.whole(pair.image0.shape[1], pair.image0.shape[0], settings.long_side)
     plain1 = Window.whole(pair.image1.shape[1], pair.image1.shape[0], settings.long_side)
-    threshold = original_pixel_threshold(settings.ransac_threshold, pair.K0, pair.K1, plain0.scale, plain1.scale)
-    ratio = pair.scale_ratio
+    thresholds = {t: normalized_threshold(t, pair.K0, pair.K1, plain0.scale, plain1.scale) for t in settings.thresholds}
+    estimators = {name: make_estimator(name) for name in settings.estimators}
+    images = image_digest(pair.image0, pair.image1) if cache is not None else None
     outcomes = {}
     for mode in modes:
-        start = time.perf_counter()
-        box0, box1 = overlap_boxes(mode, pair, model, first_pass, settings.model_threads)
-        matched = match_pair(
-            matcher,
-            pair.image0,
-            pair.image1,
-            box0,
-            box1,
-            long_side=settings.long_side,
-            min_matches=settings.min_matches,
-            min_box_side=settings.min_box_side,
-            box_margin=0.0 if mode == GT else settings.box_margin,
-        )
-        seconds = time.perf_counter() - start
-        m = matched.matches
-        result = evaluate_pair(
+        entry, identity = None, None
+        if cache is not None:
+            identity = entry_identity(
+                pair.key, images, mode, matcher_settings(matcher), settings.matching(mode), sources.identity(mode, pair)
+            )
+            entry = cache.load(identity)
+        cached = entry is not None
+        if entry is None:
+            entry = _match_mode(pair, mode, matcher, settings, sources)
+            if cache is not None:
+                cache.store(identity, entry)
+        m = entry.matched.matches
+        poses = {
+            name: {
+                t: pose_errors(m.mkpts0, m.mkpts1, pair.K0, pair.K1, pair.T_0to1, estimator, normalized)
+                for t, normalized in thresholds.items()
+            }
+            for name, estimator in estimators.items()
+        }
+        main = poses[settings.estimators[0]][settings.ransac_threshold]
+        result = pair_result(
             m.mkpts0,
             m.mkpts1,
             pair.K0,
@@ -219,13 +209,12 @@ def evaluate_pair_modes(
             pair.T_0to1,
             len(m.kpts0),
             len(m.kpts1),
+            main,
             key=pair.key,
-            scale_ratio=ratio,
-            path=matched.path,
-            ransac_threshold=threshold,
-            ransac_method=RANSAC_METHODS[settings.ransac],
+            scale_ratio=pair.scale_ratio,
+            path=entry.matched.path,
         )
-        outcomes[mode] = ModeOutcome(mode, box0, box1, matched, result, seconds)
+        outcomes[mode] = ModeOutcome(mode, entry.box0, entry.box1, entry.matched, result, poses, entry.seconds, cached)
     return PairOutcome(pair, outcomes)
 
 
@@ -234,57 +223,19 @@ def evaluate_pairs(
     matcher: Matcher,
     modes: Sequence[str],
     settings: EvaluationSettings,
-    model=None,
-    first_pass: MatchesOverlap | None = None,
+    sources: OverlapSources | None = None,
+    cache: MatchCache | None = None,
 ) -> Iterator[PairOutcome | Skipped]:
     """:func:`evaluate_pair_modes` over a stream of pairs; skips pass through, and a pair whose images
-    the model cannot take becomes one (:data:`MODEL_INPUT`)."""
+    the model cannot take becomes one (:data:`oetr.overlap_modes.MODEL_INPUT`)."""
     for pair in pairs:
         if isinstance(pair, Skipped):
             yield pair
             continue
         try:
-            yield evaluate_pair_modes(pair, matcher, modes, settings, model, first_pass)
+            yield evaluate_pair_modes(pair, matcher, modes, settings, sources, cache)
         except ModelInputError as e:
             yield Skipped(pair.key, MODEL_INPUT, str(e))
-
-
-def _box(box: np.ndarray | None) -> list[float] | None:
-    return None if box is None else [round(float(v), 2) for v in box]
-
-
-def pair_record(pair: Pair, outcome: ModeOutcome) -> dict:
-    """One line of ``pairs.jsonl``: the mode, the image names, the :class:`PairResult` fields (errors in
-    degrees, ``Infinity`` on failure), the stratum, the boxes used, the windows the matcher saw
-    (``[x0, y0, width, height, out_width, out_height]`` each) and the seconds."""
-    result = outcome.result
-    stratum = UNKNOWN_STRATUM if result.scale_ratio is None else scale_stratum(result.scale_ratio)
-    windows = [[w.x0, w.y0, w.width, w.height, w.out_width, w.out_height] for w in outcome.matched.windows]
-    return {
-        "mode": outcome.mode,
-        "image0": pair.name0,
-        "image1": pair.name1,
-        **result.to_dict(),
-        "stratum": stratum,
-        "box0": _box(outcome.box0),
-        "box1": _box(outcome.box1),
-        "windows": windows,
-        "seconds": round(outcome.seconds, 4),
-    }
-
-
-def _first_pass_settings(first_pass: MatchesOverlap) -> dict:
-    return {f.name: getattr(first_pass, f.name) for f in fields(first_pass) if f.init}
-
-
-def match_picture(pair: Pair, outcome: ModeOutcome) -> np.ndarray:
-    """The match picture of one mode: correct matches (epipolar test of :mod:`oetr.metrics`) in green,
-    wrong ones in red, the guiding boxes thick and the ground-truth boxes thin; BGR."""
-    m = outcome.matched.matches
-    correct = epipolar_errors(m.mkpts0, m.mkpts1, pair.K0, pair.K1, pair.T_0to1) < EPIPOLAR_THRESHOLD
-    boxes = [(pair.box0, pair.box1, GT_BOX_BGR, 1), (outcome.box0, outcome.box1, GUIDE_BOX_BGR, 2)]
-    caption = match_caption(pair.key, outcome.mode, outcome.result)
-    return draw_matches(pair.image0, pair.image1, m.mkpts0, m.mkpts1, correct, boxes, caption)
 
 
 def run_evaluation(
@@ -300,31 +251,29 @@ def run_evaluation(
     progress: bool = True,
     info: dict | None = None,
     first_pass: MatchesOverlap | None = None,
+    cache: MatchCache | None = None,
 ) -> dict:
     """Evaluate the first ``max_pairs`` pairs of an input (all by default) in every mode and write the
     outputs of the module docstring into ``out``; returns the report (``report.json``).
 
     Args:
-        modes: overlap modes (:data:`OVERLAP_MODES`), in the order of the report's rows.
+        modes: overlap modes (:data:`oetr.overlap_modes.OVERLAP_MODES`), in the order of the report's rows.
         model: an :class:`oetr.model.OETR` for the ``model`` mode.
         first_pass: the estimator of the ``matches`` mode (default: :class:`MatchesOverlap`'s defaults).
         match_pictures: pairs to draw (the first ones), every mode each.
         info: extra settings to record in the report (e.g. the matcher's name and options).
+        cache: where matches are looked up and stored (``None``: match everything, store nothing); the
+            matcher must then record its settings (:func:`matcher_settings`).
     Raises:
         ValueError: an unknown or repeated mode, ``gt`` for an input without boxes, ``model`` without a model.
     """
     settings = settings or EvaluationSettings()
-    modes = list(modes)
-    unknown = [m for m in modes if m not in OVERLAP_MODES]
-    if unknown or not modes or len(set(modes)) != len(modes):
-        raise ValueError(f"overlap modes must be distinct ones of {', '.join(OVERLAP_MODES)}, got {modes}")
-    if GT in modes and not pair_input.has_boxes:
-        raise ValueError(
-            f"--overlap gt needs ground-truth boxes, which the pairs of {pair_input.description} do not have "
-            "(shards and OETR-assets pairs files have them, SuperGlue pairs files do not)"
-        )
-    if MODEL in modes and model is None:
-        raise ValueError("--overlap model needs a model (a checkpoint)")
+    modes = check_modes(modes, has_boxes=pair_input.has_boxes, description=pair_input.description, model=model)
+    first_pass = first_pass or MatchesOverlap()
+    digest = model_digest(model) if cache is not None and MODEL in modes else None
+    if cache is not None:
+        matcher_settings(matcher)  # fail before any work
+    sources = OverlapSources(model if MODEL in modes else None, first_pass, digest)
     out = Path(out)
     pictures = out / "matches"
     pictures.mkdir(parents=True, exist_ok=True)
@@ -335,9 +284,9 @@ def run_evaluation(
     total = pair_input.total if max_pairs is None else min(max_pairs, pair_input.total or max_pairs)
     results: dict[str, list[PairResult]] = {mode: [] for mode in modes}
     seconds: dict[str, list[float]] = {mode: [] for mode in modes}
+    errors = {mode: {e: {t: [] for t in settings.thresholds} for e in settings.estimators} for mode in modes}
     skipped: list[Skipped] = []
-    first_pass = first_pass or MatchesOverlap()
-    outcomes = evaluate_pairs(pairs, matcher, modes, settings, model, first_pass)
+    outcomes = evaluate_pairs(pairs, matcher, modes, settings, sources, cache)
     bar = tqdm(outcomes, total=total, unit="pair", disable=not progress)
     with open(out / "pairs.jsonl", "w") as lines:
         for item in bar:
@@ -349,6 +298,9 @@ def run_evaluation(
             for mode, outcome in item.modes.items():
                 results[mode].append(outcome.result)
                 seconds[mode].append(outcome.seconds)
+                for estimator, by_threshold in outcome.poses.items():
+                    for t, pose in by_threshold.items():
+                        errors[mode][estimator][t].append(pose.error_pose)
                 lines.write(json.dumps(pair_record(item.pair, outcome)) + "\n")
                 if drawn:
                     cv2.imwrite(str(pictures / f"{item.pair.key}_{mode}.png"), match_picture(item.pair, outcome))
@@ -360,13 +312,16 @@ def run_evaluation(
         "settings": {
             **(info or {}),
             **asdict(settings),
-            **({"matches": _first_pass_settings(first_pass)} if MATCHES in modes else {}),
+            **({"matches": first_pass.settings()} if MATCHES in modes else {}),
         },
         "overlap_modes": modes,
         "pairs": len(results[modes[0]]),
         "skipped": skipped_summary(skipped),
         "modes": {mode: mode_summary(results[mode], seconds[mode]) for mode in modes},
+        "poses": {mode: sweep_summary(errors[mode]) for mode in modes},
     }
+    if cache is not None:
+        report["cache"] = {"folder": str(cache.folder), "hits": cache.hits, "misses": cache.misses}
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "report.md").write_text(markdown_report(report))
     plot_pose_errors({mode: [r.error_pose for r in results[mode]] for mode in modes}, out / "pose_error.png")

@@ -10,6 +10,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from oetr.estimators import OpenCVEstimator
+
 
 def pixel_centers(width: int, height: int, stride: int = 1) -> np.ndarray:
     """``(H', W', 2)`` centres ``(x, y)`` of every ``stride``-th pixel (``H' = ceil(H / stride)``)."""
@@ -148,44 +150,18 @@ def estimate_relative_pose(
     confidence: float = 0.99999,
     method: int = cv2.RANSAC,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Relative pose from matches: essential matrix by RANSAC on K-normalised points, then cheirality.
-
-    The RANSAC inlier threshold is ``threshold`` pixels divided by the mean focal length of the two
-    cameras (``mean(fx0, fy0, fx1, fy1)``), since RANSAC runs in normalised coordinates. OpenCV may
-    return several essential matrices; the one whose decomposition has the most points in front of
-    both cameras wins (as in SuperGlue's ``estimate_pose``).
+    """Relative pose from matched *pixels*: OpenCV's estimator of :mod:`oetr.estimators` on K-normalised
+    points, with the pixel ``threshold`` divided by the mean focal length ``mean(fx0, fy0, fx1, fy1)``.
 
     Args:
         kpts0, kpts1: ``(N, 2)`` matched pixel coordinates; K0, K1: ``(3, 3)``.
         threshold: RANSAC threshold in pixels; confidence: RANSAC confidence.
-        method: OpenCV's robust estimator. ``cv2.RANSAC`` is the field's protocol (SuperGlue,
-            LoFTR, OETR); it stops as soon as its confidence is met, which on near-planar scenes
-            can settle on a wrong motion that explains most matches. ``cv2.USAC_MAGSAC`` is more
-            robust there, and no slower.
+        method: ``cv2.RANSAC`` (the field's protocol) or ``cv2.USAC_MAGSAC``.
     Returns:
-        ``(R (3, 3), t (3,) unit vector, inliers (N,) bool)`` mapping camera 0 to camera 1
-        (``x1 = R x0 + s t`` for some ``s > 0``), the inliers being the RANSAC inliers in front of
-        both cameras; ``None`` with fewer than 5 matches or no solution. OpenCV's RANSAC seeds
-        itself on every call, so a pair's estimate does not depend on what ran before.
+        ``(R (3, 3), t (3,) unit vector, inliers (N,) bool)`` mapping camera 0 to camera 1, or ``None``
+        (see :class:`oetr.estimators.OpenCVEstimator`).
     """
-    if len(kpts0) < 5:
-        return None
     focal = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
     x0 = to_normalized(np.asarray(kpts0, np.float64), K0)
     x1 = to_normalized(np.asarray(kpts1, np.float64), K1)
-    try:
-        E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), method=method, prob=confidence, threshold=threshold / focal)
-    except cv2.error:  # degenerate input (e.g. every match at one point) trips OpenCV's solver asserts
-        return None
-    if E is None or len(E) < 3:
-        return None
-    best = None
-    for E_k in np.split(E, len(E) // 3):
-        # distanceThresh must be a keyword: with OpenCV 5 a positional 1e9 selects another overload
-        # that returns no inliers. 1e9 keeps distant points, which the default (50) would reject.
-        n, R, t, inliers, _ = cv2.recoverPose(E_k, x0, x1, np.eye(3), distanceThresh=1e9, mask=mask.copy())
-        if best is None or n > best[0]:
-            best = (n, R, t[:, 0], inliers.ravel() > 0)
-    if best[0] == 0:
-        return None
-    return best[1], best[2], best[3]
+    return OpenCVEstimator(method, confidence)(x0, x1, threshold / focal)

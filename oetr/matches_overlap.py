@@ -14,7 +14,7 @@ image, the ground truth and the model.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -43,6 +43,10 @@ class MatchesOverlap:
     max_keypoints: int = 1024
     planar_ratio: float = 0.8
     _matcher: Matcher | None = field(default=None, init=False, repr=False)
+
+    def settings(self) -> dict:
+        """The settings above, as the report and the match cache record them."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.init}
 
     def load(self) -> MatchesOverlap:
         """Build the first pass's matcher now (else at the first pair), so that missing weights fail

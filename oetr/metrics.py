@@ -3,8 +3,8 @@
 Per pair (:func:`evaluate_pair` -> :class:`PairResult`):
 
 * **pose error**: ``max(rotation error, translation error)`` in degrees of the pose recovered from
-  the matches (essential matrix by RANSAC on K-normalised points, see
-  :func:`oetr.geometry.estimate_relative_pose`); the translation error folds the sign ambiguity,
+  the matches by a pose estimator of :mod:`oetr.estimators` (OpenCV's RANSAC on K-normalised points
+  by default, :func:`pose_errors`); the translation error folds the sign ambiguity,
   ``min(e, 180 - e)``; a pair whose pose cannot be estimated has error ``inf``.
 * **correct match**: squared symmetric epipolar distance (normalised coordinates, ground-truth
   essential matrix) below ``5e-4``, see :func:`oetr.geometry.symmetric_epipolar_distance`.
@@ -23,21 +23,15 @@ import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
-import cv2
 import numpy as np
 
 from oetr.boxes import SCALE_STRATA, scale_stratum
-from oetr.geometry import (
-    essential_from_pose,
-    estimate_relative_pose,
-    pose_error,
-    symmetric_epipolar_distance,
-    to_normalized,
-)
+from oetr.estimators import OpenCVEstimator, PoseEstimator
+from oetr.geometry import essential_from_pose, pose_error, symmetric_epipolar_distance, to_normalized
 
 AUC_THRESHOLDS = (5.0, 10.0, 20.0)  # degrees
 EPIPOLAR_THRESHOLD = 5e-4  # squared symmetric epipolar distance, normalised coordinates
-RANSAC_THRESHOLD = 1.0  # pixels (divided by the mean focal length)
+RANSAC_THRESHOLD = 1.0  # pixels (divided by the mean focal length: see oetr.estimators)
 
 
 def pose_auc(errors: Sequence[float], thresholds: Sequence[float] = AUC_THRESHOLDS) -> list[float]:
@@ -116,6 +110,74 @@ class PairResult:
         return asdict(self)
 
 
+@dataclass(frozen=True)
+class PoseErrors:
+    """The pose a pose estimator recovered from a pair's matches, against the true pose.
+
+    Attributes:
+        error_R, error_t, error_pose: rotation, translation and pose error in degrees (``inf`` on failure).
+        num_inliers: the estimator's inliers (0 on failure).
+    """
+
+    error_R: float
+    error_t: float
+    error_pose: float
+    num_inliers: int
+
+
+def pose_errors(
+    mkpts0: np.ndarray,
+    mkpts1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    T_0to1: np.ndarray,
+    estimator: PoseEstimator,
+    threshold: float,
+) -> PoseErrors:
+    """Estimate the pose of matched pixels ``(K, 2)`` with ``estimator`` at the *normalised* inlier
+    ``threshold`` (:func:`oetr.estimators.normalized_threshold`) and measure it against ``T_0to1``."""
+    x0 = to_normalized(np.asarray(mkpts0, np.float64), K0)
+    x1 = to_normalized(np.asarray(mkpts1, np.float64), K1)
+    estimate = estimator(x0, x1, threshold)
+    R, t, inliers = estimate if estimate is not None else (None, None, np.zeros(0, bool))
+    return PoseErrors(*pose_error(T_0to1, R, t), int(inliers.sum()))
+
+
+def pair_result(
+    mkpts0: np.ndarray,
+    mkpts1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    T_0to1: np.ndarray,
+    num_keypoints0: int,
+    num_keypoints1: int,
+    pose: PoseErrors,
+    *,
+    key: str = "",
+    scale_ratio: float | None = None,
+    path: str | None = None,
+    epipolar_threshold: float = EPIPOLAR_THRESHOLD,
+) -> PairResult:
+    """The :class:`PairResult` of matched pixels ``(K, 2)`` whose pose was measured as ``pose``."""
+    correct = epipolar_errors(mkpts0, mkpts1, K0, K1, T_0to1) < epipolar_threshold
+    num_correct = int(correct.sum())
+    return PairResult(
+        key=key,
+        error_R=pose.error_R,
+        error_t=pose.error_t,
+        error_pose=pose.error_pose,
+        num_keypoints0=int(num_keypoints0),
+        num_keypoints1=int(num_keypoints1),
+        num_matches=len(correct),
+        num_correct=num_correct,
+        num_inliers=pose.num_inliers,
+        precision=num_correct / len(correct) if len(correct) else 0.0,
+        matching_score=num_correct / num_keypoints0 if num_keypoints0 else 0.0,
+        scale_ratio=scale_ratio,
+        path=path,
+    )
+
+
 def evaluate_pair(
     mkpts0: np.ndarray,
     mkpts1: np.ndarray,
@@ -128,8 +190,8 @@ def evaluate_pair(
     key: str = "",
     scale_ratio: float | None = None,
     path: str | None = None,
-    ransac_threshold: float = RANSAC_THRESHOLD,
-    ransac_method: int = cv2.RANSAC,
+    threshold: float | None = None,
+    estimator: PoseEstimator | None = None,
     epipolar_threshold: float = EPIPOLAR_THRESHOLD,
 ) -> PairResult:
     """Every per-pair metric of matched pixels ``mkpts0``/``mkpts1`` ``(K, 2)`` against the true ``T_0to1``.
@@ -137,30 +199,28 @@ def evaluate_pair(
     Args:
         K0, K1: ``(3, 3)`` intrinsics of the images the keypoints are in; T_0to1: ``(4, 4)``.
         num_keypoints0, num_keypoints1: keypoints detected in each image (the matching-score denominator).
-        ransac_threshold: pixels of the images the keypoints are in (when they were matched at a
-            lower resolution, divide the threshold meant for that resolution by its resize ratio).
-        ransac_method: see :func:`oetr.geometry.estimate_relative_pose`.
+        threshold: the estimator's inlier threshold in normalised units; by default
+            :data:`RANSAC_THRESHOLD` pixels of the keypoints' images over the mean focal length of ``K0``, ``K1``
+            (when the keypoints were matched at another resolution, see :func:`oetr.estimators.normalized_threshold`).
+        estimator: a pose estimator of :mod:`oetr.estimators` (OpenCV's RANSAC by default).
         epipolar_threshold: squared normalised distance of a correct match.
     """
-    correct = epipolar_errors(mkpts0, mkpts1, K0, K1, T_0to1) < epipolar_threshold
-    estimate = estimate_relative_pose(mkpts0, mkpts1, K0, K1, threshold=ransac_threshold, method=ransac_method)
-    R, t, inliers = estimate if estimate is not None else (None, None, np.zeros(0, bool))
-    error_R, error_t, error = pose_error(T_0to1, R, t)
-    num_correct = int(correct.sum())
-    return PairResult(
+    if threshold is None:
+        threshold = RANSAC_THRESHOLD / np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
+    pose = pose_errors(mkpts0, mkpts1, K0, K1, T_0to1, estimator or OpenCVEstimator(), threshold)
+    return pair_result(
+        mkpts0,
+        mkpts1,
+        K0,
+        K1,
+        T_0to1,
+        num_keypoints0,
+        num_keypoints1,
+        pose,
         key=key,
-        error_R=error_R,
-        error_t=error_t,
-        error_pose=error,
-        num_keypoints0=int(num_keypoints0),
-        num_keypoints1=int(num_keypoints1),
-        num_matches=len(correct),
-        num_correct=num_correct,
-        num_inliers=int(inliers.sum()),
-        precision=num_correct / len(correct) if len(correct) else 0.0,
-        matching_score=num_correct / num_keypoints0 if num_keypoints0 else 0.0,
         scale_ratio=scale_ratio,
         path=path,
+        epipolar_threshold=epipolar_threshold,
     )
 
 

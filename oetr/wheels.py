@@ -53,8 +53,9 @@ def wheel_weights(name: str) -> Path:
     return path
 
 
-def load_strictly(model, path: str | Path | None, name: str, what: str, ignore: tuple[str, ...] = (),
-                  extra_ok: bool = False) -> Path:  # fmt: skip
+def load_strictly(
+    model, path: str | Path | None, name: str, what: str, ignore: tuple[str, ...] = (), extra_ok: bool = False
+) -> Path:
     """Load a pretrained state dict into ``model`` (a ``torch.nn.Module``): every tensor of the model
     must come from the file, with its shape.
 

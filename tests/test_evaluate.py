@@ -1,5 +1,6 @@
 """``oetr evaluate``: inputs (shards, SuperGlue and OETR-assets pairs files), the RANSAC threshold at the
-matching resolution, outputs of every mode side by side, skips and one-line errors."""
+matching resolution, outputs of every mode side by side, the match cache, the estimator sweep, skips
+and one-line errors."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import torch
 
 from datagen.build import BuildConfig, run_build
 from oetr.cli import main
+from oetr.estimators import normalized_threshold
 from oetr.eval_inputs import (
     BAD_SAMPLE,
     OETR_ASSETS,
@@ -23,20 +25,19 @@ from oetr.eval_inputs import (
     Skipped,
     decode_shard_sample,
     open_pairs_file,
+    open_shards,
     parse_pairs_file,
     rotate_view,
     shard_urls,
 )
-from oetr.evaluate import (
-    MODEL_INPUT,
-    EvaluationSettings,
-    evaluate_pair_modes,
-    evaluate_pairs,
-    original_pixel_threshold,
-)
+from oetr.eval_report import sweep_summary
+from oetr.evaluate import EvaluationSettings, evaluate_pair_modes, evaluate_pairs, run_evaluation
 from oetr.guided import Window
-from oetr.matchers import Matches
+from oetr.match_cache import MatchCache
+from oetr.matchers import Matches, make_matcher
+from oetr.metrics import pose_auc
 from oetr.model import OETR
+from oetr.overlap_modes import MODEL_INPUT, OVERLAP_MODES, OverlapSources, check_modes
 from oetr.strecha import write_pairs_file
 
 STRATA = ["[1,2)", "[2,3)", "[3,4)", "[4,inf)", "unknown"]
@@ -278,8 +279,6 @@ def test_rotate_view_turns_pixels_and_camera_together(turns):
 
 def test_superglue_rotations_keep_the_ground_truth_consistent(synthetic_root, records, tmp_path):
     """SIFT is rotation invariant: turned images must give as many epipolar-correct matches."""
-    from oetr.matchers import make_matcher
-
     record = max(records, key=lambda r: r["overlap"])
     path = tmp_path / "pairs.txt"
     path.write_text("".join(superglue_line(record, *rot) + "\n" for rot in ((0, 0), (1, 3), (2, 1))))
@@ -321,15 +320,31 @@ def test_malformed_manifests_are_input_errors(tmp_path, splits):
 # --- Evaluation ------------------------------------------------------------------------------------
 
 
-def test_ransac_threshold_is_converted_from_the_matching_resolution():
+def _old_pixel_threshold(threshold, K0, K1, scale0, scale1) -> float:
+    """What the code before normalised thresholds passed to RANSAC: the threshold converted to original
+    pixels (times the mean focal length, over the resized mean focal length), then over the mean focal."""
+    focal = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
+    resized = np.mean([scale0[0] * K0[0, 0], scale0[1] * K0[1, 1], scale1[0] * K1[0, 0], scale1[1] * K1[1, 1]])
+    return float(threshold * focal / resized) / focal
+
+
+def test_normalized_threshold_is_the_pixel_threshold_over_the_resized_focal_length():
     K = np.array([[1000.0, 0, 640], [0, 1000.0, 480], [0, 0, 1]])
-    assert original_pixel_threshold(1.0, K, K, (0.5, 0.5), (0.5, 0.5)) == pytest.approx(2.0)
-    assert original_pixel_threshold(1.5, K, K, (1, 1), (1, 1)) == pytest.approx(1.5)
-    # Different cameras and resize ratios: the threshold over the mean focal length (what RANSAC
-    # divides by) equals the threshold at the matching resolution over the resized mean focal length.
+    assert normalized_threshold(1.0, K, K, (0.5, 0.5), (0.5, 0.5)) == pytest.approx(1.0 / 500)
+    assert normalized_threshold(1.5, K, K, (1, 1), (1, 1)) == pytest.approx(1.5 / 1000)
+    # Different cameras and resize ratios: the mean of the resized focal lengths, as before.
     K1 = np.array([[600.0, 0, 300], [0, 640.0, 200], [0, 0, 1]])
-    converted = original_pixel_threshold(1.0, K, K1, (0.5, 0.5), (1.0, 0.9))
-    assert converted / np.mean([1000, 1000, 600, 640]) == pytest.approx(1.0 / np.mean([500, 500, 600, 576]))
+    assert normalized_threshold(1.0, K, K1, (0.5, 0.5), (1.0, 0.9)) == pytest.approx(
+        1.0 / np.mean([500, 500, 600, 576])
+    )
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        K0, K1 = (np.diag([*rng.uniform(200, 3000, 2), 1.0]) for _ in range(2))
+        scale0, scale1 = rng.uniform(0.1, 1.5, 2), rng.uniform(0.1, 1.5, 2)
+        t = rng.uniform(0.2, 4)
+        assert normalized_threshold(t, K0, K1, scale0, scale1) == pytest.approx(
+            _old_pixel_threshold(t, K0, K1, scale0, scale1), rel=1e-14
+        )
 
 
 class _GridMatcher:
@@ -351,19 +366,19 @@ def _pair(width=1296, height=968) -> Pair:
 
 def test_every_mode_gets_the_threshold_of_the_plain_resolution(monkeypatch):
     seen = []
+    from oetr.metrics import pose_errors as real
 
-    def evaluate_pair(*args, ransac_threshold, **kwargs):
-        seen.append((kwargs["path"], ransac_threshold))
-        from oetr.metrics import evaluate_pair as real
+    def pose_errors(*args):
+        seen.append(args[-1])
+        return real(*args)
 
-        return real(*args, ransac_threshold=ransac_threshold, **kwargs)
-
-    monkeypatch.setattr("oetr.evaluate.evaluate_pair", evaluate_pair)
+    monkeypatch.setattr("oetr.evaluate.pose_errors", pose_errors)
     settings = EvaluationSettings(long_side=640, ransac_threshold=1.0, min_matches=0)
     outcome = evaluate_pair_modes(_pair(), _GridMatcher(), ["none", "gt"], settings)
     scale = Window.whole(1296, 968, 640).scale  # (640 / 1296, 478 / 968)
-    expected = 1160 * 4 / (2 * 1160 * (scale[0] + scale[1]))
-    assert seen == [("plain", pytest.approx(expected)), ("guided", pytest.approx(expected))]
+    expected = 2 / (1160 * (scale[0] + scale[1]))  # 1 px over the mean focal length of the resized cameras
+    assert seen == [pytest.approx(expected, rel=1e-15)] * 2
+    assert [o.result.path for o in outcome.modes.values()] == ["plain", "guided"]
     assert outcome.modes["gt"].matched.windows[0].width == 600 and outcome.modes["none"].box0 is None
 
 
@@ -373,8 +388,156 @@ def test_pairs_the_model_cannot_take_are_skipped():
             raise ValueError("image is 20x20: both sides must be at least the network stride (32 px)")
 
     stream = [Skipped("x", UNREADABLE_IMAGE, "x: not a decodable image"), _pair(64, 48)]
-    items = list(evaluate_pairs(stream, _GridMatcher(), ["none", "model"], EvaluationSettings(), TooSmall()))
+    sources = OverlapSources(model=TooSmall())
+    items = list(evaluate_pairs(stream, _GridMatcher(), ["none", "model"], EvaluationSettings(), sources))
     assert [i.reason for i in items] == [UNREADABLE_IMAGE, MODEL_INPUT] and "network stride" in items[1].message
+
+
+# --- The match cache and the estimator sweep -------------------------------------------------------
+
+
+class _CountingSIFT:
+    """SIFT that counts its calls; its settings (what the cache keys on) are those of ``make_matcher``."""
+
+    def __init__(self, max_keypoints: int = 512):
+        self.sift = make_matcher("sift", max_keypoints=max_keypoints)
+        self.settings = self.sift.settings
+        self.calls = 0
+
+    def match(self, image0, image1) -> Matches:
+        self.calls += 1
+        return self.sift.match(image0, image1)
+
+
+def _run(build, out, matcher, modes, cache, **settings):
+    settings = EvaluationSettings(long_side=256, **settings)
+    report = run_evaluation(
+        open_shards(build, "val"), matcher, modes, out, settings, cache=cache, progress=False, match_pictures=0
+    )
+    lines = [json.loads(line) for line in (out / "pairs.jsonl").read_text().splitlines()]
+    return report, lines
+
+
+def _figures(lines: list[dict]) -> list[dict]:
+    return [{k: v for k, v in line.items() if k != "cached"} for line in lines]
+
+
+def test_a_second_run_and_another_estimator_match_nothing_again(build, tmp_path):
+    matcher = _CountingSIFT()
+    first, first_lines = _run(build, tmp_path / "a", matcher, ["none", "gt"], MatchCache(tmp_path / "cache"))
+    pairs = first["pairs"]
+    assert pairs == 4 and matcher.calls >= 2 * pairs and first["cache"]["misses"] == 2 * pairs
+    assert not any(line["cached"] for line in first_lines)
+
+    matcher.calls = 0
+    second, second_lines = _run(build, tmp_path / "b", matcher, ["none", "gt"], MatchCache(tmp_path / "cache"))
+    assert matcher.calls == 0 and second["cache"] == {**first["cache"], "hits": 2 * pairs, "misses": 0}
+    assert second["modes"] == first["modes"] and _figures(second_lines) == _figures(first_lines)
+    assert all(line["cached"] for line in second_lines)
+
+    # Another estimator and a sweep: new poses from the same matches.
+    third, _ = _run(
+        build,
+        tmp_path / "c",
+        matcher,
+        ["none", "gt"],
+        MatchCache(tmp_path / "cache"),
+        estimators=("poselib", "ransac"),
+        threshold_sweep=(0.5, 2.0),
+    )
+    assert matcher.calls == 0 and third["cache"]["hits"] == 2 * pairs
+    assert third["poses"]["gt"]["ransac"]["thresholds"]["1"] == first["poses"]["gt"]["ransac"]["thresholds"]["1"]
+    assert list(third["poses"]["gt"]) == ["poselib", "ransac"]
+    assert list(third["poses"]["gt"]["poselib"]["thresholds"]) == ["0.5", "1", "2"]
+    assert third["modes"]["gt"]["num_matches"] == first["modes"]["gt"]["num_matches"]
+
+
+def test_adding_a_mode_matches_that_mode_only(build, tmp_path):
+    matcher = _CountingSIFT()
+    _run(build, tmp_path / "a", matcher, ["none"], MatchCache(tmp_path / "cache"))
+    plain_calls, matcher.calls = matcher.calls, 0
+    report, lines = _run(build, tmp_path / "b", matcher, ["none", "gt"], MatchCache(tmp_path / "cache"))
+    assert plain_calls == 4 and report["cache"]["hits"] == 4 and report["cache"]["misses"] == 4
+    assert 4 <= matcher.calls <= 8  # gt only: one guided call a pair, a second on a few-matches fallback
+    assert [line["cached"] for line in lines] == [True, False] * 4
+    # Other matcher settings are other matches.
+    other = _CountingSIFT(max_keypoints=256)
+    report, _ = _run(build, tmp_path / "c", other, ["none"], MatchCache(tmp_path / "cache"))
+    assert other.calls == 4 and report["cache"]["misses"] == 4
+
+
+def test_overwrite_matches_again_and_a_broken_entry_is_recomputed(build, tmp_path):
+    matcher = _CountingSIFT()
+    _, first_lines = _run(build, tmp_path / "a", matcher, ["none"], MatchCache(tmp_path / "cache"))
+    matcher.calls = 0
+    again, lines = _run(build, tmp_path / "b", matcher, ["none"], MatchCache(tmp_path / "cache", overwrite=True))
+    assert matcher.calls == 4 and again["cache"]["misses"] == 4 and not any(line["cached"] for line in lines)
+    strip = [{k: v for k, v in line.items() if k != "seconds"} for line in _figures(lines)]
+    assert strip == [{k: v for k, v in line.items() if k != "seconds"} for line in _figures(first_lines)]
+    entries = sorted((tmp_path / "cache" / "none").glob("*.npz"))
+    assert len(entries) == 4
+    entries[0].write_bytes(b"truncated")
+    matcher.calls = 0
+    report, _ = _run(build, tmp_path / "c", matcher, ["none"], MatchCache(tmp_path / "cache"))
+    assert matcher.calls == 1 and report["cache"] == {**report["cache"], "hits": 3, "misses": 1}
+
+
+def test_a_cache_needs_a_matcher_that_records_its_settings(build, tmp_path):
+    with pytest.raises(ValueError, match="match cache needs a matcher that records its settings"):
+        _run(build, tmp_path / "a", _GridMatcher(), ["none"], MatchCache(tmp_path / "cache"))
+
+
+def test_cli_writes_the_cache_and_the_sweep(build, tmp_path, capsys):
+    args = ["evaluate", "--shards", str(build), "--overlap", "none", "--long-side", "256", "--match-pictures", "0"]
+    args += ["--estimator", "ransac,poselib", "--sweep", "0.5,2", "--cache", str(tmp_path / "shared"), "-q"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    report = json.loads((tmp_path / "a" / "report.json").read_text())
+    assert report["cache"]["misses"] == 4 and len(list((tmp_path / "shared" / "none").glob("*.npz"))) == 4
+    assert report["settings"]["estimators"] == ["ransac", "poselib"] and report["settings"]["threshold_sweep"] == [
+        0.5,
+        2,
+    ]
+    assert "| none | poselib |" in capsys.readouterr().out
+    assert main([*args, "--out", str(tmp_path / "b"), "--overwrite"]) == 0
+    assert json.loads((tmp_path / "b" / "report.json").read_text())["cache"]["misses"] == 4
+
+
+def test_the_sweep_reports_each_estimators_best_threshold():
+    errors = {
+        # threshold 2 puts every pair under 5 degrees; 1 and 3 fail one pair each.
+        "ransac": {1.0: [1.0, 2.0, np.inf], 2.0: [1.0, 2.0, 3.0], 3.0: [np.inf, 2.0, 3.0]},
+        "poselib": {1.0: [1.0, 1.0, 1.0], 2.0: [1.0, 1.0, 1.0]},  # equal: the smaller threshold
+    }
+    summary = sweep_summary(errors)
+    assert summary["ransac"]["best_threshold"] == 2.0 and summary["poselib"]["best_threshold"] == 1.0
+    best = summary["ransac"]
+    assert [best["auc@5"], best["auc@10"], best["auc@20"]] == pose_auc([1.0, 2.0, 3.0])
+    assert best["thresholds"]["1"] == pose_auc([1.0, 2.0, np.inf]) and list(best["thresholds"]) == ["1", "2", "3"]
+
+
+@pytest.mark.parametrize(
+    ("modes", "kwargs", "message"),
+    [
+        ([], {}, "overlap modes must be distinct ones of none, gt, model, matches, got []"),
+        (["none", "none"], {}, "must be distinct"),
+        (["none", "boxes"], {}, "got ['none', 'boxes']"),
+        (["gt"], {"has_boxes": False, "description": "pairs.txt"}, "pairs of pairs.txt do not have"),
+        (["model"], {"has_boxes": True}, "--overlap model needs a model"),
+    ],
+)
+def test_overlap_modes_are_checked_in_one_place(modes, kwargs, message):
+    with pytest.raises(ValueError) as info:
+        check_modes(modes, **kwargs)
+    assert message in str(info.value)
+
+
+def test_run_evaluation_and_the_cli_use_that_check(build, records, synthetic_root, tmp_path, capsys):
+    with pytest.raises(ValueError, match="must be distinct"):
+        run_evaluation(open_shards(build, "val"), _GridMatcher(), ["gt", "gt"], tmp_path / "out", progress=False)
+    assert check_modes(OVERLAP_MODES) == list(OVERLAP_MODES)
+    with pytest.raises(SystemExit):  # argparse: an unknown mode is a usage error
+        main(["evaluate", "--shards", str(build), "--overlap", "none,boxes", "--out", str(tmp_path / "out")])
+    assert "expected overlap modes of none, gt, model, matches" in capsys.readouterr().err
 
 
 # --- Real data (../shared/data; skipped when absent) -------------------------------------------------

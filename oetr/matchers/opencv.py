@@ -1,0 +1,58 @@
+"""Classical features (OpenCV): SIFT and ORB.
+
+OpenCV puts pixel centres at integers, so its keypoints get ``+ 0.5`` here to be COLMAP coordinates
+(checked: a symmetric blob centred on ``(u + 0.5, v + 0.5)`` is found by SIFT at ``pt = (u, v)``; SIFT
+runs with ``enable_precise_upscale``, without which its keypoints are biased by about a quarter pixel).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from oetr.matchers.base import Features
+
+
+@dataclass
+class SIFT:
+    """OpenCV SIFT: the ``max_keypoints`` strongest keypoints and their 128-D descriptors.
+
+    ``contrast_threshold`` is OpenCV's DoG contrast threshold (its default is 0.04).
+    """
+
+    max_keypoints: int = 4096
+    contrast_threshold: float = 0.04
+
+    def __post_init__(self):
+        self._sift = cv2.SIFT_create(
+            nfeatures=self.max_keypoints, contrastThreshold=self.contrast_threshold, enable_precise_upscale=True
+        )
+
+    def __call__(self, image: np.ndarray) -> Features:
+        keypoints, descriptors = self._sift.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
+        if not keypoints:
+            return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
+        return Features(np.array([k.pt for k in keypoints], np.float64) + 0.5, descriptors)
+
+
+@dataclass
+class ORB:
+    """OpenCV ORB keypoints and 256-bit binary descriptors (``(N, 32)`` uint8)."""
+
+    max_keypoints: int = 4096
+    scale_factor: float = 1.2
+
+    def __post_init__(self):
+        self._orb = cv2.ORB_create(nfeatures=self.max_keypoints, scaleFactor=self.scale_factor)
+
+    def __call__(self, image: np.ndarray) -> Features:
+        keypoints, descriptors = self._orb.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
+        if not keypoints:
+            return Features(np.zeros((0, 2)), np.zeros((0, 32), np.uint8))
+        # ORB detects on a pyramid and reports level coordinates times the level scale; the centre of
+        # a level pixel sits at (pt / s + 0.5) * s in the full image.
+        xy = np.array([k.pt for k in keypoints], np.float64)
+        level_scale = self.scale_factor ** np.array([k.octave for k in keypoints], np.float64)
+        return Features(xy + 0.5 * level_scale[:, None], descriptors)
