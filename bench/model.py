@@ -91,13 +91,14 @@ def _images(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
 
 def run_case(case: str, dtype: str, repeats: int, train: bool, queue) -> None:
     """Measure one case in this (fresh) process and put ``(params, ms, mib)`` on ``queue``."""
+    from oetr.device import torch_device
     from oetr.inference import normalize_image
     from oetr.losses import OETRLoss
     from oetr.model import OETR
 
     network, size = case.split("@")
     width, height = (int(v) for v in size.split("x"))
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch_device()
     torch.manual_seed(0)
     if network == "shipped":
         model = OETR.pretrained(map_location=device)

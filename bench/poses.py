@@ -1,13 +1,18 @@
-"""Relative-pose accuracy of plain vs overlap-guided matching on the real pose benchmarks of ../shared/data.
+"""Relative-pose accuracy of plain vs overlap-guided matching on the real pose benchmarks of ../shared/data,
+per pose estimator at the best threshold of a sweep (as glue-factory reports it).
 
-    python bench/poses.py [--matcher sift] [--checkpoint CKPT] [--long-side 640] [--out bench_out/poses]
+    python bench/poses.py [--matcher sift] [--checkpoint CKPT] [--long-side 640]
+        [--estimator ransac,magsac,poselib] [--sweep 0.5,1,1.5,2,2.5,3] [--out bench_out/poses]
 
 Sets: Strecha's fountain-P11 and Herz-Jesus-P8 (laser-scan-grade cameras; every pair of consecutive
 views, converted to a SuperGlue pairs file) and the ScanNet sample's pairs file. Each set is run
 through :func:`oetr.evaluate.run_evaluation` with the overlap modes ``none`` (whole images),
 ``model`` (the shipped ``lite`` network, or ``--checkpoint``) and ``matches`` (the first-pass
-baseline), side by side on the same pairs; AUC@5/10/20 and precision are printed per set and mode,
-and each set's full report is written under ``--out``. Skipped when ../shared/data is absent.
+baseline), side by side on the same pairs. Printed per set and mode: AUC@5/10/20 and precision of
+OpenCV's RANSAC at 1 px (the field's protocol), then each estimator's AUC@5/10/20 at its best threshold
+of the sweep (pixels at the ``--long-side`` resolution) and that threshold. Each set's full report is
+written under ``--out``, its matches cached in ``--out/cache`` (a re-run with other estimators does not
+match again). Skipped when ../shared/data is absent.
 """
 
 from __future__ import annotations
@@ -18,12 +23,22 @@ from pathlib import Path
 
 from oetr.eval_inputs import open_pairs_file
 from oetr.evaluate import EvaluationSettings, run_evaluation
+from oetr.match_cache import MatchCache
 from oetr.matchers import make_matcher
 from oetr.model import OETR
 from oetr.strecha import write_pairs_file
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 MODES = ("none", "model", "matches")
+SWEEP = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)  # px, glue-factory's list
+
+
+def _list(cast):
+    return lambda text: tuple(cast(v) for v in text.split(",") if v.strip())
+
+
+def _aucs(summary: dict) -> str:
+    return " / ".join(f"{100 * summary[f'auc@{t}']:5.1f}" for t in (5, 10, 20))
 
 
 def main() -> None:
@@ -31,6 +46,8 @@ def main() -> None:
     parser.add_argument("--matcher", default="sift")
     parser.add_argument("--checkpoint", type=Path, help="the network of --overlap model (default: the shipped one)")
     parser.add_argument("--long-side", type=int, default=640)
+    parser.add_argument("--estimator", type=_list(str), default=("ransac", "magsac", "poselib"))
+    parser.add_argument("--sweep", type=_list(float), default=SWEEP, help="thresholds in px (default glue-factory's)")
     parser.add_argument("--out", type=Path, default=Path("bench_out/poses"))
     args = parser.parse_args()
     if not SHARED_DATA.is_dir():
@@ -46,16 +63,22 @@ def main() -> None:
         sets["scannet"] = (scannet / "pairs_with_gt.txt", scannet / "images")
     for name in {"strecha", "scannet"} - set(sets):
         print(f"{name}: absent from {SHARED_DATA}, skipped")
-    settings = EvaluationSettings(long_side=args.long_side)
-    print(f"{args.matcher}, long side {args.long_side}; AUC@5 / @10 / @20 (%), precision (%), seconds per pair")
+    # The main table: the field's protocol (OpenCV RANSAC, 1 px) first, whatever else is asked for.
+    estimators = tuple(dict.fromkeys(("ransac", *args.estimator)))
+    settings = EvaluationSettings(long_side=args.long_side, estimators=estimators, threshold_sweep=args.sweep)
+    cache = MatchCache(args.out / "cache")
+    print(f"{args.matcher}, long side {args.long_side}; AUC@5 / @10 / @20 (%), precision (%), seconds per pair;")
+    print(f"then per estimator: AUC@5 / @10 / @20 (%) at the best threshold of {', '.join(map(str, args.sweep))} px")
     for name, (pairs, images) in sets.items():
         report = run_evaluation(open_pairs_file(pairs, images), matcher, MODES, args.out / name, settings,
-                                model=model, match_pictures=2, progress=False)  # fmt: skip
+                                model=model, match_pictures=2, progress=False, cache=cache)  # fmt: skip
         for mode in MODES:
             s = report["modes"][mode]
-            aucs = " / ".join(f"{100 * s[f'auc@{t}']:5.1f}" for t in (5, 10, 20))
-            print(f"{name:8s} {report['pairs']:3d} pairs  {mode:8s} {aucs}   P {100 * s['precision']:5.1f}   "
+            print(f"{name:8s} {report['pairs']:3d} pairs  {mode:8s} {_aucs(s)}   P {100 * s['precision']:5.1f}   "
                   f"{s['seconds_per_pair']:.3f} s", flush=True)  # fmt: skip
+            for estimator in args.estimator:
+                best = report["poses"][mode][estimator]
+                print(f"{'':23s}{estimator:8s} {_aucs(best)}   at {best['best_threshold']:g} px")
 
 
 if __name__ == "__main__":

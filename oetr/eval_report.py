@@ -93,7 +93,8 @@ def _settings_line(settings: dict) -> str:
 def markdown_report(report: dict) -> str:
     """The report as markdown: a header, a table with one row per overlap mode (AUC@5/10/20, mAA@10,
     precision P, matching score MS in percent; mean matches; pairs matched guided; seconds per pair),
-    and AUC@10 per scale-ratio stratum (the paper's Table 2)."""
+    AUC@10 per scale-ratio stratum (the paper's Table 2); with several estimators or thresholds, each
+    estimator's AUC at its best threshold of the sweep."""
     modes, skipped = report["modes"], report["skipped"]
     reasons = ", ".join(f"{n} {reason}" for reason, n in skipped["reasons"].items())
     skipped_text = f"{skipped['count']} skipped" + (f" ({reasons})" if reasons else "")
@@ -132,7 +133,9 @@ def markdown_report(report: dict) -> str:
         for mode, s in modes.items():
             cells = [_percent(s["strata"][n]["auc@10"]) if s["strata"][n]["pairs"] else "-" for n in strata]
             lines.append(f"| {mode} | " + " | ".join(cells) + " |")
-    if report.get("poses"):
+    poses = report.get("poses") or {}
+    combinations = sum(len(s["thresholds"]) for s in next(iter(poses.values()), {}).values())
+    if combinations > 1:  # more than the main table's estimator and threshold
         lines += [
             "",
             "Pose AUC@5/10/20 (%) per estimator at the best threshold of the sweep (px at the plain resolution):",
@@ -142,7 +145,7 @@ def markdown_report(report: dict) -> str:
             "| overlap | estimator | AUC@5 | AUC@10 | AUC@20 | best px | thresholds |",
             "|---|---|---:|---:|---:|---:|---|",
         ]
-        for mode, by_estimator in report["poses"].items():
+        for mode, by_estimator in poses.items():
             for estimator, s in by_estimator.items():
                 cells = [mode, estimator, *(_percent(s[f"auc@{a:g}"]) for a in AUC_THRESHOLDS)]
                 cells += [f"{s['best_threshold']:g}", ", ".join(s["thresholds"])]
