@@ -58,7 +58,7 @@ class OverlapSources:
     def identity(self, mode: str, pair: Pair):
         """The overlap source of ``mode`` in a cache identity (see :mod:`oetr.match_cache`)."""
         if mode == GT:
-            return [[float(v) for v in pair.box0], [float(v) for v in pair.box1]]
+            return [None if box is None else [float(v) for v in box] for box in (pair.box0, pair.box1)]
         if mode == MODEL:
             return self.model_digest
         if mode == MATCHES:
