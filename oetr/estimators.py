@@ -18,7 +18,9 @@ Registered (:data:`ESTIMATORS`, :func:`make_estimator`):
 * ``poselib``: PoseLib's LO-RANSAC with non-linear (Cauchy-loss) refinement of the inliers, what
   LightGlue and glue-factory report with. Run on the normalised points with identity cameras, so its
   threshold (``max_epipolar_error``, Sampson error) and its refinement's loss scale are in normalised
-  units as well; its seed is fixed (PoseLib's default, 0).
+  units as well; its seed is fixed (PoseLib's default, 0). Given pixels and the real cameras instead,
+  PoseLib divides the pixel threshold by ``2 / (1 / f0 + 1 / f1)`` rather than the mean focal length:
+  for equal focal lengths the two give the same pose to the last bits (tested).
 """
 
 from __future__ import annotations
@@ -86,7 +88,8 @@ class PoseLibEstimator:
     Attributes:
         max_iterations: RANSAC iterations at most (PoseLib's default).
         success_prob: RANSAC confidence (PoseLib's default).
-    The refinement's Cauchy loss scale is half the threshold, as PoseLib's wrappers set it.
+    The refinement's Cauchy loss scale is half the threshold, what PoseLib's Python wrapper sets when
+    given none (checked: the same pose either way).
     """
 
     max_iterations: int = 100_000

@@ -58,6 +58,21 @@ def test_poselib_refinement_beats_opencv_ransac_on_noisy_matches():
     assert np.mean(errors["poselib"]) < np.mean(errors["ransac"]), errors
 
 
+def test_poselib_on_normalised_points_is_poselib_on_pixels():
+    """Identity cameras and a normalised threshold give PoseLib's own result for pixels and real cameras
+    (equal focal lengths: PoseLib then scales the threshold as the mean focal length does)."""
+    import poselib
+
+    x0, x1, *_ = _known_pose_scene(np.random.default_rng(5), noise_px=1.0)
+    f, c = 800.0, np.array([320.0, 240.0])
+    camera = {"model": "PINHOLE", "width": 640, "height": 480, "params": [f, f, *c]}
+    pose, info = poselib.estimate_relative_pose(x0 * f + c, x1 * f + c, camera, camera, {"max_epipolar_error": 1.5})
+    R, t, inliers = make_estimator("poselib")(x0, x1, 1.5 / f)
+    np.testing.assert_allclose(R, pose.R, atol=1e-9)
+    np.testing.assert_allclose(t, pose.t / np.linalg.norm(pose.t), atol=1e-6)
+    np.testing.assert_array_equal(inliers, info["inliers"])
+
+
 @pytest.mark.parametrize("name", list(ESTIMATORS))
 def test_too_few_matches_give_no_pose(name):
     x0, x1, *_ = _known_pose_scene(np.random.default_rng(1), n=4, outliers=0)
