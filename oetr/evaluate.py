@@ -207,7 +207,7 @@ def run_evaluation(
         ValueError: an unknown or repeated mode, ``gt`` for an input without boxes, ``model`` without a model.
     """
     settings = settings or EvaluationSettings()
-    modes = check_modes(modes, has_boxes=pair_input.has_boxes, description=pair_input.description, model=model)
+    modes = check_modes(modes, pair_input, model)
     first_pass = first_pass or MatchesOverlap()
     digest = model_digest(model) if cache is not None and MODEL in modes else None
     if cache is not None:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oetr.eval_inputs import Pair
+from oetr.eval_inputs import Pair, PairInput
 from oetr.matches_overlap import MatchesOverlap
 
 NONE, GT, MODEL, MATCHES = "none", "gt", "model", "matches"
@@ -26,19 +26,19 @@ class ModelInputError(ValueError):
     """The model cannot take a pair's images (e.g. one is smaller than the network stride)."""
 
 
-def check_modes(modes: Sequence[str], *, has_boxes: bool | None = None, description: str = "", model=None) -> list[str]:
+def check_modes(modes: Sequence[str], pair_input: PairInput | None = None, model=None) -> list[str]:
     """``modes`` as a list, or a ``ValueError`` naming the problem: no mode, an unknown or repeated one;
-    with ``has_boxes`` given, ``gt`` for an input without ground-truth boxes (``description`` names the
-    input) and ``model`` without a ``model``."""
+    with ``pair_input``, also what the modes need: ground-truth boxes in its pairs for ``gt``, a
+    ``model`` for ``model``."""
     modes = list(modes)
     unknown = [m for m in modes if m not in OVERLAP_MODES]
     if unknown or not modes or len(set(modes)) != len(modes):
         raise ValueError(f"overlap modes must be distinct ones of {', '.join(OVERLAP_MODES)}, got {modes}")
-    if has_boxes is None:
+    if pair_input is None:
         return modes
-    if GT in modes and not has_boxes:
+    if GT in modes and not pair_input.has_boxes:
         raise ValueError(
-            f"--overlap gt needs ground-truth boxes, which the pairs of {description} do not have "
+            f"--overlap gt needs ground-truth boxes, which the pairs of {pair_input.description} do not have "
             "(shards and OETR-assets pairs files have them, SuperGlue pairs files do not)"
         )
     if MODEL in modes and model is None:

@@ -22,6 +22,7 @@ from oetr.eval_inputs import (
     UNREADABLE_IMAGE,
     InputError,
     Pair,
+    PairInput,
     Skipped,
     decode_shard_sample,
     open_pairs_file,
@@ -521,8 +522,8 @@ def test_the_sweep_reports_each_estimators_best_threshold():
         ([], {}, "overlap modes must be distinct ones of none, gt, model, matches, got []"),
         (["none", "none"], {}, "must be distinct"),
         (["none", "boxes"], {}, "got ['none', 'boxes']"),
-        (["gt"], {"has_boxes": False, "description": "pairs.txt"}, "pairs of pairs.txt do not have"),
-        (["model"], {"has_boxes": True}, "--overlap model needs a model"),
+        (["gt"], {"pair_input": PairInput("pairs.txt", [], 0, has_boxes=False)}, "pairs of pairs.txt do not have"),
+        (["model"], {"pair_input": PairInput("shards", [], 0, has_boxes=True)}, "--overlap model needs a model"),
     ],
 )
 def test_overlap_modes_are_checked_in_one_place(modes, kwargs, message):
