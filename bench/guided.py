@@ -27,7 +27,6 @@ import os
 import tempfile
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
@@ -36,6 +35,8 @@ import numpy as np
 from datagen.overlap import PairScorer
 from datagen.sources import open_source
 from oetr.boxes import scale_ratio
+from oetr.cameras import PairGeometry
+from oetr.eval_pairs import Pair
 from oetr.evaluate import EvaluationSettings
 from oetr.guided import match_pair
 from oetr.matchers import make_matcher
@@ -43,18 +44,6 @@ from oetr.metrics import evaluate_pair
 from oetr.model import OETR
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-
-
-@dataclass
-class Pair:
-    name: str
-    image0: np.ndarray
-    image1: np.ndarray
-    K0: np.ndarray
-    K1: np.ndarray
-    T_0to1: np.ndarray
-    box0: np.ndarray
-    box1: np.ndarray
 
 
 def make_pair(name: str, scorer: PairScorer, i: int, j: int, min_box_share: float = 0.02) -> Pair | None:
@@ -65,10 +54,11 @@ def make_pair(name: str, scorer: PairScorer, i: int, j: int, min_box_share: floa
     if overlap.box0 is None or overlap.box1 is None:
         return None
     for box, view in ((overlap.box0, v0), (overlap.box1, v1)):
-        if (box[2] - box[0]) * (box[3] - box[1]) < min_box_share * view.width * view.height:
+        if (box[2] - box[0]) * (box[3] - box[1]) < min_box_share * view.camera.width * view.camera.height:
             return None
-    T_0to1 = v1.cam_from_world @ np.linalg.inv(v0.cam_from_world)
-    return Pair(name, v0.load_image(), v1.load_image(), v0.K, v1.K, T_0to1, overlap.box0, overlap.box1)
+    geometry = PairGeometry.from_views(v0.camera, v0.cam_from_world, v1.camera, v1.cam_from_world)
+    images = v0.load_image(), v1.load_image()
+    return Pair(name, v0.name, v1.name, *images, geometry, overlap.box0, overlap.box1)
 
 
 def synthetic_pairs(root: Path, count: int) -> list[Pair]:
@@ -124,7 +114,7 @@ def bench(matcher_name: str, pairs: list[Pair], long_side: int, max_keypoints: i
         totals += (tp, tg)
         ratio = float(scale_ratio(pair.box0, pair.box1))
         print(
-            f"{pair.name:34s} {ratio:5.2f} {tp:8.3f} {tg:8.3f} {tg / tp:6.2f}  {np_:5d}/{ng:<5d}  "
+            f"{pair.key:34s} {ratio:5.2f} {tp:8.3f} {tg:8.3f} {tg / tp:6.2f}  {np_:5d}/{ng:<5d}  "
             f"{ep:7.2f}/{eg:<7.2f}  {path}"
         )
     print(f"{'total':34s} {'':5s} {totals[0]:8.3f} {totals[1]:8.3f} {totals[1] / totals[0]:6.2f}")
