@@ -6,12 +6,23 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import webdataset as wds
 
-from datagen.errors import BadInputError, logger
+from datagen.errors import BadInputError
 from datagen.io import write_image
 from oetr.drawing import draw_box, fit_height
-from oetr.shard_reader import BadSampleError, ShardSample, ShardSpecError, decode_sample, read_manifest
+from oetr.shard_reader import (
+    UNREADABLE_SHARD,
+    BadSampleError,
+    BrokenShard,
+    ShardReadError,
+    ShardSample,
+    ShardSpecError,
+    SkipLog,
+    decode_sample,
+    raw_samples,
+    read_manifest,
+    split_shards,
+)
 
 ROW_HEIGHT = 280
 
@@ -19,22 +30,24 @@ ROW_HEIGHT = 280
 def sample_pairs(out: Path, n: int, split: str | None = None, seed: int = 0) -> list[ShardSample]:
     """Up to ``n`` decoded samples from random shards of the build ``out`` (depth not decoded).
 
-    Raises ``BadInputError`` without a finished build or shards; bad samples are logged and skipped.
+    Raises ``BadInputError`` without a finished build or shards; bad samples and broken shards are
+    logged, counted and skipped.
     """
     try:
-        manifest = read_manifest(out)
+        splits = [split] if split is not None else sorted(read_manifest(out)["splits"])
+        shards = [url for name in splits for url in split_shards(out, name).urls]
     except ShardSpecError as e:
-        raise BadInputError(out, str(e).removeprefix(f"{out}: "), "no-manifest") from e
-    shards = [s for name, info in sorted(manifest["splits"].items()) if split in (None, name) for s in info["shards"]]
+        raise BadInputError(out, str(e).removeprefix(f"{out}: "), "bad-manifest") from e
     if not shards:
         raise BadInputError(out, f"no shards{f' in split {split!r}' if split else ''}", "no-shards")
     rng = np.random.default_rng(seed)
+    skips = SkipLog(str(out))
     samples = []
-    for shard in rng.permutation(shards):
-        for sample in wds.WebDataset(str(out / shard), shardshuffle=False, empty_check=False):
-            samples.append(sample)
-            if len(samples) >= 4 * n:
-                break
+    for raw in raw_samples(str(url) for url in rng.permutation(shards)):
+        if isinstance(raw, BrokenShard):
+            skips.skip(UNREADABLE_SHARD, raw.message)
+            continue
+        samples.append(raw)
         if len(samples) >= 4 * n:
             break
     picked = [samples[k] for k in sorted(rng.choice(len(samples), size=min(n, len(samples)), replace=False))]
@@ -43,7 +56,7 @@ def sample_pairs(out: Path, n: int, split: str | None = None, seed: int = 0) -> 
         try:
             decoded.append(decode_sample(sample, depth=False))
         except BadSampleError as e:
-            logger.warning("skipped %s", e)
+            skips.skip(e.reason, str(e))
     return decoded
 
 
@@ -76,7 +89,10 @@ def show(out: str | Path, n: int = 8, split: str | None = None, seed: int = 0, p
     out = Path(out)
     if n < 1:
         raise BadInputError(out, f"--n must be at least 1, got {n}", "bad-config")
-    rows = [draw_pair(s) for s in sample_pairs(out, n, split, seed)]
+    try:
+        rows = [draw_pair(s) for s in sample_pairs(out, n, split, seed)]
+    except ShardReadError as e:
+        raise BadInputError(out, str(e), "unreadable-shards") from e
     if not rows:
         raise BadInputError(out, f"no pairs in the shards{f' of split {split!r}' if split else ''}", "no-pairs")
     width = max(r.shape[1] for r in rows)

@@ -3,23 +3,42 @@
 from __future__ import annotations
 
 import itertools
-import json
 from collections import Counter
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from datagen.errors import BadInputError
+from datagen.errors import BadInputError, SkipCounter, logger
 from oetr.boxes import SCALE_STRATUM_NAMES, scale_stratum
+from oetr.records import PairRecord
 
 OVERLAP_BINS = np.linspace(0.0, 1.0, 11)
 
 
 def read_records(out: Path) -> list[dict]:
+    """The valid records of ``out/pairs.jsonl`` (checked as shard records are); a bad line is logged and
+    counted, and a file without one valid record is an error."""
     path = out / "pairs.jsonl"
     if not path.is_file():
         raise BadInputError(out, "no pairs.jsonl; run `datagen build` first", "no-pairs")
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise BadInputError(path, f"cannot read it ({e})", "unreadable") from e
+    records, bad = [], SkipCounter()
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(asdict(PairRecord.from_json(line)))
+        except ValueError as e:
+            bad.skip(BadInputError(f"{path}:{number}", str(e), "bad-record"))
+    if bad.total:
+        logger.warning("%s: %d bad line(s) skipped (%s)", path, bad.total, bad.as_dict())
+    if not records:
+        raise BadInputError(path, f"no valid pair record ({bad.total} bad line(s))", "no-pairs")
+    return records
 
 
 def _bars(counts, labels, width: int = 40) -> list[str]:

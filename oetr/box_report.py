@@ -16,13 +16,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
-import webdataset as wds
 from tqdm import tqdm
 
 from oetr.boxes import SCALE_STRATUM_NAMES, box_metrics, scale_stratum
@@ -30,10 +28,17 @@ from oetr.drawing import draw_box, fit_height
 from oetr.inference import CheckpointError
 from oetr.matches_overlap import MatchesOverlap
 from oetr.model import OETR
-from oetr.records import IMAGE_FIELDS, META_FIELD
-from oetr.shard_reader import BadSampleError, ShardSpecError, decode_sample, resolve_shards
-
-logger = logging.getLogger("oetr")
+from oetr.shard_reader import (
+    BadSampleError,
+    BrokenShard,
+    ShardReadError,
+    ShardSpecError,
+    SkipLog,
+    decode_sample,
+    decoded_samples,
+    raw_samples,
+    resolve_shards,
+)
 
 
 def predict_split(
@@ -47,15 +52,9 @@ def predict_split(
     """Per pair: key, scale ratio, image sizes, ground-truth, predicted (``pred``), reference network
     (``ref``) and first-pass (``matches``) boxes, stored-image pixels; and the samples skipped
     (undecodable images, bad records), counted by reason."""
-    rows, skipped = [], {}
+    rows, skips = [], SkipLog("the shards of the report")
     first_pass = first_pass or MatchesOverlap()
-    for sample in tqdm(wds.WebDataset(urls, shardshuffle=False, empty_check=False), desc="predict", unit="pair"):
-        try:
-            decoded = decode_sample(sample, depth=False)
-        except BadSampleError as e:
-            logger.warning("skipped %s", e)
-            skipped[e.reason] = skipped.get(e.reason, 0) + 1
-            continue
+    for decoded in tqdm(decoded_samples(urls, skips, depth=False), desc="predict", unit="pair"):
         record, (image0, image1) = decoded.record, decoded.images
         boxes = model.predict(image0, image1, color="rgb", long_side=long_side)
         matches = first_pass(image0, image1)
@@ -77,7 +76,7 @@ def predict_split(
         rows.append(row)
         if max_pairs and len(rows) >= max_pairs:
             break
-    return rows, skipped
+    return rows, dict(skips.counts)
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -126,17 +125,19 @@ def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path | None:
     if not wanted:
         return None
     tiles = []
-    for sample in wds.WebDataset(urls, shardshuffle=False, empty_check=False):
-        try:
-            row = wanted.get(json.loads(sample[META_FIELD])["key"])
-        except (KeyError, ValueError, TypeError):  # a bad sample: skipped (and counted) by predict_split
+    for raw in raw_samples(urls):  # bad samples and broken shards: counted by predict_split, passed over here
+        if isinstance(raw, BrokenShard):
             continue
+        try:
+            sample = decode_sample(raw, depth=False)
+        except BadSampleError:
+            continue
+        row = wanted.get(sample.record.key)
         if row is None:
             continue
         pair = []
-        for k, field in zip("01", IMAGE_FIELDS, strict=True):
-            image = cv2.imdecode(np.frombuffer(sample[field], np.uint8), cv2.IMREAD_COLOR)
-            image, s = fit_height(image, 240)
+        for k, rgb in zip("01", sample.images, strict=True):
+            image, s = fit_height(np.ascontiguousarray(rgb[..., ::-1]), 240)
             drawn = [(row[f"gt{k}"], (0, 200, 0)), (row[f"pred{k}"], (0, 0, 255))]
             if f"ref{k}" in row:
                 drawn.append((row[f"ref{k}"], (255, 128, 0)))
@@ -178,7 +179,11 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, ShardSpecError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    rows, skipped = predict_split(model, urls, args.long_side, args.max_pairs, reference)
+    try:
+        rows, skipped = predict_split(model, urls, args.long_side, args.max_pairs, reference)
+    except ShardReadError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     summary = summarize(rows)
     args.out.mkdir(parents=True, exist_ok=True)
     report = {"checkpoint": str(args.checkpoint), "shards": args.shards, "split": args.split, "skipped": skipped}

@@ -16,7 +16,15 @@ import numpy as np
 
 from oetr.eval_pairs import BAD_SAMPLE, UNREADABLE_IMAGE, UNREADABLE_SHARD, InputError, Pair, PairInput, Skipped
 from oetr.pairs_file import open_pairs_file
-from oetr.shard_reader import BadSampleError, ShardSpecError, decode_sample, resolve_shards
+from oetr.shard_reader import (
+    BadSampleError,
+    BrokenShard,
+    ShardSpecError,
+    SkipLog,
+    decode_sample,
+    raw_samples,
+    resolve_shards,
+)
 
 __all__ = [
     "BAD_SAMPLE",
@@ -53,20 +61,23 @@ def open_shards(spec: str | Path, split: str = "val") -> PairInput:
     Raises:
         InputError: ``spec`` names no usable shards.
     """
-    import webdataset as wds
-
     try:
         shards = resolve_shards(str(spec), split)
     except ShardSpecError as e:
         raise InputError(str(e)) from e
 
     def read() -> Iterator[Pair | Skipped]:
-        for url in shards.urls:
-            try:
-                for sample in wds.tarfile_to_samples()([{"url": url}]):
-                    yield shard_pair(sample)
-            except Exception as e:  # tar, gzip and I/O errors alike mean "this shard is broken here"
-                yield Skipped(Path(url).name, UNREADABLE_SHARD, f"{url}: unreadable shard ({type(e).__name__}: {e})")
+        skips = SkipLog(str(spec))  # stops a run over shards that yield nothing usable
+        for sample in raw_samples(shards.urls):
+            if isinstance(sample, BrokenShard):
+                item = Skipped(Path(sample.url).name, UNREADABLE_SHARD, sample.message)
+            else:
+                item = shard_pair(sample)
+            if isinstance(item, Skipped):
+                skips.skip(item.reason, item.message)
+            else:
+                skips.good()
+            yield item
 
     where = f"{spec} ({split} split)" if Path(spec).is_dir() else str(spec)
     return PairInput(f"{where}: {len(shards.urls)} shard(s)", read(), shards.pairs, has_boxes=True)

@@ -62,6 +62,7 @@ from oetr.overlap_modes import (
     check_modes,
     overlap_boxes,
 )
+from oetr.record_checks import file_stem
 
 
 @dataclass
@@ -242,7 +243,8 @@ def run_evaluation(
                         errors[mode][estimator][t].append(pose.error_pose)
                 lines.write(json.dumps(pair_record(item.pair, outcome)) + "\n")
                 if drawn:
-                    cv2.imwrite(str(pictures / f"{item.pair.key}_{mode}.png"), match_picture(item.pair, outcome))
+                    picture = pictures / f"{file_stem(item.pair.key)}_{mode}.png"  # keys come from untrusted inputs
+                    cv2.imwrite(str(picture), match_picture(item.pair, outcome))
     bar.close()
 
     report = {

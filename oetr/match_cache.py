@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,8 +27,7 @@ import numpy as np
 
 from oetr.guided import PairMatches, Window
 from oetr.matchers import Matcher, Matches
-
-_UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
+from oetr.record_checks import file_stem
 
 
 @dataclass
@@ -107,7 +105,7 @@ class MatchCache:
         """Where the entry of ``identity`` lives."""
         text = json.dumps(identity, sort_keys=True)
         digest = hashlib.sha256(text.encode()).hexdigest()[:20]
-        return self.folder / _UNSAFE.sub("_", identity["mode"]) / f"{_UNSAFE.sub('_', identity['pair'])}-{digest}.npz"
+        return self.folder / file_stem(identity["mode"]) / f"{file_stem(identity['pair'])}-{digest}.npz"
 
     def load(self, identity: dict) -> CachedMatches | None:
         """The entry of ``identity``; ``None`` when absent, unreadable, made from other inputs, or when

@@ -20,7 +20,6 @@ camera-1 coordinates; ``K`` is the pinhole matrix of the image file as stored (p
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ import numpy as np
 from oetr.cameras import Camera, PairGeometry, Pose
 from oetr.eval_pairs import UNREADABLE_IMAGE, InputError, Pair, PairInput, Skipped
 from oetr.image_io import decode_image
+from oetr.record_checks import check_camera_matrix, check_rigid, file_stem
 
 SUPERGLUE = "superglue"
 OETR_ASSETS = "oetr-assets"
@@ -40,6 +40,7 @@ FORMAT_FIELDS = {
 }
 # A stored matrix is rounded (the SuperGlue files keep 5 decimals): this much is tolerated.
 MATRIX_TOLERANCE = 1e-3
+ROTATION_TEXT_TOLERANCE = 1e-2
 
 
 @dataclass(frozen=True)
@@ -121,12 +122,12 @@ def parse_pairs_line(fields: list[str], fmt: str, where: str, number: int = 0) -
             raise InputError(f"{where}: rotations must be 0, 1, 2 or 3 quarter turns, got {fields[2]} {fields[3]}")
         rotations, values = (int(values[0]), int(values[1])), values[2:]
     K0, K1, T = values[:9].reshape(3, 3), values[9:18].reshape(3, 3), values[18:34].reshape(4, 4)
-    for name, K in (("K0", K0), ("K1", K1)):
-        if not (np.allclose(K[2], [0, 0, 1], atol=MATRIX_TOLERANCE) and K[0, 0] > 0 and K[1, 1] > 0):
-            raise InputError(f"{where}: {name} is not a camera matrix (last row 0 0 1, positive focal lengths)")
-    R = T[:3, :3]
-    if not (np.allclose(T[3], [0, 0, 0, 1], atol=MATRIX_TOLERANCE) and np.allclose(R.T @ R, np.eye(3), atol=1e-2)):
-        raise InputError(f"{where}: T_0to1 is not a rigid transform (rotation, translation, last row 0 0 0 1)")
+    try:  # the same checks as shard records, with the tolerance of rounded text
+        check_camera_matrix(K0, "K0", MATRIX_TOLERANCE)
+        check_camera_matrix(K1, "K1", MATRIX_TOLERANCE)
+        check_rigid(T, "T_0to1", ROTATION_TEXT_TOLERANCE)
+    except ValueError as e:
+        raise InputError(f"{where}: {e}") from e
     boxes = (None, None)
     if fmt == OETR_ASSETS:
         boxes = values[34:38], values[38:42]
@@ -137,8 +138,8 @@ def parse_pairs_line(fields: list[str], fmt: str, where: str, number: int = 0) -
 
 
 def pair_key(name0: str, name1: str) -> str:
-    """``<stem0>_<stem1>`` with anything but letters, digits, ``-`` and ``_`` replaced by ``-``."""
-    return re.sub(r"[^A-Za-z0-9_-]", "-", f"{Path(name0).stem}_{Path(name1).stem}")
+    """``<stem0>_<stem1>`` made a safe file stem (:func:`oetr.record_checks.file_stem`)."""
+    return file_stem(f"{Path(name0).stem}_{Path(name1).stem}")
 
 
 def turned_view(image: np.ndarray, K: np.ndarray, turns: int) -> tuple[np.ndarray, Camera, Pose]:

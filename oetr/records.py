@@ -19,16 +19,16 @@ camera-1 coordinates (scene units). A stored depth map of size ``(Wd, Hd)`` for 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields
 
 import numpy as np
 
 from oetr.cameras import Camera, PairGeometry, Pose
+from oetr.record_checks import check_record
 
 IMAGE_FIELDS = ("image0.jpg", "image1.jpg")
 DEPTH_FIELDS = ("depth0.npy", "depth1.npy")
 META_FIELD = "meta.json"
-GT_KINDS = ("dense", "sparse")
 SCHEMA_VERSION = 1
 
 REQUIRED_FIELDS = (
@@ -107,37 +107,26 @@ class PairRecord:
 
     @classmethod
     def from_json(cls, text: str | bytes) -> PairRecord:
-        """Parse and validate a record; raises ``ValueError`` naming the problem."""
+        """Parse and check a record (:func:`oetr.record_checks.check_record`) before building it.
+
+        Raises:
+            ValueError: not JSON, not an object, a missing or malformed field (named).
+        """
         try:
             data = json.loads(text)
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise ValueError(f"pair record is not JSON ({e})") from e
+        except RecursionError as e:  # hostile nesting: refused, never allowed to unwind the reader
+            raise ValueError("pair record is nested too deeply") from e
         if not isinstance(data, dict):
             raise ValueError("pair record is not a JSON object")
         missing = [name for name in REQUIRED_FIELDS if name not in data]
         if missing:
             raise ValueError(f"pair record lacks {', '.join(missing)}")
         known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
-        record = cls(**known)
-        record.validate()
-        return record
+        check_record({**{f.name: f.default for f in fields(cls) if f.default is not MISSING}, **known})
+        return cls(**known)
 
     def validate(self) -> None:
-        """Raise ``ValueError`` when a field is malformed."""
-        if "." in self.key:
-            raise ValueError(f"key {self.key!r} contains a dot")
-        for name in ("box0", "box1"):
-            box = getattr(self, name)
-            if not (isinstance(box, list) and len(box) == 4 and box[0] < box[2] and box[1] < box[3]):
-                raise ValueError(f"{name} {box!r} is not a non-empty [x0, y0, x1, y1] box")
-        for name in ("size0", "size1"):
-            size = getattr(self, name)
-            if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
-                raise ValueError(f"{name} {size!r} is not a [W, H] pair of positive integers")
-        for name in ("K0", "K1"):
-            if len(getattr(self, name)) != 3:
-                raise ValueError(f"{name} is not 3x3")
-        if len(self.T_0to1) != 4:
-            raise ValueError("T_0to1 is not 4x4")
-        if self.gt not in GT_KINDS:
-            raise ValueError(f"gt {self.gt!r} is not one of {GT_KINDS}")
+        """Raise ``ValueError`` naming the first malformed field (:func:`oetr.record_checks.check_record`)."""
+        check_record(asdict(self))

@@ -11,7 +11,9 @@ from __future__ import annotations
 import glob
 import io
 import json
-from collections.abc import Sequence
+import logging
+from collections import Counter
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,13 +22,25 @@ import numpy as np
 from oetr.image_io import decode_image
 from oetr.records import DEPTH_FIELDS, IMAGE_FIELDS, META_FIELD, PairRecord
 
+logger = logging.getLogger("oetr")
+
 MANIFEST = "manifest.json"
+UNREADABLE_SHARD = "unreadable-shard"
+# A reader that sees this many failures in a row, and not one good sample, stops: the shards are
+# broken (or absent), and a training stream would otherwise resample them forever.
+MAX_CONSECUTIVE_FAILURES = 256
+LOG_FIRST, LOG_EVERY = 20, 1000  # skips logged one by one, then one in LOG_EVERY
 # Specs webdataset opens itself (commands and URLs): never globbed or checked on the local disk.
+DEPTH_DTYPES = (np.dtype(np.float16), np.dtype(np.float32))
 REMOTE_PREFIXES = ("pipe:", "http:", "https:", "gs:", "s3:")
 
 
 class ShardSpecError(ValueError):
     """A shard spec that names no usable shards; the message names the file or pattern."""
+
+
+class ShardReadError(ValueError):
+    """Shards that yield nothing usable: too many failures in a row and no good sample."""
 
 
 class BadSampleError(ValueError):
@@ -67,15 +81,26 @@ def read_manifest(folder: str | Path) -> dict:
     return manifest
 
 
-def _split_shards(folder: Path, split: str) -> ShardSet:
+def split_shards(folder: Path, split: str) -> ShardSet:
+    """The shards of one split of a build folder (maybe none); raises :class:`ShardSpecError` for a bad manifest."""
     splits = read_manifest(folder)["splits"]
     if split not in splits:
         raise ShardSpecError(f"{folder / MANIFEST}: no {split!r} split (it has: {', '.join(sorted(splits)) or 'none'})")
     try:
         entry = splits[split]
-        return ShardSet([str(folder / shard) for shard in entry["shards"]], entry.get("pairs"))
+        shards, pairs = entry["shards"], entry.get("pairs")
+        if not isinstance(shards, list) or not all(_inside(shard) for shard in shards):
+            raise TypeError("'shards' is not a list of paths inside the build folder")
+        if pairs is not None and (isinstance(pairs, bool) or not isinstance(pairs, int) or pairs < 0):
+            raise TypeError("'pairs' is not a count")
     except (KeyError, TypeError, AttributeError) as e:
-        raise ShardSpecError(f"{folder / MANIFEST}: not a datagen manifest ({split!r} split: {e!r})") from e
+        raise ShardSpecError(f"{folder / MANIFEST}: not a datagen manifest ({split!r} split: {e})") from e
+    return ShardSet([str(folder / shard) for shard in shards], pairs)
+
+
+def _inside(shard) -> bool:
+    """A manifest's shard path: relative, without ``..`` (a manifest never points outside its folder)."""
+    return isinstance(shard, str) and bool(shard) and not Path(shard).is_absolute() and ".." not in Path(shard).parts
 
 
 def _one_spec(spec: str, split: str) -> ShardSet:
@@ -83,7 +108,7 @@ def _one_spec(spec: str, split: str) -> ShardSet:
 
     path = Path(spec)
     if path.is_dir():
-        return _split_shards(path, split)
+        return split_shards(path, split)
     if spec.startswith(REMOTE_PREFIXES):
         return ShardSet(list(wds.shardlists.expand_urls(spec)), None)
     urls = list(wds.shardlists.expand_urls(spec)) if "{" in spec else sorted(glob.glob(spec))
@@ -158,10 +183,88 @@ def decode_sample(sample: dict, depth: bool = True) -> ShardSample:
 def _depth(key: str, sample: dict, k: int, record: PairRecord) -> np.ndarray:
     field = DEPTH_FIELDS[k]
     size, unit = (record.depth_size0, record.depth_unit0) if k == 0 else (record.depth_size1, record.depth_unit1)
+    data = sample[field]
     try:
-        depth = np.load(io.BytesIO(sample[field]), allow_pickle=False)
-    except (ValueError, EOFError, OSError) as e:
-        raise BadSampleError(key, "bad-depth", f"{field} is not a readable .npy ({e})") from e
-    if depth.ndim != 2 or size is None or [depth.shape[1], depth.shape[0]] != list(size):
-        raise BadSampleError(key, "bad-depth", f"{field} has shape {depth.shape}, not the record's depth size {size}")
+        buffer = io.BytesIO(data)
+        # The header first: a hostile one may claim any shape, and loading would allocate it.
+        version = np.lib.format.read_magic(buffer)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read_header(buffer)
+        if shape != (size[1], size[0]) or dtype not in DEPTH_DTYPES:
+            raise ValueError(f"holds {dtype} {shape}, not float16/float32 of the record's depth size {size}")
+        depth = np.load(io.BytesIO(data), allow_pickle=False)
+    except (ValueError, EOFError, OSError, TypeError) as e:
+        raise BadSampleError(key, "bad-depth", f"{field} is not a readable depth map ({e})") from e
     return depth.astype(np.float32) * unit
+
+
+@dataclass(frozen=True)
+class BrokenShard:
+    """A shard that broke while being read (after the samples read before the break)."""
+
+    url: str
+    message: str
+
+
+def raw_samples(urls: Iterable[str]) -> Iterator[dict | BrokenShard]:
+    """The raw samples (field name -> bytes, ``__key__``) of each shard in turn, and a
+    :class:`BrokenShard` for each shard that fails (a truncated tar, an I/O error, a failing ``pipe:``)."""
+    import webdataset as wds
+
+    for url in urls:
+        try:
+            yield from wds.tarfile_to_samples()([{"url": url}])
+        except Exception as e:  # tar, gzip, I/O and subprocess errors alike mean "this shard is broken here"
+            yield BrokenShard(url, f"{url}: unreadable shard ({type(e).__name__}: {e})")
+
+
+class SkipLog:
+    """What a reader skipped, counted by reason and logged (the first :data:`LOG_FIRST` one by one, then
+    one in :data:`LOG_EVERY`, so that a broken stream cannot flood the log).
+
+    :meth:`skip` raises :class:`ShardReadError` after ``max_consecutive`` failures in a row when no
+    good sample has been read (:meth:`good`): a reader over broken shards stops with one clear error
+    instead of spinning.
+    """
+
+    def __init__(self, what: str = "shards", max_consecutive: int = MAX_CONSECUTIVE_FAILURES):
+        self.what, self.max_consecutive = what, max_consecutive
+        self.counts: Counter[str] = Counter()
+        self.read = 0
+        self._in_a_row = 0
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def good(self) -> None:
+        self.read += 1
+        self._in_a_row = 0
+
+    def skip(self, reason: str, message: str) -> None:
+        self.counts[reason] += 1
+        self._in_a_row += 1
+        total = self.total
+        if total <= LOG_FIRST or total % LOG_EVERY == 0:
+            suffix = "" if total < LOG_FIRST else f" ({total} skipped so far; logging one in {LOG_EVERY})"
+            logger.warning("skipped %s%s", message, suffix)
+        if self._in_a_row >= self.max_consecutive and not self.read:
+            raise ShardReadError(
+                f"{self.what}: {self._in_a_row} failures in a row and not one usable sample "
+                f"(skipped: {dict(self.counts)}; last: {message})"
+            )
+
+
+def decoded_samples(urls: Iterable[str], skips: SkipLog, depth: bool = True) -> Iterator[ShardSample]:
+    """The usable samples of the shards, in order; bad samples and broken shards go to ``skips``."""
+    for raw in raw_samples(urls):
+        if isinstance(raw, BrokenShard):
+            skips.skip(UNREADABLE_SHARD, raw.message)
+            continue
+        try:
+            sample = decode_sample(raw, depth)
+        except BadSampleError as e:
+            skips.skip(e.reason, str(e))
+            continue
+        skips.good()
+        yield sample

@@ -14,6 +14,7 @@ import cv2  # noqa: F401  (imported before anything that may import pycolmap)
 import torch.distributed as dist
 from lightning.pytorch.cli import LightningCLI
 
+from oetr.shard_reader import ShardReadError, ShardSpecError
 from training.data import ShardDataModule
 from training.module import OETRModule
 
@@ -43,10 +44,21 @@ def close_distributed() -> None:
         dist.destroy_process_group()
 
 
+def _one_line(error: Exception) -> str:
+    """The message of a shard error, also when a loader worker re-raised it (the worker's traceback
+    text then precedes it)."""
+    text = str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
+    return text.split(f"{type(error).__name__}: ", 1)[-1]
+
+
 def main(argv: list[str] | None = None) -> int:
-    OETRTrainCLI(
-        OETRModule, ShardDataModule, seed_everything_default=0, args=argv, save_config_kwargs={"overwrite": True}
-    )
+    try:
+        OETRTrainCLI(
+            OETRModule, ShardDataModule, seed_everything_default=0, args=argv, save_config_kwargs={"overwrite": True}
+        )
+    except (ShardSpecError, ShardReadError) as e:  # shards that name nothing usable, or yield nothing usable
+        print(f"error: {_one_line(e)}", file=sys.stderr)
+        return 2
     close_distributed()
     return 0
 

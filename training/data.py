@@ -9,6 +9,7 @@ reproducible stream, and a corrupt sample is skipped and counted (``batch["skipp
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import random
@@ -18,7 +19,15 @@ import torch
 import webdataset as wds
 from torch.utils.data import IterableDataset
 
-from oetr.shard_reader import BadSampleError, decode_sample, resolve_shards
+from oetr.shard_reader import (
+    UNREADABLE_SHARD,
+    BadSampleError,
+    BrokenShard,
+    SkipLog,
+    decode_sample,
+    raw_samples,
+    resolve_shards,
+)
 from training.augment import Augmentation
 from training.processing import PairProcessor, collate
 
@@ -55,43 +64,43 @@ class ShardPairs(IterableDataset):
         info = torch.utils.data.get_worker_info()
         return (info.id, info.num_workers) if info is not None else (0, 1)
 
-    def _raw_samples(self, rng: random.Random):
+    def _raw_samples(self, rng: random.Random, skips: SkipLog):
+        """Raw samples of this worker's stream; broken shards go to ``skips``."""
         worker, workers = self._worker()
         if self.train:
-
-            def shards():
-                while True:
-                    yield {"url": rng.choice(self.urls)}
-
-            source = wds.tarfile_to_samples(handler=self._warn)(shards())
+            shards = (rng.choice(self.urls) for _ in itertools.count())
             buffer: list = []
-            for sample in source:
+            for sample in raw_samples(shards):
+                if isinstance(sample, BrokenShard):
+                    skips.skip(UNREADABLE_SHARD, sample.message)
+                    continue
                 buffer.append(sample)
                 if len(buffer) >= self.shuffle_buffer:
                     yield buffer.pop(rng.randrange(len(buffer)))
         else:
-            source = wds.tarfile_to_samples(handler=self._warn)({"url": u} for u in self.urls)
-            for index, sample in enumerate(source):
+            index = 0
+            for sample in raw_samples(self.urls):
+                if isinstance(sample, BrokenShard):
+                    skips.skip(UNREADABLE_SHARD, sample.message)
+                    continue
                 if index % (self.world_size * workers) == self.rank * workers + worker:
                     yield sample
-
-    @staticmethod
-    def _warn(exn: Exception) -> bool:
-        logger.warning("skipped unreadable shard data: %s", exn)
-        return True
+                index += 1
 
     def __iter__(self):
         # No cv2.setNumThreads here: in a forked worker of a process whose OpenCV pool has run, it hangs.
         worker, _ = self._worker()
         rng = random.Random(f"{self.seed}-{self.epoch}-{self.rank}-{worker}")
+        skips = SkipLog("training shards" if self.train else "validation shards")
         batch, skipped, produced, first = [], 0, 0, None
-        for raw in self._raw_samples(rng):
+        for raw in self._raw_samples(rng, skips):
             try:
                 processed = self.processor(decode_sample(raw), rng)
             except BadSampleError as e:
                 skipped += 1
-                logger.warning("skipped %s", e)
+                skips.skip(e.reason, str(e))
                 continue
+            skips.good()
             first = first or processed
             batch.append(processed)
             produced += 1
@@ -194,8 +203,8 @@ class ShardDataModule(pl.LightningDataModule):
         shards = resolve_shards(self.val_shards if self.val_shards is not None else self.shards, "val")
         urls, total = shards.urls, shards.pairs
         rank, world = self._rank()
-        if total is None:
-            total = sum(1 for _ in wds.tarfile_to_samples()({"url": u} for u in urls))
+        if total is None:  # no manifest: count the readable samples (broken shards are skipped later too)
+            total = sum(1 for sample in raw_samples(urls) if not isinstance(sample, BrokenShard))
         dataset = ShardPairs(
             urls,
             PairProcessor(self.resize, self.pad_to, evidence=self.evidence),
