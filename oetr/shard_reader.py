@@ -195,7 +195,10 @@ def _depth(key: str, sample: dict, k: int, record: PairRecord) -> np.ndarray:
         depth = np.load(io.BytesIO(data), allow_pickle=False)
     except (ValueError, EOFError, OSError, TypeError) as e:
         raise BadSampleError(key, "bad-depth", f"{field} is not a readable depth map ({e})") from e
-    return depth.astype(np.float32) * unit
+    with np.errstate(over="ignore", invalid="ignore"):
+        depth = depth.astype(np.float32) * unit
+    depth[~(depth > 0) | ~np.isfinite(depth)] = 0  # NaN, inf and negative values are invalid depth
+    return depth
 
 
 @dataclass(frozen=True)
