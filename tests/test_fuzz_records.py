@@ -19,7 +19,11 @@ from oetr.record_checks import check_record
 from oetr.records import PairRecord
 from oetr.shard_reader import BadSampleError, BrokenShard, ShardSample, SkipLog, decode_sample, raw_samples
 
-FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# Derandomized: the same examples every run (CI must not fail by chance); widen max_examples to search more.
+FUZZ = settings(
+    max_examples=150, deadline=None, derandomize=True, database=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)  # fmt: skip
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=12),
@@ -34,7 +38,8 @@ def samples(synthetic_root, tmp_path_factory) -> list[dict]:
     run_build(BuildConfig(source="synthetic", root=str(synthetic_root), pairs_per_scene=4), out, progress=False)
     manifest = json.loads((out / "manifest.json").read_text())
     urls = [str(out / s) for split in manifest["splits"].values() for s in split["shards"]]
-    return [{k: v for k, v in s.items() if k == "__key__" or not k.startswith("__")} for s in wds.WebDataset(urls, shardshuffle=False)]
+    raw = wds.WebDataset(urls, shardshuffle=False)
+    return [{k: v for k, v in s.items() if k == "__key__" or not k.startswith("__")} for s in raw]
 
 
 def _checked(data) -> bool:

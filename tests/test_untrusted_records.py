@@ -22,6 +22,7 @@ from oetr.pairs_file import parse_pairs_file
 from oetr.record_checks import check_record
 from oetr.records import PairRecord
 from oetr.shard_reader import ShardReadError, SkipLog, decoded_samples
+from training.cli import main as train_main
 from training.data import ShardPairs
 from training.processing import PairProcessor
 
@@ -38,7 +39,8 @@ def samples(build) -> list[dict]:
     """The raw samples of the build's val split (field name -> bytes)."""
     manifest = json.loads((build / "manifest.json").read_text())
     urls = [str(build / s) for s in manifest["splits"]["val"]["shards"]]
-    return [{k: v for k, v in s.items() if k == "__key__" or not k.startswith("__")} for s in wds.WebDataset(urls, shardshuffle=False)]
+    raw = wds.WebDataset(urls, shardshuffle=False)
+    return [{k: v for k, v in s.items() if k == "__key__" or not k.startswith("__")} for s in raw]
 
 
 def _meta(sample: dict) -> dict:
@@ -151,6 +153,23 @@ def test_training_stops_with_one_error_when_no_shard_is_usable(samples, tmp_path
         dataset = ShardPairs(urls, PairProcessor(64, 64), batch_size=2, seed=0, rank=0, world_size=1, train=True)
         with pytest.raises(ShardReadError, match="not one usable sample"):
             next(iter(dataset))
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_oetr_train_on_unusable_shards_is_one_error_line(samples, tmp_path, capsys, workers):
+    """Also when the error comes from a loader worker process (re-raised with its traceback text)."""
+    garbage = tmp_path / "garbage.tar"
+    garbage.write_bytes(b"\x00not a tar" * 100)
+    args = [
+        "fit", "-c", str(Path(__file__).resolve().parents[1] / "training" / "configs" / "tiny-cpu.yaml"),
+        f"--data.shards={garbage}", f"--data.val_shards={garbage}", f"--data.num_workers={workers}",
+        "--data.batch_size=2", "--data.resize=64", "--data.pad_to=64", "--data.epoch_samples=4",
+        f"--trainer.default_root_dir={tmp_path / 'run'}", "--trainer.logger=false", "--trainer.max_epochs=1",
+        "--trainer.enable_progress_bar=false", "--model.panel_every_n_steps=0",
+    ]  # fmt: skip
+    assert train_main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("error: ") and "not one usable sample" in err and "Traceback" not in err, err
 
 
 def test_a_truncated_validation_shard_yields_what_precedes_the_break(samples, tmp_path):
