@@ -143,6 +143,22 @@ def test_evaluate_skips_hostile_records_and_writes_only_inside_out(samples, tmp_
     assert all(p.resolve().is_relative_to(out.resolve()) for p in out.rglob("*"))
 
 
+def test_training_skips_and_counts_hostile_records(samples, tmp_path):
+    """String and ragged fields, a zero T, non-finite values, deep JSON: counted skips, never a crash."""
+    meta = _meta(samples[0])
+    extra = [
+        _with_meta(samples[0], _mutated(meta, "size0", ["640", "480"])),
+        _with_meta(samples[0], _mutated(meta, "K1", [[1, 0, 0], [0, 1], [0, 0, 1]])),
+        _with_meta(samples[0], _mutated(meta, "T_0to1", [[0.0] * 4] * 4)),
+        _with_meta(samples[0], _mutated(meta, "depth_unit1", "mm")),
+    ]
+    hostile = [*_hostile_samples(samples), *extra]
+    shard = _write_shard(tmp_path / "hostile.tar", [*hostile, samples[1]])
+    dataset = ShardPairs([str(shard)], PairProcessor(64, 64), 1, 0, 0, 1, train=False, total_samples=1)
+    (batch,) = list(dataset)
+    assert batch["key"] == [_meta(samples[1])["key"]] and int(batch["skipped"]) == len(hostile)
+
+
 def test_training_stops_with_one_error_when_no_shard_is_usable(samples, tmp_path):
     """Every training shard unreadable (garbage) or every record bad: the resampling stream stops with a
     ShardReadError after a bounded number of failures instead of spinning forever."""
