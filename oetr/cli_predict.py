@@ -13,19 +13,28 @@ import numpy as np
 from oetr.cli_common import MIN_LONG_SIDE, CommandError, load_model
 from oetr.device import torch_device
 from oetr.drawing import draw_box, fit_height
+from oetr.image_io import MAX_PIXELS, check_pixels, header_size
 
 VIS_HEIGHT = 480  # px, height of each image in the drawing
 
 
-def read_image(path: str | Path) -> np.ndarray:
+def read_image(path: str | Path, max_pixels: int = MAX_PIXELS) -> np.ndarray:
     """Decode an image file to ``(H, W, 3)`` uint8 BGR (grey is replicated, alpha dropped, EXIF
-    orientation ignored: boxes refer to the stored pixel grid, as in SfM)."""
+    orientation ignored: boxes refer to the stored pixel grid, as in SfM). Its header is read first:
+    an image of more than ``max_pixels`` pixels is refused before it is decoded."""
     path = Path(path)
     try:
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as e:
         raise CommandError(f"{path}: cannot read image ({e.strerror or e})") from e
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
+    size = header_size(data) if data.size else None
+    if size is None:
+        raise CommandError(f"{path}: not a decodable image")
+    try:
+        check_pixels(size, max_pixels)
+    except ValueError as e:
+        raise CommandError(f"{path}: {e} (--max-pixels raises it)") from e
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
         raise CommandError(f"{path}: not a decodable image")
     return image
@@ -58,6 +67,13 @@ def add_predict(subparsers) -> None:
     p.add_argument("--out", type=Path, help="draw the boxes into this image (PNG or JPEG)")
     p.add_argument("--color", type=_rgb_color, default=(0, 255, 0), help="box colour R,G,B (default 0,255,0)")
     p.add_argument("--long-side", type=int, help="resize images to this long side (default: the model's)")
+    p.add_argument(
+        "--max-pixels",
+        type=int,
+        default=MAX_PIXELS,
+        metavar="N",
+        help=f"refuse images of more pixels, read from their header before decoding (default {MAX_PIXELS:,})",
+    )
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.set_defaults(run=run_predict)
 
@@ -67,9 +83,15 @@ def run_predict(args) -> int:
     device = torch_device(args.device)
     if args.long_side is not None and args.long_side < MIN_LONG_SIDE:
         raise CommandError(f"--long-side must be at least {MIN_LONG_SIDE}")
-    image0, image1 = read_image(args.image0), read_image(args.image1)
+    if args.max_pixels < 1:
+        raise CommandError("--max-pixels must be at least 1")
+    image0, image1 = read_image(args.image0, args.max_pixels), read_image(args.image1, args.max_pixels)
     model = load_model(args.checkpoint, device)
     boxes = model.predict(image0, image1, color="bgr", long_side=args.long_side)
+    if not all(np.isfinite(boxes[k]).all() for k in ("box0", "box1")):
+        # Finite weights can still overflow (a checkpoint trained to divergence): no box is an answer.
+        checkpoint = args.checkpoint or "the shipped model"
+        raise CommandError(f"{checkpoint}: the network gave non-finite boxes for these images")
     result = {
         "image0": str(args.image0),
         "image1": str(args.image1),
@@ -78,7 +100,7 @@ def run_predict(args) -> int:
         "box0": [round(float(v), 2) for v in boxes["box0"]],
         "box1": [round(float(v), 2) for v in boxes["box1"]],
     }
-    print(json.dumps(result))
+    print(json.dumps(result, allow_nan=False))
     if args.out is not None:
         vis = draw_boxes(image0, image1, boxes["box0"], boxes["box1"], args.color[::-1])
         try:

@@ -11,10 +11,14 @@ top-left corner of the top-left pixel, so resizing maps a coordinate ``x`` to ``
 Checkpoints are ``torch.save``'d dicts ``{"oetr_config": dict, "state_dict": dict, ...}``:
 ``oetr_config`` is :meth:`OETRConfig.to_dict` (JSON-able), ``state_dict`` the network's tensors,
 whose keys may carry a ``"model."`` prefix (a Lightning module holding the network as ``model``).
+``torch.save`` writes them as zip archives of uncompressed entries; anything else is refused before
+``torch.load`` runs, so that what it allocates is bounded by the file's size (a compressed entry, or a
+pre-1.6 file, could declare storages of any size).
 """
 
 from __future__ import annotations
 
+import zipfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -187,6 +191,7 @@ def read_checkpoint(path: str | Path, map_location="cpu") -> tuple[dict, dict[st
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(path, "no such checkpoint file")
+    _check_archive(path)
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # pickle, zip and EOF errors alike mean "not a checkpoint"
@@ -201,3 +206,18 @@ def read_checkpoint(path: str | Path, map_location="cpu") -> tuple[dict, dict[st
     if any(k.startswith(LIGHTNING_PREFIX) for k in state):
         state = {k[len(LIGHTNING_PREFIX) :]: v for k, v in state.items() if k.startswith(LIGHTNING_PREFIX)}
     return ckpt["oetr_config"], state
+
+
+def _check_archive(path: Path) -> None:
+    """Refuse a file that is not a zip archive of uncompressed entries fitting in the file (what
+    ``torch.save`` writes): ``torch.load`` allocates what the entries declare."""
+    problem = "not a PyTorch checkpoint"
+    try:
+        with zipfile.ZipFile(path) as archive:
+            entries = archive.infolist()
+    except (zipfile.BadZipFile, OSError) as e:
+        raise CheckpointError(path, f"{problem} (not a zip archive, as torch.save writes: {e})") from e
+    if any(e.compress_type != zipfile.ZIP_STORED for e in entries):
+        raise CheckpointError(path, f"{problem} (compressed entries: torch.save stores them uncompressed)")
+    if sum(e.file_size for e in entries) > path.stat().st_size:
+        raise CheckpointError(path, f"{problem} (its entries declare more bytes than the file holds)")

@@ -1,6 +1,8 @@
 """The OETR network's configuration: :class:`OETRConfig` and the named presets ``paper``, ``small``, ``lite``.
 
-A config is all a checkpoint needs besides the weights (:meth:`OETRConfig.to_dict` is stored in it).
+A config is all a checkpoint needs besides the weights (:meth:`OETRConfig.to_dict` is stored in it), so
+every config is checked against :data:`INT_LIMITS` when it is made: a checkpoint cannot ask for a network
+far beyond the presets (``dim: 1e7`` would be tens of GB of weights) before anything is allocated.
 """
 
 from __future__ import annotations
@@ -12,6 +14,27 @@ from .trunks import TRUNKS
 
 RESNET = "resnet50"
 BACKBONES = (RESNET, *TRUNKS)
+
+# Inclusive bounds of every integer field (of each element, for the tuples). They reach well beyond the
+# presets (paper: width 64, blocks 3/4/6, dim 256, 8 heads, 4 + 2 layers, 1200 px) in both directions;
+# what they refuse is a network no one trains. Bounds alone still admit a huge product (dim 2048 with 32
+# layers), so loading also caps the parameter count (oetr.model.checkpoint.MAX_PARAMETERS).
+INT_LIMITS: dict[str, tuple[int, int]] = {
+    "backbone_width": (8, 256),  # ResNet stem channels
+    "backbone_blocks": (1, 32),  # bottlenecks per stage (ResNet-152's layer3 has 36: not a trunk to layer3)
+    "dim": (8, 2048),
+    "msf_kernels": (2, 32),  # cells of the projected features, even
+    "msf_channels": (1, 2048),
+    "heads": (1, 64),
+    "encoder_layers": (1, 32),
+    "decoder_layers": (1, 32),
+    "mlp_ratio": (1, 8),
+    "head_groups": (1, 64),
+    "long_side": (32, 8192),  # px: the coarsest stride, and about 4x the paper's 1200 px per side
+}
+TUPLE_FIELDS = ("backbone_blocks", "msf_kernels", "msf_channels")
+MAX_MSF_BRANCHES = 8
+BOOL_FIELDS = ("evidence", "downsample", "frozen_bn")
 
 
 @dataclass(frozen=True)
@@ -62,20 +85,59 @@ class OETRConfig:
     def from_dict(cls, d: dict) -> OETRConfig:
         """Build from a (possibly partial) dict; missing fields take the ``paper`` defaults.
 
+        Integral floats (``256.0``, as JSON or YAML may hold them) are read as integers.
+
         Raises:
-            ValueError: unknown fields.
+            ValueError: unknown fields, or a field of the wrong type or out of its bounds.
         """
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown OETR config fields {unknown}; known: {sorted(names)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return cls(**{k: _integral(v) for k, v in d.items()})
 
     def __post_init__(self):
-        if self.backbone not in BACKBONES:
+        """Types, :data:`INT_LIMITS` and the fields' relations; raises ValueError naming the field."""
+        if not isinstance(self.backbone, str) or self.backbone not in BACKBONES:
             raise ValueError(f"unknown backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
+        for name in BOOL_FIELDS:
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        for name, (low, high) in INT_LIMITS.items():
+            value, many = getattr(self, name), name in TUPLE_FIELDS
+            values = value if many and isinstance(value, tuple) else (value,)
+            if many != isinstance(value, tuple) or not all(_is_int(v) and low <= v <= high for v in values):
+                what = "a list of integers" if many else "an integer"
+                raise ValueError(f"{name} must be {what} in {low}..{high}, got {value!r}")
+        if len(self.backbone_blocks) != 3:
+            raise ValueError(f"backbone_blocks must be 3 numbers (layer1..3), got {list(self.backbone_blocks)}")
+        branches = len(self.msf_kernels)
+        if not 1 <= branches <= MAX_MSF_BRANCHES or len(self.msf_channels) != branches:
+            raise ValueError(
+                f"msf_kernels and msf_channels must be 1..{MAX_MSF_BRANCHES} numbers each, as many of one as of "
+                f"the other, got {list(self.msf_kernels)} and {list(self.msf_channels)}"
+            )
+        if any(k % 2 for k in self.msf_kernels):
+            raise ValueError(f"msf_kernels must be even, got {list(self.msf_kernels)}")
+        for what, n in (("heads", self.heads), ("head_groups", self.head_groups), ("4 (positional encoding)", 4)):
+            if self.dim % n:
+                raise ValueError(f"dim must be divisible by {what}, got dim {self.dim} and {n}")
         if self.evidence and self.backbone == RESNET:
             raise ValueError("correspondence evidence needs a stride-8 backbone (xfeat or efficientnet-lite0)")
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)  # True is an int to Python, not to a config
+
+
+def _integral(value):
+    """A stored value as a field holds it: lists as tuples, integral floats as ints (others unchanged, so
+    ``__post_init__`` names them)."""
+    if isinstance(value, list):
+        return tuple(_integral(v) for v in value)
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
 
 
 PRESETS: dict[str, OETRConfig] = {

@@ -31,7 +31,7 @@ from torch import nn
 from .. import inference
 from .attention import CorrelationEncoder, sine_positional_encoding
 from .backbone import ResNetTrunk, load_imagenet_weights
-from .checkpoint import SHIPPED_WEIGHTS, checkpoint_config, load_weights
+from .checkpoint import SHIPPED_WEIGHTS, check_weights, checkpoint_config, load_weights
 from .config import PRESETS, RESNET, OETRConfig
 from .evidence import CELL, EVIDENCE_CHANNELS, MatchEvidence, evidence_thread
 from .heads import BoxHead, CenterHead, QueryDecoder, clip_to_image, sides_to_xyxy
@@ -274,13 +274,22 @@ class OETR(nn.Module):
     def from_checkpoint(cls, path: str | Path, map_location: str | torch.device = "cpu") -> OETR:
         """Load a checkpoint written by :meth:`save_checkpoint` or by training (Lightning).
 
-        Loads with ``weights_only=True``; returns the model in eval mode.
+        Loads with ``weights_only=True``; returns the model in eval mode. Nothing is allocated before
+        the config and the weights are checked (:mod:`oetr.model.checkpoint`).
 
         Raises:
-            oetr.inference.CheckpointError: a missing file, or one that is not an OETR checkpoint.
+            oetr.inference.CheckpointError: a missing file, or one that is not an OETR checkpoint: a
+                config out of bounds, weights that do not fit it or are not finite.
         """
         config, state = inference.read_checkpoint(path, map_location)
-        model = cls(checkpoint_config(path, config))
+        conf = checkpoint_config(path, config)
+        try:
+            with torch.device("meta"):  # shapes without storage
+                skeleton = cls(conf)
+        except (ValueError, RuntimeError) as e:  # a relation between fields that the config's checks miss
+            raise inference.CheckpointError(path, f"bad 'oetr_config': {e}") from e
+        check_weights(skeleton, state, path)
+        model = cls(conf)
         load_weights(model, state, path)
         return model.to(map_location).eval()
 
