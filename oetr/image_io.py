@@ -45,7 +45,7 @@ def check_pixels(size: tuple[int, int], max_pixels: int = MAX_PIXELS) -> None:
     """Raise ValueError when a ``(W, H)`` image has more than ``max_pixels`` pixels."""
     w, h = size
     if w * h > max_pixels:
-        raise ValueError(f"{w}x{h} pixels ({w * h / 1e6:.0f} megapixels) is above the limit of {max_pixels:,} pixels")
+        raise ValueError(f"{w}x{h} image: {w * h:,} pixels, above the limit of {max_pixels:,}")
 
 
 def decode_image(data: bytes | np.ndarray | None, *, max_pixels: int = MAX_PIXELS) -> np.ndarray | None:

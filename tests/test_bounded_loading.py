@@ -14,6 +14,7 @@ import torch
 
 from oetr import cli_predict
 from oetr.cli import main
+from oetr.eval_inputs import Skipped, open_pairs_file
 from oetr.image_io import MAX_PIXELS, decode_image, header_size
 from oetr.inference import CheckpointError
 from oetr.model import OETR, PRESETS, OETRConfig
@@ -194,11 +195,11 @@ def test_images_above_the_pixel_limit_are_refused_before_decoding(tmp_path, caps
     code, out, err = run(["predict", str(big), str(small_image)], capsys)
     assert code == 2 and out == "" and err.count("\n") == 1, err
     assert (
-        err.startswith(f"error: {big}: 12000x10000 pixels (120 megapixels) is above the limit")
+        err.startswith(f"error: {big}: 12000x10000 image: 120,000,000 pixels, above the limit of 100,000,000")
         and "--max-pixels" in err
     )
     code, out, err = run(["predict", str(small_image), str(small_image), "--max-pixels", "19999"], capsys)
-    assert code == 2 and "200x100 pixels" in err and "limit of 19,999 pixels" in err
+    assert code == 2 and "200x100 image: 20,000 pixels, above the limit of 19,999" in err
     code, out, err = run(["predict", str(small_image), str(small_image), "--max-pixels", "20000"], capsys)
     assert code == 0 and json.loads(out)["size0"] == [200, 100]
     code, out, err = run(["predict", str(small_image), str(small_image), "--max-pixels", "0"], capsys)
@@ -213,3 +214,13 @@ def test_decode_image_is_bounded_too(tmp_path):
     assert decode_image(encoded, max_pixels=19_999) is None
     assert decode_image(encoded, max_pixels=20_000).shape == (100, 200, 3)
     assert decode_image(b"") is None and decode_image(None) is None and decode_image(b"garbage") is None
+
+
+def test_pairs_file_readers_skip_images_above_the_limit(tmp_path):
+    """Through :func:`decode_image`, the evaluation's readers count an oversized image as undecodable."""
+    (tmp_path / "big.png").write_bytes(constant_png(12000, 10000))
+    cv2.imwrite(str(tmp_path / "small.png"), np.zeros((100, 200, 3), np.uint8))
+    k, identity = "100 0 100 0 100 50 0 0 1", " ".join(map(str, np.eye(4).ravel()))
+    (tmp_path / "pairs.txt").write_text(f"big.png small.png 0 0 {k} {k} {identity}\n")
+    (skipped,) = open_pairs_file(tmp_path / "pairs.txt", tmp_path).pairs
+    assert isinstance(skipped, Skipped) and "big.png: not a decodable image" in skipped.message

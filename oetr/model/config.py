@@ -21,7 +21,7 @@ BACKBONES = (RESNET, *TRUNKS)
 # layers), so loading also caps the parameter count (oetr.model.checkpoint.MAX_PARAMETERS).
 INT_LIMITS: dict[str, tuple[int, int]] = {
     "backbone_width": (8, 256),  # ResNet stem channels
-    "backbone_blocks": (1, 32),  # bottlenecks per stage (ResNet-152's layer3 has 36: not a trunk to layer3)
+    "backbone_blocks": (1, 32),  # bottlenecks per stage (ResNet-50: 3, 4, 6; ResNet-101's layer3: 23)
     "dim": (8, 2048),
     "msf_kernels": (2, 32),  # cells of the projected features, even
     "msf_channels": (1, 2048),
