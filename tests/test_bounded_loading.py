@@ -44,6 +44,12 @@ def write_checkpoint(path, config: dict, state: dict) -> str:
     return str(path)
 
 
+def write_pairs(path, name0: str, name1: str) -> None:
+    """A one-line pairs file in SuperGlue's format (names, rotations, K0, K1, T_0to1)."""
+    k, identity = "100 0 64 0 100 48 0 0 1", " ".join(map(str, np.eye(4).ravel()))
+    path.write_text(f"{name0} {name1} 0 0 {k} {k} {identity}\n")
+
+
 def run(argv, capsys) -> tuple[int, str, str]:
     code = main(argv)
     out, err = capsys.readouterr()
@@ -124,9 +130,7 @@ def test_checkpoint_errors_are_one_cli_line(tmp_path, small, capsys):
         "dim must be an integer": small.conf.to_dict() | {"dim": -64},
         "weights hold NaN": small.conf.to_dict(),
     }
-    identity = " ".join(map(str, np.eye(4).ravel()))
-    k = "100 0 64 0 100 48 0 0 1"
-    (tmp_path / "p.txt").write_text(f"a.png a.png 0 0 {k} {k} {identity}\n")  # SuperGlue's pairs format
+    write_pairs(tmp_path / "p.txt", "a.png", "a.png")
     for message, config in cases.items():
         ckpt = write_checkpoint(tmp_path / "c.ckpt", config, state)
         evaluate = ["evaluate", "--pairs", str(tmp_path / "p.txt"), "--images", str(tmp_path), "--out", str(tmp_path)]
@@ -220,7 +224,6 @@ def test_pairs_file_readers_skip_images_above_the_limit(tmp_path):
     """Through :func:`decode_image`, the evaluation's readers count an oversized image as undecodable."""
     (tmp_path / "big.png").write_bytes(constant_png(12000, 10000))
     cv2.imwrite(str(tmp_path / "small.png"), np.zeros((100, 200, 3), np.uint8))
-    k, identity = "100 0 100 0 100 50 0 0 1", " ".join(map(str, np.eye(4).ravel()))
-    (tmp_path / "pairs.txt").write_text(f"big.png small.png 0 0 {k} {k} {identity}\n")
+    write_pairs(tmp_path / "pairs.txt", "big.png", "small.png")
     (skipped,) = open_pairs_file(tmp_path / "pairs.txt", tmp_path).pairs
     assert isinstance(skipped, Skipped) and "big.png: not a decodable image" in skipped.message
