@@ -11,6 +11,7 @@ from oetr.estimators import ESTIMATORS
 from oetr.eval_inputs import open_pairs_file, open_shards
 from oetr.eval_report import markdown_report
 from oetr.evaluate import EvaluationSettings, run_evaluation
+from oetr.image_io import MAX_PIXELS
 from oetr.match_cache import MatchCache
 from oetr.matchers import MATCHERS, make_matcher
 from oetr.matches_overlap import MatchesOverlap
@@ -151,6 +152,13 @@ def add_evaluate(subparsers) -> None:
     )
     p.add_argument("--max-pairs", type=int, metavar="N", help="evaluate the first N pairs of the input only")
     p.add_argument(
+        "--max-pixels",
+        type=int,
+        default=MAX_PIXELS,
+        metavar="N",
+        help=f"skip pairs with an image of more pixels, read from its header first (default {MAX_PIXELS:,})",
+    )
+    p.add_argument(
         "--match-pictures", type=int, default=3, metavar="N", help="draw the matches of the first N pairs (default 3)"
     )
     p.add_argument("--device", help="torch device of the model and learned matchers (default: cuda if available)")
@@ -206,10 +214,12 @@ def run_evaluate(args) -> int:
         box_margin=args.box_margin,
         model_threads=args.model_threads,
     )
+    if args.max_pixels < 1:
+        raise CommandError("--max-pixels must be at least 1")
     if args.shards is not None:
-        pair_input = open_shards(args.shards, args.split or "val")
+        pair_input = open_shards(args.shards, args.split or "val", max_pixels=args.max_pixels)
     else:
-        pair_input = open_pairs_file(args.pairs, args.images)
+        pair_input = open_pairs_file(args.pairs, args.images, max_pixels=args.max_pixels)
     device = torch_device(args.device)
     model = load_model(args.checkpoint, device) if MODEL in modes else None
     matcher = _make(lambda: make_matcher(args.matcher, max_keypoints=args.max_keypoints, device=str(device)))

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from oetr.eval_pairs import BAD_SAMPLE, UNREADABLE_IMAGE, UNREADABLE_SHARD, InputError, Pair, PairInput, Skipped
+from oetr.image_io import MAX_PIXELS
 from oetr.pairs_file import open_pairs_file
 from oetr.shard_reader import (
     BadSampleError,
@@ -40,10 +41,10 @@ __all__ = [
 ]
 
 
-def shard_pair(sample: dict) -> Pair | Skipped:
+def shard_pair(sample: dict, max_pixels: int = MAX_PIXELS) -> Pair | Skipped:
     """A raw webdataset sample (field name -> bytes) -> :class:`Pair`, or :class:`Skipped` (:data:`BAD_SAMPLE`)."""
     try:
-        decoded = decode_sample(sample, depth=False)
+        decoded = decode_sample(sample, depth=False, max_pixels=max_pixels)
     except BadSampleError as e:
         return Skipped(e.key, BAD_SAMPLE, str(e))
     r = decoded.record
@@ -51,7 +52,7 @@ def shard_pair(sample: dict) -> Pair | Skipped:
     return Pair(r.key, r.image0, r.image1, *decoded.images, r.geometry, *boxes)
 
 
-def open_shards(spec: str | Path, split: str = "val") -> PairInput:
+def open_shards(spec: str | Path, split: str = "val", max_pixels: int = MAX_PIXELS) -> PairInput:
     """The pairs of datagen shards (see :func:`oetr.shard_reader.resolve_shards` for ``spec``), in
     shard order; local files only.
 
@@ -72,7 +73,7 @@ def open_shards(spec: str | Path, split: str = "val") -> PairInput:
             if isinstance(sample, BrokenShard):
                 item = Skipped(Path(sample.url).name, UNREADABLE_SHARD, sample.message)
             else:
-                item = shard_pair(sample)
+                item = shard_pair(sample, max_pixels)
             if isinstance(item, Skipped):
                 skips.skip(item.reason, item.message)
             else:

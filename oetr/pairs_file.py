@@ -28,7 +28,7 @@ import numpy as np
 
 from oetr.cameras import Camera, PairGeometry, Pose
 from oetr.eval_pairs import UNREADABLE_IMAGE, InputError, Pair, PairInput, Skipped
-from oetr.image_io import decode_image
+from oetr.image_io import MAX_PIXELS, decode_image
 from oetr.record_checks import check_camera_matrix, check_rigid, file_stem
 
 SUPERGLUE = "superglue"
@@ -160,8 +160,9 @@ def _unique_keys(lines: list[PairLine]) -> list[str]:
     return keys
 
 
-def open_pairs_file(pairs: str | Path, images: str | Path) -> PairInput:
-    """A pairs file (either format) over the images under ``images``.
+def open_pairs_file(pairs: str | Path, images: str | Path, max_pixels: int = MAX_PIXELS) -> PairInput:
+    """A pairs file (either format) over the images under ``images``; an image of more than
+    ``max_pixels`` pixels (read from its header) counts as undecodable.
 
     Every named image must exist (checked here, before anything is matched); one that exists but
     does not decode skips its pair (:data:`UNREADABLE_IMAGE`).
@@ -186,7 +187,7 @@ def open_pairs_file(pairs: str | Path, images: str | Path) -> PairInput:
             loaded = []
             for name in (line.name0, line.name1):
                 try:
-                    image = decode_image(np.fromfile(images / name, np.uint8))
+                    image = decode_image(np.fromfile(images / name, np.uint8), max_pixels=max_pixels)
                 except OSError:
                     image = None
                 loaded.append(image)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oetr.image_io import decode_image
+from oetr.image_io import MAX_PIXELS, decode_image
 from oetr.records import DEPTH_FIELDS, IMAGE_FIELDS, META_FIELD, PairRecord
 
 logger = logging.getLogger("oetr")
@@ -156,8 +156,9 @@ class ShardSample:
     depths: tuple[np.ndarray, np.ndarray] | None
 
 
-def decode_sample(sample: dict, depth: bool = True) -> ShardSample:
-    """Raw tar entries (field name -> bytes, ``__key__``) -> :class:`ShardSample`.
+def decode_sample(sample: dict, depth: bool = True, max_pixels: int = MAX_PIXELS) -> ShardSample:
+    """Raw tar entries (field name -> bytes, ``__key__``) -> :class:`ShardSample`; an image of more than
+    ``max_pixels`` pixels (read from its header) counts as undecodable.
 
     Raises:
         BadSampleError: a missing or invalid record, a missing, undecodable or wrongly sized image or
@@ -170,7 +171,7 @@ def decode_sample(sample: dict, depth: bool = True) -> ShardSample:
         raise BadSampleError(key, "bad-record", f"bad {META_FIELD} ({type(e).__name__}: {e})") from e
     images = []
     for field, size in zip(IMAGE_FIELDS, (record.size0, record.size1), strict=True):
-        image = decode_image(sample.get(field) or None)
+        image = decode_image(sample.get(field) or None, max_pixels=max_pixels)
         if image is None or [image.shape[1], image.shape[0]] != list(size):
             raise BadSampleError(key, "bad-image", f"{field} is missing, undecodable or not {size[0]}x{size[1]}")
         images.append(image)

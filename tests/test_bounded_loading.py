@@ -227,3 +227,13 @@ def test_pairs_file_readers_skip_images_above_the_limit(tmp_path):
     write_pairs(tmp_path / "pairs.txt", "big.png", "small.png")
     (skipped,) = open_pairs_file(tmp_path / "pairs.txt", tmp_path).pairs
     assert isinstance(skipped, Skipped) and "big.png: not a decodable image" in skipped.message
+
+
+def test_evaluate_max_pixels_raises_the_limit_of_its_readers(tmp_path):
+    """``oetr evaluate --max-pixels``: the same pair skipped under a low limit is read under the default."""
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((100, 200, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "b.png"), np.zeros((100, 200, 3), np.uint8))
+    write_pairs(tmp_path / "pairs.txt", "a.png", "b.png")
+    (low,) = open_pairs_file(tmp_path / "pairs.txt", tmp_path, max_pixels=19_999).pairs
+    (default,) = open_pairs_file(tmp_path / "pairs.txt", tmp_path).pairs
+    assert isinstance(low, Skipped) and not isinstance(default, Skipped)
