@@ -6,31 +6,40 @@ by their proxy overlap; score them (dense depth reprojection, or sparse points);
 overlap lies in the range and whose boxes are not degenerate; sample them balanced over overlap
 bins; write the images, reduced depth and records to shards; write the scene's done file.
 A bad view or pair is skipped and counted; a bad scene is skipped and counted; nothing written is
-lost, and a re-run with the same configuration resumes where the last one stopped.
+lost, and a re-run with the same configuration resumes where the last one stopped (a finished scene
+whose shards are damaged or missing is built again). The output folder is locked for the whole build.
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import shutil
 from collections import Counter
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 from datagen import __version__
 from datagen.build_config import BuildConfig
 from datagen.errors import BadInputError, logger
+from datagen.lock import BuildLock
 from datagen.overlap import PairScorer
-from datagen.processes import set_parent_death_signal
+from datagen.pool import WorkerPool
 from datagen.progress import ProgressBoard
 from datagen.samples import StoredViews, key_prefix, pair_sample
 from datagen.sampling import overlap_edges
 from datagen.scene import select_scenes
 from datagen.selection import select_pairs
-from datagen.shards import SCENES_DIR, WORK_DIR, SceneShardWriter, read_scene_done, write_atomic, write_scene_done
+from datagen.shards import (
+    SCENES_DIR,
+    WORK_DIR,
+    SceneShardWriter,
+    damaged_shards,
+    read_scene_done,
+    scene_done_path,
+    write_atomic,
+    write_scene_done,
+)
 from datagen.sources import open_source
 from datagen.splits import assign_splits, default_exclusion, default_val_scenes
 from datagen.timing import StageTimer
@@ -90,6 +99,7 @@ def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, repor
                 writer.write(record, files)
             records.append(record)
         shards = writer.close()
+        digests = writer.digests
     report(scene_id, "done", len(chosen), len(chosen))
     for path, reason in sorted(bad_views.items()):
         logger.warning("skipped view %s (%s): its pairs were dropped", path, reason)
@@ -111,7 +121,7 @@ def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, repor
         "seconds": timer.as_dict(),
         "version": __version__,  # per scene: a resumed build may hold scenes of several versions
     }
-    write_scene_done(out, scene_id, stats, records)
+    write_scene_done(out, scene_id, stats, records, digests)
     return stats
 
 
@@ -127,10 +137,10 @@ class SceneFailure:
     message: str
 
 
-def _scene_task(config: BuildConfig, scene_id: str, split: str, out: Path, messages) -> tuple[str, dict | SceneFailure]:
-    def report(scene: str, stage: str, done: int, total: int) -> None:
-        messages.put((scene, stage, done, total))
-
+def scene_task(
+    config: BuildConfig, scene_id: str, split: str, out: Path, report: Report
+) -> tuple[str, dict | SceneFailure]:
+    """One scene, in this process or a worker's: its statistics, or why it could not be built."""
     try:
         return scene_id, build_scene(config, scene_id, split, out, report)
     except BadInputError as e:
@@ -141,9 +151,8 @@ OWNED = ("train", "val", SCENES_DIR, WORK_DIR, "pairs.jsonl", "manifest.json", "
 
 
 def _prepare_out(out: Path, fingerprint: dict, overwrite: bool) -> None:
-    """Create ``out``; refuse a different configuration unless ``overwrite`` (then clear ours), and
-    warn when the same configuration is resumed by another package version."""
-    out.mkdir(parents=True, exist_ok=True)
+    """Refuse a different configuration in ``out`` unless ``overwrite`` (then clear ours), and warn
+    when the same configuration is resumed by another package version."""
     build_file = out / "build.json"
     if build_file.is_file():
         previous = json.loads(build_file.read_text())
@@ -199,62 +208,53 @@ def run_build(
         splits = assign_splits(scene_ids, config.exclude, config.val_scenes)
     except ValueError as e:
         raise BadInputError(source.root, str(e), "bad-splits") from e
-    _prepare_out(out, {"config": config.to_json(), "version": __version__}, overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    with BuildLock(out) as lock:
+        _prepare_out(out, {"config": config.to_json(), "version": __version__}, overwrite)
+        results, rebuilt = _finished_scenes(out, [s for s in scene_ids if splits[s] != "excluded"])
+        todo = [s for s in scene_ids if splits[s] != "excluded" and s not in results]
+        if results:
+            logger.info("resuming: %d finished scene(s) kept, %d to build", len(results), len(todo))
+        failed: dict[str, str] = {}
+        board = ProgressBoard(len(todo), enabled=progress)
+        try:
+            if workers <= 1:
+                for scene_id in todo:
+                    _, result = scene_task(config, scene_id, splits[scene_id], out, board.update)
+                    _collect(scene_id, result, results, failed)
+                    board.scene_done(scene_id)
+            else:
+                # Spawned interpreters, not forks: fork is unsafe with open3d/BLAS threads.
+                with WorkerPool(min(workers, len(todo)), "datagen.build:scene_task", (lock.fileno(),)) as pool:
+                    for _, (scene_id, result) in pool.run([(config, s, splits[s], out) for s in todo], board.update):
+                        _collect(scene_id, result, results, failed)
+                        board.scene_done(scene_id)
+        finally:
+            board.close()
+        return _finish(out, config, scene_ids, splits, results, failed, rebuilt)
 
-    results: dict[str, dict] = {}
-    failed: dict[str, str] = {}
-    todo = []
+
+def _finished_scenes(out: Path, scene_ids: list[str]) -> tuple[dict[str, dict], dict[str, dict[str, str]]]:
+    """The statistics of the scenes finished by an earlier run whose shards are intact, and the scenes
+    to build again because a shard is missing or damaged (scene -> shard -> what is wrong). Their done
+    files are removed, so that an interruption now cannot make them look finished."""
+    results, rebuilt = {}, {}
     for scene_id in scene_ids:
-        if splits[scene_id] == "excluded":
-            continue
         done = read_scene_done(out, scene_id)
-        if done is not None:
+        if done is None:
+            continue
+        damaged = damaged_shards(out, done)
+        if damaged:
+            logger.warning(
+                "scene %s: %s; building it again",
+                scene_id,
+                ", ".join(f"{name} ({problem})" for name, problem in sorted(damaged.items())),
+            )
+            rebuilt[scene_id] = damaged
+            scene_done_path(out, scene_id).unlink()
+        else:
             results[scene_id] = done["stats"]
-        else:
-            todo.append(scene_id)
-    if results:
-        logger.info("resuming: %d finished scene(s) kept, %d to build", len(results), len(todo))
-
-    board = ProgressBoard(len(todo), enabled=progress)
-    try:
-        if workers <= 1:
-            for scene_id in todo:
-                _, result = _scene_task(config, scene_id, splits[scene_id], out, _DirectQueue(board))
-                _collect(scene_id, result, results, failed)
-                board.scene_done(scene_id)
-        else:
-            _run_parallel(config, todo, splits, out, workers, board, results, failed)
-    finally:
-        board.close()
-    return _finish(out, config, scene_ids, splits, results, failed)
-
-
-class _DirectQueue:
-    """The single-process stand-in for the workers' message queue."""
-
-    def __init__(self, board: ProgressBoard):
-        self.board = board
-
-    def put(self, item) -> None:
-        self.board.update(*item)
-
-
-def _run_parallel(config, todo, splits, out, workers, board, results, failed) -> None:
-    context = mp.get_context("spawn")  # fork is unsafe with open3d/BLAS threads
-    with (
-        context.Manager() as manager,
-        ProcessPoolExecutor(workers, mp_context=context, initializer=set_parent_death_signal) as pool,
-    ):
-        messages = manager.Queue()
-        pending = {pool.submit(_scene_task, config, s, splits[s], out, messages) for s in todo}
-        while pending:
-            board.drain(messages)
-            finished, pending = wait(pending, timeout=0, return_when=FIRST_COMPLETED)
-            for future in finished:
-                scene_id, result = future.result()
-                _collect(scene_id, result, results, failed)
-                board.scene_done(scene_id)
-        board.drain(messages, timeout=0)
+    return results, rebuilt
 
 
 def _collect(scene_id: str, result: dict | SceneFailure, results: dict, failed: dict) -> None:
@@ -265,7 +265,7 @@ def _collect(scene_id: str, result: dict | SceneFailure, results: dict, failed: 
         results[scene_id] = result
 
 
-def _finish(out: Path, config: BuildConfig, scene_ids, splits, results, failed) -> dict:
+def _finish(out: Path, config: BuildConfig, scene_ids, splits, results, failed, rebuilt) -> dict:
     """Assemble ``pairs.jsonl`` and ``manifest.json`` from the finished scenes, in scene order."""
     lines = []
     split_info: dict[str, dict] = {}
@@ -292,6 +292,7 @@ def _finish(out: Path, config: BuildConfig, scene_ids, splits, results, failed) 
         "strata": {k: strata.get(k, 0) for k in SCALE_STRATUM_NAMES},
         "excluded_scenes": sorted(s for s, split in splits.items() if split == "excluded"),
         "skipped_scenes": dict(sorted(failed.items())),
+        "rebuilt_scenes": dict(sorted(rebuilt.items())),  # by this run, because a shard was missing or damaged
         "scenes": {s: results[s] for s in scene_ids if s in results},
     }
     write_atomic(out / "manifest.json", json.dumps(manifest, indent=2))

@@ -1,12 +1,14 @@
 """``datagen``: render synthetic scenes, read and check scene sources (and, later, build shards).
 
-Every command prints one clear line and exits with status 2 on bad input; details are logged.
+Every command prints one clear line and exits with status 2 on bad input or a refused file operation
+(disk full, read-only folder, permissions), and 130 when interrupted; details are logged.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import json
 import logging
 import sys
@@ -284,6 +286,20 @@ def main(argv: list[str] | None = None) -> int:
     except BadInputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # disk full, read-only folder, permissions: the system said no, in one line
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted; finished scenes are kept, run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+def os_error_line(error: OSError) -> str:
+    """``"<path>: <what the system said> (<errno name>)"``, e.g. ``"out/x.tar: No space left on device (ENOSPC)"``."""
+    name = errno.errorcode.get(error.errno)
+    text = f"{error.strerror or error}{f' ({name})' if name else ''}"
+    paths = [p for p in (error.filename, error.filename2) if p is not None]
+    return f"{' -> '.join(map(str, paths))}: {text}" if paths else text
 
 
 if __name__ == "__main__":

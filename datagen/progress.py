@@ -1,12 +1,10 @@
 """Progress bars for a build: one bar per scene in flight, and one for the scenes done.
 
-Workers (other processes) send ``(scene, stage, done, total)`` messages through a queue; the main
-process owns every bar, so the terminal output stays orderly.
+Workers (other processes) send ``(scene, stage, done, total)`` messages to the main process (see
+``datagen.pool``), which owns every bar, so the terminal output stays orderly.
 """
 
 from __future__ import annotations
-
-import queue
 
 from tqdm import tqdm
 
@@ -38,16 +36,6 @@ class ProgressBoard:
             self.free_positions.append(bar.pos if isinstance(bar.pos, int) else abs(bar.pos))
             bar.close()
         self.overall.update(1)
-
-    def drain(self, messages, timeout: float = 0.1) -> None:
-        """Apply every message waiting in ``messages`` (waiting at most ``timeout`` for the first)."""
-        try:
-            item = messages.get(timeout=timeout)
-            while True:
-                self.update(*item)
-                item = messages.get_nowait()
-        except queue.Empty:
-            pass
 
     def close(self) -> None:
         for bar in self.bars.values():

@@ -148,7 +148,11 @@ class MegaDepthSource:
             if not image_path.is_file():
                 skips.skip(BadInputError(image_path, "image file is missing", "missing-image"))
                 continue
-            width, height = image_size(image_path)
+            try:
+                width, height = image_size(image_path)
+            except BadInputError as e:  # one undecodable image costs its view, not the scene
+                skips.skip(e)
+                continue
             depth_path = self._resolve(str(depth), path) if depth is not None else None
             if depth_path is not None and not depth_path.is_file():
                 skips.skip(
