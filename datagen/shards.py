@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import webdataset as wds
 
+from datagen.errors import naming
 from oetr.records import META_FIELD, PairRecord
 
 WORK_DIR = ".work"
@@ -41,7 +42,8 @@ def write_atomic(path: Path, data: str | bytes) -> None:
     """Write through a temporary file and rename, so a reader never sees half a file."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
-        tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+        with naming(tmp):
+            tmp.write_bytes(data.encode() if isinstance(data, str) else data)
         os.replace(tmp, path)
     except BaseException:  # a full disk or Ctrl-C: leave the old file, not a stray temporary one
         tmp.unlink(missing_ok=True)
@@ -91,7 +93,8 @@ class SceneShardWriter:
         self._count = 0
 
     def _seal(self) -> None:
-        self._writer.close()
+        with naming(self._tmp):
+            self._writer.close()
         final = self._tmp.with_suffix("")  # drop ".tmp"
         os.replace(self._tmp, final)
         self.finished.append(final)
@@ -101,7 +104,8 @@ class SceneShardWriter:
         """Add one sample: the record as ``meta.json`` plus ``files`` (field name -> bytes)."""
         if self._writer is None:
             self._open()
-        self._writer.write({"__key__": record.key, META_FIELD: record.to_json().encode(), **files})
+        with naming(self._tmp):
+            self._writer.write({"__key__": record.key, META_FIELD: record.to_json().encode(), **files})
         self._count += 1
         if self._count >= self.shard_size:
             self._seal()
