@@ -8,7 +8,7 @@ SUDO := $(shell [ "$$(id -u)" -eq 0 ] || echo sudo)
 STAMP := $(VENV)/.installed
 DEMO ?= demo
 
-.PHONY: setup demo test lint clean
+.PHONY: setup demo test loadtest lint clean
 
 setup: $(STAMP)
 
@@ -43,6 +43,10 @@ demo: setup
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -n 2
+
+# The build-safety load test in full: 20 kills at random moments, each resumed, and concurrent builds.
+loadtest: setup
+	OETR_LOAD_KILLS=20 $(BIN)/python -m pytest -m load -s -q tests/test_build_load.py
 
 lint: setup
 	$(BIN)/ruff check .

@@ -1,6 +1,6 @@
 """A pool of worker processes that never outlive the build that started them.
 
-Each worker is a fresh interpreter (``python -m datagen.worker``, see there) that sets its parent-death
+Each worker is a fresh interpreter (``datagen.worker``, see there) that sets its parent-death
 signal before it imports anything heavy, and talks to the parent over one socket pair: jobs go out,
 progress messages and results come back. There is no multiprocessing manager, queue or lock, so no
 server process and no resource tracker exists to be left behind by a killed build.
@@ -9,15 +9,17 @@ server process and no resource tracker exists to be left behind by a killed buil
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import subprocess
 import sys
 from collections.abc import Callable, Iterable, Iterator
 from multiprocessing.connection import Connection, Pipe, wait
-from pathlib import Path
 
-import datagen
+# A worker's first lines: this process's import path (as multiprocessing gives its spawned children, so
+# that a worker imports the same ``datagen``), then ``datagen.worker.main``, which imports nothing heavy.
+BOOT = "import json, sys; sys.path[:] = json.loads(sys.argv.pop()); from datagen.worker import main; main(sys.argv[1:])"
 
 
 class WorkerTraceback(Exception):  # noqa: N818 (not an error of its own: the cause of one)
@@ -39,22 +41,17 @@ class WorkerPool:
     def __init__(self, workers: int, target: str, keep_fds: tuple[int, ...] = ()):
         self.processes: list[subprocess.Popen] = []
         self.connections: list[Connection] = []
-        env = dict(os.environ)
-        # The workers import the same ``datagen`` as this process, wherever it was imported from.
-        package_parent = str(Path(datagen.__file__).resolve().parents[1])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (package_parent, env.get("PYTHONPATH")) if p)
         level = str(logging.getLogger().getEffectiveLevel())
+        path = json.dumps(sys.path)
         try:
             for _ in range(workers):
                 ours, theirs = Pipe(duplex=True)
                 self.connections.append(ours)
                 fd = str(theirs.fileno())
-                command = [sys.executable, "-m", "datagen.worker", str(os.getpid()), fd, target, level]
+                command = [sys.executable, "-c", BOOT, str(os.getpid()), fd, target, level, path]
                 with theirs:  # the worker's end lives in the worker only: its death is an end of file here
                     self.processes.append(
-                        subprocess.Popen(
-                            command, pass_fds=(theirs.fileno(), *keep_fds), stdin=subprocess.DEVNULL, env=env
-                        )
+                        subprocess.Popen(command, pass_fds=(theirs.fileno(), *keep_fds), stdin=subprocess.DEVNULL)
                     )
         except BaseException:
             self.kill()

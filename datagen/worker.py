@@ -1,4 +1,4 @@
-"""A worker process of :class:`datagen.pool.WorkerPool`: ``python -m datagen.worker PARENT FD TARGET LEVEL``.
+"""A worker process of :class:`datagen.pool.WorkerPool`: ``main([PARENT, FD, TARGET, LEVEL])``.
 
 Its first act, before the heavy import of ``TARGET``, is to tie its life to the parent's (``PARENT``,
 a pid): a build killed while its workers start up must not leave them running and writing. Then it
@@ -16,7 +16,6 @@ import importlib
 import logging
 import pickle
 import signal
-import sys
 import traceback
 from multiprocessing.connection import Connection
 
@@ -58,7 +57,3 @@ def main(argv: list[str]) -> None:
     logging.basicConfig(level=int(level), format="%(levelname)s %(name)s: %(message)s")
     module, name = target.split(":")
     serve(Connection(int(fd)), getattr(importlib.import_module(module), name))
-
-
-if __name__ == "__main__":
-    main(sys.argv[1:])
