@@ -99,7 +99,6 @@ def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, repor
                 writer.write(record, files)
             records.append(record)
         shards = writer.close()
-        digests = writer.digests
     report(scene_id, "done", len(chosen), len(chosen))
     for path, reason in sorted(bad_views.items()):
         logger.warning("skipped view %s (%s): its pairs were dropped", path, reason)
@@ -121,7 +120,7 @@ def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, repor
         "seconds": timer.as_dict(),
         "version": __version__,  # per scene: a resumed build may hold scenes of several versions
     }
-    write_scene_done(out, scene_id, stats, records, digests)
+    write_scene_done(out, scene_id, stats, records, writer.digests)
     return stats
 
 
