@@ -30,6 +30,12 @@ def print_build_summary(manifest: dict) -> None:
         print(f"excluded from every split ({manifest['config']['exclude']}): {', '.join(manifest['excluded_scenes'])}")
     if manifest["skipped_scenes"]:
         print(f"skipped scenes: {', '.join(f'{k} ({v})' for k, v in manifest['skipped_scenes'].items())}")
+    if manifest.get("rebuilt_scenes"):
+        rebuilt = "; ".join(
+            f"{scene} ({', '.join(f'{shard}: {why}' for shard, why in shards.items())})"
+            for scene, shards in manifest["rebuilt_scenes"].items()
+        )
+        print(f"rebuilt (a shard was missing or damaged): {rebuilt}")
     strata = "  ".join(f"{k}: {v}" for k, v in manifest["strata"].items())
     print(f"pairs per scale-ratio stratum: {strata}")
 

@@ -131,6 +131,14 @@ def test_resume_rebuilds_missing_truncated_and_changed_shards(dataset, reference
     assert shards[3].stat().st_mtime_ns == untouched
 
 
+def test_the_summary_names_rebuilt_scenes(capsys):
+    from datagen.tables import print_build_summary
+
+    manifest = {"scenes": {}, "excluded_scenes": [], "skipped_scenes": {}, "strata": {"[1,2)": 0}, "config": {}}
+    print_build_summary({**manifest, "rebuilt_scenes": {"s1": {"train/s1-000000.tar": "missing"}}})
+    assert "rebuilt (a shard was missing or damaged): s1 (train/s1-000000.tar: missing)" in capsys.readouterr().out
+
+
 def test_done_files_without_checksums_are_checked_as_complete_tar_archives(dataset, reference, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(reference, out)
