@@ -71,11 +71,11 @@ def test_pixel_through_depth_and_pose_lands_on_the_plane_homography():
     assert np.abs(xy1 - expected).max() < 1e-2  # sub-pixel (float32 depth limits it to ~1e-4 px)
 
 
-def test_same_seed_same_files(tmp_path):
-    config = SynthConfig(scenes=1, views=3, seed=3, long_side=128, points_per_view=50)
+def test_same_seed_same_files_with_any_number_of_workers(tmp_path):
+    config = SynthConfig(scenes=2, views=3, seed=3, long_side=128, points_per_view=50)
     digests = []
-    for run in ("a", "b"):
-        write_synthetic(tmp_path / run, config, progress=False)
+    for run, workers in (("a", 1), ("b", 2)):
+        write_synthetic(tmp_path / run, config, progress=False, workers=workers)
         files = sorted(p for p in (tmp_path / run).rglob("*") if p.is_file())
         digests.append(
             {

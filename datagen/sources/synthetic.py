@@ -19,9 +19,7 @@ seed give the same files.
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import shutil
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -32,7 +30,7 @@ from datagen import __version__
 from datagen.colmap_model import write_model
 from datagen.errors import BadInputError
 from datagen.io import write_depth_h5, write_image
-from datagen.processes import set_parent_death_signal
+from datagen.pool import WorkerPool
 from datagen.scene import Scene
 from datagen.sources.megadepth import SFM_DIR, MegaDepthSource
 from datagen.synth.cameras import planar_cameras, random_cameras
@@ -134,16 +132,17 @@ def write_synthetic(out: str | Path, config: SynthConfig, progress: bool = True,
 
 
 def _render_in_parallel(out: Path, scenes: list[tuple[str, int]], config: SynthConfig, workers: int, bar) -> None:
-    """Render ``(scene_id, index)`` scenes in ``workers`` processes; the first that fails cancels the
-    scenes not started yet and is raised (its folders are not in place, the finished scenes are kept)."""
-    context = mp.get_context("spawn")  # fork is unsafe with open3d's threads
-    pool = ProcessPoolExecutor(min(workers, len(scenes)), mp_context=context, initializer=set_parent_death_signal)
-    try:
-        for future in as_completed([pool.submit(_render_scene, out, sid, i, config) for sid, i in scenes]):
-            future.result()
+    """Render ``(scene_id, index)`` scenes in ``workers`` processes that die with this one
+    (:class:`datagen.pool.WorkerPool`); the first that fails stops the others and is raised (its folders
+    are not in place, the finished scenes are kept)."""
+    with WorkerPool(min(workers, len(scenes)), "datagen.sources.synthetic:render_task") as pool:
+        for _ in pool.run([(out, scene_id, i, config) for scene_id, i in scenes], on_progress=lambda *_: None):
             bar.update()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def render_task(out: Path, scene_id: str, index: int, config: SynthConfig, report) -> None:
+    """One scene, in a pool worker (``report``: the pool's progress callback, unused: a scene is one step)."""
+    _render_scene(out, scene_id, index, config)
 
 
 def _scene_done(out: Path, scene_id: str, config: SynthConfig) -> bool:
