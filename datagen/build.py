@@ -187,9 +187,19 @@ def _prepare_out(out: Path, fingerprint: dict, overwrite: bool) -> None:
 
 
 def run_build(
-    config: BuildConfig, out: str | Path, workers: int = 1, overwrite: bool = False, progress: bool = True
+    config: BuildConfig,
+    out: str | Path,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> dict:
-    """Build (or resume) ``out``; returns the manifest (also written to ``out/manifest.json``)."""
+    """Build (or resume) ``out``; returns the manifest (also written to ``out/manifest.json``).
+
+    ``executor`` is ``"local"`` (``workers`` processes here) or ``"ray"`` (a task per scene on the Ray
+    cluster at ``ray_address``, or on a local Ray instance with ``workers`` CPUs); the output is the same.
+    """
     out = Path(out)
     try:
         overlap_edges(config.min_overlap, config.max_overlap, config.overlap_bins)
@@ -217,7 +227,14 @@ def run_build(
         failed: dict[str, str] = {}
         board = ProgressBoard(len(todo), enabled=progress)
         try:
-            if workers <= 1:
+            if executor == "ray":
+                from datagen.ray_executor import run_scenes
+
+                jobs = [(s, splits[s]) for s in todo]
+                for scene_id, result in run_scenes(config, jobs, out, workers, ray_address):
+                    _collect(scene_id, result, results, failed)
+                    board.scene_done(scene_id)
+            elif workers <= 1:
                 for scene_id in todo:
                     _, result = scene_task(config, scene_id, splits[scene_id], out, board.update)
                     _collect(scene_id, result, results, failed)

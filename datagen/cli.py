@@ -157,7 +157,24 @@ def cmd_build(args: argparse.Namespace) -> int:
     if out is None:
         raise SystemExit("error: give --out DIR (or a pipeline with an 'out' entry)")
     config = BuildConfig(source=name, root=root, source_options=options, scenes=args.scenes, **values)
-    manifest = run_build(config, out, workers=args.workers, overwrite=args.overwrite, progress=not args.quiet)
+    if args.executor == "ray":
+        from datagen.ray_executor import MISSING, ray_available
+
+        if not ray_available():
+            print(f"error: {MISSING}", file=sys.stderr)
+            return 2
+    elif args.ray_address:
+        print("error: --ray-address needs --executor ray", file=sys.stderr)
+        return 2
+    manifest = run_build(
+        config,
+        out,
+        workers=args.workers,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+        executor=args.executor,
+        ray_address=args.ray_address,
+    )
     print_build_summary(manifest)
     shards = ", ".join(f"{split}/ {len(info['shards'])} shard(s)" for split, info in sorted(manifest["splits"].items()))
     print(f"{manifest['pairs']} pairs in {out} (pairs.jsonl, manifest.json, {shards})")
@@ -250,6 +267,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="output folder")
     add_build_arguments(p)
     p.add_argument("--workers", type=int, default=1, help="scenes built in parallel (default 1)")
+    # Not build settings: how the scenes are run never changes the output (nor build.json).
+    p.add_argument(
+        "--executor",
+        choices=["local", "ray"],
+        default="local",
+        help="run scenes in local worker processes (default) or as Ray tasks (pip install 'oetr[ray]')",
+    )
+    p.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="with --executor ray: the cluster to join (default: a local Ray instance with --workers CPUs)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace a build made with another configuration")
     p.set_defaults(func=cmd_build)
 

@@ -1,0 +1,135 @@
+"""``datagen build --executor ray`` on a real local Ray instance: the same bytes as a local build, a lost
+worker retried, a killed driver resumed, a scene with bad data counted while the others are built."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+
+import pytest
+from build_processes import output_differences, processes_with, start_build, wait_until_gone
+
+from datagen.build import BuildConfig, run_build
+from datagen.cli import main
+from datagen.ray_executor import KILL_TICKETS
+from datagen.sources.synthetic import SynthConfig, write_synthetic
+
+ray = pytest.importorskip("ray")
+
+PAIRS = 8
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ray_src")
+    write_synthetic(root, SynthConfig(scenes=4, views=6, seed=5, long_side=160, points_per_view=200), progress=False)
+    return root
+
+
+def _config(root) -> BuildConfig:
+    return BuildConfig(source="synthetic", root=str(root), pairs_per_scene=PAIRS)
+
+
+@pytest.fixture(scope="module")
+def reference(dataset, tmp_path_factory):
+    """A local build, in this process."""
+    out = tmp_path_factory.mktemp("ray_ref")
+    run_build(_config(dataset), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """One local Ray instance for the module (start-up costs seconds); yields its kill-ticket folder.
+
+    Ray's session folder holds Unix sockets, whose paths may not be long: a short folder under /tmp.
+    The ticket variable is set before Ray starts, so that every worker inherits it.
+    """
+    temp = tempfile.mkdtemp(prefix="oetr-ray-", dir="/tmp")
+    tickets = os.path.join(temp, "tickets")
+    os.mkdir(tickets)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv(KILL_TICKETS, tickets)
+        ray.init(num_cpus=2, include_dashboard=False, _temp_dir=os.path.join(temp, "ray"), logging_level=logging.ERROR)
+        try:
+            yield tickets
+        finally:
+            ray.shutdown()
+    shutil.rmtree(temp, ignore_errors=True)
+
+
+def _manifest_without_timings(out) -> dict:
+    manifest = json.loads((out / "manifest.json").read_text())
+    for stats in manifest["scenes"].values():
+        stats.pop("seconds")
+    return manifest
+
+
+def _assert_same_build(out, reference) -> None:
+    assert output_differences(out, reference) == []
+    assert _manifest_without_timings(out) == _manifest_without_timings(reference)
+    assert not (out / ".work").exists() or not any((out / ".work").iterdir())
+
+
+def test_ray_build_is_byte_identical_to_local(dataset, reference, cluster, tmp_path):
+    run_build(_config(dataset), tmp_path / "out", progress=False, executor="ray")
+    _assert_same_build(tmp_path / "out", reference)
+
+
+def test_a_lost_worker_is_retried_and_the_output_is_the_same(dataset, reference, cluster, tmp_path):
+    ticket = os.path.join(cluster, "synth001")
+    open(ticket, "w").close()  # the first attempt of synth001's task kills its worker
+    run_build(_config(dataset), tmp_path / "out", progress=False, executor="ray")
+    assert not os.path.exists(ticket), "no worker was killed"
+    _assert_same_build(tmp_path / "out", reference)
+
+
+def test_a_scene_with_bad_data_is_counted_the_others_built(dataset, reference, cluster, tmp_path, capsys):
+    root = shutil.copytree(dataset, tmp_path / "src")
+    for image in (root / "Undistorted_SfM" / "synth001" / "images").iterdir():
+        image.unlink()
+    out = tmp_path / "out"
+    flags = ["--pairs-per-scene", str(PAIRS), "--executor", "ray"]
+    assert main(["-q", "build", "--source", "synthetic", "--root", str(root), "--out", str(out), *flags]) == 0
+    assert "skipped scenes: synth001" in capsys.readouterr().out
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["skipped_scenes"] == {"synth001": "empty-scene"}
+    assert list(manifest["scenes"]) == ["synth000", "synth002", "synth003"]
+    for scene in manifest["scenes"]:
+        for shard in manifest["scenes"][scene]["shards"]:
+            assert (out / shard).read_bytes() == (reference / shard).read_bytes()
+
+
+def test_a_killed_driver_resumes_to_the_same_output(dataset, reference, cluster, tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)  # the driver starts its own local instance
+    flags = ("--pairs-per-scene", str(PAIRS), "--executor", "ray", "--workers", "1")
+    driver, mark = start_build(dataset, out, *flags, stderr=subprocess.DEVNULL)
+    while not list(out.glob("scenes/*.json")) and driver.poll() is None:
+        time.sleep(0.02)
+    driver.kill()
+    driver.wait()
+    assert driver.returncode == -signal.SIGKILL
+    assert not (out / "manifest.json").exists(), "the build finished before it could be killed"
+    # Ray's agents outlive a killed driver (its workers do not): stop what is left of its instance.
+    for pid in wait_until_gone(mark, seconds=5):
+        os.kill(pid, signal.SIGKILL)
+    assert wait_until_gone(mark) == [] and not processes_with(mark)
+    run_build(_config(dataset), out, progress=False, executor="ray")
+    _assert_same_build(out, reference)
+
+
+def test_executor_flags_are_checked(dataset, tmp_path, capsys, monkeypatch):
+    args = ["build", "--source", "synthetic", "--root", str(dataset), "--out", str(tmp_path / "out")]
+    assert main([*args, "--ray-address", "127.0.0.1:6379"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --ray-address needs --executor ray"
+    monkeypatch.setattr("datagen.ray_executor.ray_available", lambda: False)
+    assert main([*args, "--executor", "ray"]) == 2
+    assert capsys.readouterr().err.strip() == 'error: --executor ray needs Ray: pip install "oetr[ray]"'
+    assert not (tmp_path / "out").exists()
