@@ -11,6 +11,7 @@ import signal
 import subprocess
 import tempfile
 import time
+from pathlib import Path
 
 import pytest
 from build_processes import output_differences, processes_with, start_build, wait_until_gone
@@ -46,19 +47,19 @@ def reference(dataset, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cluster():
-    """One local Ray instance for the module (start-up costs seconds); yields its kill-ticket folder.
+    """One local Ray instance for the module (start-up costs seconds); yields its scratch folder, with
+    ``tickets/`` (the kill tickets its workers look for) and room for other instances' session folders.
 
     Ray's session folder holds Unix sockets, whose paths may not be long: a short folder under /tmp.
     The ticket variable is set before Ray starts, so that every worker inherits it.
     """
-    temp = tempfile.mkdtemp(prefix="oetr-ray-", dir="/tmp")
-    tickets = os.path.join(temp, "tickets")
-    os.mkdir(tickets)
+    temp = Path(tempfile.mkdtemp(prefix="oetr-ray-", dir="/tmp"))
+    (temp / "tickets").mkdir()
     with pytest.MonkeyPatch.context() as patch:
-        patch.setenv(KILL_TICKETS, tickets)
-        ray.init(num_cpus=2, include_dashboard=False, _temp_dir=os.path.join(temp, "ray"), logging_level=logging.ERROR)
+        patch.setenv(KILL_TICKETS, str(temp / "tickets"))
+        ray.init(num_cpus=2, include_dashboard=False, _temp_dir=str(temp / "ray"), logging_level=logging.ERROR)
         try:
-            yield tickets
+            yield temp
         finally:
             ray.shutdown()
     shutil.rmtree(temp, ignore_errors=True)
@@ -83,10 +84,10 @@ def test_ray_build_is_byte_identical_to_local(dataset, reference, cluster, tmp_p
 
 
 def test_a_lost_worker_is_retried_and_the_output_is_the_same(dataset, reference, cluster, tmp_path):
-    ticket = os.path.join(cluster, "synth001")
-    open(ticket, "w").close()  # the first attempt of synth001's task kills its worker
+    ticket = cluster / "tickets" / "synth001"
+    ticket.touch()  # the first attempt of synth001's task kills its worker
     run_build(_config(dataset), tmp_path / "out", progress=False, executor="ray")
-    assert not os.path.exists(ticket), "no worker was killed"
+    assert not ticket.exists(), "no worker was killed"
     _assert_same_build(tmp_path / "out", reference)
 
 
@@ -108,7 +109,8 @@ def test_a_scene_with_bad_data_is_counted_the_others_built(dataset, reference, c
 
 def test_a_killed_driver_resumes_to_the_same_output(dataset, reference, cluster, tmp_path, monkeypatch):
     out = tmp_path / "out"
-    monkeypatch.delenv("RAY_ADDRESS", raising=False)  # the driver starts its own local instance
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)  # the driver starts its own local instance,
+    monkeypatch.setenv("RAY_TMPDIR", str(cluster / "driver"))  # whose session folder goes with the module's
     flags = ("--pairs-per-scene", str(PAIRS), "--executor", "ray", "--workers", "1")
     driver, mark = start_build(dataset, out, *flags, stderr=subprocess.DEVNULL)
     while not list(out.glob("scenes/*.json")) and driver.poll() is None:
