@@ -1,5 +1,6 @@
 """``datagen build --executor ray`` on a real local Ray instance: the same bytes as a local build, a lost
-worker retried, a killed driver resumed, a scene with bad data counted while the others are built."""
+worker retried, a killed driver resumed, a scene with bad data counted while the others are built, a
+second driver joining the running instance with ``--ray-address``."""
 
 from __future__ import annotations
 
@@ -135,3 +136,12 @@ def test_executor_flags_are_checked(dataset, tmp_path, capsys, monkeypatch):
     assert main([*args, "--executor", "ray"]) == 2
     assert capsys.readouterr().err.strip() == 'error: --executor ray needs Ray: pip install "oetr[ray]"'
     assert not (tmp_path / "out").exists()
+
+
+def test_a_driver_joins_a_running_cluster_with_ray_address(dataset, reference, cluster, tmp_path):
+    address = ray.get_runtime_context().gcs_address
+    flags = ("--pairs-per-scene", str(PAIRS), "--executor", "ray", "--ray-address", address)
+    driver, _ = start_build(dataset, tmp_path / "out", *flags)
+    _, err = driver.communicate(timeout=300)
+    assert driver.returncode == 0, err
+    _assert_same_build(tmp_path / "out", reference)
