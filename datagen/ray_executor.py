@@ -17,7 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from datagen.build_config import BuildConfig
-from datagen.errors import BadInputError
+from datagen.errors import BadInputError, logger
 from datagen.sources import open_source
 
 MISSING = '--executor ray needs Ray: pip install "oetr[ray]"'
@@ -66,11 +66,14 @@ def _ignore_progress(scene: str, stage: str, done: int, total: int) -> None:
 
 
 def scene_in_worker(config: BuildConfig, scene_id: str, split: str, out: Path):
-    """The body of a scene's Ray task: ``scene_task`` without progress messages."""
+    """The body of a scene's Ray task: ``scene_task`` without progress messages, and the id of the node
+    it ran on (logged by the driver: where each scene went)."""
+    import ray
+
     from datagen.build import scene_task
 
     _kill_on_ticket(scene_id)
-    return scene_task(config, scene_id, split, out, _ignore_progress)
+    return scene_task(config, scene_id, split, out, _ignore_progress), ray.get_runtime_context().get_node_id()
 
 
 def _connect(address: str | None, workers: int) -> bool:
@@ -117,9 +120,10 @@ def run_scenes(
             while pending:
                 (finished,), pending = ray.wait(pending, num_returns=1)
                 try:
-                    result = ray.get(finished)
+                    result, node = ray.get(finished)
                 except RayTaskError as e:
                     raise e.cause from None
+                logger.info("scene %s ran on node %s", result[0], node)
                 yield result
         finally:
             for ref in pending:  # interrupted or failed: stop the other scenes' tasks
