@@ -8,6 +8,8 @@ bins; write the images, reduced depth and records to shards; write the scene's d
 A bad view or pair is skipped and counted; a bad scene is skipped and counted; nothing written is
 lost, and a re-run with the same configuration resumes where the last one stopped (a finished scene
 whose shards are damaged or missing is built again). The output folder is locked for the whole build.
+An output URL (``s3://bucket/prefix``) is built in a local staging folder and published scene by
+scene (:mod:`datagen.remote`).
 """
 
 from __future__ import annotations
@@ -26,6 +28,15 @@ from datagen.lock import BuildLock
 from datagen.overlap import PairScorer
 from datagen.pool import WorkerPool
 from datagen.progress import ProgressBoard
+from datagen.remote import (
+    RemoteOutput,
+    default_stage,
+    fetch_config,
+    fetch_scenes,
+    is_url,
+    local_path,
+    publish_scene,
+)
 from datagen.samples import StoredViews, key_prefix, pair_sample
 from datagen.sampling import overlap_edges
 from datagen.scene import select_scenes
@@ -149,9 +160,10 @@ def scene_task(
 OWNED = ("train", "val", SCENES_DIR, WORK_DIR, "pairs.jsonl", "manifest.json", "build.json")
 
 
-def _prepare_out(out: Path, fingerprint: dict, overwrite: bool) -> None:
-    """Refuse a different configuration in ``out`` unless ``overwrite`` (then clear ours), and warn
-    when the same configuration is resumed by another package version."""
+def _prepare_out(out: Path, fingerprint: dict, overwrite: bool) -> bool:
+    """Refuse a different configuration in ``out`` unless ``overwrite`` (then clear ours, and say so),
+    and warn when the same configuration is resumed by another package version."""
+    cleared = False
     build_file = out / "build.json"
     if build_file.is_file():
         previous = json.loads(build_file.read_text())
@@ -174,6 +186,7 @@ def _prepare_out(out: Path, fingerprint: dict, overwrite: bool) -> None:
                     shutil.rmtree(path)
                 elif path.exists():
                     path.unlink()
+            cleared = True
         elif previous.get("version") != fingerprint["version"]:
             # Same configuration, other code: finished scenes are kept, so labels may mix versions.
             logger.warning(
@@ -184,6 +197,7 @@ def _prepare_out(out: Path, fingerprint: dict, overwrite: bool) -> None:
                 fingerprint["version"],
             )
     write_atomic(build_file, json.dumps(fingerprint, indent=2))
+    return cleared
 
 
 def run_build(
@@ -194,13 +208,17 @@ def run_build(
     progress: bool = True,
     executor: str = "local",
     ray_address: str | None = None,
+    stage: str | Path | None = None,
 ) -> dict:
     """Build (or resume) ``out``; returns the manifest (also written to ``out/manifest.json``).
 
     ``executor`` is ``"local"`` (``workers`` processes here) or ``"ray"`` (a task per scene on the Ray
     cluster at ``ray_address``, or on a local Ray instance with ``workers`` CPUs); the output is the same.
+    ``out`` may be a URL fsspec reaches: the build is made in ``stage`` (default: one folder per URL in
+    the user's cache) and published there scene by scene, the manifest last.
     """
-    out = Path(out)
+    remote = RemoteOutput(out) if is_url(out) else None
+    out = Path(stage or default_stage(remote.url)) if remote else local_path(out)
     try:
         overlap_edges(config.min_overlap, config.max_overlap, config.overlap_bins)
     except ValueError as e:  # checked before any scene is read: each would fail the same way
@@ -217,37 +235,55 @@ def run_build(
         splits = assign_splits(scene_ids, config.exclude, config.val_scenes)
     except ValueError as e:
         raise BadInputError(source.root, str(e), "bad-splits") from e
+    built = [s for s in scene_ids if splits[s] != "excluded"]
     out.mkdir(parents=True, exist_ok=True)
     with BuildLock(out) as lock:
-        _prepare_out(out, {"config": config.to_json(), "version": __version__}, overwrite)
-        results, rebuilt = _finished_scenes(out, [s for s in scene_ids if splits[s] != "excluded"])
-        todo = [s for s in scene_ids if splits[s] != "excluded" and s not in results]
+        if remote:
+            fetch_config(remote, out)
+        cleared = _prepare_out(out, {"config": config.to_json(), "version": __version__}, overwrite)
+        if remote:
+            if cleared:
+                remote.remove(OWNED)
+            remote.put_atomic(out / "build.json", "build.json")
+            fetch_scenes(remote, out, built)
+        results, rebuilt = _finished_scenes(out, built)
+        todo = [s for s in built if s not in results]
         if results:
             logger.info("resuming: %d finished scene(s) kept, %d to build", len(results), len(todo))
+        if remote:
+            for scene_id in results:  # finished here by an earlier run, maybe killed before it published them
+                publish_scene(remote, out, scene_id)
         failed: dict[str, str] = {}
         board = ProgressBoard(len(todo), enabled=progress)
+
+        def finished(scene_id: str, result: dict | SceneFailure) -> None:
+            _collect(scene_id, result, results, failed)
+            if remote and not isinstance(result, SceneFailure):
+                publish_scene(remote, out, scene_id)
+            board.scene_done(scene_id)
+
         try:
             if executor == "ray":
                 from datagen.ray_executor import run_scenes
 
                 jobs = [(s, splits[s]) for s in todo]
                 for scene_id, result in run_scenes(config, jobs, out, workers, ray_address):
-                    _collect(scene_id, result, results, failed)
-                    board.scene_done(scene_id)
+                    finished(scene_id, result)
             elif workers <= 1:
                 for scene_id in todo:
-                    _, result = scene_task(config, scene_id, splits[scene_id], out, board.update)
-                    _collect(scene_id, result, results, failed)
-                    board.scene_done(scene_id)
+                    finished(*scene_task(config, scene_id, splits[scene_id], out, board.update))
             else:
                 # Spawned interpreters, not forks: fork is unsafe with open3d/BLAS threads.
                 with WorkerPool(min(workers, len(todo)), "datagen.build:scene_task", (lock.fileno(),)) as pool:
                     for _, (scene_id, result) in pool.run([(config, s, splits[s], out) for s in todo], board.update):
-                        _collect(scene_id, result, results, failed)
-                        board.scene_done(scene_id)
+                        finished(scene_id, result)
         finally:
             board.close()
-        return _finish(out, config, scene_ids, splits, results, failed, rebuilt)
+        manifest = _finish(out, config, scene_ids, splits, results, failed, rebuilt)
+        if remote:
+            remote.put_atomic(out / "pairs.jsonl", "pairs.jsonl")
+            remote.put_atomic(out / "manifest.json", "manifest.json")  # last: a reader trusts what it lists
+        return manifest
 
 
 def _finished_scenes(out: Path, scene_ids: list[str]) -> tuple[dict[str, dict], dict[str, dict[str, str]]]:

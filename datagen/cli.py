@@ -174,6 +174,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         executor=args.executor,
         ray_address=args.ray_address,
+        stage=args.stage,
     )
     print_build_summary(manifest)
     shards = ", ".join(f"{split}/ {len(info['shards'])} shard(s)" for split, info in sorted(manifest["splits"].items()))
@@ -264,7 +265,15 @@ def build_parser() -> argparse.ArgumentParser:
         "the same folder is refused unless --overwrite.",
     )
     add_source_arguments(p)
-    p.add_argument("--out", type=Path, help="output folder")
+    # A string, not a Path: Path would turn s3://bucket into s3:/bucket
+    p.add_argument("--out", help="output folder, or a URL fsspec reaches (s3://bucket/prefix; pip install 'oetr[s3]')")
+    p.add_argument(
+        "--stage",
+        type=Path,
+        metavar="DIR",
+        help="with a URL --out: the local folder the build is made in before upload "
+        "(default: one per URL in ~/.cache/oetr/stage)",
+    )
     add_build_arguments(p)
     p.add_argument("--workers", type=int, default=1, help="scenes built in parallel (default 1)")
     # Not build settings: how the scenes are run never changes the output (nor build.json).

@@ -12,6 +12,7 @@ import glob
 import io
 import json
 import logging
+import re
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -30,9 +31,11 @@ UNREADABLE_SHARD = "unreadable-shard"
 # broken (or absent), and a training stream would otherwise resample them forever.
 MAX_CONSECUTIVE_FAILURES = 256
 LOG_FIRST, LOG_EVERY = 20, 1000  # skips logged one by one, then one in LOG_EVERY
-# Specs webdataset opens itself (commands and URLs): never globbed or checked on the local disk.
 DEPTH_DTYPES = (np.dtype(np.float16), np.dtype(np.float32))
-REMOTE_PREFIXES = ("pipe:", "http:", "https:", "gs:", "s3:")
+# Specs webdataset opens itself (commands and URLs): never globbed or checked on the local disk.
+REMOTE_PREFIXES = ("pipe:", "http:", "https:")
+# Any other "scheme://" is an fsspec URL: webdataset's own s3/gs openers need the aws/gsutil CLIs.
+FSSPEC_URL = re.compile(r"^[a-z][a-z0-9+.-]*://", re.IGNORECASE)
 
 
 class ShardSpecError(ValueError):
@@ -67,13 +70,34 @@ class ShardSet:
     pairs: int | None
 
 
-def read_manifest(folder: str | Path) -> dict:
-    """A build folder's ``manifest.json``; raises :class:`ShardSpecError` when absent or malformed."""
-    path = Path(folder) / MANIFEST
-    if not path.is_file():
-        raise ShardSpecError(f"{folder}: not a datagen build folder (no {MANIFEST}); give one, or shard files")
+def is_fsspec_url(spec: str | Path) -> bool:
+    """Whether ``spec`` is a URL read through fsspec (``s3://...``), not a local path or a webdataset spec."""
+    return isinstance(spec, str) and bool(FSSPEC_URL.match(spec)) and not spec.startswith(REMOTE_PREFIXES)
+
+
+def url_filesystem(url: str):
+    """``(filesystem, path)`` of an fsspec URL; one clear error when fsspec or the scheme's package is absent."""
     try:
-        manifest = json.loads(path.read_text())
+        import fsspec  # here: only URL readers need it, and it is an optional extra
+    except ImportError:
+        raise ShardSpecError(f"{url}: reading URLs needs fsspec (pip install 'oetr[s3]')") from None
+    try:
+        return fsspec.core.url_to_fs(url)
+    except (ImportError, ValueError) as e:  # a scheme whose package (s3fs, gcsfs) is absent, or unknown
+        raise ShardSpecError(f"{url}: cannot open this URL ({e})") from e
+
+
+def read_manifest(folder: str | Path) -> dict:
+    """A build folder's ``manifest.json`` (a local folder or an fsspec URL); raises :class:`ShardSpecError`
+    when absent or malformed."""
+    path = f"{str(folder).rstrip('/')}/{MANIFEST}" if is_fsspec_url(folder) else Path(folder) / MANIFEST
+    try:
+        text = _read_text(path)
+    except FileNotFoundError:
+        message = f"{folder}: not a datagen build folder (no {MANIFEST}); give one, or shard files"
+        raise ShardSpecError(message) from None
+    try:
+        manifest = json.loads(text)
         if not isinstance(manifest.get("splits"), dict):
             raise TypeError("'splits' is not an object")
     except (ValueError, TypeError, AttributeError) as e:
@@ -81,11 +105,24 @@ def read_manifest(folder: str | Path) -> dict:
     return manifest
 
 
-def split_shards(folder: Path, split: str) -> ShardSet:
+def _read_text(path: str | Path) -> str:
+    """A local file's or an fsspec URL's text; raises ``FileNotFoundError`` when it is not a file."""
+    if isinstance(path, Path):
+        if not path.is_file():
+            raise FileNotFoundError(path)
+        return path.read_text()
+    fs, inner = url_filesystem(path)
+    if not fs.isfile(inner):
+        raise FileNotFoundError(path)
+    return fs.cat_file(inner).decode()
+
+
+def split_shards(folder: Path | str, split: str) -> ShardSet:
     """The shards of one split of a build folder (maybe none); raises :class:`ShardSpecError` for a bad manifest."""
     splits = read_manifest(folder)["splits"]
+    where = f"{str(folder).rstrip('/')}/{MANIFEST}"
     if split not in splits:
-        raise ShardSpecError(f"{folder / MANIFEST}: no {split!r} split (it has: {', '.join(sorted(splits)) or 'none'})")
+        raise ShardSpecError(f"{where}: no {split!r} split (it has: {', '.join(sorted(splits)) or 'none'})")
     try:
         entry = splits[split]
         shards, pairs = entry["shards"], entry.get("pairs")
@@ -94,8 +131,10 @@ def split_shards(folder: Path, split: str) -> ShardSet:
         if pairs is not None and (isinstance(pairs, bool) or not isinstance(pairs, int) or pairs < 0):
             raise TypeError("'pairs' is not a count")
     except (KeyError, TypeError, AttributeError) as e:
-        raise ShardSpecError(f"{folder / MANIFEST}: not a datagen manifest ({split!r} split: {e})") from e
-    return ShardSet([str(folder / shard) for shard in shards], pairs)
+        raise ShardSpecError(f"{where}: not a datagen manifest ({split!r} split: {e})") from e
+    if isinstance(folder, str) and is_fsspec_url(folder):
+        return ShardSet([f"{folder.rstrip('/')}/{shard}" for shard in shards], pairs)
+    return ShardSet([str(Path(folder) / shard) for shard in shards], pairs)
 
 
 def _inside(shard) -> bool:
@@ -106,6 +145,8 @@ def _inside(shard) -> bool:
 def _one_spec(spec: str, split: str) -> ShardSet:
     import webdataset as wds  # here: it takes a second to import, and only shard readers need it
 
+    if is_fsspec_url(spec):
+        return _url_spec(spec, split)
     path = Path(spec)
     if path.is_dir():
         return split_shards(path, split)
@@ -120,12 +161,36 @@ def _one_spec(spec: str, split: str) -> ShardSet:
     return ShardSet(urls, None)
 
 
+def _url_spec(spec: str, split: str) -> ShardSet:
+    """An fsspec URL: a build folder (it holds a manifest), a brace pattern, a glob or one shard."""
+    import webdataset as wds
+
+    fs, path = url_filesystem(spec)
+    if "{" not in spec and not fs.isfile(path) and fs.isfile(f"{path.rstrip('/')}/{MANIFEST}"):
+        return split_shards(spec, split)
+    scheme = spec.split("://", 1)[0]
+    if "{" in spec:
+        urls = list(wds.shardlists.expand_urls(spec))
+    elif any(c in path for c in "*?["):
+        urls = [f"{scheme}://{p}" for p in sorted(fs.glob(path))]
+    else:
+        urls = [spec]
+    if not urls:
+        raise ShardSpecError(f"{spec}: no shard file or build folder matches")
+    missing = [u for u in urls if not fs.isfile(url_filesystem(u)[1])]
+    if missing:
+        count = f"{len(missing)} of {len(urls)} missing"
+        raise ShardSpecError(f"{missing[0]}: no such shard file or build folder ({count})")
+    return ShardSet(urls, None)
+
+
 def resolve_shards(spec: str | Path | Sequence[str | Path], split: str = "val") -> ShardSet:
     """The shards a spec names, and their pair count when every part comes from a manifest.
 
     ``spec`` is a datagen build folder (its manifest's ``split`` shards), a ``.tar`` file, a glob
     (``shards/val/*.tar``), a brace pattern (``val/scene-{000000..000003}.tar``), a ``pipe:``
-    command or URL (opened by webdataset, not checked here), or a list of those.
+    command or ``http(s):`` URL (opened by webdataset, not checked here), an fsspec URL of any of the
+    first four (``s3://bucket/build``, ``s3://bucket/build/val/*.tar``), or a list of those.
 
     Raises:
         ShardSpecError: a folder that is not a build, a split it lacks, a pattern matching nothing,
@@ -217,9 +282,21 @@ def raw_samples(urls: Iterable[str]) -> Iterator[dict | BrokenShard]:
 
     for url in urls:
         try:
-            yield from wds.tarfile_to_samples()([{"url": url}])
+            if is_fsspec_url(url):
+                yield from _fsspec_samples(url)
+            else:
+                yield from wds.tarfile_to_samples()([{"url": url}])
         except Exception as e:  # tar, gzip, I/O and subprocess errors alike mean "this shard is broken here"
             yield BrokenShard(url, f"{url}: unreadable shard ({type(e).__name__}: {e})")
+
+
+def _fsspec_samples(url: str) -> Iterator[dict]:
+    """The raw samples of one shard opened through fsspec, streamed by webdataset's tar reader."""
+    from webdataset.tariterators import group_by_keys, tar_file_expander
+
+    fs, path = url_filesystem(url)
+    with fs.open(path, "rb") as stream:
+        yield from group_by_keys(tar_file_expander([{"url": url, "stream": stream}]))
 
 
 class SkipLog:
