@@ -17,6 +17,7 @@ from oetr.matchers import MATCHERS, make_matcher
 from oetr.matches_overlap import MatchesOverlap
 from oetr.metrics import RANSAC_THRESHOLD
 from oetr.overlap_modes import MATCHES, MODEL, NONE, OVERLAP_MODES, check_modes
+from oetr.shard_reader import is_fsspec_url
 
 
 def _names(choices, what: str):
@@ -180,7 +181,8 @@ def _check_evaluate_args(args, modes: list[str]) -> None:
         raise CommandError("--pairs needs --images DIR, the folder its image names are relative to")
     if args.shards is not None and args.images is not None:
         raise CommandError("--images goes with --pairs; shards hold their images")
-    if args.split is not None and not (args.shards is not None and Path(args.shards).is_dir()):
+    on_build = args.shards is not None and (Path(args.shards).is_dir() or is_fsspec_url(args.shards))
+    if args.split is not None and not on_build:  # a URL may name a build folder: its manifest decides
         raise CommandError("--split goes with --shards on a build folder (it picks one of its splits)")
     if args.checkpoint is not None and MODEL not in modes:
         raise CommandError("--checkpoint is only used by --overlap model; add it to --overlap")

@@ -178,6 +178,7 @@ def test_training_and_evaluate_read_the_bucket(uploaded, tmp_path):
     evaluate = ["evaluate", "--shards", uploaded, "--overlap", "none", "--long-side", "256", "--match-pictures", "0"]
     assert oetr_main([*evaluate, "--out", str(out), "-q"]) == 0
     assert any(out.iterdir())
+    assert oetr_main([*evaluate, "--split", "train", "--out", str(tmp_path / "train"), "-q"]) == 0  # a URL's splits
 
 
 def test_datagen_build_takes_a_url_for_out(s3, synthetic_root, local_build, tmp_path):
