@@ -11,6 +11,22 @@ import uuid
 from pathlib import Path
 
 MARK = "OETR_BUILD_TEST_MARK"
+PAIRS = 8  # pairs per scene of the small builds
+
+
+def small_scenes(root: Path, seed: int) -> Path:
+    """Four synthetic scenes of six views at 160 px: small enough to build many times in a test."""
+    from datagen.sources.synthetic import SynthConfig, write_synthetic
+
+    write_synthetic(root, SynthConfig(scenes=4, views=6, seed=seed, long_side=160, points_per_view=200), progress=False)
+    return root
+
+
+def small_config(root: Path):
+    """The :class:`~datagen.build.BuildConfig` of a small build of ``root`` (:data:`PAIRS` per scene)."""
+    from datagen.build import BuildConfig
+
+    return BuildConfig(source="synthetic", root=str(root), pairs_per_scene=PAIRS)
 
 
 def start_build(root: Path, out: Path, *flags: str, **popen) -> tuple[subprocess.Popen, str]:

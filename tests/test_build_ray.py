@@ -15,34 +15,33 @@ import time
 from pathlib import Path
 
 import pytest
-from build_processes import output_differences, processes_with, start_build, wait_until_gone
+from build_processes import (
+    PAIRS,
+    output_differences,
+    processes_with,
+    small_config,
+    small_scenes,
+    start_build,
+    wait_until_gone,
+)
 
-from datagen.build import BuildConfig, run_build
+from datagen.build import run_build
 from datagen.cli import main
 from datagen.ray_executor import KILL_TICKETS
-from datagen.sources.synthetic import SynthConfig, write_synthetic
 
 ray = pytest.importorskip("ray")
-
-PAIRS = 8
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ray_src")
-    write_synthetic(root, SynthConfig(scenes=4, views=6, seed=5, long_side=160, points_per_view=200), progress=False)
-    return root
-
-
-def _config(root) -> BuildConfig:
-    return BuildConfig(source="synthetic", root=str(root), pairs_per_scene=PAIRS)
+    return small_scenes(tmp_path_factory.mktemp("ray_src"), seed=5)
 
 
 @pytest.fixture(scope="module")
 def reference(dataset, tmp_path_factory):
     """A local build, in this process."""
     out = tmp_path_factory.mktemp("ray_ref")
-    run_build(_config(dataset), out, progress=False)
+    run_build(small_config(dataset), out, progress=False)
     return out
 
 
@@ -80,14 +79,14 @@ def _assert_same_build(out, reference) -> None:
 
 
 def test_ray_build_is_byte_identical_to_local(dataset, reference, cluster, tmp_path):
-    run_build(_config(dataset), tmp_path / "out", progress=False, executor="ray")
+    run_build(small_config(dataset), tmp_path / "out", progress=False, executor="ray")
     _assert_same_build(tmp_path / "out", reference)
 
 
 def test_a_lost_worker_is_retried_and_the_output_is_the_same(dataset, reference, cluster, tmp_path):
     ticket = cluster / "tickets" / "synth001"
     ticket.touch()  # the first attempt of synth001's task kills its worker
-    run_build(_config(dataset), tmp_path / "out", progress=False, executor="ray")
+    run_build(small_config(dataset), tmp_path / "out", progress=False, executor="ray")
     assert not ticket.exists(), "no worker was killed"
     _assert_same_build(tmp_path / "out", reference)
 
@@ -124,7 +123,7 @@ def test_a_killed_driver_resumes_to_the_same_output(dataset, reference, cluster,
     for pid in wait_until_gone(mark, seconds=5):
         os.kill(pid, signal.SIGKILL)
     assert wait_until_gone(mark) == [] and not processes_with(mark)
-    run_build(_config(dataset), out, progress=False, executor="ray")
+    run_build(small_config(dataset), out, progress=False, executor="ray")
     _assert_same_build(out, reference)
 
 

@@ -16,36 +16,36 @@ import time
 import numpy as np
 import pytest
 import webdataset as wds
-from build_processes import children_of, output_differences, snapshot, start_build, wait_until_gone
+from build_processes import (
+    PAIRS,
+    children_of,
+    output_differences,
+    small_config,
+    small_scenes,
+    snapshot,
+    start_build,
+    wait_until_gone,
+)
 from test_sources import SCENE, _glue_factory_layout
 
 import datagen.lock
-from datagen.build import BuildConfig, run_build
+from datagen.build import run_build
 from datagen.cli import main
 from datagen.lock import BuildLock
 from datagen.shards import scene_done_path
 from datagen.sources import open_source
-from datagen.sources.synthetic import SynthConfig, write_synthetic
-
-PAIRS = 8
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("safety_src")
-    write_synthetic(root, SynthConfig(scenes=4, views=6, seed=3, long_side=160, points_per_view=200), progress=False)
-    return root
-
-
-def _config(root) -> BuildConfig:
-    return BuildConfig(source="synthetic", root=str(root), pairs_per_scene=PAIRS)
+    return small_scenes(tmp_path_factory.mktemp("safety_src"), seed=3)
 
 
 @pytest.fixture(scope="module")
 def reference(dataset, tmp_path_factory):
     """An uninterrupted build, in this process."""
     out = tmp_path_factory.mktemp("safety_ref")
-    run_build(_config(dataset), out, progress=False)
+    run_build(small_config(dataset), out, progress=False)
     return out
 
 
@@ -95,7 +95,7 @@ def test_interrupt_is_one_line_keeps_finished_scenes_and_stops_every_process(dat
     ]
     assert wait_until_gone(mark) == []
     assert finished <= {p.name for p in (out / "scenes").glob("*.json")}
-    run_build(_config(dataset), out, progress=False)  # the lock went with the build
+    run_build(small_config(dataset), out, progress=False)  # the lock went with the build
     assert output_differences(out, reference) == []
 
 
@@ -122,7 +122,7 @@ def test_resume_rebuilds_missing_truncated_and_changed_shards(dataset, reference
     shards[2].write_bytes(bytes(data))
     untouched = shards[3].stat().st_mtime_ns
     with caplog.at_level(logging.WARNING, logger="datagen"):
-        manifest = run_build(_config(dataset), out, progress=False)
+        manifest = run_build(small_config(dataset), out, progress=False)
     problems = ["missing-shard", "shard-size", "shard-checksum"]
     expected = {s.name.split("-")[0]: {f"{s.parent.name}/{s.name}": p} for s, p in zip(shards, problems, strict=False)}
     assert manifest["rebuilt_scenes"] == expected
@@ -148,7 +148,7 @@ def test_done_files_without_checksums_are_checked_as_complete_tar_archives(datas
         done.write_text(json.dumps(payload))
     shard = sorted((out / "train").glob("*.tar"))[0]
     shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
-    manifest = run_build(_config(dataset), out, progress=False)
+    manifest = run_build(small_config(dataset), out, progress=False)
     assert manifest["rebuilt_scenes"] == {shard.name.split("-")[0]: {f"train/{shard.name}": "bad-shard"}}
     assert output_differences(out, reference) == []
 
