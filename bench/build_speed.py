@@ -5,12 +5,22 @@ reproject every valid pixel at full resolution, in both directions. Both sides h
 visibility test, so the box IoU between them measures what the sampling grid costs in accuracy.
 Then a full scene build, with the time per stage (reading depth, scoring, images, writing).
 
+With ``--executors``: the same build of several scenes of MegaDepth's image size (1600 px, 1600 x 1067
+depth maps, 800 candidates scored and 200 pairs kept per scene, as the defaults do) run as users run it,
+by the local process pool (``--workers``) and by ``--executor ray`` on a local Ray instance with as many
+CPUs, side by side, alternating, with the ratio Ray / local. Ray once with its start-up (what one
+``datagen build --executor ray`` costs on a laptop) and once on an instance already running (a cluster).
+
     python bench/build_speed.py [--long-side 960] [--views 10] [--pairs 30]
+    python bench/build_speed.py --executors [--scenes 4] [--views 16] [--long-side 1600] [--workers 2] [--rounds 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import filecmp
+import json
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -35,13 +45,66 @@ def naive_scores(views, pairs, rel_tol):
     return out
 
 
+def timed_build(config: BuildConfig, out: Path, **options) -> float:
+    shutil.rmtree(out, ignore_errors=True)
+    start = time.perf_counter()
+    run_build(config, out, progress=False, **options)
+    return time.perf_counter() - start
+
+
+def compare_executors(args) -> None:
+    """Local pool vs Ray on the same scenes, same machine, same number of CPUs."""
+    import ray
+
+    with tempfile.TemporaryDirectory(dir="/tmp", prefix="bs") as tmp:  # short: Ray's socket paths
+        tmp = Path(tmp)
+        root = args.data or tmp / "scenes"
+        if args.data is None:
+            print(f"rendering {args.scenes} scenes x {args.views} views, long side {args.long_side} ...")
+            synth = SynthConfig(scenes=args.scenes, views=args.views, long_side=args.long_side, seed=11)
+            write_synthetic(root, synth, progress=False, workers=args.workers)
+        config = BuildConfig("synthetic", str(root), val_scenes=[])
+        times: dict[str, list[float]] = {"local": [], "ray, with start-up": [], "ray, running instance": []}
+        for _ in range(args.rounds):
+            times["local"].append(timed_build(config, tmp / "local", workers=args.workers))
+            times["ray, with start-up"].append(timed_build(config, tmp / "ray", workers=args.workers, executor="ray"))
+            ray.init(num_cpus=args.workers, include_dashboard=False, _temp_dir=str(tmp / "r"), logging_level="ERROR")
+            try:
+                times["ray, running instance"].append(timed_build(config, tmp / "ray-warm", executor="ray"))
+            finally:
+                ray.shutdown()
+        same = all(
+            filecmp.cmp(tmp / "local" / f, tmp / other / f, shallow=False)
+            for other in ("ray", "ray-warm")
+            for f in [Path("pairs.jsonl"), *(p.relative_to(tmp / "local") for p in (tmp / "local").rglob("*.tar"))]
+        )
+        manifest = json.loads((tmp / "local" / "manifest.json").read_text())
+        scored = sum(s["scored"] for s in manifest["scenes"].values())
+    local = min(times["local"])
+    print(f"\n{args.scenes} scenes x {args.views} views, long side {args.long_side}: {scored} pairs scored, "
+          f"{manifest['pairs']} written; {args.workers} CPUs each; best of {args.rounds}")  # fmt: skip
+    for name, seconds in times.items():
+        best = min(seconds)
+        print(f"  {name:22s} {best:7.1f} s  ({scored / best:5.1f} pairs scored/s)  ratio to local {best / local:.2f}")
+    print(f"  output byte-identical: {same}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--long-side", type=int, default=960, help="image long side of the synthetic scene")
-    parser.add_argument("--views", type=int, default=10)
+    parser.add_argument("--executors", action="store_true", help="compare the local pool with Ray (see above)")
+    parser.add_argument("--long-side", type=int, help="image long side (default 960; 1600 with --executors)")
+    parser.add_argument("--views", type=int, help="views per scene (default 10; 16 with --executors)")
     parser.add_argument("--pairs", type=int, default=30, help="pairs scored by both methods")
+    parser.add_argument("--scenes", type=int, default=4, help="with --executors: scenes built")
+    parser.add_argument("--workers", type=int, default=2, help="with --executors: CPUs of each executor")
+    parser.add_argument("--rounds", type=int, default=2, help="with --executors: builds of each, alternating")
     parser.add_argument("--data", type=Path, help="an existing synthetic dataset to use instead of rendering one")
     args = parser.parse_args()
+    if args.executors:
+        args.long_side, args.views = args.long_side or 1600, args.views or 16
+        compare_executors(args)
+        return
+    args.long_side, args.views = args.long_side or 960, args.views or 10
 
     with tempfile.TemporaryDirectory() as tmp:
         root = args.data or Path(tmp) / "synthetic"

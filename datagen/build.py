@@ -39,8 +39,8 @@ from datagen.remote import (
 )
 from datagen.samples import StoredViews, key_prefix, pair_sample
 from datagen.sampling import overlap_edges
-from datagen.scene import select_scenes
-from datagen.selection import select_pairs
+from datagen.scene import Scene, select_scenes
+from datagen.selection import Selection, select_pairs
 from datagen.shards import (
     SCENES_DIR,
     WORK_DIR,
@@ -87,19 +87,38 @@ def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, repor
     """
     timer = StageTimer()
     report(scene_id, "load", 0, 1)
-    with timer("load_scene"):
-        scene = open_source(config.source, config.root, **config.source_options).load_scene(scene_id)
-    dense = scene.has_dense_depth
+    scene = load_scene(config, scene_id, timer)
     scorer = PairScorer(scene.views, config.stride, config.depth_tolerance, timer=timer)
     selection = select_pairs(scene, config, scorer, lambda stage, done, total: report(scene_id, stage, done, total))
-    pair_skips, bad_views, chosen = selection.skips, selection.bad_views, selection.pairs
+    return write_scene(config, scene, split, out, selection, scorer, timer, report)
 
+
+def load_scene(config: BuildConfig, scene_id: str, timer: StageTimer) -> Scene:
+    """The scene as the build's source reads it; raises ``BadInputError``."""
+    with timer("load_scene"):
+        return open_source(config.source, config.root, **config.source_options).load_scene(scene_id)
+
+
+def write_scene(
+    config: BuildConfig,
+    scene: Scene,
+    split: str,
+    out: Path,
+    selection: Selection,
+    scorer: PairScorer,
+    timer: StageTimer,
+    report: Report,
+) -> dict:
+    """Write the chosen pairs of ``selection`` to the scene's shards and its done file; returns its
+    statistics. ``scorer`` reads the chosen pairs' depth maps (dense ground truth)."""
+    dense = scene.has_dense_depth
+    pair_skips, bad_views, chosen = selection.skips, dict(selection.bad_views), selection.pairs
     stored = StoredViews(scene, config, timer)
     records: list[PairRecord] = []
-    with SceneShardWriter(out, split, scene_id, config.shard_size) as writer:
+    with SceneShardWriter(out, split, scene.id, config.shard_size) as writer:
         for n, pair in enumerate(chosen):
             if n % 8 == 0:
-                report(scene_id, "write", n, len(chosen))
+                report(scene.id, "write", n, len(chosen))
             try:
                 record, files = pair_sample(scene, stored, scorer if dense else None, config, split, pair)
             except BadInputError as e:
@@ -110,11 +129,11 @@ def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, repor
                 writer.write(record, files)
             records.append(record)
         shards = writer.close()
-    report(scene_id, "done", len(chosen), len(chosen))
+    report(scene.id, "done", len(chosen), len(chosen))
     for path, reason in sorted(bad_views.items()):
         logger.warning("skipped view %s (%s): its pairs were dropped", path, reason)
     stats = {
-        "scene": scene_id,
+        "scene": scene.id,
         "split": split,
         "gt": "dense" if dense else "sparse",
         "views": len(scene.views),
@@ -131,7 +150,7 @@ def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, repor
         "seconds": timer.as_dict(),
         "version": __version__,  # per scene: a resumed build may hold scenes of several versions
     }
-    write_scene_done(out, scene_id, stats, records, writer.digests)
+    write_scene_done(out, scene.id, stats, records, writer.digests)
     return stats
 
 
@@ -209,11 +228,13 @@ def run_build(
     executor: str = "local",
     ray_address: str | None = None,
     stage: str | Path | None = None,
+    score_chunk: int | None = None,
 ) -> dict:
     """Build (or resume) ``out``; returns the manifest (also written to ``out/manifest.json``).
 
     ``executor`` is ``"local"`` (``workers`` processes here) or ``"ray"`` (a task per scene on the Ray
-    cluster at ``ray_address``, or on a local Ray instance with ``workers`` CPUs); the output is the same.
+    cluster at ``ray_address``, or on a local Ray instance with ``workers`` CPUs, a scene's candidates
+    scored in tasks of ``score_chunk`` pairs); the output is the same.
     ``out`` may be a URL fsspec reaches: the build is made in ``stage`` (default: one folder per URL in
     the user's cache) and published there scene by scene, the manifest last.
     """
@@ -264,10 +285,11 @@ def run_build(
 
         try:
             if executor == "ray":
-                from datagen.ray_executor import run_scenes
+                from datagen.ray_executor import SCORE_CHUNK, run_scenes
 
                 jobs = [(s, splits[s]) for s in todo]
-                for scene_id, result in run_scenes(config, jobs, out, workers, ray_address):
+                chunk = score_chunk or SCORE_CHUNK
+                for scene_id, result in run_scenes(config, jobs, out, workers, ray_address, chunk, board.update):
                     finished(scene_id, result)
             elif workers <= 1:
                 for scene_id in todo:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from datagen import __version__
 from datagen.build_config import BuildConfig, add_build_arguments, flag_values
-from datagen.errors import BadInputError, SkipCounter
+from datagen.errors import BadInputError, ClusterError, SkipCounter
 from datagen.pipelines import find_pipelines_file, load_pipeline
 from datagen.scene import select_scenes
 from datagen.sources import load_scenes, open_source
@@ -163,8 +163,12 @@ def cmd_build(args: argparse.Namespace) -> int:
         if not ray_available():
             print(f"error: {MISSING}", file=sys.stderr)
             return 2
-    elif args.ray_address:
-        print("error: --ray-address needs --executor ray", file=sys.stderr)
+    elif args.ray_address or args.score_chunk:
+        flag = "--ray-address" if args.ray_address else "--score-chunk"
+        print(f"error: {flag} needs --executor ray", file=sys.stderr)
+        return 2
+    if args.score_chunk is not None and args.score_chunk < 1:
+        print("error: --score-chunk must be at least 1", file=sys.stderr)
         return 2
     manifest = run_build(
         config,
@@ -175,6 +179,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         executor=args.executor,
         ray_address=args.ray_address,
         stage=args.stage,
+        score_chunk=args.score_chunk,
     )
     print_build_summary(manifest)
     shards = ", ".join(f"{split}/ {len(info['shards'])} shard(s)" for split, info in sorted(manifest["splits"].items()))
@@ -288,6 +293,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ADDR",
         help="with --executor ray: the cluster to join (default: a local Ray instance with --workers CPUs)",
     )
+    p.add_argument(
+        "--score-chunk",
+        type=int,
+        metavar="N",
+        help="with --executor ray: a scene with more candidate pairs than N has them scored by several "
+        "tasks of N (default 500), so that one huge scene spreads over the cluster",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace a build made with another configuration")
     p.set_defaults(func=cmd_build)
 
@@ -326,6 +338,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except OSError as e:  # disk full, read-only folder, permissions: the system said no, in one line
         print(f"error: {os_error_line(e)}", file=sys.stderr)
+        return 2
+    except ClusterError as e:
+        print(f"error: {e}; finished scenes are kept, run the same command again to resume", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("error: interrupted; finished scenes are kept, run the same command again to resume", file=sys.stderr)

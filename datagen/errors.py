@@ -29,6 +29,11 @@ class BadInputError(Exception):
         return type(self), (self.path, self.problem, self.reason)
 
 
+class ClusterError(RuntimeError):
+    """The cluster could not run a build's task: its workers were lost more often than Ray retries,
+    or the cluster cannot be reached. The message is one line; finished scenes are kept."""
+
+
 class SkipCounter:
     """Counts skipped items by reason and logs them.
 

@@ -21,5 +21,10 @@ class StageTimer:
         finally:
             self.seconds[stage] += time.perf_counter() - start
 
+    def add(self, seconds: dict[str, float]) -> None:
+        """Add the seconds of another timer's stages (a task run elsewhere for the same scene)."""
+        for stage, s in seconds.items():
+            self.seconds[stage] += s
+
     def as_dict(self) -> dict[str, float]:
         return {stage: round(s, 3) for stage, s in sorted(self.seconds.items())}

@@ -27,7 +27,7 @@ from build_processes import (
 
 from datagen.build import run_build
 from datagen.cli import main
-from datagen.ray_executor import KILL_TICKETS
+from datagen.ray_executor import KILL_TICKETS, MAX_RETRIES
 
 ray = pytest.importorskip("ray")
 
@@ -91,6 +91,34 @@ def test_a_lost_worker_is_retried_and_the_output_is_the_same(dataset, reference,
     _assert_same_build(tmp_path / "out", reference)
 
 
+def test_scenes_scored_in_chunks_give_the_same_bytes(dataset, reference, cluster, tmp_path, monkeypatch):
+    import datagen.build
+
+    scored = {}
+
+    class Board(datagen.build.ProgressBoard):
+        def update(self, scene, stage, done, total):
+            scored[scene] = (done, total)
+
+    monkeypatch.setattr(datagen.build, "ProgressBoard", Board)
+    run_build(small_config(dataset), tmp_path / "out", progress=False, executor="ray", score_chunk=4)
+    assert scored == {f"synth00{k}": (4, 4) for k in range(4)}  # 13 to 15 candidates each: 4 chunks done
+    _assert_same_build(tmp_path / "out", reference)
+
+
+def test_workers_lost_beyond_the_retries_end_the_build_in_one_line(dataset, cluster, tmp_path, capsys):
+    for attempt in range(MAX_RETRIES + 1):  # every attempt of synth002's write task loses its worker
+        (cluster / "tickets" / f"synth002.{attempt}").touch()
+    out = tmp_path / "out"
+    flags = ["--pairs-per-scene", str(PAIRS), "--executor", "ray"]
+    assert main(["-q", "build", "--source", "synthetic", "--root", str(dataset), "--out", str(out), *flags]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: scene synth002: write task failed on the cluster: ") and "\n" not in err
+    assert err.endswith("finished scenes are kept, run the same command again to resume")
+    assert not list((cluster / "tickets").iterdir())
+    assert not (out / "manifest.json").exists()
+
+
 def test_a_scene_with_bad_data_is_counted_the_others_built(dataset, reference, cluster, tmp_path, capsys):
     root = shutil.copytree(dataset, tmp_path / "src")
     for image in (root / "Undistorted_SfM" / "synth001" / "images").iterdir():
@@ -131,6 +159,10 @@ def test_executor_flags_are_checked(dataset, tmp_path, capsys, monkeypatch):
     args = ["build", "--source", "synthetic", "--root", str(dataset), "--out", str(tmp_path / "out")]
     assert main([*args, "--ray-address", "127.0.0.1:6379"]) == 2
     assert capsys.readouterr().err.strip() == "error: --ray-address needs --executor ray"
+    assert main([*args, "--score-chunk", "10"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --score-chunk needs --executor ray"
+    assert main([*args, "--executor", "ray", "--score-chunk", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --score-chunk must be at least 1"
     monkeypatch.setattr("datagen.ray_executor.ray_available", lambda: False)
     assert main([*args, "--executor", "ray"]) == 2
     assert capsys.readouterr().err.strip() == 'error: --executor ray needs Ray: pip install "oetr[ray]"'
