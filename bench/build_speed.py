@@ -61,7 +61,8 @@ def compare_executors(args) -> None:
         root = args.data or tmp / "scenes"
         if args.data is None:
             print(f"rendering {args.scenes} scenes x {args.views} views, long side {args.long_side} ...")
-            synth = SynthConfig(scenes=args.scenes, views=args.views, long_side=args.long_side, seed=11)
+            # One colour ray per pixel: the images' quality does not matter here, and rendering is the slow part.
+            synth = SynthConfig(scenes=args.scenes, views=args.views, long_side=args.long_side, seed=11, supersample=1)
             write_synthetic(root, synth, progress=False, workers=args.workers)
         config = BuildConfig("synthetic", str(root), val_scenes=[])
         times: dict[str, list[float]] = {"local": [], "ray, with start-up": [], "ray, running instance": []}
