@@ -33,7 +33,7 @@ matches, when plain matching finds more. :attr:`PairMatches.path` records which 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -171,9 +171,10 @@ def plan_windows(
 
 
 def match_windows(matcher: Matcher, image0: np.ndarray, image1: np.ndarray, windows: tuple[Window, Window]) -> Matches:
-    """Match the two windows and return keypoints in the original images' pixels."""
+    """Match the two windows and return keypoints in the original images' pixels (descriptors and
+    detection scores, when the matcher gives them, are those of the windows)."""
     m = matcher.match(windows[0].apply(image0), windows[1].apply(image1))
-    return Matches(windows[0].to_image(m.kpts0), windows[1].to_image(m.kpts1), m.matches, m.scores)
+    return replace(m, kpts0=windows[0].to_image(m.kpts0), kpts1=windows[1].to_image(m.kpts1))
 
 
 def match_pair(

@@ -23,12 +23,20 @@ class Matches:
         kpts1: ``(M, 2)`` float64 keypoints of image 1.
         matches: ``(K, 2)`` int64 index pairs ``(i into kpts0, j into kpts1)``.
         scores: ``(K,)`` float64 match confidence, higher is better (its scale depends on the matcher).
+        descriptors0, descriptors1: ``(N, D)`` / ``(M, D)`` descriptors of the keypoints, as the extractor
+            gives them (float32; uint8 for ORB), or ``None`` (a matcher without them, cached matches).
+        keypoint_scores0, keypoint_scores1: ``(N,)`` / ``(M,)`` float32 detection scores (higher is
+            stronger; comparable within one call only), or ``None``.
     """
 
     kpts0: np.ndarray
     kpts1: np.ndarray
     matches: np.ndarray
     scores: np.ndarray
+    descriptors0: np.ndarray | None = None
+    descriptors1: np.ndarray | None = None
+    keypoint_scores0: np.ndarray | None = None
+    keypoint_scores1: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.matches)
@@ -52,10 +60,12 @@ class Matcher(Protocol):
 
 @dataclass
 class Features:
-    """Keypoints ``(N, 2)`` float64 (COLMAP convention) and descriptors ``(N, D)`` of one image."""
+    """Keypoints ``(N, 2)`` float64 (COLMAP convention), descriptors ``(N, D)`` and ``(N,)`` float32
+    detection scores (higher is stronger; ``None`` when the extractor has none) of one image."""
 
     keypoints: np.ndarray
     descriptors: np.ndarray
+    scores: np.ndarray | None = None
 
 
 class Extractor(Protocol):
@@ -95,4 +105,13 @@ class FeatureMatcher:
             matches, scores = self.matcher(f0, f1, size0, size1)
         else:
             matches, scores = np.zeros((0, 2), np.int64), np.zeros(0)
-        return Matches(f0.keypoints, f1.keypoints, matches.astype(np.int64), scores.astype(np.float64))
+        return Matches(
+            f0.keypoints,
+            f1.keypoints,
+            matches.astype(np.int64),
+            scores.astype(np.float64),
+            f0.descriptors,
+            f1.descriptors,
+            f0.scores,
+            f1.scores,
+        )

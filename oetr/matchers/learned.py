@@ -70,7 +70,8 @@ class DISK:
         with torch.inference_mode():
             (features,) = self.model(tensor, n=self.max_keypoints, pad_if_not_divisible=True)
         xy = features.keypoints.cpu().numpy().astype(np.float64)  # already COLMAP (module docstring)
-        return Features(xy, features.descriptors.cpu().numpy())
+        scores = features.detection_scores.float().cpu().numpy()
+        return Features(xy, features.descriptors.cpu().numpy(), scores)
 
 
 class LightGlue:

@@ -33,8 +33,9 @@ class SIFT:
     def __call__(self, image: np.ndarray) -> Features:
         keypoints, descriptors = self._sift.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
         if not keypoints:
-            return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
-        return Features(np.array([k.pt for k in keypoints], np.float64) + 0.5, descriptors)
+            return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0, np.float32))
+        xy = np.array([k.pt for k in keypoints], np.float64) + 0.5
+        return Features(xy, descriptors, np.array([k.response for k in keypoints], np.float32))
 
 
 @dataclass
@@ -50,9 +51,10 @@ class ORB:
     def __call__(self, image: np.ndarray) -> Features:
         keypoints, descriptors = self._orb.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
         if not keypoints:
-            return Features(np.zeros((0, 2)), np.zeros((0, 32), np.uint8))
+            return Features(np.zeros((0, 2)), np.zeros((0, 32), np.uint8), np.zeros(0, np.float32))
         # ORB detects on a pyramid and reports level coordinates times the level scale; the centre of
         # a level pixel sits at (pt / s + 0.5) * s in the full image.
         xy = np.array([k.pt for k in keypoints], np.float64)
         level_scale = self.scale_factor ** np.array([k.octave for k in keypoints], np.float64)
-        return Features(xy + 0.5 * level_scale[:, None], descriptors)
+        scores = np.array([k.response for k in keypoints], np.float32)
+        return Features(xy + 0.5 * level_scale[:, None], descriptors, scores)
