@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from oetr.cli_common import MIN_LONG_SIDE, CommandError, load_model
+from oetr.cli_common import (
+    CommandError,
+    add_matching_options,
+    add_overlap_options,
+    build_matcher,
+    build_overlap_sources,
+    check_options,
+)
 from oetr.device import torch_device
 from oetr.estimators import ESTIMATORS
 from oetr.eval_inputs import open_pairs_file, open_shards
@@ -13,10 +20,8 @@ from oetr.eval_report import markdown_report
 from oetr.evaluate import EvaluationSettings, run_evaluation
 from oetr.image_io import MAX_PIXELS
 from oetr.match_cache import MatchCache
-from oetr.matchers import MATCHERS, make_matcher
-from oetr.matches_overlap import MatchesOverlap
 from oetr.metrics import RANSAC_THRESHOLD
-from oetr.overlap_modes import MATCHES, MODEL, NONE, OVERLAP_MODES, check_modes
+from oetr.overlap_modes import MODEL, NONE, OVERLAP_MODES, check_modes
 from oetr.shard_reader import is_fsspec_url
 
 
@@ -38,14 +43,6 @@ def _pixels(text: str) -> list[float]:
     if not values:
         raise argparse.ArgumentTypeError(f"expected pixel thresholds (comma-separated numbers), got {text!r}")
     return values
-
-
-def _long_side(text: str) -> int | None:
-    if text == "native":
-        return None
-    if not text.isdigit():
-        raise argparse.ArgumentTypeError(f"expected a number of pixels or 'native', got {text!r}")
-    return int(text)
 
 
 def add_evaluate(subparsers) -> None:
@@ -80,35 +77,8 @@ def add_evaluate(subparsers) -> None:
         metavar="MODES",
         help="none, gt, model, matches: repeat or comma-separate to compare them on the same pairs (default none)",
     )
-    p.add_argument(
-        "--checkpoint",
-        type=Path,
-        metavar="FILE",
-        help="the OETR checkpoint of --overlap model (default: the shipped lite model)",
-    )
-    p.add_argument(
-        "--matches-matcher",
-        choices=list(MATCHERS),
-        default="sift",
-        help="--overlap matches: matcher of the first pass (default sift)",
-    )
-    p.add_argument(
-        "--matches-long-side",
-        type=int,
-        default=MatchesOverlap.long_side,
-        metavar="PX",
-        help=f"--overlap matches: long side of the first pass (default {MatchesOverlap.long_side})",
-    )
-    p.add_argument("--matcher", choices=list(MATCHERS), default="sift", help="local features (default sift)")
-    p.add_argument("--max-keypoints", type=int, metavar="N", help="keypoints per image (default: the matcher's)")
-    p.add_argument(
-        "--long-side",
-        type=_long_side,
-        default=640,
-        metavar="PX",
-        help="plain matching resizes images to this long side, guided crops are capped at it; 'native' "
-        "keeps the images' size (default 640)",
-    )
+    add_overlap_options(p, EvaluationSettings.box_margin)
+    add_matching_options(p, default_long_side=640)
     p.add_argument(
         "--estimator",
         type=_names(ESTIMATORS, "pose estimators"),
@@ -133,24 +103,6 @@ def add_evaluate(subparsers) -> None:
         help="more thresholds (same units) every estimator runs at; the report gives each estimator's AUC "
         "at its best one, as glue-factory does (e.g. 0.5,1,1.5,2,2.5,3)",
     )
-    p.add_argument(
-        "--min-matches", type=int, default=20, metavar="N", help="guided results with fewer fall back (default 20)"
-    )
-    p.add_argument(
-        "--box-margin",
-        type=float,
-        default=EvaluationSettings.box_margin,
-        metavar="F",
-        help="widen estimated boxes (model, matches) by this fraction of their size on every side before "
-        f"guiding (default {EvaluationSettings.box_margin:g}; ground-truth boxes never)",
-    )
-    p.add_argument(
-        "--model-threads",
-        type=int,
-        default=1,
-        metavar="N",
-        help="torch threads of --overlap model's predictions (default 1: fastest between matching calls)",
-    )
     p.add_argument("--max-pairs", type=int, metavar="N", help="evaluate the first N pairs of the input only")
     p.add_argument(
         "--max-pixels",
@@ -162,7 +114,6 @@ def add_evaluate(subparsers) -> None:
     p.add_argument(
         "--match-pictures", type=int, default=3, metavar="N", help="draw the matches of the first N pairs (default 3)"
     )
-    p.add_argument("--device", help="torch device of the model and learned matchers (default: cuda if available)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument(
         "--cache",
@@ -184,23 +135,11 @@ def _check_evaluate_args(args, modes: list[str]) -> None:
     on_build = args.shards is not None and (Path(args.shards).is_dir() or is_fsspec_url(args.shards))
     if args.split is not None and not on_build:  # a URL may name a build folder: its manifest decides
         raise CommandError("--split goes with --shards on a build folder (it picks one of its splits)")
-    if args.checkpoint is not None and MODEL not in modes:
-        raise CommandError("--checkpoint is only used by --overlap model; add it to --overlap")
-    if args.matches_long_side < MIN_LONG_SIDE:
-        raise CommandError(f"--matches-long-side must be at least {MIN_LONG_SIDE}")
-    for name in ("max_pairs", "max_keypoints"):
-        if getattr(args, name) is not None and getattr(args, name) < 1:
-            raise CommandError(f"--{name.replace('_', '-')} must be at least 1")
-    for name in ("match_pictures", "min_matches"):
-        if getattr(args, name) < 0:
-            raise CommandError(f"--{name.replace('_', '-')} must not be negative")
-
-
-def _make(build, *args):
-    try:
-        return build(*args)
-    except FileNotFoundError as e:  # learned matchers without their weights
-        raise CommandError(str(e)) from e
+    check_options(args, modes)
+    if args.max_pairs is not None and args.max_pairs < 1:
+        raise CommandError("--max-pairs must be at least 1")
+    if args.match_pictures < 0:
+        raise CommandError("--match-pictures must not be negative")
 
 
 def run_evaluate(args) -> int:
@@ -223,11 +162,8 @@ def run_evaluate(args) -> int:
     else:
         pair_input = open_pairs_file(args.pairs, args.images, max_pixels=args.max_pixels)
     device = torch_device(args.device)
-    model = load_model(args.checkpoint, device) if MODEL in modes else None
-    matcher = _make(lambda: make_matcher(args.matcher, max_keypoints=args.max_keypoints, device=str(device)))
-    first_pass = None
-    if MATCHES in modes:
-        first_pass = _make(lambda: MatchesOverlap(args.matches_matcher, args.matches_long_side).load())
+    model, first_pass = build_overlap_sources(args, modes, device)
+    matcher = build_matcher(args, device)
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

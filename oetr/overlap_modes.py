@@ -70,29 +70,47 @@ def overlap_boxes(
     mode: str, pair: Pair, sources: OverlapSources, model_threads: int | None = None
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """The ``(4,)`` xyxy boxes (image pixels) that guide matching in ``mode``: none, the ground truth,
-    the model's prediction (with ``model_threads`` torch threads), or the first matching pass's.
+    or those of :func:`image_boxes`.
 
     Raises:
-        ValueError: ``gt`` for a pair without boxes, ``model`` without a model, ``matches`` without a
-            first pass, an unknown mode;
-        ModelInputError: an image the model cannot take.
+        ValueError: ``gt`` for a pair without boxes, and what :func:`image_boxes` raises;
+        ModelInputError: an image the model cannot take (the message names the pair).
     """
-    if mode == NONE:
-        return None, None
     if mode == GT:
         if pair.box0 is None or pair.box1 is None:
             raise ValueError(f"pair {pair.key}: no ground-truth boxes for --overlap gt")
         return pair.box0, pair.box1
+    try:
+        return image_boxes(mode, pair.image0, pair.image1, sources, model_threads)
+    except ModelInputError as e:
+        raise ModelInputError(f"pair {pair.key}: {e}") from e
+
+
+def image_boxes(
+    mode: str, image0: np.ndarray, image1: np.ndarray, sources: OverlapSources, model_threads: int | None = None
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The ``(4,)`` xyxy boxes (image pixels) of two ``(H, W, 3)`` uint8 RGB images in a mode that needs
+    no ground truth: none, the model's prediction (with ``model_threads`` torch threads), or the first
+    matching pass's.
+
+    Raises:
+        ValueError: ``model`` without a model, ``matches`` without a first pass, ``gt`` or an unknown mode;
+        ModelInputError: an image the model cannot take.
+    """
+    if mode == NONE:
+        return None, None
     if mode == MODEL:
         if sources.model is None:
             raise ValueError("--overlap model needs a model (a checkpoint)")
         try:
-            boxes = sources.model.predict(pair.image0, pair.image1, color="rgb", threads=model_threads)
+            boxes = sources.model.predict(image0, image1, color="rgb", threads=model_threads)
         except (TypeError, ValueError) as e:
-            raise ModelInputError(f"pair {pair.key}: {e}") from e
+            raise ModelInputError(str(e)) from e
         return boxes["box0"], boxes["box1"]
     if mode == MATCHES:
         if sources.first_pass is None:
             raise ValueError("--overlap matches needs a first-pass estimator (MatchesOverlap)")
-        return sources.first_pass(pair.image0, pair.image1)
+        return sources.first_pass(image0, image1)
+    if mode == GT:
+        raise ValueError("--overlap gt needs ground-truth boxes, which images alone do not have")
     raise ValueError(f"unknown overlap mode {mode!r}; choose from {', '.join(OVERLAP_MODES)}")
