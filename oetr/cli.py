@@ -1,13 +1,18 @@
 """The ``oetr`` command line.
 
     oetr predict [--checkpoint C] IMG0 IMG1 [--out vis.png] [--color R,G,B] [--long-side N] [--device D]
+    oetr pairs --images DIR --out pairs.txt (--exhaustive | --sequential N)
+    oetr match --images DIR --pairs FILE --out DIR [--overlap model|matches|none] [--checkpoint C]
+        [--matcher sift] [--max-keypoints N] [--long-side N|native] [--box-margin F] [--merge-radius PX]
+        [--matches-matcher sift] [--matches-long-side PX] [--model-threads N] [--min-matches N] [--device D] [-q]
     oetr evaluate (--shards SPEC [--split val] | --pairs FILE --images DIR) --out DIR
         [--overlap none,gt,model,matches] [--checkpoint C] [--matcher sift] [--max-keypoints N] [--long-side N|native]
         [--matches-matcher sift] [--matches-long-side PX] [--box-margin F] [--model-threads N]
         [--estimator ransac,magsac,poselib] [--ransac-threshold PX] [--sweep PX,PX,..] [--min-matches N]
         [--max-pairs N] [--match-pictures N] [--cache DIR] [--overwrite] [--device D] [-q]
 
-Each subcommand is a module (:mod:`oetr.cli_predict`, :mod:`oetr.cli_evaluate`) whose ``add_<name>(subparsers)``
+Each subcommand is a module (:mod:`oetr.cli_predict`, :mod:`oetr.cli_evaluate`, :mod:`oetr.cli_pairs`,
+:mod:`oetr.cli_match`) whose ``add_<name>(subparsers)``
 registers its arguments and its ``run(args) -> int``. A problem with the inputs ends in one line
 ``error: ...`` on stderr and exit status 2.
 """
@@ -22,6 +27,8 @@ import cv2  # noqa: F401
 
 from oetr.cli_common import CommandError
 from oetr.cli_evaluate import add_evaluate
+from oetr.cli_match import add_match
+from oetr.cli_pairs import add_pairs
 from oetr.cli_predict import add_predict
 from oetr.inference import CheckpointError
 
@@ -31,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", required=True)
     add_predict(subparsers)
     add_evaluate(subparsers)
+    add_pairs(subparsers)
+    add_match(subparsers)
     return parser
 
 

@@ -1,0 +1,98 @@
+"""``oetr match``: match the pairs of a pairs file, guided by overlap boxes, into hloc's ``features.h5``
+and ``matches.h5`` (:func:`oetr.hloc_match.match_pairs`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from oetr.cli_common import (
+    CommandError,
+    add_matching_options,
+    add_overlap_options,
+    build_matcher,
+    build_overlap_sources,
+    check_options,
+)
+from oetr.device import torch_device
+from oetr.hloc_match import MATCH_MODES, MatchSettings, match_pairs, summary_text
+from oetr.hloc_pairs import read_pairs
+from oetr.image_io import MAX_PIXELS
+from oetr.keypoint_pool import MERGE_RADIUS
+from oetr.overlap_modes import MODEL, OverlapSources
+
+
+def add_match(subparsers) -> None:
+    p = subparsers.add_parser(
+        "match",
+        help="match image pairs guided by overlap boxes into hloc's features.h5 and matches.h5",
+        description="Match every pair of --pairs (hloc's format: 'name0 name1' a line, names relative to "
+        "--images), each guided by its overlap boxes (--overlap model: an OETR network; matches: a "
+        "low-resolution first matching pass; none: whole images), and write features.h5, matches.h5 (hloc's "
+        "layout, one keypoint set per image: matched keypoints of all its pairs, merged within "
+        "--merge-radius) and summary.json into --out.",
+    )
+    p.add_argument("--images", type=Path, required=True, metavar="DIR", help="the folder the names are relative to")
+    p.add_argument("--pairs", type=Path, required=True, metavar="FILE", help="pairs file: 'name0 name1' a line")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--overlap", choices=MATCH_MODES, default=MODEL, help="what guides matching (default model: the network)"
+    )
+    add_overlap_options(p, MatchSettings.box_margin)
+    add_matching_options(
+        p,
+        default_long_side=MatchSettings.long_side,
+        long_side_help="pairs with an image longer than this are matched at this long side (guided crops capped "
+        "at it), smaller pairs at their size, never enlarged",
+    )
+    p.add_argument(
+        "--merge-radius",
+        type=float,
+        default=MERGE_RADIUS,
+        metavar="PX",
+        help=f"keypoints of one image this close (original pixels) are one keypoint (default {MERGE_RADIUS:g})",
+    )
+    p.add_argument(
+        "--max-pixels",
+        type=int,
+        default=MAX_PIXELS,
+        metavar="N",
+        help=f"refuse images of more pixels, read from their header first (default {MAX_PIXELS:,})",
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=run_match)
+
+
+def run_match(args) -> int:
+    """Match, write the files into ``--out`` and print the summary."""
+    check_options(args, [args.overlap])
+    if args.max_pixels < 1:
+        raise CommandError("--max-pixels must be at least 1")
+    settings = MatchSettings(
+        overlap=args.overlap,
+        long_side=args.long_side,
+        min_matches=args.min_matches,
+        box_margin=args.box_margin,
+        merge_radius=args.merge_radius,
+        model_threads=args.model_threads,
+        max_pixels=args.max_pixels,
+    )
+    pairs = read_pairs(args.pairs)
+    device = torch_device(args.device)
+    matcher = build_matcher(args, device)
+    model, first_pass = build_overlap_sources(args, [args.overlap], device)
+    checkpoint = None if args.overlap != MODEL else str(args.checkpoint or "shipped lite")
+    info = {"matcher": matcher.settings, "checkpoint": checkpoint}
+    if first_pass is not None:
+        info["first_pass"] = first_pass.settings()
+    summary = match_pairs(
+        args.images,
+        pairs,
+        args.out,
+        matcher,
+        settings,
+        OverlapSources(model=model, first_pass=first_pass),
+        progress=not args.quiet,
+        info=info,
+    )
+    print(summary_text(summary))
+    return 0
