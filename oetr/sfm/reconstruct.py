@@ -1,0 +1,214 @@
+"""Reconstruction from keypoints and matches: a COLMAP database, pycolmap's geometric verification and
+its incremental mapping, no COLMAP binary.
+
+``reconstruct`` writes into ``out_dir`` (replacing what an earlier run wrote there):
+
+* ``database.db``: images, cameras, keypoints, matches and the verified two-view geometries;
+* ``sparse/0``: the largest model (most registered images) in COLMAP's binary format, ``sparse/1`` ... the
+  other models, largest first (COLMAP starts a new model where the incremental mapping cannot go on).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import tempfile
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from oetr.cameras import Camera, Pose
+from oetr.sfm.database import check_inputs, write_database
+from oetr.sfm.stats import ModelStats, model_stats, registered_poses
+
+
+@dataclass
+class ReconstructionOptions:
+    """How to reconstruct.
+
+    Attributes:
+        camera_mode: ``"per_image"`` (a camera each), ``"per_folder"`` (one per folder of images) or ``"single"``.
+        camera_model: COLMAP camera model of the cameras the image reader makes (EXIF focal length, or a guess
+            of ``1.2 * max(W, H)``); known cameras are always PINHOLE.
+        refine_intrinsics: whether bundle adjustment refines focal lengths and distortion; ``None``: refine the
+            image reader's cameras, keep known ones fixed.
+        num_threads: CPU threads of verification and mapping; ``-1``: all.
+        seed: random seed of the verification's RANSAC and of the mapping.
+        verification: overrides of ``pycolmap.TwoViewGeometryOptions`` (e.g. ``{"min_num_inliers": 30,
+            "ransac": {"max_error": 2.0}}``), applied last.
+        mapping: overrides of ``pycolmap.IncrementalPipelineOptions`` (e.g. ``{"min_model_size": 3}``), applied last.
+        verbose: pycolmap's INFO log on stderr (warnings and errors are always shown).
+    """
+
+    camera_mode: str = "per_image"
+    camera_model: str = "SIMPLE_RADIAL"
+    refine_intrinsics: bool | None = None
+    num_threads: int = -1
+    seed: int = 0
+    verification: dict = field(default_factory=dict)
+    mapping: dict = field(default_factory=dict)
+    verbose: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class ReconstructionResult:
+    """What :func:`reconstruct` made.
+
+    Attributes:
+        out_dir: the output folder.
+        database: ``out_dir/database.db``.
+        model_dir: ``out_dir/sparse/0``, ``None`` when the mapping made no model.
+        num_models: models the mapping made.
+        num_pairs: image pairs with matches given.
+        num_verified_pairs: of those, the pairs whose two-view geometry verification kept inlier matches.
+        num_inlier_matches: inlier matches over all pairs.
+        stats: statistics of the largest model (:meth:`ModelStats.empty` without one).
+        poses: ``{image name: cam_from_world}`` (world-to-camera) of its registered images, in its frame and units.
+        timings: seconds of ``"import"`` (database: images, cameras, keypoints, matches), ``"verification"``
+            and ``"mapping"`` (wall-clock).
+    """
+
+    out_dir: Path
+    database: Path
+    model_dir: Path | None
+    num_models: int
+    num_pairs: int
+    num_verified_pairs: int
+    num_inlier_matches: int
+    stats: ModelStats
+    poses: dict[str, Pose]
+    timings: dict[str, float]
+
+    def to_dict(self) -> dict:
+        return {
+            "out_dir": str(self.out_dir),
+            "database": str(self.database),
+            "model_dir": None if self.model_dir is None else str(self.model_dir),
+            "num_models": self.num_models,
+            "num_pairs": self.num_pairs,
+            "num_verified_pairs": self.num_verified_pairs,
+            "num_inlier_matches": self.num_inlier_matches,
+            "stats": self.stats.to_dict(),
+            "timings": self.timings,
+        }
+
+
+@contextlib.contextmanager
+def _colmap_log(verbose: bool):
+    """pycolmap's log at INFO level (``verbose``) or from WARNING up, restored afterwards."""
+    import pycolmap
+
+    before = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 0 if verbose else 1
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = before
+
+
+def _verify(database: Path, options: ReconstructionOptions) -> None:
+    """pycolmap's geometric verification of every matched pair of the database: an essential matrix for
+    pairs of cameras with a prior focal length (EXIF or known), a fundamental matrix otherwise, a homography
+    to tell planar and rotation-only pairs; the inliers of the best model become the pair's verified matches."""
+    import pycolmap
+
+    two_view = pycolmap.TwoViewGeometryOptions()
+    two_view.ransac.random_seed = options.seed
+    two_view.mergedict(options.verification)
+    pycolmap.geometric_verification(
+        database,
+        verifier_options=pycolmap.GeometricVerifierOptions(num_threads=options.num_threads),
+        pairing_options=pycolmap.ExistingMatchedPairingOptions(),  # the pairs that have matches, no pairs file
+        two_view_geometry_options=two_view,
+    )
+
+
+def _verified_counts(database: Path) -> tuple[int, int]:
+    """Pairs with verified (inlier) matches and the number of those matches."""
+    import pycolmap
+
+    with pycolmap.Database.open(database) as db:
+        _, geometries = db.read_two_view_geometries()
+    inliers = [len(g.inlier_matches) for g in geometries]
+    return sum(n > 0 for n in inliers), int(sum(inliers))
+
+
+def _map(database: Path, images_dir: Path, out_dir: Path, refine: bool, options: ReconstructionOptions) -> list:
+    """pycolmap's incremental mapping; its models, largest first, are moved into ``out_dir/sparse/<rank>``."""
+    import pycolmap
+
+    pipeline = pycolmap.IncrementalPipelineOptions()
+    pipeline.num_threads = options.num_threads
+    pipeline.random_seed = options.seed
+    # The mapper's absolute-pose refinement follows these (IncrementalPipelineOptions.get_mapper).
+    pipeline.ba_refine_focal_length = refine
+    pipeline.ba_refine_extra_params = refine
+    pipeline.mergedict(options.mapping)
+    sparse = out_dir / "sparse"
+    shutil.rmtree(sparse, ignore_errors=True)
+    # pycolmap writes model k into <output>/k; a scratch folder beside sparse/ lets them be renamed by size.
+    with tempfile.TemporaryDirectory(dir=out_dir, prefix=".mapping-") as scratch:
+        models = pycolmap.incremental_mapping(database, images_dir, scratch, pipeline)
+        ranked = sorted(models.items(), key=lambda item: (-item[1].num_reg_images(), item[0]))
+        if ranked:
+            sparse.mkdir()
+        for rank, (key, _) in enumerate(ranked):
+            (Path(scratch) / str(key)).rename(sparse / str(rank))
+    return [rec for _, rec in ranked]
+
+
+def reconstruct(
+    images_dir: str | Path,
+    keypoints: Mapping[str, np.ndarray],
+    matches: Mapping[tuple[str, str], np.ndarray],
+    out_dir: str | Path,
+    options: ReconstructionOptions | None = None,
+    cameras: Mapping[str, Camera] | None = None,
+) -> ReconstructionResult:
+    """Reconstruct the images of ``keypoints`` from their matches.
+
+    Args:
+        images_dir: the folder the image names are relative to (the images are read for their size and EXIF).
+        keypoints: ``{image name: (N, 2) float array}``, COLMAP pixels: ``(0, 0)`` is the top-left corner of the
+            image, pixel centres at ``+0.5``. Only these images are reconstructed.
+        matches: ``{(name0, name1): (M, 2) int array}``, indices into ``keypoints[name0]`` and ``keypoints[name1]``.
+        out_dir: where the database and the models go (see the module docstring).
+        options: :class:`ReconstructionOptions` (default: its defaults).
+        cameras: known intrinsics, ``{image name: Camera}`` for every image; ``None``: the image reader's.
+    Returns:
+        The :class:`ReconstructionResult`; a mapping that makes no model gives 0 registered images, no error.
+    Raises:
+        ValueError: a bad input, naming it (a missing image, a keypoint index out of range, ...).
+    """
+    options = options or ReconstructionOptions()
+    images_dir, out_dir = Path(images_dir), Path(out_dir)
+    keypoints, matches = check_inputs(images_dir, keypoints, matches)
+    refine = cameras is None if options.refine_intrinsics is None else options.refine_intrinsics
+    out_dir.mkdir(parents=True, exist_ok=True)
+    database = out_dir / "database.db"
+    with _colmap_log(options.verbose):
+        start = time.perf_counter()
+        write_database(database, images_dir, keypoints, matches, cameras, options.camera_mode, options.camera_model)
+        imported = time.perf_counter()
+        _verify(database, options)
+        verified = time.perf_counter()
+        num_verified_pairs, num_inlier_matches = _verified_counts(database)
+        mapping_start = time.perf_counter()
+        models = _map(database, images_dir, out_dir, refine, options)
+        mapped = time.perf_counter()
+    largest = models[0] if models else None
+    return ReconstructionResult(
+        out_dir=out_dir,
+        database=database,
+        model_dir=out_dir / "sparse" / "0" if largest is not None else None,
+        num_models=len(models),
+        num_pairs=len(matches),
+        num_verified_pairs=num_verified_pairs,
+        num_inlier_matches=num_inlier_matches,
+        stats=model_stats(largest, len(keypoints)) if largest is not None else ModelStats.empty(len(keypoints)),
+        poses=registered_poses(largest) if largest is not None else {},
+        timings={"import": imported - start, "verification": verified - imported, "mapping": mapped - mapping_start},
+    )
