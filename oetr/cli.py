@@ -5,6 +5,8 @@
     oetr match --images DIR --pairs FILE --out DIR [--overlap model|matches|none] [--checkpoint C]
         [--matcher sift] [--max-keypoints N] [--long-side N|native] [--box-margin F] [--merge-radius PX]
         [--matches-matcher sift] [--matches-long-side PX] [--model-threads N] [--min-matches N] [--device D] [-q]
+    oetr reconstruct --images DIR --matches DIR --out DIR [--pairs FILE] [--camera-mode per_image|per_folder|single]
+        [--camera-model M] [--min-model-size N] [--threads N] [--seed N] [-v]
     oetr evaluate (--shards SPEC [--split val] | --pairs FILE --images DIR) --out DIR
         [--overlap none,gt,model,matches] [--checkpoint C] [--matcher sift] [--max-keypoints N] [--long-side N|native]
         [--matches-matcher sift] [--matches-long-side PX] [--box-margin F] [--model-threads N]
@@ -30,6 +32,7 @@ from oetr.cli_evaluate import add_evaluate
 from oetr.cli_match import add_match
 from oetr.cli_pairs import add_pairs
 from oetr.cli_predict import add_predict
+from oetr.cli_reconstruct import add_reconstruct
 from oetr.inference import CheckpointError
 
 
@@ -40,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_evaluate(subparsers)
     add_pairs(subparsers)
     add_match(subparsers)
+    add_reconstruct(subparsers)
     return parser
 
 

@@ -293,3 +293,32 @@ def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, 
     if reverse:
         matches = matches[:, ::-1].copy()
     return matches, scores0[idx].astype(np.float32)
+
+
+def list_pairs(path: str | Path, names: Iterable[str]) -> list[tuple[str, str]]:
+    """The pairs stored in a ``matches.h5`` among images ``names`` (e.g. :func:`list_images` of its
+    ``features.h5``), in the file's order, as ``(name0, name1)`` the way they are stored.
+
+    Raises:
+        ValueError: two of ``names`` have one group name (``a/b.jpg`` and ``a-b.jpg``), or the file holds
+            a pair group that is not a pair of ``names`` (e.g. legacy ``name0_name1`` groups: give the
+            pairs file instead).
+    """
+    path = Path(path)
+    by_group: dict[str, str] = {}
+    for name in names:
+        group = name.replace("/", "-")
+        if by_group.setdefault(group, name) != name:
+            raise ValueError(f"{path}: images {by_group[group]} and {name} have the same pair group name {group}")
+    pairs = []
+    with h5py.File(path, "r") as f:
+        for group0, first in f.items():
+            if not isinstance(first, h5py.Group):
+                continue
+            for group1, pair in first.items():
+                if not (isinstance(pair, h5py.Group) and "matches0" in pair):
+                    continue
+                if group0 not in by_group or group1 not in by_group:
+                    raise ValueError(f"{path}: pair group {group0}/{group1} names no pair of its features' images")
+                pairs.append((by_group[group0], by_group[group1]))
+    return pairs

@@ -1,0 +1,61 @@
+"""The three commands of a guided reconstruction on a scene rendered by the project's own renderer:
+``oetr pairs``, ``oetr match`` (SIFT, guided by a first matching pass) and ``oetr reconstruct`` register
+every image, and the recovered camera centres match the rendered ones after a similarity alignment."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from datagen.sources import open_source
+from datagen.sources.synthetic import SynthConfig, write_synthetic
+from oetr.cli import main
+from oetr.sfm import pose_accuracy
+from oetr.sfm.stats import registered_poses
+
+VIEWS = 8
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    """One synthetic scene of eight views at 960 px, cameras 6 to 10 units from the scene's focus (at
+    smaller sizes its procedural textures give SIFT too few keypoints to chain tracks through guided
+    crops): its image folder and ``{name: (Camera, cam_from_world)}``."""
+    root = tmp_path_factory.mktemp("render")
+    config = SynthConfig(scenes=1, views=VIEWS, long_side=960, seed=2, distance=(6.0, 10.0), supersample=1)
+    write_synthetic(root, config, progress=False)
+    scene = open_source("synthetic", root).load_scene("synth000")
+    images = scene.views[0].image_path.parent
+    truth = {v.image_path.relative_to(images).as_posix(): (v.camera, v.cam_from_world) for v in scene.views}
+    return images, truth
+
+
+def test_match_then_reconstruct_registers_all_and_recovers_the_cameras(rendered, tmp_path, capsys):
+    import pycolmap
+
+    images, truth = rendered
+    pairs, matches, model = tmp_path / "pairs.txt", tmp_path / "match", tmp_path / "sfm"
+    assert main(["pairs", "--images", str(images), "--out", str(pairs), "--exhaustive"]) == 0
+    match = ["match", "--images", str(images), "--pairs", str(pairs), "--out", str(matches), "-q"]
+    assert main([*match, "--overlap", "matches", "--matcher", "sift", "--max-keypoints", "2048"]) == 0
+    assert main(["reconstruct", "--images", str(images), "--matches", str(matches), "--out", str(model)]) == 0
+    printed = capsys.readouterr().out
+    assert f"registered {VIEWS} of {VIEWS} images" in printed
+
+    result = json.loads((model / "reconstruction.json").read_text())
+    assert result["stats"]["num_registered"] == VIEWS and result["num_pairs"] == VIEWS * (VIEWS - 1) // 2
+    assert result["stats"]["mean_reprojection_error"] < 1.5
+    poses = registered_poses(pycolmap.Reconstruction(str(model / "sparse" / "0")))
+    accuracy = pose_accuracy(poses, truth)
+    assert accuracy.num_registered == VIEWS
+    assert max(accuracy.rotation_errors.values()) < 1.0, accuracy.rotation_errors  # degrees
+    worst = max(accuracy.position_errors.values())
+    assert worst < 0.02 * accuracy.scene_extent, (worst, accuracy.scene_extent)
+
+
+def test_reconstruct_names_missing_match_files(rendered, tmp_path, capsys):
+    images, _ = rendered
+    assert main(["reconstruct", "--images", str(images), "--matches", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    expected = f"error: {tmp_path / 'features.h5'}: not found (run oetr match --out {tmp_path} first)"
+    assert capsys.readouterr().err.strip() == expected
