@@ -357,6 +357,26 @@ def test_records_of_a_folder_of_workspaces_name_the_workspace(dataset, tmp_path)
     assert all((tmp_path / "many" / r["image1"]).is_file() for r in records)
 
 
+def test_a_truncated_images_bin_fails_its_scene_only(dataset, tmp_path):
+    """pycolmap reads a truncated images.bin past its end (an IndexError, a huge allocation, or a loop
+    without end): the binary layout is checked first, so the scene is one counted failure naming the file,
+    and the other scene is built."""
+    for name in ("bad", "good"):
+        ws = tmp_path / "many" / name
+        (ws / "sparse").mkdir(parents=True)
+        pycolmap.Reconstruction(dataset / "Undistorted_SfM/synth000/sparse").write_binary(ws / "sparse")
+        shutil.copytree(dataset / "Undistorted_SfM/synth000/images", ws / "images")
+    images_bin = tmp_path / "many" / "bad" / "sparse" / "images.bin"
+    images_bin.write_bytes(images_bin.read_bytes()[: images_bin.stat().st_size // 2])
+    with pytest.raises(BadInputError, match=r"bad/sparse/images\.bin: truncated or corrupt COLMAP model file") as err:
+        open_source("colmap", tmp_path / "many").load_scene("bad")
+    assert err.value.reason == "bad-model"
+    config = BuildConfig(source="colmap", root=str(tmp_path / "many"), pairs_per_scene=4, val_scenes=[])
+    manifest = run_build(config, tmp_path / "out", progress=False)
+    assert manifest["skipped_scenes"] == {"bad": "bad-model"} and list(manifest["scenes"]) == ["good"]
+    assert manifest["pairs"] > 0
+
+
 def test_images_outside_the_workspace(synthetic_root, tmp_path):
     """``--image-dir /absolute/folder`` (documented): records name such images by absolute path."""
     ws = tmp_path / "ws"
