@@ -36,6 +36,7 @@ from datagen.remote import (
     is_url,
     local_path,
     publish_scene,
+    remote_damage,
 )
 from datagen.samples import StoredViews, key_prefix, pair_sample
 from datagen.sampling import overlap_edges
@@ -179,9 +180,10 @@ def scene_task(
 OWNED = ("train", "val", SCENES_DIR, WORK_DIR, "pairs.jsonl", "manifest.json", "build.json")
 
 
-def _prepare_out(out: Path, fingerprint: dict, overwrite: bool) -> bool:
+def _prepare_out(out: Path, fingerprint: dict, overwrite: bool, where: str | None = None) -> bool:
     """Refuse a different configuration in ``out`` unless ``overwrite`` (then clear ours, and say so),
-    and warn when the same configuration is resumed by another package version."""
+    and warn when the same configuration is resumed by another package version. ``where`` names the
+    build file in messages (the URL's, for a staging folder)."""
     cleared = False
     build_file = out / "build.json"
     if build_file.is_file():
@@ -194,7 +196,7 @@ def _prepare_out(out: Path, fingerprint: dict, overwrite: bool) -> bool:
                     if previous.get("config", {}).get(k) != fingerprint["config"].get(k)
                 )
                 raise BadInputError(
-                    build_file,
+                    where or build_file,
                     f"holds a build with another configuration (differs in: "
                     f"{', '.join(changed)}); pass --overwrite to replace it, or another --out",
                     "config-mismatch",
@@ -211,7 +213,7 @@ def _prepare_out(out: Path, fingerprint: dict, overwrite: bool) -> bool:
             logger.warning(
                 "%s: resuming a build started by datagen %s with datagen %s; its finished scenes are kept "
                 "as they were (pass --overwrite to rebuild them all)",
-                build_file,
+                where or build_file,
                 previous.get("version"),
                 fingerprint["version"],
             )
@@ -259,21 +261,24 @@ def run_build(
     built = [s for s in scene_ids if splits[s] != "excluded"]
     out.mkdir(parents=True, exist_ok=True)
     with BuildLock(out) as lock:
+        published = None  # with a URL: its objects and their sizes, listed once before building
         if remote:
-            fetch_config(remote, out)
-        cleared = _prepare_out(out, {"config": config.to_json(), "version": __version__}, overwrite)
+            fetch_config(remote, out, OWNED)
+        fingerprint = {"config": config.to_json(), "version": __version__}
+        cleared = _prepare_out(out, fingerprint, overwrite, f"{remote.url}/build.json" if remote else None)
         if remote:
             if cleared:
                 remote.remove(OWNED)
             remote.put_atomic(out / "build.json", "build.json")
-            fetch_scenes(remote, out, built)
-        results, rebuilt = _finished_scenes(out, built)
+            published = remote.object_sizes()
+            fetch_scenes(remote, out, built, published)
+        results, rebuilt = _finished_scenes(out, built, published)
         todo = [s for s in built if s not in results]
         if results:
             logger.info("resuming: %d finished scene(s) kept, %d to build", len(results), len(todo))
         if remote:
             for scene_id in results:  # finished here by an earlier run, maybe killed before it published them
-                publish_scene(remote, out, scene_id)
+                publish_scene(remote, out, scene_id, published)
         failed: dict[str, str] = {}
         board = ProgressBoard(len(todo), enabled=progress)
 
@@ -308,16 +313,21 @@ def run_build(
         return manifest
 
 
-def _finished_scenes(out: Path, scene_ids: list[str]) -> tuple[dict[str, dict], dict[str, dict[str, str]]]:
+def _finished_scenes(
+    out: Path, scene_ids: list[str], published: dict[str, int] | None = None
+) -> tuple[dict[str, dict], dict[str, dict[str, str]]]:
     """The statistics of the scenes finished by an earlier run whose shards are intact, and the scenes
     to build again because a shard is missing or damaged (scene -> shard -> what is wrong). Their done
-    files are removed, so that an interruption now cannot make them look finished."""
+    files are removed, so that an interruption now cannot make them look finished. With ``published``
+    (a URL's objects and sizes), a shard absent from the staging folder is checked at the URL."""
     results, rebuilt = {}, {}
     for scene_id in scene_ids:
         done = read_scene_done(out, scene_id)
         if done is None:
             continue
         damaged = damaged_shards(out, done)
+        if published is not None:
+            damaged = remote_damage(done, damaged, published)
         if damaged:
             logger.warning(
                 "scene %s: %s; building it again",

@@ -23,6 +23,9 @@ from datagen.sources import load_scenes, open_source
 from datagen.sources.synthetic import SynthConfig, write_synthetic
 from datagen.tables import print_build_summary, print_scene_table
 
+# What `show` and `stats` read; a string, not a Path, which would turn s3://bucket into s3:/bucket.
+SHARDS_HELP = "a build folder, local or a URL (s3://bucket/prefix), or shard files, a glob or a URL of them"
+
 SOURCE_OPTION_FLAGS = {  # CLI flag -> source constructor option
     "trust_pickle": "megadepth",
     "scene_info": "megadepth",
@@ -195,12 +198,13 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_stats(args: argparse.Namespace) -> int:
+    from datagen.show import default_output
     from datagen.stats import plot, read_records, summarize
 
     records = read_records(args.out)
     print(summarize(records))
     if not args.no_plot:
-        print(f"histograms plotted to {plot(records, args.png or args.out / 'stats.png')}")
+        print(f"histograms plotted to {plot(records, args.png or default_output(args.out, 'stats.png'))}")
     return 0
 
 
@@ -308,11 +312,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="draw pairs of a build with their boxes",
         description="Draw random pairs from a build's shards with their ground-truth boxes to a PNG.",
     )
-    p.add_argument("out", type=Path, help="a build folder")
+    p.add_argument("out", help=SHARDS_HELP)
     p.add_argument("--n", type=int, default=8, help="pairs to draw (default 8)")
-    p.add_argument("--split", help="only this split")
+    p.add_argument("--split", help="only this split of a build folder")
     p.add_argument("--seed", type=int, default=0, help="which pairs (default 0)")
-    p.add_argument("--png", type=Path, help="output PNG (default OUT/show.png)")
+    p.add_argument("--png", type=Path, help="output PNG (default OUT/show.png, or ./show.png for a URL or shards)")
     p.set_defaults(func=cmd_show)
 
     p = sub.add_parser(
@@ -320,8 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="overlap and scale-ratio histograms of a build",
         description="Print and plot the overlap and scale-ratio distributions of a build, per split.",
     )
-    p.add_argument("out", type=Path, help="a build folder")
-    p.add_argument("--png", type=Path, help="output PNG (default OUT/stats.png)")
+    p.add_argument("out", help=f"{SHARDS_HELP}; a build folder's pairs.jsonl is read, shards are read through")
+    p.add_argument("--png", type=Path, help="output PNG (default OUT/stats.png, or ./stats.png for a URL or shards)")
     p.add_argument("--no-plot", action="store_true", help="print only")
     p.set_defaults(func=cmd_stats)
     return parser

@@ -19,25 +19,46 @@ from oetr.shard_reader import (
     ShardSpecError,
     SkipLog,
     decode_sample,
+    is_build_folder,
+    is_fsspec_url,
     raw_samples,
     read_manifest,
+    resolve_shards,
     split_shards,
 )
 
 ROW_HEIGHT = 280
 
 
-def sample_pairs(out: Path, n: int, split: str | None = None, seed: int = 0) -> list[ShardSample]:
-    """Up to ``n`` decoded samples from random shards of the build ``out`` (depth not decoded).
+def build_shards(out: str | Path, split: str | None = None) -> list[str]:
+    """The shards ``out`` names: a build folder's (local or a URL; every split, or ``split``), or shard
+    files, patterns or URLs (as :func:`oetr.shard_reader.resolve_shards` reads them; no ``split`` then).
+
+    Raises ``BadInputError`` for a bad manifest, shards that are not there, or a store that refuses.
+    """
+    try:
+        if is_build_folder(out):
+            splits = [split] if split is not None else sorted(read_manifest(out)["splits"])
+            return [url for name in splits for url in split_shards(out, name).urls]
+        if split is not None:
+            raise BadInputError(out, "--split picks a split of a build folder, not of shard files", "bad-config")
+        return resolve_shards(str(out)).urls
+    except ShardSpecError as e:
+        raise BadInputError(out, str(e).removeprefix(f"{out}: "), "bad-manifest") from e
+
+
+def default_output(out: str | Path, name: str) -> Path:
+    """Where a command writes its picture by default: into a local build folder, else the current folder."""
+    return Path(out) / name if not is_fsspec_url(out) and Path(out).is_dir() else Path(name)
+
+
+def sample_pairs(out: str | Path, n: int, split: str | None = None, seed: int = 0) -> list[ShardSample]:
+    """Up to ``n`` decoded samples from random shards of ``out`` (see :func:`build_shards`; depth not decoded).
 
     Raises ``BadInputError`` without a finished build or shards; bad samples and broken shards are
     logged, counted and skipped.
     """
-    try:
-        splits = [split] if split is not None else sorted(read_manifest(out)["splits"])
-        shards = [url for name in splits for url in split_shards(out, name).urls]
-    except ShardSpecError as e:
-        raise BadInputError(out, str(e).removeprefix(f"{out}: "), "bad-manifest") from e
+    shards = build_shards(out, split)
     if not shards:
         raise BadInputError(out, f"no shards{f' in split {split!r}' if split else ''}", "no-shards")
     rng = np.random.default_rng(seed)
@@ -85,8 +106,8 @@ def draw_pair(sample: ShardSample, height: int = ROW_HEIGHT) -> np.ndarray:
 
 
 def show(out: str | Path, n: int = 8, split: str | None = None, seed: int = 0, path: str | Path | None = None) -> Path:
-    """Draw ``n`` pairs of the build ``out`` into one PNG (default ``out/show.png``); returns its path."""
-    out = Path(out)
+    """Draw ``n`` pairs of ``out`` (a build folder, local or a URL, or shards: :func:`build_shards`) into one
+    PNG (default ``out/show.png`` for a local build folder, else ``show.png`` here); returns its path."""
     if n < 1:
         raise BadInputError(out, f"--n must be at least 1, got {n}", "bad-config")
     try:
@@ -97,6 +118,6 @@ def show(out: str | Path, n: int = 8, split: str | None = None, seed: int = 0, p
         raise BadInputError(out, f"no pairs in the shards{f' of split {split!r}' if split else ''}", "no-pairs")
     width = max(r.shape[1] for r in rows)
     sheet = np.concatenate([np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
-    path = Path(path) if path else out / "show.png"
+    path = Path(path) if path else default_output(out, "show.png")
     write_image(path, sheet)
     return path

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 from collections import Counter
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict
 from pathlib import Path
 
@@ -11,34 +12,71 @@ import numpy as np
 
 from datagen.errors import BadInputError, SkipCounter, logger
 from oetr.boxes import SCALE_STRATUM_NAMES, scale_stratum
-from oetr.records import PairRecord
+from oetr.records import META_FIELD, PairRecord
+from oetr.shard_reader import (
+    UNREADABLE_SHARD,
+    BrokenShard,
+    ShardReadError,
+    ShardSpecError,
+    SkipLog,
+    is_build_folder,
+    raw_samples,
+    read_build_file,
+    resolve_shards,
+)
 
 OVERLAP_BINS = np.linspace(0.0, 1.0, 11)
 
 
-def read_records(out: Path) -> list[dict]:
-    """The valid records of ``out/pairs.jsonl`` (checked as shard records are); a bad line is logged and
-    counted, and a file without one valid record is an error."""
-    path = out / "pairs.jsonl"
-    if not path.is_file():
-        raise BadInputError(out, "no pairs.jsonl; run `datagen build` first", "no-pairs")
+def read_records(out: str | Path) -> list[dict]:
+    """The valid records of a build: its ``pairs.jsonl`` (a local folder or a URL), or the ``meta.json`` of
+    every sample of shard files, patterns or URLs (each shard is read through). Records are checked as
+    shard records are; a bad one is logged and counted, and not one valid record is an error."""
+    spec = str(out)
     try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as e:
-        raise BadInputError(path, f"cannot read it ({e})", "unreadable") from e
-    records, bad = [], SkipCounter()
-    for number, line in enumerate(lines, 1):
-        if not line.strip():
+        if is_build_folder(out):
+            where = f"{spec.rstrip('/')}/pairs.jsonl"
+            try:
+                text = read_build_file(out, "pairs.jsonl")
+            except FileNotFoundError:
+                raise BadInputError(out, "no pairs.jsonl; run `datagen build` first", "no-pairs") from None
+            except (OSError, UnicodeDecodeError) as e:
+                raise BadInputError(where, f"cannot read it ({e})", "unreadable") from e
+            lines = ((f"{where}:{n}", line) for n, line in enumerate(text.splitlines(), 1) if line.strip())
+            return _valid_records(where, lines)
+        return _valid_records(spec, _shard_records(resolve_shards(spec).urls))
+    except ShardSpecError as e:
+        raise BadInputError(out, str(e).removeprefix(f"{spec}: "), "bad-shards") from e
+    except ShardReadError as e:
+        raise BadInputError(out, str(e), "unreadable-shards") from e
+
+
+def _shard_records(urls: list[str]) -> Iterator[tuple[str, bytes | None]]:
+    """``(url:key, its meta.json)`` of each sample of the shards; a broken shard is logged and skipped."""
+    skips = SkipLog("shards")
+    for raw in raw_samples(urls):
+        if isinstance(raw, BrokenShard):
+            skips.skip(UNREADABLE_SHARD, raw.message)
             continue
+        skips.good()
+        yield f"{raw.get('__url__', '?')}:{raw.get('__key__', '?')}", raw.get(META_FIELD)
+
+
+def _valid_records(where: str, records: Iterable[tuple[str, str | bytes | None]]) -> list[dict]:
+    """The valid ones of ``(where each is, its JSON text)``; the others are logged and counted."""
+    valid, bad = [], SkipCounter()
+    for name, text in records:
         try:
-            records.append(asdict(PairRecord.from_json(line)))
+            if text is None:
+                raise ValueError(f"no {META_FIELD}")
+            valid.append(asdict(PairRecord.from_json(text)))
         except ValueError as e:
-            bad.skip(BadInputError(f"{path}:{number}", str(e), "bad-record"))
+            bad.skip(BadInputError(name, str(e), "bad-record"))
     if bad.total:
-        logger.warning("%s: %d bad line(s) skipped (%s)", path, bad.total, bad.as_dict())
-    if not records:
-        raise BadInputError(path, f"no valid pair record ({bad.total} bad line(s))", "no-pairs")
-    return records
+        logger.warning("%s: %d bad record(s) skipped (%s)", where, bad.total, bad.as_dict())
+    if not valid:
+        raise BadInputError(where, f"no valid pair record ({bad.total} bad)", "no-pairs")
+    return valid
 
 
 def _bars(counts, labels, width: int = 40) -> list[str]:

@@ -15,12 +15,14 @@ import logging
 import re
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from oetr.image_io import MAX_PIXELS, decode_image
+from oetr.object_store import missing_bucket, store_error
 from oetr.records import DEPTH_FIELDS, IMAGE_FIELDS, META_FIELD, PairRecord
 
 logger = logging.getLogger("oetr")
@@ -87,12 +89,55 @@ def url_filesystem(url: str):
         raise ShardSpecError(f"{url}: cannot open this URL ({e})") from e
 
 
+@contextmanager
+def reading(url: str) -> Iterator[None]:
+    """Turn a store's error while reading ``url`` (access denied, no credentials, an endpoint that does
+    not answer) into one :class:`ShardSpecError` naming it; ``FileNotFoundError`` and bugs pass."""
+    try:
+        yield
+    except ShardSpecError:
+        raise
+    except Exception as e:
+        error = store_error(e, url)
+        if error is None or isinstance(error, FileNotFoundError):
+            raise
+        raise ShardSpecError(f"{url}: {error.strerror}") from e
+
+
+def _url_is_file(fs, path: str, url: str) -> bool:
+    """Whether ``path`` of ``fs`` (the URL ``url``) is a file; ``False`` when nothing is there (fsspec's
+    ``isfile`` would also say ``False`` for a store that cannot be reached)."""
+    with reading(url):
+        try:
+            return fs.info(path)["type"] == "file"
+        except FileNotFoundError:
+            return False
+
+
+def is_build_folder(spec: str | Path) -> bool:
+    """Whether ``spec`` names a build folder (a local folder, or a URL holding a ``manifest.json``) rather
+    than shard files or patterns."""
+    if not is_fsspec_url(spec):
+        return Path(spec).is_dir()
+    fs, path = url_filesystem(str(spec))
+    if "{" in str(spec) or any(c in path for c in "*?[") or _url_is_file(fs, path, str(spec)):
+        return False
+    return _url_is_file(fs, f"{path.rstrip('/')}/{MANIFEST}", f"{str(spec).rstrip('/')}/{MANIFEST}")
+
+
+def read_build_file(folder: str | Path, name: str) -> str:
+    """The text of the file ``name`` of a build folder (local or a URL); raises ``FileNotFoundError``
+    when it has none, and :class:`ShardSpecError` when the store refuses."""
+    path = f"{str(folder).rstrip('/')}/{name}" if is_fsspec_url(folder) else Path(folder) / name
+    return _read_text(path)
+
+
 def read_manifest(folder: str | Path) -> dict:
     """A build folder's ``manifest.json`` (a local folder or an fsspec URL); raises :class:`ShardSpecError`
     when absent or malformed."""
     path = f"{str(folder).rstrip('/')}/{MANIFEST}" if is_fsspec_url(folder) else Path(folder) / MANIFEST
     try:
-        text = _read_text(path)
+        text = read_build_file(folder, MANIFEST)
     except FileNotFoundError:
         message = f"{folder}: not a datagen build folder (no {MANIFEST}); give one, or shard files"
         raise ShardSpecError(message) from None
@@ -112,9 +157,10 @@ def _read_text(path: str | Path) -> str:
             raise FileNotFoundError(path)
         return path.read_text()
     fs, inner = url_filesystem(path)
-    if not fs.isfile(inner):
+    if not _url_is_file(fs, inner, path):
         raise FileNotFoundError(path)
-    return fs.cat_file(inner).decode()
+    with reading(path):
+        return fs.cat_file(inner).decode()
 
 
 def split_shards(folder: Path | str, split: str) -> ShardSet:
@@ -165,19 +211,26 @@ def _url_spec(spec: str, split: str) -> ShardSet:
     """An fsspec URL: a build folder (it holds a manifest), a brace pattern, a glob or one shard."""
     import webdataset as wds
 
-    fs, path = url_filesystem(spec)
-    if "{" not in spec and not fs.isfile(path) and fs.isfile(f"{path.rstrip('/')}/{MANIFEST}"):
+    if is_build_folder(spec):
         return split_shards(spec, split)
+    fs, path = url_filesystem(spec)
     scheme = spec.split("://", 1)[0]
     if "{" in spec:
         urls = list(wds.shardlists.expand_urls(spec))
     elif any(c in path for c in "*?["):
-        urls = [f"{scheme}://{p}" for p in sorted(fs.glob(path))]
+        with reading(spec):
+            try:
+                urls = [f"{scheme}://{p}" for p in sorted(fs.glob(path))]
+            except FileNotFoundError:
+                urls = []
     else:
         urls = [spec]
+    missing = [u for u in urls if not _url_is_file(fs, url_filesystem(u)[1], u)]
+    bucket = missing_bucket(fs, path) if len(missing) == len(urls) else None  # nothing: is the bucket there?
+    if bucket is not None:
+        raise ShardSpecError(f"{spec}: no such bucket {bucket!r}")
     if not urls:
         raise ShardSpecError(f"{spec}: no shard file or build folder matches")
-    missing = [u for u in urls if not fs.isfile(url_filesystem(u)[1])]
     if missing:
         count = f"{len(missing)} of {len(urls)} missing"
         raise ShardSpecError(f"{missing[0]}: no such shard file or build folder ({count})")
