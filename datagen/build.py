@@ -15,7 +15,6 @@ scene (:mod:`datagen.remote`).
 from __future__ import annotations
 
 import json
-import shutil
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -48,6 +47,7 @@ from datagen.shards import (
     SceneShardWriter,
     damaged_shards,
     read_scene_done,
+    remove_entries,
     scene_done_path,
     write_atomic,
     write_scene_done,
@@ -201,12 +201,7 @@ def _prepare_out(out: Path, fingerprint: dict, overwrite: bool, where: str | Non
                     f"{', '.join(changed)}); pass --overwrite to replace it, or another --out",
                     "config-mismatch",
                 )
-            for name in OWNED:
-                path = out / name
-                if path.is_dir():
-                    shutil.rmtree(path)
-                elif path.exists():
-                    path.unlink()
+            remove_entries(out, OWNED)
             cleared = True
         elif previous.get("version") != fingerprint["version"]:
             # Same configuration, other code: finished scenes are kept, so labels may mix versions.

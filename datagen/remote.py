@@ -27,13 +27,12 @@ import hashlib
 import json
 import os
 import re
-import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 from datagen.errors import BadInputError, logger
-from datagen.shards import write_atomic
+from datagen.shards import remove_entries, write_atomic
 from oetr.object_store import missing_bucket, store_error
 
 # "scheme://" other than file://, which is a local path (built in place, as today).
@@ -167,12 +166,7 @@ def fetch_config(remote: RemoteOutput, stage: Path, owned: tuple[str, ...]) -> N
         return
     if local.is_file():
         logger.warning("%s: the staging folder %s holds another build than the URL; emptied", remote.url, stage)
-        for name in owned:
-            path = stage / name
-            if path.is_dir():
-                shutil.rmtree(path)
-            elif path.exists():
-                path.unlink()
+        remove_entries(stage, owned)
     write_atomic(local, data)
 
 

@@ -50,6 +50,16 @@ def write_atomic(path: Path, data: str | bytes) -> None:
         raise
 
 
+def remove_entries(folder: Path, names) -> None:
+    """Remove the files and folders ``folder/<name>`` of ``names`` that exist."""
+    for name in names:
+        path = folder / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+
+
 def file_digest(path: Path) -> dict:
     """``{"bytes": size, "sha256": hex digest}`` of a file."""
     digest = hashlib.sha256()
