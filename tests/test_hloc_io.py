@@ -11,6 +11,7 @@ from oetr.hloc_io import (
     ImageFeatures,
     PairIndices,
     list_images,
+    list_pairs,
     names_to_pair,
     names_to_pair_old,
     read_colmap_keypoints,
@@ -143,3 +144,15 @@ def test_writers_refuse_inconsistent_input(tmp_path):
     ]
     with pytest.raises(ValueError, match="written twice"):
         write_matches(tmp_path / "m.h5", twice, {"a": 1, "b": 1})
+
+
+def test_stored_pairs_are_listed_by_their_image_names(written, tmp_path):
+    folder, features, _ = written
+    names = list_images(folder / "features.h5")
+    assert set(names) == set(features)
+    # Nested names come back as themselves, not as their pair-group spelling ("sub-c.png").
+    assert list_pairs(folder / "matches.h5", names) == [("a.png", "sub/c.png"), ("empty.png", "a.png")]
+    with pytest.raises(ValueError, match=r"have the same pair group name sub-c\.png"):
+        list_pairs(folder / "matches.h5", [*names, "sub-c.png"])
+    with pytest.raises(ValueError, match="names no pair of its features' images"):
+        list_pairs(folder / "matches.h5", ["a.png", "empty.png"])
