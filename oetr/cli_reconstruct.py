@@ -73,7 +73,17 @@ def read_match_files(folder: Path, pairs_file: Path | None = None):
     return keypoints, matches
 
 
+def check_camera_model(name: str) -> None:
+    """Refuse a camera model pycolmap does not know, naming the ones it does (before anything is read)."""
+    import pycolmap
+
+    known = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
+    if name not in known:
+        raise CommandError(f"--camera-model {name}: not a COLMAP camera model; one of {', '.join(known)}")
+
+
 def run_reconstruct(args) -> int:
+    check_camera_model(args.camera_model)
     keypoints, matches = read_match_files(args.matches, args.pairs)
     mapping = {} if args.min_model_size is None else {"min_model_size": args.min_model_size}
     options = ReconstructionOptions(

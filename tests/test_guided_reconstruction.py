@@ -59,3 +59,11 @@ def test_reconstruct_names_missing_match_files(rendered, tmp_path, capsys):
     assert main(["reconstruct", "--images", str(images), "--matches", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     expected = f"error: {tmp_path / 'features.h5'}: not found (run oetr match --out {tmp_path} first)"
     assert capsys.readouterr().err.strip() == expected
+
+
+def test_reconstruct_refuses_an_unknown_camera_model(rendered, tmp_path, capsys):
+    images, _ = rendered
+    args = ["reconstruct", "--images", str(images), "--matches", str(tmp_path), "--out", str(tmp_path / "o")]
+    assert main([*args, "--camera-model", "FOO"]) == 2
+    expected = "error: --camera-model FOO: not a COLMAP camera model; one of SIMPLE_PINHOLE, PINHOLE"
+    assert capsys.readouterr().err.startswith(expected)
