@@ -8,7 +8,7 @@ camera centres) to give rotation and position errors (:mod:`oetr.sfm.report` def
 ``report.md``/``report.json`` per scene and matcher under ``--out``, and one table of all of them printed.
 
     python bench/reconstruct.py [--data ../shared/data/strecha] [--matchers sift,disk+lightglue]
-        [--overlap none,model,matches] [--long-side 1024] [--out bench-out/reconstruct]
+        [--overlap none,model,matches] [--long-side 1024] [--out bench_out/reconstruct]
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def main() -> None:
     parser.add_argument("--matchers", default="sift,disk+lightglue")
     parser.add_argument("--overlap", default="none,model,matches")
     parser.add_argument("--long-side", type=int, default=1024)
-    parser.add_argument("--out", type=Path, default=Path("bench-out/reconstruct"))
+    parser.add_argument("--out", type=Path, default=Path("bench_out/reconstruct"))
     args = parser.parse_args()
     rows = []
     for scene_name in args.scenes.split(","):
