@@ -39,7 +39,8 @@ def test_match_then_reconstruct_registers_all_and_recovers_the_cameras(rendered,
     assert main(["pairs", "--images", str(images), "--out", str(pairs), "--exhaustive"]) == 0
     match = ["match", "--images", str(images), "--pairs", str(pairs), "--out", str(matches), "-q"]
     assert main([*match, "--overlap", "matches", "--matcher", "sift", "--max-keypoints", "2048"]) == 0
-    assert main(["reconstruct", "--images", str(images), "--matches", str(matches), "--out", str(model)]) == 0
+    reconstruct = ["reconstruct", "--images", str(images), "--matches", str(matches), "--out", str(model)]
+    assert main([*reconstruct, "--threads", "1"]) == 0  # one thread: the same model every run
     printed = capsys.readouterr().out
     assert f"registered {VIEWS} of {VIEWS} images" in printed
 
