@@ -158,13 +158,13 @@ def test_a_url_naming_nothing_is_one_clear_error(s3):
         resolve_shards(f"s3://{BUCKET}/nothing-here/*.tar", "val")
 
 
-def test_training_and_evaluate_read_the_bucket(uploaded, tmp_path):
-    args = [
+def _fit_args(shards: str, tmp_path, *flags: str) -> list[str]:
+    """``oetr-train fit`` of the tiny CPU config on ``shards``, small and quiet, plus ``flags``."""
+    return [
         "fit",
         "-c",
         str(CONFIG),
-        f"--data.shards={uploaded}",
-        "--data.num_workers=0",
+        f"--data.shards={shards}",
         "--data.batch_size=2",
         "--data.resize=128",
         "--data.pad_to=128",
@@ -172,11 +172,14 @@ def test_training_and_evaluate_read_the_bucket(uploaded, tmp_path):
         f"--trainer.default_root_dir={tmp_path / 'run'}",
         "--trainer.logger=false",
         "--trainer.enable_progress_bar=false",
-        "--trainer.fast_dev_run=2",
         "--model.panel_every_n_steps=0",
         "--model.guided_val_pairs=0",
+        *flags,
     ]
-    assert train_main(args) == 0
+
+
+def test_training_and_evaluate_read_the_bucket(uploaded, tmp_path):
+    assert train_main(_fit_args(uploaded, tmp_path, "--data.num_workers=0", "--trainer.fast_dev_run=2")) == 0
     out = tmp_path / "evaluate"
     evaluate = ["evaluate", "--shards", uploaded, "--overlap", "none", "--long-side", "256", "--match-pictures", "0"]
     assert oetr_main([*evaluate, "--out", str(out), "-q"]) == 0
@@ -197,25 +200,10 @@ def test_datagen_build_takes_a_url_for_out(s3, synthetic_root, local_build, tmp_
 def test_training_reads_the_bucket_in_loader_workers(uploaded, tmp_path):
     """A few steps of `oetr-train fit` with two loader worker processes, over two epochs: each worker
     opens the bucket itself (fsspec's filesystems are not fork-safe; a worker makes its own)."""
-    args = [
-        "fit",
-        "-c",
-        str(CONFIG),
-        f"--data.shards={uploaded}",
-        "--data.num_workers=2",
-        "--data.batch_size=2",
-        "--data.resize=128",
-        "--data.pad_to=128",
-        "--data.epoch_samples=4",
-        f"--trainer.default_root_dir={tmp_path / 'run'}",
-        "--trainer.logger=false",
-        "--trainer.enable_progress_bar=false",
-        "--trainer.max_epochs=2",  # two epochs: the loaders' workers are forked again for the second
-        "--trainer.limit_val_batches=2",
-        "--model.panel_every_n_steps=0",
-        "--model.guided_val_pairs=0",
-    ]
-    assert train_main(args) == 0
+    # Two epochs: the loaders' workers are forked again for the second.
+    epochs = ["--trainer.max_epochs=2", "--trainer.limit_val_batches=2"]
+    fit = _fit_args(uploaded, tmp_path, "--data.num_workers=2", *epochs)
+    assert train_main(fit) == 0
 
 
 def test_loader_workers_read_their_own_streams_from_the_bucket(uploaded, local_build):
