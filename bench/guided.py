@@ -3,11 +3,13 @@
     python bench/guided.py [--pairs 6] [--long-side 640] [--repeats 3] [--matchers sift disk+lightglue]
         [--model shipped|CKPT] [--model-threads 1 2]
 
-With ``--model``, also what model-guided matching costs as ``oetr evaluate --overlap model`` runs it
-(the network's prediction *plus* guided matching) against plain matching, for each torch thread
-count of ``--model-threads``, on an idle machine and on a busy one (another process keeping one core
-busy, as a second job or a data loader would): the thread setting ``oetr evaluate`` uses is chosen
-from this table.
+With ``--model``, also what model-guided matching costs as ``oetr evaluate --overlap model`` and
+``oetr match`` run it against plain matching: the default, checked guidance (plain matching first,
+the network's prediction and the crops only where plain matching verifies too few inliers, the
+better verified result kept), and ``--guidance always`` (prediction *plus* the crops for every
+pair), with the paths the check took; for each torch thread count of ``--model-threads``, on an
+idle machine and on a busy one (another process keeping one core busy, as a second job or a data
+loader would): the thread setting ``oetr evaluate`` uses is chosen from this table.
 
 Pairs: views of freshly rendered synthetic scenes (in a temporary folder) and, when present, the
 real MegaDepth pair of ``../shared/data/megadepth_sample``; ground-truth boxes come from depth
@@ -26,6 +28,7 @@ import multiprocessing as mp
 import os
 import tempfile
 import time
+from collections import Counter
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
@@ -38,6 +41,7 @@ from oetr.boxes import scale_ratio
 from oetr.cameras import PairGeometry
 from oetr.eval_pairs import Pair
 from oetr.evaluate import EvaluationSettings
+from oetr.guidance_check import GuidanceCheck, checked_match
 from oetr.guided import match_pair
 from oetr.matchers import make_matcher
 from oetr.metrics import evaluate_pair
@@ -143,26 +147,43 @@ def busy_core(busy: bool):
 
 def bench_model(model: OETR, matcher_name: str, pairs: list[Pair], long_side: int, max_keypoints: int,
                 repeats: int, threads: list[int]) -> None:  # fmt: skip
-    """Plain matching vs prediction + model-guided matching, per thread count, idle and busy."""
+    """Plain matching vs model-guided matching as users run it, per thread count, idle and busy: the
+    default, checked guidance (:func:`oetr.guidance_check.checked_match`: plain first, the network
+    and the crops only where plain matching verifies fewer than ``plain_enough`` inliers) and
+    ``--guidance always`` (prediction + crops for every pair)."""
     matcher = make_matcher(matcher_name, max_keypoints=max_keypoints)
     match_pair(matcher, pairs[0].image0, pairs[0].image1, long_side=long_side)  # warm-up
-    print(f"\n{matcher_name}: plain vs model-guided (prediction + guided matching), seconds over {len(pairs)} pairs")
-    print(f"{'load':6s} {'threads':>7s} {'plain':>8s} {'predict':>8s} {'guided':>8s} {'ratio':>6s}")
+    margin = EvaluationSettings.box_margin
+    print(f"\n{matcher_name}: plain vs model-guided matching, seconds over {len(pairs)} pairs (ratios to plain)")
+    header = f"{'load':6s} {'threads':>7s} {'plain':>8s} {'checked':>8s} {'ratio':>6s} {'always':>8s} {'ratio':>6s}"
+    print(f"{header}  paths")
     for busy in (False, True):
         with busy_core(busy):
             for n in threads:
-                totals = np.zeros(3)
+                totals, paths = np.zeros(3), Counter()
                 for pair in pairs:
                     plain, _ = best_time(partial(match_pair, matcher, pair.image0, pair.image1, long_side=long_side),
                                          repeats)  # fmt: skip
-                    predict, boxes = best_time(partial(model.predict, pair.image0, pair.image1, threads=n), repeats)
-                    run = partial(match_pair, matcher, pair.image0, pair.image1, boxes["box0"], boxes["box1"],
-                                  long_side=long_side, box_margin=EvaluationSettings.box_margin)  # fmt: skip
-                    guided, _ = best_time(run, repeats)
-                    totals += (plain, predict, guided)
-                ratio = (totals[1] + totals[2]) / totals[0]
-                print(f"{'busy' if busy else 'idle':6s} {n:7d} {totals[0]:8.3f} {totals[1]:8.3f} {totals[2]:8.3f} "
-                      f"{ratio:6.2f}", flush=True)  # fmt: skip
+
+                    def predict(pair=pair, n=n):
+                        boxes = model.predict(pair.image0, pair.image1, threads=n)
+                        return boxes["box0"], boxes["box1"]
+
+                    checked, (result, _) = best_time(partial(checked_match, matcher, pair.image0, pair.image1,
+                                                             predict, GuidanceCheck(), long_side=long_side,
+                                                             box_margin=margin), repeats)  # fmt: skip
+                    paths[result.path] += 1
+
+                    def always(pair=pair, predict=predict):
+                        return match_pair(matcher, pair.image0, pair.image1, *predict(), long_side=long_side,
+                                          box_margin=margin)  # fmt: skip
+
+                    always, _ = best_time(always, repeats)
+                    totals += (plain, checked, always)
+                taken = ", ".join(f"{path} {count}" for path, count in paths.most_common())
+                print(f"{'busy' if busy else 'idle':6s} {n:7d} {totals[0]:8.3f} {totals[1]:8.3f} "
+                      f"{totals[1] / totals[0]:6.2f} {totals[2]:8.3f} {totals[2] / totals[0]:6.2f}  {taken}",
+                      flush=True)  # fmt: skip
 
 
 def main() -> None:

@@ -9,12 +9,15 @@ from pathlib import Path
 
 import torch
 
+from oetr.guidance_check import GuidanceCheck
 from oetr.matchers import MATCHERS, FeatureMatcher, make_matcher
 from oetr.matches_overlap import MatchesOverlap
 from oetr.model import OETR
 from oetr.overlap_modes import MATCHES, MODEL
 
 MIN_LONG_SIDE = 32  # px: the coarsest network stride
+CHECKED, ALWAYS = "checked", "always"
+GUIDANCE = (CHECKED, ALWAYS)  # --guidance: the per-pair decision, or the crops every time
 
 
 class CommandError(Exception):
@@ -59,8 +62,8 @@ def add_matching_options(
 
 
 def add_overlap_options(p: argparse.ArgumentParser, default_box_margin: float) -> None:
-    """``--checkpoint`` (``model``), ``--matches-matcher``/``--matches-long-side`` (``matches``),
-    ``--box-margin`` and ``--model-threads``."""
+    """``--checkpoint`` and ``--guidance``/``--plain-enough`` (``model``), ``--matches-matcher``/
+    ``--matches-long-side`` (``matches``), ``--box-margin`` and ``--model-threads``."""
     p.add_argument(
         "--checkpoint",
         type=Path,
@@ -89,6 +92,22 @@ def add_overlap_options(p: argparse.ArgumentParser, default_box_margin: float) -
         f"guiding (default {default_box_margin:g}; ground-truth boxes never)",
     )
     p.add_argument(
+        "--guidance",
+        choices=GUIDANCE,
+        default=CHECKED,
+        help="--overlap model: 'checked' (default) matches the whole images first and keeps them when they have "
+        "--plain-enough verified inliers, else also the crops, keeping whichever has more verified inliers "
+        "(oetr/guidance_check.py); 'always' matches the crops every time",
+    )
+    p.add_argument(
+        "--plain-enough",
+        type=int,
+        default=GuidanceCheck.plain_enough,
+        metavar="N",
+        help="--guidance checked: plain results with this many verified inliers are kept without trying the "
+        f"boxes (default {GuidanceCheck.plain_enough}; 0: always compare both)",
+    )
+    p.add_argument(
         "--model-threads",
         type=int,
         default=1,
@@ -101,12 +120,19 @@ def check_options(args: argparse.Namespace, modes: Sequence[str]) -> None:
     """The checks of :func:`add_matching_options` and :func:`add_overlap_options` for ``modes``."""
     if args.checkpoint is not None and MODEL not in modes:
         raise CommandError("--checkpoint is only used by --overlap model")
+    if args.plain_enough < 0:
+        raise CommandError("--plain-enough must not be negative")
     if args.matches_long_side < MIN_LONG_SIDE:
         raise CommandError(f"--matches-long-side must be at least {MIN_LONG_SIDE}")
     if args.max_keypoints is not None and args.max_keypoints < 1:
         raise CommandError("--max-keypoints must be at least 1")
     if args.min_matches < 0:
         raise CommandError("--min-matches must not be negative")
+
+
+def guidance_check(args: argparse.Namespace) -> GuidanceCheck | None:
+    """The guidance check of ``--guidance``/``--plain-enough`` (``None`` for ``always``)."""
+    return GuidanceCheck(plain_enough=args.plain_enough) if args.guidance == CHECKED else None
 
 
 def _loaded(build):

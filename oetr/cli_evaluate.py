@@ -12,6 +12,7 @@ from oetr.cli_common import (
     build_matcher,
     build_overlap_sources,
     check_options,
+    guidance_check,
 )
 from oetr.device import torch_device
 from oetr.estimators import ESTIMATORS
@@ -154,6 +155,7 @@ def run_evaluate(args) -> int:
         min_matches=args.min_matches,
         box_margin=args.box_margin,
         model_threads=args.model_threads,
+        check=guidance_check(args),
     )
     if args.max_pixels < 1:
         raise CommandError("--max-pixels must be at least 1")

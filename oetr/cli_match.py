@@ -12,6 +12,7 @@ from oetr.cli_common import (
     build_matcher,
     build_overlap_sources,
     check_options,
+    guidance_check,
 )
 from oetr.device import torch_device
 from oetr.hloc_match import MATCH_MODES, MatchSettings, match_pairs, summary_text
@@ -75,6 +76,7 @@ def run_match(args) -> int:
         merge_radius=args.merge_radius,
         model_threads=args.model_threads,
         max_pixels=args.max_pixels,
+        check=guidance_check(args),
     )
     pairs = read_pairs(args.pairs)
     device = torch_device(args.device)

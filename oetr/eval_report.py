@@ -121,6 +121,10 @@ def markdown_report(report: dict) -> str:
         "AUC@5/10/20: pose AUC (%); mAA@10: IMC mean average accuracy (%); P: precision, MS: matching score (%);",
         "matches: mean per pair; guided: pairs matched in their boxes (the others fell back to whole images).",
     ]
+    for mode, s in modes.items():
+        if set(s["paths"]) - {"plain"}:
+            paths = ", ".join(f"{path} {n}" for path, n in sorted(s["paths"].items(), key=lambda item: -item[1]))
+            lines.append(f"Paths of {mode}: {paths}.")
     if modes:
         counts = next(iter(modes.values()))["strata"]  # the same pairs in every mode
         strata = [name for name, c in counts.items() if name != UNKNOWN_STRATUM or c["pairs"]]
@@ -238,8 +242,9 @@ def _box(box: np.ndarray | None) -> list[float] | None:
 def pair_record(pair: Pair, outcome: ModeOutcome) -> dict:
     """One line of ``pairs.jsonl``: the mode, the image names, the :class:`PairResult` fields (errors in
     degrees, ``Infinity`` on failure), the stratum, the boxes used, the windows the matcher saw
-    (``[x0, y0, width, height, out_width, out_height]`` each), the seconds, whether the matches came from
-    the cache, and ``pose_errors``: ``{estimator: {"<threshold px>": pose error}}``."""
+    (``[x0, y0, width, height, out_width, out_height]`` each), why that matching path was taken and what a
+    guidance check verified in the results it compared (:mod:`oetr.guidance_check`), the seconds, whether
+    the matches came from the cache, and ``pose_errors``: ``{estimator: {"<threshold px>": pose error}}``."""
     result = outcome.result
     stratum = UNKNOWN_STRATUM if result.scale_ratio is None else scale_stratum(result.scale_ratio)
     windows = [[w.x0, w.y0, w.width, w.height, w.out_width, w.out_height] for w in outcome.matched.windows]
@@ -253,6 +258,8 @@ def pair_record(pair: Pair, outcome: ModeOutcome) -> dict:
         "box0": _box(outcome.box0),
         "box1": _box(outcome.box1),
         "windows": windows,
+        "reason": outcome.matched.reason,
+        "verified": outcome.matched.verified,
         "seconds": round(outcome.seconds, 4),
         "cached": outcome.cached,
         "pose_errors": poses,

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 from oetr.estimators import ESTIMATORS
+from oetr.guidance_check import GuidanceCheck
 from oetr.metrics import RANSAC_THRESHOLD
-from oetr.overlap_modes import GT
+from oetr.overlap_modes import GT, MODEL
 
 
 @dataclass(frozen=True)
@@ -25,6 +26,9 @@ class EvaluationSettings:
         model_threads: torch threads of the model's predictions (``None``: torch's setting). One by
             default: between matching calls, with the cores busy, more threads wait for each other
             (``bench/guided.py`` measures it).
+        check: the per-pair decision between the guided and the plain result of the ``model`` mode
+            (:func:`oetr.guidance_check.checked_match`); ``None``: always the crops, falling back only on
+            the rules of :func:`oetr.guided.match_pair` (as ``gt`` and ``matches`` are matched).
     """
 
     long_side: int | None = 640
@@ -35,6 +39,7 @@ class EvaluationSettings:
     min_box_side: float = 8.0
     box_margin: float = 0.1
     model_threads: int | None = 1
+    check: GuidanceCheck | None = GuidanceCheck()
 
     def __post_init__(self):
         unknown = [e for e in self.estimators if e not in ESTIMATORS]
@@ -59,12 +64,18 @@ class EvaluationSettings:
         """Every threshold the estimators run at: the main one and the sweep, ascending."""
         return sorted({self.ransac_threshold, *self.threshold_sweep})
 
+    def check_of(self, mode: str) -> GuidanceCheck | None:
+        """The guidance check ``mode`` is matched with (``model`` only)."""
+        return self.check if mode == MODEL else None
+
     def matching(self, mode: str) -> dict:
         """The settings that shape ``mode``'s matches (part of their cache identity)."""
         margin = 0.0 if mode == GT else self.box_margin
+        check = self.check_of(mode)
         return {
             "long_side": self.long_side,
             "min_matches": self.min_matches,
             "min_box_side": self.min_box_side,
             "box_margin": margin,
+            **({"check": asdict(check)} if check is not None else {}),
         }

@@ -3,8 +3,10 @@
 The overlap modes (:mod:`oetr.overlap_modes`) run side by side over the same pairs (a pair that
 cannot run in one mode is skipped in all of them). Each pair is matched once per mode with
 :func:`oetr.guided.match_pair` (plain matching resizes each image to ``long_side``; guided matching
-crops and rescales, falling back to plain matching for degenerate boxes or too few matches), the
-matches optionally cached (:mod:`oetr.match_cache`), and then measured with every pose estimator of
+crops and rescales, falling back to plain matching for degenerate boxes or too few matches), or, in the
+``model`` mode, with the per-pair decision between guided and plain matching of
+:func:`oetr.guidance_check.checked_match` (:attr:`EvaluationSettings.check`), the matches optionally
+cached (:mod:`oetr.match_cache`), and then measured with every pose estimator of
 :attr:`EvaluationSettings.estimators` (:mod:`oetr.estimators`) at every threshold of the sweep.
 
 Thresholds are given in pixels at the plain matching resolution, the field's protocol (e.g. 1 px at
@@ -48,6 +50,7 @@ from oetr.eval_report import (
     sweep_summary,
 )
 from oetr.eval_settings import EvaluationSettings
+from oetr.guidance_check import checked_match
 from oetr.guided import PairMatches, Window, match_pair
 from oetr.match_cache import CachedMatches, MatchCache, entry_identity, image_digest, matcher_settings, model_digest
 from oetr.matchers import Matcher
@@ -98,8 +101,21 @@ class PairOutcome:
 
 def _match_mode(pair: Pair, mode: str, matcher: Matcher, settings: EvaluationSettings, sources: OverlapSources):
     start = time.perf_counter()
-    box0, box1 = overlap_boxes(mode, pair, sources, settings.model_threads)
-    matched = match_pair(matcher, pair.image0, pair.image1, box0, box1, **settings.matching(mode))
+    check = settings.check_of(mode)
+    if check is None:
+        box0, box1 = overlap_boxes(mode, pair, sources, settings.model_threads)
+        matched = match_pair(matcher, pair.image0, pair.image1, box0, box1, **settings.matching(mode))
+    else:
+        matched, (box0, box1) = checked_match(
+            matcher,
+            pair.image0,
+            pair.image1,
+            lambda: overlap_boxes(mode, pair, sources, settings.model_threads),
+            check,
+            long_side=settings.long_side,
+            min_box_side=settings.min_box_side,
+            box_margin=settings.box_margin,
+        )
     return CachedMatches(box0, box1, matched, time.perf_counter() - start)
 
 

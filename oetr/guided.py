@@ -27,7 +27,9 @@ Ground-truth boxes need none.
 
 Fallback: boxes that are missing, not finite, outside the image or thinner than ``min_box_side``
 pixels give the plain result instead; so does a guided match with fewer than ``min_matches``
-matches, when plain matching finds more. :attr:`PairMatches.path` records which happened.
+matches, when plain matching finds more. :attr:`PairMatches.path` records which happened. These
+rules only catch guidance that finds (almost) nothing; :func:`oetr.guidance_check.checked_match`
+decides per pair whether guidance verifiably beats plain matching, which is what the commands use.
 """
 
 from __future__ import annotations
@@ -98,13 +100,20 @@ class PairMatches:
 
     Attributes:
         matches: keypoints and matches, keypoints in the original images' pixels.
-        path: ``"plain"`` (no boxes), ``"guided"``, ``"fallback-degenerate-box"`` or ``"fallback-few-matches"``.
+        path: ``"plain"`` (no boxes), ``"guided"``, ``"fallback-degenerate-box"`` or ``"fallback-few-matches"``;
+            with a guidance check also those of :data:`oetr.guidance_check.CHECKED_PATHS`.
         windows: what the matcher saw of each image (its crop and resize).
+        reason: why that path was taken, in words (with the counts it was decided on).
+        verified: with a guidance check, what it found in each result it computed (``"plain"``, and
+            ``"guided"`` when the crops were matched): ``{"inliers": n, "cells": n}``
+            (:class:`oetr.guidance_check.Verified`); ``None`` without a check.
     """
 
     matches: Matches
     path: str
     windows: tuple[Window, Window]
+    reason: str = ""
+    verified: dict[str, dict[str, int]] | None = None
 
 
 def resize_ratio(width: int, height: int, long_side: int | None) -> float:
@@ -205,14 +214,16 @@ def match_pair(
     size0, size1 = (image0.shape[1], image0.shape[0]), (image1.shape[1], image1.shape[0])
     plain = (Window.whole(*size0, long_side), Window.whole(*size1, long_side))
     if box0 is None and box1 is None:
-        return PairMatches(match_windows(matcher, image0, image1, plain), PLAIN, plain)
+        return PairMatches(match_windows(matcher, image0, image1, plain), PLAIN, plain, "no boxes")
     box0, box1 = widen_box(box0, box_margin, *size0), widen_box(box1, box_margin, *size1)
     guided = plan_windows(size0, size1, box0, box1, long_side, min_box_side)
     if guided is None:
-        return PairMatches(match_windows(matcher, image0, image1, plain), FALLBACK_DEGENERATE, plain)
+        plain_matches = match_windows(matcher, image0, image1, plain)
+        return PairMatches(plain_matches, FALLBACK_DEGENERATE, plain, "missing or degenerate box")
     matches = match_windows(matcher, image0, image1, guided)
     if len(matches) < min_matches:
         plain_matches = match_windows(matcher, image0, image1, plain)
         if len(plain_matches) > len(matches):
-            return PairMatches(plain_matches, FALLBACK_FEW_MATCHES, plain)
-    return PairMatches(matches, GUIDED, guided)
+            reason = f"guided {len(matches)} matches (< {min_matches}), plain {len(plain_matches)}"
+            return PairMatches(plain_matches, FALLBACK_FEW_MATCHES, plain, reason)
+    return PairMatches(matches, GUIDED, guided, "boxes given")

@@ -2,7 +2,9 @@
 
 For each pair in file order: decode both images, estimate their overlap boxes (``none``, ``model``
 or ``matches``, :func:`oetr.overlap_modes.image_boxes`), match them
-(:func:`oetr.guided.match_pair`: the crops, or the whole images on a fallback) and pool the matched
+(:func:`oetr.guided.match_pair`: the crops, or the whole images on a fallback; with ``model``, the
+per-pair decision of :func:`oetr.guidance_check.checked_match`, which keeps the crops' result only where
+it has more verified inliers than plain matching) and pool the matched
 keypoints into one keypoint set per image (:mod:`oetr.keypoint_pool`). At the end, write
 ``features.h5`` and ``matches.h5`` (:mod:`oetr.hloc_io`) and ``summary.json`` into the output folder.
 
@@ -22,7 +24,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from oetr.guided import FALLBACK_DEGENERATE, FALLBACK_FEW_MATCHES, GUIDED, PLAIN, match_pair
+from oetr.guidance_check import CHECKED_PATHS, GuidanceCheck, checked_match
+from oetr.guided import FALLBACK_FEW_MATCHES, PLAIN, match_pair
 from oetr.hloc_io import PairIndices, write_features, write_matches
 from oetr.hloc_pairs import PairsFile
 from oetr.image_io import MAX_PIXELS, check_pixels, decode_image, header_size
@@ -32,6 +35,7 @@ from oetr.overlap_modes import MATCHES, MODEL, NONE, OverlapSources, image_boxes
 
 MATCH_MODES = (NONE, MODEL, MATCHES)  # overlap modes that need no ground truth
 FEATURES, MATCHES_FILE, SUMMARY = "features.h5", "matches.h5", "summary.json"
+ALL_PATHS = (PLAIN, FALLBACK_FEW_MATCHES, *CHECKED_PATHS)  # guided, plain and every fallback, in summary order
 IMAGE_CACHE = 8  # decoded images kept between pairs (sequential pairs reuse their neighbours)
 
 
@@ -50,6 +54,9 @@ class MatchSettings:
         merge_radius: keypoints of one image within this many pixels are one (:mod:`oetr.keypoint_pool`).
         model_threads: torch threads of the model's predictions.
         max_pixels: images of more pixels are refused (read from their header first).
+        check: with ``overlap="model"``, the per-pair decision between the guided and the plain result
+            (:func:`oetr.guidance_check.checked_match`); ``None``: always the crops, falling back only on
+            the rules of :func:`oetr.guided.match_pair` (as ``matches`` is matched).
     """
 
     overlap: str = NONE
@@ -60,6 +67,12 @@ class MatchSettings:
     merge_radius: float = MERGE_RADIUS
     model_threads: int | None = 1
     max_pixels: int = MAX_PIXELS
+    check: GuidanceCheck | None = GuidanceCheck()
+
+    @property
+    def checked(self) -> bool:
+        """Whether pairs are matched with the guidance check."""
+        return self.overlap == MODEL and self.check is not None
 
     def __post_init__(self):
         if self.overlap not in MATCH_MODES:
@@ -200,21 +213,38 @@ def match_pairs(
     for pair in tqdm(pairs.pairs, desc="pairs", unit="pair", disable=not progress, smoothing=0.1):
         pair_start = time.perf_counter()
         image0, image1 = images(pair.name0, pair.line), images(pair.name1, pair.line)
-        try:
-            box0, box1 = image_boxes(settings.overlap, image0, image1, sources, settings.model_threads)
-        except ValueError as e:  # e.g. an image the model cannot take
-            raise ValueError(f"{pairs.path}:{pair.line}: {pair.name0} {pair.name1}: {e}") from e
-        result = match_pair(
-            matcher,
-            image0,
-            image1,
-            box0,
-            box1,
-            long_side=settings.pair_long_side(image0.shape, image1.shape),
-            min_matches=settings.min_matches,
-            min_box_side=settings.min_box_side,
-            box_margin=margin,
-        )
+
+        def boxes(image0=image0, image1=image1, pair=pair):
+            try:
+                return image_boxes(settings.overlap, image0, image1, sources, settings.model_threads)
+            except ValueError as e:  # e.g. an image the model cannot take
+                raise ValueError(f"{pairs.path}:{pair.line}: {pair.name0} {pair.name1}: {e}") from e
+
+        long_side = settings.pair_long_side(image0.shape, image1.shape)
+        if settings.checked:
+            result, (box0, box1) = checked_match(
+                matcher,
+                image0,
+                image1,
+                boxes,
+                settings.check,
+                long_side=long_side,
+                min_box_side=settings.min_box_side,
+                box_margin=margin,
+            )
+        else:
+            box0, box1 = boxes()
+            result = match_pair(
+                matcher,
+                image0,
+                image1,
+                box0,
+                box1,
+                long_side=long_side,
+                min_matches=settings.min_matches,
+                min_box_side=settings.min_box_side,
+                box_margin=margin,
+            )
         pixel_sizes = tuple(float(np.mean(1 / w.scale)) for w in result.windows)
         matched = pool.add_pair(pair.name0, pair.name1, result.matches, pixel_sizes)
         pooled.append(PairIndices(pair.name0, pair.name1, matched.matches, matched.scores))
@@ -224,6 +254,8 @@ def match_pairs(
                 "name0": pair.name0,
                 "name1": pair.name1,
                 "path": result.path,
+                "reason": result.reason,
+                "verified": result.verified,
                 "matches": len(matched.matches),
                 "duplicates": matched.duplicates,
                 "conflicts": matched.conflicts,
@@ -245,7 +277,7 @@ def match_pairs(
         "settings": {**asdict(settings), **(info or {})},
         "pairs": len(per_pair),
         "duplicate_lines": pairs.duplicates,
-        "paths": {path: paths.get(path, 0) for path in (GUIDED, PLAIN, FALLBACK_DEGENERATE, FALLBACK_FEW_MATCHES)},
+        "paths": {path: paths.get(path, 0) for path in ALL_PATHS},
         "matches": {
             **_stats([p["matches"] for p in per_pair]),
             "duplicates": sum(p["duplicates"] for p in per_pair),
@@ -262,12 +294,10 @@ def match_pairs(
 def summary_text(summary: dict) -> str:
     """A few lines for the terminal."""
     paths, m, k = summary["paths"], summary["matches"], summary["keypoints"]
-    fallbacks = paths[FALLBACK_DEGENERATE] + paths[FALLBACK_FEW_MATCHES]
+    taken = ", ".join(f"{path} {n}" for path, n in paths.items() if n)
     lines = [
         f"matched {summary['pairs']} pairs in {summary['seconds']['total']:.1f} s "
-        f"({summary['seconds']['per_pair']:.2f} s a pair): guided {paths[GUIDED]}, plain {paths[PLAIN]}, "
-        f"fallback {fallbacks} (degenerate box {paths[FALLBACK_DEGENERATE]}, "
-        f"few matches {paths[FALLBACK_FEW_MATCHES]})",
+        f"({summary['seconds']['per_pair']:.2f} s a pair): {taken or 'no pairs'}",
         f"matches per pair: mean {m['mean']:g}, median {m['median']:g}, min {m['min']}, max {m['max']} "
         f"({m['total']} in all; after merging keypoints, {m['duplicates']} duplicates and "
         f"{m['conflicts']} conflicting matches dropped)",

@@ -3,7 +3,8 @@ adding a mode or changing the pose estimator does not match again (glue-factory'
 split: matching writes predictions once, the metrics are recomputed from them).
 
 An entry is one ``.npz`` file (no pickles) ``<folder>/<mode>/<pair key>-<digest>.npz`` holding the
-keypoints, matches and scores (original pixels), the matching path, the two windows the matcher saw,
+keypoints, matches and scores (original pixels), the matching path (with its reason and what a guidance
+check verified), the two windows the matcher saw,
 the guiding boxes and the seconds the boxes and matching took. ``digest`` is the SHA-256 of the entry's
 *identity*, a JSON object of everything the matches depend on (:func:`entry_identity`): the pair (its
 key and a digest of both images' pixels), the mode, the matcher's settings
@@ -131,6 +132,8 @@ class MatchCache:
             "matches": m.matches,
             "scores": m.scores,
             "path": np.array(entry.matched.path),
+            "reason": np.array(entry.matched.reason),
+            "verified": np.array(json.dumps(entry.matched.verified)),
             "windows": np.array(windows, np.int64),
             "box0": _boxes(entry.box0),
             "box1": _boxes(entry.box1),
@@ -150,8 +153,8 @@ def _read(path: Path, identity: str) -> CachedMatches | None:
             matches = Matches(data["kpts0"], data["kpts1"], data["matches"], data["scores"])
             windows = tuple(Window(*(int(v) for v in w)) for w in data["windows"])
             boxes = [data[k] if data[k].size else None for k in ("box0", "box1")]
-            return CachedMatches(
-                boxes[0], boxes[1], PairMatches(matches, str(data["path"]), windows), float(data["seconds"])
-            )
+            verified = json.loads(str(data["verified"]))
+            matched = PairMatches(matches, str(data["path"]), windows, str(data["reason"]), verified)
+            return CachedMatches(boxes[0], boxes[1], matched, float(data["seconds"]))
     except (OSError, KeyError, ValueError):  # absent, truncated or from another layout: recompute
         return None

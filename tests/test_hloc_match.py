@@ -102,7 +102,15 @@ def test_match_guided_by_the_shipped_model(images, tmp_path):
     assert main(args) == 0  # --overlap model with the shipped network is the default
     summary = json.loads((out / "summary.json").read_text())
     assert summary["settings"]["checkpoint"] == "shipped lite"
-    assert summary["per_pair"][0]["boxes"][0] is not None and summary["matches"]["total"] >= 20
+    # Checked guidance (the default): plain matching verifies enough inliers, so no boxes are needed.
+    pair = summary["per_pair"][0]
+    assert pair["path"] == "kept-plain-enough" and pair["boxes"] == [None, None]
+    assert pair["verified"]["plain"]["inliers"] >= 100 and "verified inliers" in pair["reason"]
+    assert main([*args, "--plain-enough", "0"]) == 0  # always compare both
+    summary = json.loads((out / "summary.json").read_text())
+    pair = summary["per_pair"][0]
+    assert pair["boxes"][0] is not None and summary["matches"]["total"] >= 20
+    assert pair["path"] in ("guided", "fallback-fewer-inliers", "fallback-boxes-cover-images"), pair
 
 
 def test_comments_blank_lines_and_repeated_pairs(images, tmp_path):
