@@ -60,6 +60,7 @@ from oetr.overlap_modes import (
     MATCHES,
     MODEL,
     MODEL_INPUT,
+    NONE,
     ModelInputError,
     OverlapSources,
     check_modes,
@@ -99,8 +100,17 @@ class PairOutcome:
     modes: dict[str, ModeOutcome]
 
 
-def _match_mode(pair: Pair, mode: str, matcher: Matcher, settings: EvaluationSettings, sources: OverlapSources):
-    start = time.perf_counter()
+def _match_mode(
+    pair: Pair,
+    mode: str,
+    matcher: Matcher,
+    settings: EvaluationSettings,
+    sources: OverlapSources,
+    plain: CachedMatches | None = None,
+) -> CachedMatches:
+    """Boxes and matches of ``pair`` in ``mode``; a checked mode starts from ``plain`` (the ``none``
+    mode's entry) when given, its seconds counted in."""
+    start = time.perf_counter() - (plain.seconds if plain is not None else 0.0)
     check = settings.check_of(mode)
     if check is None:
         box0, box1 = overlap_boxes(mode, pair, sources, settings.model_threads)
@@ -115,6 +125,7 @@ def _match_mode(pair: Pair, mode: str, matcher: Matcher, settings: EvaluationSet
             long_side=settings.long_side,
             min_box_side=settings.min_box_side,
             box_margin=settings.box_margin,
+            plain=None if plain is None else plain.matched.matches,
         )
     return CachedMatches(box0, box1, matched, time.perf_counter() - start)
 
@@ -135,7 +146,7 @@ def evaluate_pair_modes(
     thresholds = {t: normalized_threshold(t, pair.K0, pair.K1, plain0.scale, plain1.scale) for t in settings.thresholds}
     estimators = {name: make_estimator(name) for name in settings.estimators}
     images = image_digest(pair.image0, pair.image1) if cache is not None else None
-    outcomes = {}
+    outcomes, plain_entry = {}, None  # the none mode's entry, where a checked mode starts from
     for mode in modes:
         entry, identity = None, None
         if cache is not None:
@@ -145,9 +156,12 @@ def evaluate_pair_modes(
             entry = cache.load(identity)
         cached = entry is not None
         if entry is None:
-            entry = _match_mode(pair, mode, matcher, settings, sources)
+            plain = plain_entry if settings.check_of(mode) is not None else None
+            entry = _match_mode(pair, mode, matcher, settings, sources, plain)
             if cache is not None:
                 cache.store(identity, entry)
+        if mode == NONE:
+            plain_entry = entry
         m = entry.matched.matches
         poses = {
             name: {

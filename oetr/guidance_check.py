@@ -122,6 +122,7 @@ def checked_match(
     long_side: int | None = None,
     min_box_side: float = 8.0,
     box_margin: float = 0.0,
+    plain: Matches | None = None,
 ) -> tuple[PairMatches, Boxes]:
     """Match two RGB uint8 images ``(H, W, 3)`` plain or guided, whichever :class:`GuidanceCheck`
     verifies better (the module docstring's steps).
@@ -130,13 +131,16 @@ def checked_match(
         estimate_boxes: returns the ``(4,)`` xyxy overlap boxes (image pixels); called only when plain
             matching is not enough (step 2). What it raises propagates.
         long_side, min_box_side, box_margin: as for :func:`oetr.guided.match_pair`.
+        plain: the plain result of these images at ``long_side``, when the caller has it already
+            (``oetr evaluate`` with the ``none`` mode): it is not matched again.
     Returns:
         The chosen result (its ``path``, ``reason`` and ``inliers`` say which and why) and the boxes
         (``None, None`` when they were not needed).
     """
     size0, size1 = (image0.shape[1], image0.shape[0]), (image1.shape[1], image1.shape[0])
     plain_windows = (Window.whole(*size0, long_side), Window.whole(*size1, long_side))
-    plain = match_windows(matcher, image0, image1, plain_windows)
+    if plain is None:
+        plain = match_windows(matcher, image0, image1, plain_windows)
     verified = {"plain": check.verify(plain, plain_windows)}
 
     def result(path: str, reason: str, matches: Matches = plain, windows=plain_windows) -> PairMatches:

@@ -25,6 +25,7 @@ from oetr.eval_inputs import (
 )
 from oetr.eval_report import sweep_summary
 from oetr.evaluate import EvaluationSettings, evaluate_pair_modes, evaluate_pairs, run_evaluation
+from oetr.guidance_check import GuidanceCheck
 from oetr.guided import Window
 from oetr.match_cache import MatchCache
 from oetr.matchers import Matches, make_matcher
@@ -343,6 +344,27 @@ def test_adding_a_mode_matches_that_mode_only(build, tmp_path):
     other = _CountingSIFT(max_keypoints=256)
     report, _ = _run(build, tmp_path / "c", other, ["none"], MatchCache(tmp_path / "cache"))
     assert other.calls == 4 and report["cache"]["misses"] == 4
+
+
+class _LeftHalves:
+    """A stand-in network whose boxes are the left half of each image."""
+
+    def predict(self, image0, image1, color="rgb", threads=None):
+        return {f"box{k}": np.array([0.0, 0, im.shape[1] / 2, im.shape[0]]) for k, im in enumerate((image0, image1))}
+
+
+def test_a_checked_mode_starts_from_the_plain_result_of_the_none_mode(build, tmp_path):
+    matcher = _CountingSIFT()
+    settings = EvaluationSettings(long_side=256, check=GuidanceCheck(plain_enough=0))
+    pair_input = open_shards(build, "val")
+    run_evaluation(pair_input, matcher, ["none", "model"], tmp_path, settings, model=_LeftHalves(), progress=False)
+    lines = [json.loads(line) for line in (tmp_path / "pairs.jsonl").read_text().splitlines()]
+    assert matcher.calls == 8  # 4 pairs: plain once (none), the halves once (model); plain is not matched again
+    for plain, checked in zip(lines[::2], lines[1::2], strict=True):
+        assert checked["path"] in ("guided", "fallback-fewer-inliers") and "grid cells" in checked["reason"]
+        assert set(checked["verified"]) == {"plain", "guided"} and checked["seconds"] > plain["seconds"]
+        if checked["path"] == "fallback-fewer-inliers":  # the none mode's result itself
+            assert checked["num_matches"] == plain["num_matches"] and checked["windows"] == plain["windows"]
 
 
 def test_overwrite_matches_again_and_a_broken_entry_is_recomputed(build, tmp_path):

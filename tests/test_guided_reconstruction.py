@@ -19,11 +19,15 @@ VIEWS = 8
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
-    """One synthetic scene of eight views at 960 px, cameras 6 to 10 units from the scene's focus (at
-    smaller sizes its procedural textures give SIFT too few keypoints to chain tracks through guided
-    crops): its image folder and ``{name: (Camera, cam_from_world)}``."""
+    """One synthetic scene of eight views at 960 px, cameras 8 to 12 units from the scene's focus, no
+    exposure change: its image folder and ``{name: (Camera, cam_from_world)}``. The scene is at the edge
+    of what SIFT chains into tracks (at smaller sizes its procedural textures give too few keypoints;
+    cameras 6 to 10 units away with exposure changes registered 2 of 8 images on an AVX2 machine, with
+    plain matching too, whatever the OpenCV, pycolmap, open3d, numpy or Pillow version)."""
     root = tmp_path_factory.mktemp("render")
-    config = SynthConfig(scenes=1, views=VIEWS, long_side=960, seed=2, distance=(6.0, 10.0), supersample=1)
+    config = SynthConfig(
+        scenes=1, views=VIEWS, long_side=960, seed=2, distance=(8.0, 12.0), supersample=1, photometric=0.0
+    )
     write_synthetic(root, config, progress=False)
     scene = open_source("synthetic", root).load_scene("synth000")
     images = scene.views[0].image_path.parent
