@@ -153,8 +153,10 @@ def _read(path: Path, identity: str) -> CachedMatches | None:
             matches = Matches(data["kpts0"], data["kpts1"], data["matches"], data["scores"])
             windows = tuple(Window(*(int(v) for v in w)) for w in data["windows"])
             boxes = [data[k] if data[k].size else None for k in ("box0", "box1")]
-            verified = json.loads(str(data["verified"]))
-            matched = PairMatches(matches, str(data["path"]), windows, str(data["reason"]), verified)
+            # Entries written before the guidance check have neither field (and no check in their identity).
+            reason = str(data["reason"]) if "reason" in data else ""
+            verified = json.loads(str(data["verified"])) if "verified" in data else None
+            matched = PairMatches(matches, str(data["path"]), windows, reason, verified)
             return CachedMatches(boxes[0], boxes[1], matched, float(data["seconds"]))
     except (OSError, KeyError, ValueError):  # absent, truncated or from another layout: recompute
         return None
