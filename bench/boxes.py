@@ -14,6 +14,9 @@ Estimators: the whole image, the ``matches`` baseline (:mod:`oetr.matches_overla
 * ``homography``: pairs warped from the held-out BSDS500 photos (:mod:`datagen.synth.photos`, never
   used for training) with zooms up to 3 (the photos' resolution allows no more without blur),
   rotations up to 30 degrees and perspective, exact homographies;
+* ``extreme``: pairs of the same held-out photos where one view lies wholly inside the other (zoom 3-10,
+  strong perspective, roll up to 45 degrees), the zoomed view seen in turn unchanged, at night, as a
+  thermal-like single-channel image or with low texture (the failure cases of the issue on guidance);
 * ``heldout-synthetic``: the val pairs of a build of the ``photos-heldout`` pipeline, when given.
 
 Boxes are compared by IoU (``oetr.boxes``), both images of every pair. ``report.json`` and
@@ -175,6 +178,60 @@ def homography_pairs(folder: Path, count: int, seed: int = 0, max_zoom: float = 
     return pairs
 
 
+APPEARANCES = ("same", "night", "thermal", "low-texture")
+
+
+def changed_appearance(image: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
+    """``image`` (RGB uint8) as another sensor or time would see it: ``night`` (dark, gamma 2.2, noise),
+    ``thermal`` (inverted grey, blurred: a single-channel sensor), ``low-texture`` (blurred, half the
+    contrast) or ``same``."""
+    x = image.astype(np.float32) / 255
+    if kind == "night":
+        x = x**2.2 * 0.35 + rng.normal(0, 0.03, x.shape).astype(np.float32)
+    elif kind == "thermal":
+        grey = cv2.GaussianBlur(1 - cv2.cvtColor(x, cv2.COLOR_RGB2GRAY), (0, 0), 2.0)
+        x = np.repeat(grey[..., None], 3, axis=2)
+    elif kind == "low-texture":
+        x = cv2.GaussianBlur(x, (0, 0), 3.0) * 0.5 + 0.25
+    return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def extreme_pairs(folder: Path, count: int, seed: int = 1) -> list[dict]:
+    """``count`` pairs of views of held-out photos (enlarged 3x) where one view lies wholly inside the
+    other: zoom 3-10, perspective up to 0.9 on either axis, roll up to 45 degrees, and the zoomed view's
+    appearance changed in turn by each of :data:`APPEARANCES` (keys end with it). Its true box is the
+    whole image; the other's covers 1-11 % of it."""
+    if not folder.is_dir():
+        return []
+    photos = photo_files(folder, "heldout")
+    rng = np.random.default_rng(seed)
+    pairs = []
+    while len(pairs) < count:
+        path = photos[int(rng.integers(len(photos)))]
+        photo = cv2.resize(read_rgb(path), None, fx=3, fy=3, interpolation=cv2.INTER_CUBIC)
+        photo_size = photo.shape[1::-1]
+        size = (320, 240) if rng.random() < 0.5 else (240, 320)
+        wide = view_homography(photo_size, size, 1.05, np.array(photo_size) / 2, 0.0, (0, 0))
+        zoom = 1.05 * float(np.exp(rng.uniform(np.log(3), np.log(10))))
+        p = wide @ np.array([rng.uniform(0.25, 0.75) * size[0], rng.uniform(0.25, 0.75) * size[1], 1])
+        tilt = rng.choice([-1, 1], 2) * rng.uniform(0.3, 0.9, 2) * (rng.random(2) < 0.6)
+        close = view_homography(photo_size, size, zoom, p[:2] / p[2], np.radians(rng.uniform(-45, 45)), tilt)
+        if not (inside_photo(wide, size, photo_size) and inside_photo(close, size, photo_size)):
+            continue
+        kind = APPEARANCES[len(pairs) % len(APPEARANCES)]
+        views = [
+            (wide, warp_view(photo, wide, size)),
+            (close, changed_appearance(warp_view(photo, close, size), kind, rng)),
+        ]
+        (Ha, image0), (Hb, image1) = views if rng.random() < 0.5 else views[::-1]
+        box0, box1 = homography_boxes(np.linalg.inv(Hb) @ Ha, size, size)
+        if box0 is None or box1 is None:
+            continue
+        pairs.append({"key": f"{path.stem}-{len(pairs)}-{kind}", "image0": image0, "image1": image1,
+                      "gt0": box0, "gt1": box1})  # fmt: skip
+    return pairs
+
+
 def shard_pairs(build: Path, count: int) -> list[dict]:
     if not (build / "manifest.json").is_file():
         return []
@@ -230,6 +287,7 @@ def main() -> None:
     parser.add_argument("--heldout-shards", type=Path, default=Path("data/shards/photos-heldout"))
     parser.add_argument("--synthetic-pairs", type=int, default=150, help="held-out synthetic pairs (spread)")
     parser.add_argument("--homography-pairs", type=int, default=60)
+    parser.add_argument("--extreme-pairs", type=int, default=60, help="one view inside the other (zoom 3-10)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--long-side", type=int, help="the networks' inference long side (default: their own)")
     parser.add_argument("--out", type=Path, default=Path("bench_out/boxes"))
@@ -248,6 +306,7 @@ def main() -> None:
         "megadepth": megadepth_pairs(SHARED_DATA / "megadepth_sample"),
         "7scenes": seven_scenes_pairs(SHARED_DATA / "7scenes_stairs"),
         "homography": homography_pairs(SHARED_DATA / "photos_bsds500", args.homography_pairs),
+        "extreme": extreme_pairs(SHARED_DATA / "photos_bsds500", args.extreme_pairs),
         "heldout-synthetic": shard_pairs(args.heldout_shards, args.synthetic_pairs),
     }
     report = {"estimators": list(estimators), "sets": {}}

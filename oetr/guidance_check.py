@@ -14,13 +14,18 @@ homography for a planar scene). So :func:`checked_match` decides per pair, plain
 2. Otherwise estimate the boxes. Degenerate boxes keep plain (``fallback-degenerate-box``), and so do
    boxes whose crops would change what the matcher sees by less than :attr:`GuidanceCheck.min_change`
    (``fallback-boxes-cover-images``: matching them would repeat plain matching).
-3. Match the crops (guided) and keep them only with more than :attr:`GuidanceCheck.min_gain` times
-   plain's verified inliers (``guided``); else keep plain (``fallback-fewer-inliers``).
+3. Match the crops (guided) and keep them only where their verified inliers cover more than
+   :attr:`GuidanceCheck.min_gain` times the grid cells plain's cover (``guided``); else keep plain
+   (``fallback-plain-verified-better``). Coverage, not count: crops enlarged to the matching
+   resolution find more inliers in less of the scene, and a box that cuts the overlap in half can
+   verify as many inliers as the whole images, in half the cells.
 
 Both results are verified in the same units, pixels at the plain matching resolution, so the counts
 compare the same thing. :attr:`oetr.guided.PairMatches.reason` says in words why a path was taken,
-with the counts; :attr:`~oetr.guided.PairMatches.inliers` holds them. The thresholds were chosen on
-the real development sets of ``../shared/data`` (``bench/real_sets.py``; see the model card).
+with the counts; :attr:`~oetr.guided.PairMatches.verified` holds them. The thresholds were chosen on
+the real development sets of ``../shared/data`` (``bench/real_sets.py``; see the model card): with
+``plain_enough`` 100 no set lost more than 0.2 pose AUC@10 to plain matching, where the crops on every
+pair lost up to 5.3, and only the pairs that plain matching cannot solve pay for the network.
 """
 
 from __future__ import annotations
@@ -44,8 +49,8 @@ from oetr.two_view import verified_inliers
 
 KEPT_PLAIN_ENOUGH = "kept-plain-enough"
 FALLBACK_COVER = "fallback-boxes-cover-images"
-FALLBACK_FEWER_INLIERS = "fallback-fewer-inliers"
-CHECKED_PATHS = (GUIDED, KEPT_PLAIN_ENOUGH, FALLBACK_DEGENERATE, FALLBACK_COVER, FALLBACK_FEWER_INLIERS)
+FALLBACK_PLAIN_BETTER = "fallback-plain-verified-better"
+CHECKED_PATHS = (GUIDED, KEPT_PLAIN_ENOUGH, FALLBACK_DEGENERATE, FALLBACK_COVER, FALLBACK_PLAIN_BETTER)
 
 Boxes = tuple[np.ndarray | None, np.ndarray | None]
 
@@ -134,7 +139,7 @@ def checked_match(
         plain: the plain result of these images at ``long_side``, when the caller has it already
             (``oetr evaluate`` with the ``none`` mode): it is not matched again.
     Returns:
-        The chosen result (its ``path``, ``reason`` and ``inliers`` say which and why) and the boxes
+        The chosen result (its ``path``, ``reason`` and ``verified`` say which and why) and the boxes
         (``None, None`` when they were not needed).
     """
     size0, size1 = (image0.shape[1], image0.shape[0]), (image1.shape[1], image1.shape[0])
@@ -164,4 +169,4 @@ def checked_match(
     counts = f"guided {g.inliers} vs plain {p.inliers} verified inliers in {g.cells} vs {p.cells} grid cells"
     if g.cells > check.min_gain * p.cells:
         return result(GUIDED, counts, guided, guided_windows), boxes
-    return result(FALLBACK_FEWER_INLIERS, counts), boxes
+    return result(FALLBACK_PLAIN_BETTER, counts), boxes

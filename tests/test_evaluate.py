@@ -361,9 +361,9 @@ def test_a_checked_mode_starts_from_the_plain_result_of_the_none_mode(build, tmp
     lines = [json.loads(line) for line in (tmp_path / "pairs.jsonl").read_text().splitlines()]
     assert matcher.calls == 8  # 4 pairs: plain once (none), the halves once (model); plain is not matched again
     for plain, checked in zip(lines[::2], lines[1::2], strict=True):
-        assert checked["path"] in ("guided", "fallback-fewer-inliers") and "grid cells" in checked["reason"]
+        assert checked["path"] in ("guided", "fallback-plain-verified-better") and "grid cells" in checked["reason"]
         assert set(checked["verified"]) == {"plain", "guided"} and checked["seconds"] > plain["seconds"]
-        if checked["path"] == "fallback-fewer-inliers":  # the none mode's result itself
+        if checked["path"] == "fallback-plain-verified-better":  # the none mode's result itself
             assert checked["num_matches"] == plain["num_matches"] and checked["windows"] == plain["windows"]
 
 

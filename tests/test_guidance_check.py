@@ -11,7 +11,7 @@ from matching_pairs import texture
 
 from oetr.guidance_check import (
     FALLBACK_COVER,
-    FALLBACK_FEWER_INLIERS,
+    FALLBACK_PLAIN_BETTER,
     KEPT_PLAIN_ENOUGH,
     GuidanceCheck,
     Verified,
@@ -93,7 +93,7 @@ def test_guidance_is_not_taken_for_a_box_that_cuts_the_overlap_in_half(shifted_p
     assert result.verified["plain"]["inliers"] >= 100 and "guided" not in result.verified
     # Compared (plain_enough 0): the halves verify fewer cells, so the plain result is kept.
     result, _ = checked_match(sift, image0, image1, lambda: half, GuidanceCheck(plain_enough=0))
-    assert result.path == FALLBACK_FEWER_INLIERS, result.reason
+    assert result.path == FALLBACK_PLAIN_BETTER, result.reason
     g, p = result.verified["guided"], result.verified["plain"]
     assert g["cells"] < 0.75 * p["cells"]
     assert result.windows == (Window.whole(480, 360), Window.whole(480, 360))  # the plain result itself

@@ -110,7 +110,7 @@ def test_match_guided_by_the_shipped_model(images, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     pair = summary["per_pair"][0]
     assert pair["boxes"][0] is not None and summary["matches"]["total"] >= 20
-    assert pair["path"] in ("guided", "fallback-fewer-inliers", "fallback-boxes-cover-images"), pair
+    assert pair["path"] in ("guided", "fallback-plain-verified-better", "fallback-boxes-cover-images"), pair
 
 
 def test_comments_blank_lines_and_repeated_pairs(images, tmp_path):
