@@ -96,8 +96,8 @@ def add_overlap_options(p: argparse.ArgumentParser, default_box_margin: float) -
         choices=GUIDANCE,
         default=CHECKED,
         help="--overlap model: 'checked' (default) matches the whole images first and keeps them when they have "
-        "--plain-enough verified inliers, else also the crops, keeping whichever has more verified inliers "
-        "(oetr/guidance_check.py); 'always' matches the crops every time",
+        "--plain-enough verified inliers, else also the crops, keeping whichever result's verified inliers cover "
+        "more of the images (oetr/guidance_check.py); 'always' matches the crops every time",
     )
     p.add_argument(
         "--plain-enough",
