@@ -19,8 +19,9 @@ Estimators: the whole image, the ``matches`` baseline (:mod:`oetr.matches_overla
   thermal-like single-channel image or with low texture (the failure cases of the issue on guidance);
 * ``heldout-synthetic``: the val pairs of a build of the ``photos-heldout`` pipeline, when given.
 
-Boxes are compared by IoU (``oetr.boxes``), both images of every pair. ``report.json`` and
-``report.md`` go to ``--out``.
+Boxes are compared by IoU (``oetr.boxes``), both images of every pair. One script for every set and
+estimator, so that they are always printed side by side; each set is one function that makes its pairs.
+``report.json`` and ``report.md`` go to ``--out``.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import json
 import logging
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -135,15 +137,21 @@ def warp_view(photo: np.ndarray, H: np.ndarray, size) -> np.ndarray:
     return cv2.warpPerspective(photo, to_centre_convention(H), size, flags=flags)
 
 
+def heldout_photos(folder: Path, rng: np.random.Generator) -> Iterator[Path]:
+    """Photos of ``folder``'s held-out split (never used for training), drawn with replacement, endlessly."""
+    photos = photo_files(folder, "heldout")
+    while True:
+        yield photos[int(rng.integers(len(photos)))]
+
+
 def homography_pairs(folder: Path, count: int, seed: int = 0, max_zoom: float = 3.0) -> list[dict]:
     """``count`` pairs of views of held-out photos (see the module docstring)."""
     if not folder.is_dir():
         return []
-    photos = photo_files(folder, "heldout")
     rng = np.random.default_rng(seed)
-    pairs = []
+    photos, pairs = heldout_photos(folder, rng), []
     while len(pairs) < count:
-        path = photos[int(rng.integers(len(photos)))]
+        path = next(photos)
         photo = read_rgb(path)
         photo_size = photo.shape[1::-1]
         views = []
@@ -203,11 +211,10 @@ def extreme_pairs(folder: Path, count: int, seed: int = 1) -> list[dict]:
     whole image; the other's covers 1-11 % of it."""
     if not folder.is_dir():
         return []
-    photos = photo_files(folder, "heldout")
     rng = np.random.default_rng(seed)
-    pairs = []
+    photos, pairs = heldout_photos(folder, rng), []
     while len(pairs) < count:
-        path = photos[int(rng.integers(len(photos)))]
+        path = next(photos)
         photo = cv2.resize(read_rgb(path), None, fx=3, fy=3, interpolation=cv2.INTER_CUBIC)
         photo_size = photo.shape[1::-1]
         size = (320, 240) if rng.random() < 0.5 else (240, 320)

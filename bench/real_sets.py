@@ -33,6 +33,9 @@ from ../shared/data where they are (never copied); what is written goes under ``
   (maupertuis: only the last command, ``--root ../shared/data/maupertuis_colmap``).
 * ``graf``: the Oxford graffiti pair; no intrinsics, so no pose: box IoU only (exact homography).
 
+The script is long because each set needs its own preparation; its one job is the per-set table, and the
+stages share one output layout (``OUT/<set>/``), which is why they stay in one file.
+
 ``evaluate`` runs :func:`oetr.evaluate.run_evaluation` (the engine of ``oetr evaluate``) on each set with
 the overlap modes asked for, the matches cached per set in ``OUT/<set>/cache`` (a re-run matches nothing
 again), each run's own report in ``OUT/<set>/<matcher>-<long side>/``. Printed: the pose AUC@5/10/20 (%,
