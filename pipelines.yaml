@@ -99,3 +99,33 @@ photos-heldout:
     depth_size: 192
     seed: 0
     val_scenes: [synth000, synth001, synth002, synth003, synth004, synth005, synth006, synth007, synth008, synth009, synth010, synth011, synth012, synth013, synth014, synth015, synth016, synth017, synth018, synth019]
+
+# The hard cases the shipped `lite` model is fine-tuned on (after `photos`): zooms up to 14 between
+# views of a planar world (one view wholly inside the other at zoom 3-10), tilts up to 75 degrees, and
+# three views in ten seen at night, by a thermal-like sensor or with low texture (datagen.synth.appearance).
+# Overlaps down to 0.007 keep the 10x zooms (their wide view's overlap is about 1/100).
+#   datagen synth --pipeline photos-hard --workers 2 && datagen build --pipeline photos-hard --workers 2
+photos-hard:
+  source: synthetic
+  root: data/photos-hard
+  out: data/shards/photos-hard
+  synth:
+    scenes: 200
+    views: 10
+    seed: 3
+    long_side: 512
+    textures: ../shared/data/photos_bsds500
+    photo_split: train
+    planar_share: 0.7
+    photometric: 0.35
+    planar_distance: [0.4, 5.6]
+    max_tilt: 75
+    appearance_share: 0.3
+    points_per_view: 300
+  build:
+    pairs_per_scene: 40
+    min_overlap: 0.007
+    max_overlap: 0.95
+    depth_size: 192
+    seed: 0
+    val_scenes: [synth194, synth195, synth196, synth197, synth198, synth199]

@@ -16,7 +16,9 @@ Estimators: the whole image, the ``matches`` baseline (:mod:`oetr.matches_overla
   rotations up to 30 degrees and perspective, exact homographies;
 * ``extreme``: pairs of the same held-out photos where one view lies wholly inside the other (zoom 3-10,
   strong perspective, roll up to 45 degrees), the zoomed view seen in turn unchanged, at night, as a
-  thermal-like single-channel image or with low texture (the failure cases of the issue on guidance);
+  thermal-like single-channel image or with low texture (:mod:`datagen.synth.appearance`, strengths drawn
+  per pair; the failure cases of the issue on guidance). The ``photos-hard`` training pipeline renders the
+  same kinds of change from the training photos: this set is held out by its photos, not by its kind;
 * ``heldout-synthetic``: the val pairs of a build of the ``photos-heldout`` pipeline, when given.
 
 Boxes are compared by IoU (``oetr.boxes``), both images of every pair. One script for every set and
@@ -39,6 +41,7 @@ import cv2
 import numpy as np
 import torch
 
+from datagen.synth.appearance import APPEARANCES, changed_appearance
 from datagen.synth.photos import photo_files
 from oetr.boxes import box_metrics
 from oetr.homography import from_centre_convention, homography_boxes, to_centre_convention
@@ -184,24 +187,6 @@ def homography_pairs(folder: Path, count: int, seed: int = 0, max_zoom: float = 
         pairs.append({"key": f"{path.stem}-{len(pairs)}", "image0": warp_view(photo, Ha, sa),
                       "image1": warp_view(photo, Hb, sb), "gt0": box0, "gt1": box1})  # fmt: skip
     return pairs
-
-
-APPEARANCES = ("same", "night", "thermal", "low-texture")
-
-
-def changed_appearance(image: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
-    """``image`` (RGB uint8) as another sensor or time would see it: ``night`` (dark, gamma 2.2, noise),
-    ``thermal`` (inverted grey, blurred: a single-channel sensor), ``low-texture`` (blurred, half the
-    contrast) or ``same``."""
-    x = image.astype(np.float32) / 255
-    if kind == "night":
-        x = x**2.2 * 0.35 + rng.normal(0, 0.03, x.shape).astype(np.float32)
-    elif kind == "thermal":
-        grey = cv2.GaussianBlur(1 - cv2.cvtColor(x, cv2.COLOR_RGB2GRAY), (0, 0), 2.0)
-        x = np.repeat(grey[..., None], 3, axis=2)
-    elif kind == "low-texture":
-        x = cv2.GaussianBlur(x, (0, 0), 3.0) * 0.5 + 0.25
-    return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
 def extreme_pairs(folder: Path, count: int, seed: int = 1) -> list[dict]:

@@ -269,10 +269,12 @@ def open_input(spec: dict) -> PairInput | None:
     return None
 
 
-def run_tag(matcher_name: str, settings: EvaluationSettings) -> str:
-    """The name of a matcher, long side and guidance's runs and report entries, e.g. ``sift-640-checked100``."""
+def run_tag(matcher_name: str, settings: EvaluationSettings, checkpoint: Path | None = None) -> str:
+    """The name of a matcher, long side, guidance and network's runs and report entries, e.g.
+    ``sift-640-checked100`` (the shipped network) or ``sift-640-checked100-last`` (``last.ckpt``)."""
     guidance = "always" if settings.check is None else f"checked{settings.check.plain_enough}"
-    return file_stem(f"{matcher_name}-{settings.long_side or 'native'}-{guidance}")
+    network = f"-{checkpoint.stem}" if checkpoint else ""
+    return file_stem(f"{matcher_name}-{settings.long_side or 'native'}-{guidance}{network}")
 
 
 def evaluate_sets(
@@ -282,10 +284,12 @@ def evaluate_sets(
     settings: EvaluationSettings | None = None,
     out: Path = Path("bench_out/real_sets"),
     model: OETR | None = None,
+    checkpoint: Path | None = None,
 ) -> dict[str, dict]:
     """:func:`run_evaluation` of every prepared set with poses (``out/<set>/input.json``) in ``modes``,
-    with the shipped network for ``model`` unless one is given; ``{set: report}`` (``report.json``'s
-    content, plus ``run``, its folder, and ``seconds``, its wall time)."""
+    with the shipped network for ``model`` unless one is given (loaded from ``checkpoint``, which names
+    the runs); ``{set: report}`` (``report.json``'s content, plus ``run``, its folder, and ``seconds``,
+    its wall time)."""
     settings = settings or EvaluationSettings(long_side=640)
     if "model" in modes and model is None:
         model = OETR.pretrained()
@@ -297,7 +301,7 @@ def evaluate_sets(
             continue
         print(f"{name}: evaluating {pair_input.total} pairs, {matcher_name}, modes {', '.join(modes)}", flush=True)
         start = time.perf_counter()
-        run = out / name / run_tag(matcher_name, settings)
+        run = out / name / run_tag(matcher_name, settings, checkpoint)
         cache = MatchCache(out / name / "cache")
         report = run_evaluation(pair_input, matcher, modes, run, settings, model=model, match_pictures=2,
                                 progress=False, info={"matcher": matcher_name}, cache=cache)  # fmt: skip
@@ -496,12 +500,12 @@ def main() -> None:
     check = GuidanceCheck(plain_enough=args.plain_enough) if args.guidance == CHECKED else None
     settings = EvaluationSettings(long_side=args.long_side, estimators=tuple(args.estimators), check=check)
     model = OETR.from_checkpoint(args.checkpoint) if args.checkpoint else OETR.pretrained()
-    reports = evaluate_sets(names, args.matcher, args.modes, settings, args.out, model)
+    reports = evaluate_sets(names, args.matcher, args.modes, settings, args.out, model, args.checkpoint)
     start = time.perf_counter()
     boxes = {} if args.no_boxes else evaluate_boxes(names, model, args.out, settings.model_threads)
     print(f"boxes: {time.perf_counter() - start:.0f} s")
     entry = summary(reports, boxes, args.matcher, args.modes, settings)
-    write_reports(args.out, run_tag(args.matcher, settings), entry)
+    write_reports(args.out, run_tag(args.matcher, settings, args.checkpoint), entry)
     print(markdown(json.loads(json.dumps(entry))))
     print(f"reports in {args.out / 'report.json'} and {args.out / 'report.md'}")
 

@@ -90,7 +90,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     settings = load_pipeline(args.pipeline, args.pipelines) if args.pipeline else {}
     config = dict(settings.get("synth") or {})
     for key in ("scenes", "views", "seed", "long_side", "textures", "supersample", "photo_split", "planar_share",
-                "photometric"):  # fmt: skip
+                "photometric", "planar_distance", "max_tilt", "appearance_share"):  # fmt: skip
         value = getattr(args, key)
         if value is not None:
             config[key] = str(value) if key == "textures" else value
@@ -240,9 +240,29 @@ def build_parser() -> argparse.ArgumentParser:
         "--planar-share",
         dest="planar_share",
         type=float,
-        help="share of scenes that are planar photo-mosaic worlds (zooms up to 8, rotation; default 0)",
+        help="share of scenes that are planar photo-mosaic worlds (zoom, tilt, roll; default 0)",
     )
     p.add_argument("--photometric", type=float, help="per-view exposure change: gain within 1 +- this (default 0.15)")
+    p.add_argument(
+        "--planar-distance",
+        dest="planar_distance",
+        type=float,
+        nargs=2,
+        metavar=("NEAR", "FAR"),
+        help="camera distances to a planar world, log-uniform; FAR/NEAR is the largest zoom (default 0.7 5.6)",
+    )
+    p.add_argument(
+        "--max-tilt",
+        dest="max_tilt",
+        type=float,
+        help="largest angle in degrees between a planar-world camera and the plane's normal (default 50)",
+    )
+    p.add_argument(
+        "--appearance-share",
+        dest="appearance_share",
+        type=float,
+        help="share of views seen at night, by a thermal-like sensor or with low texture (default 0)",
+    )
     p.add_argument("--workers", type=int, default=1, help="processes rendering scenes in parallel (default 1)")
     p.set_defaults(func=cmd_synth)
 

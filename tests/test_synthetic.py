@@ -12,6 +12,7 @@ import pytest
 from datagen.errors import BadInputError
 from datagen.sources import open_source
 from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.synth.appearance import changed_appearance
 from datagen.synth.cameras import intrinsics, look_at
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
@@ -94,11 +95,58 @@ def test_other_config_in_same_folder_is_refused(tmp_path):
         write_synthetic(tmp_path, SynthConfig(scenes=1, views=3, long_side=96), progress=False)
 
 
+def test_a_dataset_written_before_a_setting_existed_is_read_as_the_default(tmp_path):
+    config = SynthConfig(scenes=1, views=2, long_side=96, points_per_view=20)
+    write_synthetic(tmp_path, config, progress=False)
+    marker = tmp_path / "synthetic.json"
+    stored = json.loads(marker.read_text())
+    for key in ("planar_distance", "max_tilt", "appearance_share"):  # settings added later
+        del stored["config"][key]
+    marker.write_text(json.dumps(stored))
+    assert write_synthetic(tmp_path, config, progress=False) == ["synth000"]
+    with pytest.raises(BadInputError, match="another configuration"):
+        write_synthetic(tmp_path, SynthConfig(scenes=1, views=2, long_side=96, points_per_view=20, max_tilt=70))
+
+
+def test_changed_appearances_darken_drop_colour_or_flatten_and_keep_the_size():
+    rng = np.random.default_rng(0)
+    image = (rng.random((60, 80, 3)) * 255).astype(np.uint8)
+    night = changed_appearance(image, "night", rng)
+    thermal = changed_appearance(image, "thermal", rng)
+    flat = changed_appearance(image, "low-texture", rng)
+    assert night.shape == thermal.shape == flat.shape == image.shape
+    assert night.mean() < 0.6 * image.mean()
+    assert (thermal[..., 0] == thermal[..., 1]).all() and (thermal[..., 1] == thermal[..., 2]).all()
+    flat_gradient, gradient = (np.abs(np.diff(x.astype(float), axis=1)).mean() for x in (flat, image))
+    assert flat_gradient < 0.3 * gradient
+    assert (changed_appearance(image, "same", rng) == image).all()
+    with pytest.raises(ValueError, match="appearance must be one of"):
+        changed_appearance(image, "infrared", rng)
+
+
+def test_appearance_changes_the_pixels_and_never_the_geometry(tmp_path):
+    settings = {"scenes": 1, "views": 3, "seed": 4, "long_side": 96, "points_per_view": 20, "planar_share": 1.0}
+    for name, share in (("plain", 0.0), ("changed", 1.0)):
+        write_synthetic(tmp_path / name, SynthConfig(**settings, appearance_share=share), progress=False)
+    plain, changed = (open_source("synthetic", tmp_path / n).load_scene("synth000") for n in ("plain", "changed"))
+    for a, b in zip(plain.views, changed.views, strict=True):
+        np.testing.assert_array_equal(a.camera.K, b.camera.K)
+        np.testing.assert_array_equal(a.cam_from_world.R, b.cam_from_world.R)
+        np.testing.assert_array_equal(a.load_depth(), b.load_depth())
+        assert np.abs(a.load_image().astype(int) - b.load_image().astype(int)).mean() > 10
+
+
 def test_bad_settings_and_empty_texture_folders_fail_before_rendering(tmp_path):
     with pytest.raises(ValueError, match="planar_share"):
         SynthConfig(planar_share=1.5)
     with pytest.raises(ValueError, match="photometric"):
         SynthConfig(photometric=1.0)
+    with pytest.raises(ValueError, match="planar_distance"):
+        SynthConfig(planar_distance=(2.0, 1.0))
+    with pytest.raises(ValueError, match="max_tilt"):
+        SynthConfig(max_tilt=89)
+    with pytest.raises(ValueError, match="appearance_share"):
+        SynthConfig(appearance_share=-0.1)
     (tmp_path / "photos").mkdir()
     with pytest.raises(BadInputError, match="holds no images"):
         write_synthetic(tmp_path / "out", SynthConfig(textures=str(tmp_path / "photos")), progress=False, workers=2)

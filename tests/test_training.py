@@ -308,6 +308,22 @@ def test_last_checkpoint_is_the_latest_even_when_validation_does_not_improve(sha
     assert len(best) == 1 and best[0].name.startswith("epoch00")  # the best stays the first
 
 
+def test_fine_tuning_starts_from_the_given_weights_and_refuses_another_network(shards, tmp_path):
+    start = OETR("small")
+    with torch.no_grad():
+        for p in start.parameters():
+            p.normal_()  # unlike any initialisation
+    start.save_checkpoint(tmp_path / "start.pt")
+    module = OETRModule(model="small", init_weights=str(tmp_path / "start.pt"))
+    for key, value in start.state_dict().items():
+        torch.testing.assert_close(module.model.state_dict()[key], value, rtol=0, atol=0)
+    assert train_main(_fit_args(shards, tmp_path / "tuned", f"--model.init_weights={tmp_path / 'start.pt'}")) == 0
+    tuned = OETR.from_checkpoint(tmp_path / "tuned" / "checkpoints" / "last.ckpt")
+    assert not torch.equal(tuned.state_dict()["center_head.conv.weight"], start.state_dict()["center_head.conv.weight"])
+    with pytest.raises(ValueError, match=r"start\.pt: init_weights hold another network"):
+        OETRModule(model={**OETR("small").conf.to_dict(), "dim": 32}, init_weights=str(tmp_path / "start.pt"))
+
+
 def test_two_process_ddp_on_cpu_runs_equal_steps(shards, tmp_path):
     root = tmp_path / "ddp"
     args = _fit_args(

@@ -35,6 +35,7 @@ from oetr.losses import LossWeights, OETRLoss
 from oetr.matchers import make_matcher
 from oetr.metrics import AUC_THRESHOLDS, evaluate_pair, pose_auc
 from oetr.model import OETR
+from oetr.model.checkpoint import SHIPPED_WEIGHTS
 
 logger = logging.getLogger("training")
 GUIDE_BOX_MARGIN = EvaluationSettings.box_margin  # predicted boxes are widened as `oetr evaluate` does
@@ -60,6 +61,9 @@ class OETRModule(pl.LightningModule):
         panel_pairs: pairs per panel.
         guided_val_pairs: validation pairs matched with SIFT, plain and guided, each validation
             (on rank 0; 0: none).
+        init_weights: start from these network weights (fine-tuning): a checkpoint of
+            :meth:`OETR.save_checkpoint` or of training, or ``"shipped"`` for the shipped model; its
+            config must be the one ``model`` names. Loaded after ``backbone_weights``, replacing them.
     """
 
     def __init__(
@@ -75,6 +79,7 @@ class OETRModule(pl.LightningModule):
         panel_every_n_steps: int = 500,
         panel_pairs: int = 4,
         guided_val_pairs: int = 0,
+        init_weights: str | None = None,
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -83,6 +88,8 @@ class OETRModule(pl.LightningModule):
             default = backbone_weights in ("hub", "pretrained")
             used = self.model.load_backbone_weights(None if default else backbone_weights)
             logger.info("backbone weights loaded from %s", used)
+        if init_weights:
+            self._start_from(init_weights)
         self.loss = OETRLoss(LossWeights(**(loss_weights or {})))
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -92,6 +99,15 @@ class OETRModule(pl.LightningModule):
             "intersection": SumMetric(), "union": SumMetric(),
         })  # fmt: skip
         self._pose_errors: dict[str, list[float]] = {"plain": [], "guided": []}
+
+    def _start_from(self, weights: str) -> None:
+        """Load every network weight of checkpoint ``weights`` (``"shipped"``: the shipped model)."""
+        start = OETR.pretrained() if weights == "shipped" else OETR.from_checkpoint(weights)
+        if start.conf != self.model.conf:
+            name = SHIPPED_WEIGHTS if weights == "shipped" else weights
+            raise ValueError(f"{name}: init_weights hold another network than model={self.hparams.model!r}")
+        self.model.load_state_dict(start.state_dict())
+        logger.info("network weights loaded from %s", weights)
 
     def _normalize(self, image: torch.Tensor) -> torch.Tensor:
         """``[B, 3, H, W]`` uint8 RGB -> ImageNet-normalised float."""

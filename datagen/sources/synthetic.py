@@ -33,6 +33,7 @@ from datagen.io import write_depth_h5, write_image
 from datagen.pool import WorkerPool
 from datagen.scene import Scene
 from datagen.sources.megadepth import SFM_DIR, MegaDepthSource
+from datagen.synth.appearance import CHANGED, changed_appearance
 from datagen.synth.cameras import planar_cameras, random_cameras
 from datagen.synth.photos import PHOTO_SPLITS, photo_files
 from datagen.synth.render import Renderer
@@ -61,6 +62,11 @@ class SynthConfig:
         distance: camera distance range to the scene focus (world units; log-uniform; street worlds).
         planar_share: chance of a scene being a planar world instead of a street world.
         photometric: per-view exposure change: gain in ``[1 - p, 1 + p]`` and a colour cast of a third of that.
+        planar_distance: camera distance range to a planar world (log-uniform; its ratio is the
+            largest zoom between two views).
+        max_tilt: largest angle (degrees) between a planar-world camera's axis and the plane's normal.
+        appearance_share: chance of a view being seen at night, by a thermal-like sensor or with low
+            texture (:mod:`datagen.synth.appearance`, one of the three at random).
     """
 
     scenes: int = 3
@@ -74,6 +80,9 @@ class SynthConfig:
     photo_split: str = "all"
     planar_share: float = 0.0
     photometric: float = 0.15
+    planar_distance: tuple[float, float] = (0.7, 5.6)
+    max_tilt: float = 50.0
+    appearance_share: float = 0.0
 
     def __post_init__(self):
         if self.photo_split not in PHOTO_SPLITS:
@@ -82,11 +91,23 @@ class SynthConfig:
             raise ValueError(f"planar_share must be in [0, 1], got {self.planar_share}")
         if not 0 <= self.photometric < 1:
             raise ValueError(f"photometric must be in [0, 1) (exposure gains 1 -/+ it), got {self.photometric}")
+        if not 0 < self.planar_distance[0] < self.planar_distance[1]:
+            raise ValueError(f"planar_distance must be (near, far) with 0 < near < far, got {self.planar_distance}")
+        if not 0 <= self.max_tilt < 85:
+            raise ValueError(f"max_tilt must be in [0, 85) degrees, got {self.max_tilt}")
+        if not 0 <= self.appearance_share <= 1:
+            raise ValueError(f"appearance_share must be in [0, 1], got {self.appearance_share}")
         if self.scenes < 1 or self.views < 2:
             raise ValueError(f"need at least 1 scene and 2 views a scene, got {self.scenes} and {self.views}")
 
     def to_json(self) -> dict:
-        return {**asdict(self), "distance": list(self.distance)}
+        return {**asdict(self), "distance": list(self.distance), "planar_distance": list(self.planar_distance)}
+
+    def same_as(self, stored: dict) -> bool:
+        """Whether a stored configuration (``to_json`` of a dataset, maybe written before a setting
+        existed: a missing setting had its default value) is this one."""
+        defaults = SynthConfig().to_json()
+        return {**defaults, **stored} == self.to_json()
 
 
 def scene_name(index: int) -> str:
@@ -106,7 +127,7 @@ def write_synthetic(out: str | Path, config: SynthConfig, progress: bool = True,
     marker = out / MARKER
     if marker.is_file():
         existing = json.loads(marker.read_text())
-        if existing["config"] != config.to_json():
+        if not config.same_as(existing["config"]):
             raise BadInputError(
                 marker,
                 f"holds a synthetic dataset with another configuration ({existing['config']}); choose another folder",
@@ -149,7 +170,7 @@ def _scene_done(out: Path, scene_id: str, config: SynthConfig) -> bool:
     """A scene of an interrupted run that is complete (its folders are renamed into place last)
     and was rendered with the same configuration."""
     stamp = out / SFM_DIR / scene_id / SCENE_STAMP
-    return stamp.is_file() and json.loads(stamp.read_text()) == config.to_json()
+    return stamp.is_file() and config.same_as(json.loads(stamp.read_text()))
 
 
 def _render_scene(out: Path, scene_id: str, index: int, config: SynthConfig) -> None:
@@ -187,6 +208,8 @@ def _write_scene(out: Path, scene_id: str, rng: np.random.Generator, config: Syn
     for k, (camera, cam_from_world) in enumerate(cameras):
         name = f"{scene_id}_{k:04d}.jpg"
         rgb, depth = renderer.render(camera, cam_from_world, config.supersample, rng, config.photometric)
+        if config.appearance_share > 0 and rng.random() < config.appearance_share:
+            rgb = changed_appearance(rgb, CHANGED[int(rng.integers(len(CHANGED)))], rng)
         write_image(scene_tmp / "images" / name, rgb)
         write_depth_h5(depth_tmp / "dense0" / "depths" / f"{Path(name).stem}.h5", depth)
         names.append(name)
@@ -216,7 +239,7 @@ def _usable_cameras(
     cameras: list[tuple[Camera, Pose]] = []
     while len(cameras) < config.views:
         if planar:
-            (view,) = planar_cameras(rng, world, 1, config.long_side)
+            (view,) = planar_cameras(rng, world, 1, config.long_side, config.planar_distance, config.max_tilt)
         else:
             (view,) = random_cameras(rng, world, 1, config.long_side, config.distance)
         camera, cam_from_world = view

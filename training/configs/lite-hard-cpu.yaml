@@ -1,0 +1,61 @@
+# The shipped `lite` model, second stage: the first stage (lite-cpu.yaml) fine-tuned on the hard cases
+# of pipelines.yaml `photos-hard` (one view inside the other at zoom 3-10, tilts up to 75 degrees, night,
+# thermal-like and low-texture views), at a fifth of its learning rate:
+#   datagen synth --pipeline photos-hard --workers 2 && datagen build --pipeline photos-hard --workers 2
+#   OMP_NUM_THREADS=1 oetr-train fit -c training/configs/lite-hard-cpu.yaml
+# --model.init_weights=shipped starts from the first stage as it shipped (oetr/weights/oetr-lite.pt before this stage).
+# Export for shipping: OETR.from_checkpoint("runs/lite-hard-cpu/checkpoints/last.ckpt").save_checkpoint(PATH)
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  max_epochs: 3
+  log_every_n_steps: 25
+  gradient_clip_val: 1.0
+  default_root_dir: runs/lite-hard-cpu
+  enable_progress_bar: true
+  logger:
+    class_path: lightning.pytorch.loggers.CSVLogger
+    init_args:
+      save_dir: runs/lite-hard-cpu
+      name: ""
+      version: ""
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val_iou
+        mode: max
+        filename: "epoch{epoch:02d}-iou{val_iou:.3f}"
+        auto_insert_metric_name: false
+    # last.ckpt: the latest weights, rewritten after every validation (resume from it).
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        filename: last
+        save_top_k: 1
+        enable_version_counter: false
+model:
+  model: lite
+  backbone_weights: pretrained
+  init_weights: runs/lite-cpu/checkpoints/last.ckpt   # the first stage (exported, it shipped before this one)
+  lr: 0.0001
+  weight_decay: 0.0001
+  warmup_steps: 100
+  milestones: [2]
+  gamma: 0.2
+  panel_every_n_steps: 500
+  guided_val_pairs: 0
+data:
+  shards: data/shards/photos-hard
+  batch_size: 12
+  resize: 384
+  pad_to: 384
+  epoch_samples: 7200          # 600 steps an epoch
+  num_workers: 2
+  evidence: true               # SIFT evidence computed in the loader workers, beside the training step
+  seed: 0
+  augmentation:
+    crop_prob: 0.3             # crops change overlaps and scale ratios; both boxes recomputed from depth
+    photometric_prob: 0.5
+    flip_prob: 0.5
+    swap_prob: 0.5
