@@ -100,10 +100,11 @@ photos-heldout:
     seed: 0
     val_scenes: [synth000, synth001, synth002, synth003, synth004, synth005, synth006, synth007, synth008, synth009, synth010, synth011, synth012, synth013, synth014, synth015, synth016, synth017, synth018, synth019]
 
-# The hard cases the shipped `lite` model is fine-tuned on (after `photos`): zooms up to 14 between
-# views of a planar world (one view wholly inside the other at zoom 3-10), tilts up to 75 degrees, and
-# three views in ten seen at night, by a thermal-like sensor or with low texture (datagen.synth.appearance).
-# Overlaps down to 0.007 keep the 10x zooms (their wide view's overlap is about 1/100).
+# The hard cases a second training stage of the `lite` model was tried on (not shipped: see its model
+# card): zooms up to 14 between views of a planar world (one view wholly inside the other at zoom 3-10),
+# tilts up to 75 degrees, and three views in ten seen at night, by a thermal-like sensor or with low
+# texture (datagen.synth.appearance). Overlaps down to 0.007 keep the 10x zooms (their wide view's
+# overlap is about 1/100).
 #   datagen synth --pipeline photos-hard --workers 2 && datagen build --pipeline photos-hard --workers 2
 photos-hard:
   source: synthetic

@@ -1,10 +1,10 @@
-# The shipped `lite` model, second stage: the first stage (lite-cpu.yaml) fine-tuned on the hard cases
-# of pipelines.yaml `photos-hard` (one view inside the other at zoom 3-10, tilts up to 75 degrees, night,
-# thermal-like and low-texture views), at a fifth of its learning rate:
+# A second stage tried for the shipped `lite` model (lite-cpu.yaml) and not shipped: it learnt its own data
+# and lost on the held-out sets (oetr/weights/MODEL_CARD.md, "Tried for the hard cases"). Fine-tuning on the
+# hard cases of pipelines.yaml `photos-hard` (one view inside the other at zoom 3-10, tilts up to 75 degrees,
+# night, thermal-like and low-texture views), at a fifth of the first stage's learning rate:
 #   datagen synth --pipeline photos-hard --workers 2 && datagen build --pipeline photos-hard --workers 2
 #   OMP_NUM_THREADS=1 oetr-train fit -c training/configs/lite-hard-cpu.yaml
-# --model.init_weights=shipped starts from the first stage as it shipped (oetr/weights/oetr-lite.pt before this stage).
-# Export for shipping: OETR.from_checkpoint("runs/lite-hard-cpu/checkpoints/last.ckpt").save_checkpoint(PATH)
+# --model.init_weights=shipped starts from the first stage as it ships (oetr/weights/oetr-lite.pt).
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -37,7 +37,7 @@ trainer:
 model:
   model: lite
   backbone_weights: pretrained
-  init_weights: runs/lite-cpu/checkpoints/last.ckpt   # the first stage (exported, it shipped before this one)
+  init_weights: runs/lite-cpu/checkpoints/last.ckpt   # the first stage (its export is oetr/weights/oetr-lite.pt)
   lr: 0.0001
   weight_decay: 0.0001
   warmup_steps: 100
