@@ -1,14 +1,20 @@
-"""Overlap-guided matching for reconstruction: ``oetr pairs``, ``oetr match`` and ``oetr reconstruct`` on the
-Strecha scenes (ground-truth cameras), with ``--overlap none``, ``model`` and ``matches``, per matcher.
+"""Overlap-guided matching for reconstruction: ``oetr pairs``, ``oetr match`` and ``oetr reconstruct`` on
+image sets, with ``--overlap none``, ``model`` and ``matches``, per matcher and per way of detecting keypoints
+(``--keypoints per-image``, detected once per image, or ``per-pair``, in each pair's crops).
 
-For each scene and matcher, every pair of the scene's images is matched in each overlap mode (the three
-commands as users run them, through ``oetr.cli.main``), reconstructed with pycolmap (cameras from the image
-reader: EXIF or a guess, refined), and the model is aligned to the ground-truth cameras (similarity of the
-camera centres) to give rotation and position errors (:mod:`oetr.sfm.report` defines every column). One
-``report.md``/``report.json`` per scene and matcher under ``--out``, and one table of all of them printed.
+The sets: the Strecha scenes (ground-truth cameras), ``sceaux_castle`` and ``monstree`` of ``../shared/data``
+(no ground truth: registered images, points, tracks and reprojection error only), and the rendered scene of
+``tests/test_guided_reconstruction.py`` at 480 and 960 px (``rendered-480``, ``rendered-960``: ground truth from
+the renderer). For each set, matcher, keypoint mode and overlap mode, every pair of the set's images is matched
+(the three commands as users run them, through ``oetr.cli.main``), reconstructed with pycolmap (cameras from
+the image reader: EXIF or a guess, refined; one mapping thread, so that a run is repeatable), and the model
+is aligned to the ground-truth cameras (similarity of the camera centres) to give rotation and position
+errors (:mod:`oetr.sfm.report` defines every column). One ``report.md``/``report.json`` per set, matcher and
+keypoint mode under ``--out``, and one table of all of them printed (every set on its own row).
 
-    python bench/reconstruct.py [--data ../shared/data/strecha] [--matchers sift,disk+lightglue]
-        [--overlap none,model,matches] [--long-side 1024] [--out bench_out/reconstruct]
+    python bench/reconstruct.py [--data ../shared/data] [--sets fountain-P11,Herz-Jesus-P8,sceaux_castle,...]
+        [--matchers sift,disk+lightglue] [--overlap none,model,matches] [--keypoints per-image,per-pair]
+        [--long-side 1024] [--out bench_out/reconstruct]
 """
 
 from __future__ import annotations
@@ -21,11 +27,16 @@ from pathlib import Path
 
 import cv2  # noqa: F401  (before pycolmap: the other order breaks cv2's PNG writing)
 
+from datagen.sources import open_source
+from datagen.sources.synthetic import SynthConfig, write_synthetic
 from oetr.cli import main as oetr
 from oetr.sfm import Run, pose_accuracy, write_report
 from oetr.sfm.reconstruct import ReconstructionResult
 from oetr.sfm.stats import ModelStats, registered_poses
 from oetr.strecha import SCENES, read_camera
+
+REAL = ("sceaux_castle", "monstree")  # real collections without ground truth
+RENDERED = {"rendered-480": 480, "rendered-960": 960}  # the guided-reconstruction test's scene, at two sizes
 
 
 def ground_truth(scene: Path) -> dict:
@@ -56,55 +67,93 @@ def load_result(folder: Path) -> ReconstructionResult:
     )
 
 
-def run_one(images: Path, pairs: Path, out: Path, matcher: str, mode: str, long_side: int, truth: dict) -> Run:
+def rendered(long_side: int, out: Path) -> tuple[Path, dict]:
+    """The scene of ``tests/test_guided_reconstruction.py`` rendered at ``long_side`` under ``out``: its
+    image folder and ``{name: (Camera, cam_from_world)}``."""
+    config = SynthConfig(
+        scenes=1, views=8, long_side=long_side, seed=2, distance=(8.0, 12.0), supersample=1, photometric=0.0
+    )
+    if not (out / "synth000").is_dir():
+        write_synthetic(out, config, progress=False)
+    scene = open_source("synthetic", out).load_scene("synth000")
+    images = scene.views[0].image_path.parent
+    return images, {v.image_path.relative_to(images).as_posix(): (v.camera, v.cam_from_world) for v in scene.views}
+
+
+def image_set(name: str, data: Path, out: Path) -> tuple[Path, dict | None]:
+    """The image folder of set ``name`` and its ground truth (``None`` without)."""
+    if name in RENDERED:
+        return rendered(RENDERED[name], out / name / "render")
+    if name in REAL:
+        return data / name / "images", None
+    scene = data / "strecha" / name
+    return scene / "images", ground_truth(scene)
+
+
+def run_one(images: Path, pairs: Path, out: Path, flags: list[str], label: str, truth: dict | None) -> Run:
     match_dir, sfm_dir = out / "match", out / "sfm"
     shutil.rmtree(out, ignore_errors=True)
     start = time.perf_counter()
-    flags = ["--matcher", matcher, "--overlap", mode, "--long-side", str(long_side), "-q"]
-    assert oetr(["match", "--images", str(images), "--pairs", str(pairs), "--out", str(match_dir), *flags]) == 0
+    assert oetr(["match", "--images", str(images), "--pairs", str(pairs), "--out", str(match_dir), *flags, "-q"]) == 0
     match_s = time.perf_counter() - start
-    code = oetr(["reconstruct", "--images", str(images), "--matches", str(match_dir), "--out", str(sfm_dir)])
+    reconstruct = ["reconstruct", "--images", str(images), "--matches", str(match_dir), "--out", str(sfm_dir)]
+    code = oetr([*reconstruct, "--threads", "1"])
     assert code in (0, 2)  # 2: no model, reported as 0 registered
     result = load_result(sfm_dir)
-    return Run(mode, result, pose_accuracy(result.poses, truth), match_time=match_s)
+    accuracy = pose_accuracy(result.poses, truth) if truth else None
+    return Run(label, result, accuracy, match_time=match_s)
+
+
+def _value(value: float | None, digits: int) -> str:
+    return "–" if value is None else f"{value:.{digits}f}"
+
+
+def row(set_name: str, matcher: str, keypoints: str, run: Run) -> str:
+    s, a = run.result.stats, run.accuracy
+    cells = [set_name, matcher, keypoints, run.label, f"{s.num_registered}/{s.num_images}", str(s.num_points3D)]
+    cells += [_value(s.mean_track_length, 2), _value(s.mean_reprojection_error, 3), f"{run.match_time:.1f}"]
+    if a is None:
+        cells += ["–"] * 7
+    else:
+        cells += [_value(a.median_rotation_error, 3), _value(a.median_position_error, 4)]
+        cells += [f"{100 * v:.0f}" for v in [*a.rotation_shares.values(), *a.position_shares.values()]]
+    return "| " + " | ".join(cells) + " |"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=Path("../shared/data/strecha"))
-    parser.add_argument("--scenes", default=",".join(SCENES))
+    parser.add_argument("--data", type=Path, default=Path("../shared/data"))
+    parser.add_argument("--sets", default=",".join([*SCENES, *REAL, *RENDERED]))
     parser.add_argument("--matchers", default="sift,disk+lightglue")
     parser.add_argument("--overlap", default="none,model,matches")
+    parser.add_argument("--keypoints", default="per-image,per-pair")
     parser.add_argument("--long-side", type=int, default=1024)
     parser.add_argument("--out", type=Path, default=Path("bench_out/reconstruct"))
     args = parser.parse_args()
+    header = (
+        "| set | matcher | keypoints | overlap | registered | points | track | reproj px | match s | "
+        "rot° | pos | ≤1° | ≤5° | ≤10° | ≤1% | ≤5% |"
+    )
     rows = []
-    for scene_name in args.scenes.split(","):
-        scene = args.data / scene_name
-        images, truth = scene / "images", ground_truth(scene)
-        pairs = args.out / scene_name / "pairs.txt"
+    for set_name in args.sets.split(","):
+        images, truth = image_set(set_name, args.data, args.out)
+        if not images.is_dir():
+            print(f"{set_name}: {images} not found, skipped")
+            continue
+        pairs = args.out / set_name / "pairs.txt"
         pairs.parent.mkdir(parents=True, exist_ok=True)
         assert oetr(["pairs", "--images", str(images), "--out", str(pairs), "--exhaustive"]) == 0
         for matcher in args.matchers.split(","):
-            runs = []
-            for mode in args.overlap.split(","):
-                out = args.out / scene_name / matcher / mode
-                runs.append(run_one(images, pairs, out, matcher, mode, args.long_side, truth))
-                s, a = runs[-1].result.stats, runs[-1].accuracy
-                rows.append(
-                    f"| {scene_name} | {matcher} | {mode} | {s.num_registered}/{s.num_images} | {s.num_points3D} | "
-                    f"{s.mean_track_length or 0:.2f} | {s.mean_reprojection_error or 0:.3f} | "
-                    f"{runs[-1].match_time:.0f} | {runs[-1].result.timings['mapping']:.1f} | "
-                    f"{a.median_rotation_error if a.median_rotation_error is not None else float('nan'):.3f} | "
-                    f"{a.median_position_error if a.median_position_error is not None else float('nan'):.4f} | "
-                    + " | ".join(f"{100 * v:.0f}" for v in [*a.rotation_shares.values(), *a.position_shares.values()])
-                    + " |"
-                )
-                print(rows[-1], flush=True)
-            write_report(runs, args.out / scene_name / matcher)
-    print("\n| scene | matcher | overlap | registered | points | track | reproj px | match s | mapping s | "
-          "rot° | pos | ≤1° | ≤5° | ≤10° | ≤1% | ≤5% |")  # fmt: skip
-    print("|" + "---|" * 16)
+            for keypoints in args.keypoints.split(","):
+                runs = []
+                for mode in args.overlap.split(","):
+                    out = args.out / set_name / matcher / keypoints / mode
+                    flags = ["--matcher", matcher, "--overlap", mode, "--keypoints", keypoints]
+                    runs.append(run_one(images, pairs, out, [*flags, "--long-side", str(args.long_side)], mode, truth))
+                    rows.append(row(set_name, matcher, keypoints, runs[-1]))
+                    print(rows[-1], flush=True)
+                write_report(runs, args.out / set_name / matcher / keypoints)
+    print("\n" + header + "\n|" + "---|" * header.count(" | ") + "---|")
     print("\n".join(rows))
 
 

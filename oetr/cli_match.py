@@ -15,7 +15,7 @@ from oetr.cli_common import (
     guidance_check,
 )
 from oetr.device import torch_device
-from oetr.hloc_match import MATCH_MODES, MatchSettings, match_pairs, summary_text
+from oetr.hloc_match import KEYPOINT_MODES, MATCH_MODES, MatchSettings, match_pairs, summary_text
 from oetr.hloc_pairs import read_pairs
 from oetr.image_io import MAX_PIXELS
 from oetr.keypoint_pool import MERGE_RADIUS
@@ -37,6 +37,14 @@ def add_match(subparsers) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.add_argument(
         "--overlap", choices=MATCH_MODES, default=MODEL, help="what guides matching (default model: the network)"
+    )
+    p.add_argument(
+        "--keypoints",
+        choices=KEYPOINT_MODES,
+        default=MatchSettings.keypoints,
+        help="per-image (default): each image's keypoints are detected once per resolution level and "
+        "the boxes choose which are matched and at which level, so that they chain into tracks; per-pair: "
+        "detected in each pair's crops (the paper's guided matching)",
     )
     add_overlap_options(p, MatchSettings.box_margin)
     add_matching_options(
@@ -70,6 +78,7 @@ def run_match(args) -> int:
         raise CommandError("--max-pixels must be at least 1")
     settings = MatchSettings(
         overlap=args.overlap,
+        keypoints=args.keypoints,
         long_side=args.long_side,
         min_matches=args.min_matches,
         box_margin=args.box_margin,

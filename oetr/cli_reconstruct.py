@@ -10,7 +10,9 @@ from oetr.cli_common import CommandError
 from oetr.hloc_io import list_images, list_pairs, read_colmap_keypoints, read_matches
 from oetr.hloc_match import FEATURES, MATCHES_FILE
 from oetr.hloc_pairs import read_pairs
+from oetr.image_io import header_size
 from oetr.sfm import ReconstructionOptions, reconstruct
+from oetr.sfm.camera_file import read_cameras
 
 RESULT = "reconstruction.json"
 CAMERA_MODES = ("per_image", "per_folder", "single")
@@ -41,6 +43,13 @@ def add_reconstruct(subparsers) -> None:
         "--camera-model",
         default=ReconstructionOptions.camera_model,
         help="COLMAP camera model, focal length from EXIF or 1.2 x the long side (default SIMPLE_RADIAL)",
+    )
+    p.add_argument(
+        "--cameras",
+        type=Path,
+        metavar="FILE",
+        help="known intrinsics, kept fixed: a line 'name SIMPLE_PINHOLE|PINHOLE W H params...' per image "
+        "(hloc's format), or one 3x3 matrix for images of one size (a K.txt); default: EXIF or a guess, refined",
     )
     p.add_argument(
         "--min-model-size", type=int, metavar="N", help="keep models of at least N images (default: COLMAP's)"
@@ -82,6 +91,21 @@ def check_camera_model(name: str) -> None:
         raise CommandError(f"--camera-model {name}: not a COLMAP camera model; one of {', '.join(known)}")
 
 
+def image_sizes(folder: Path, names) -> dict[str, tuple[int, int]]:
+    """``{name: (W, H)}`` from the images' headers; raises ``CommandError`` naming a missing or undecodable one."""
+    sizes = {}
+    for name in names:
+        path = folder / name
+        try:
+            size = header_size(path.read_bytes())
+        except OSError as e:
+            raise CommandError(f"{path}: cannot read the image ({e.strerror or e})") from e
+        if size is None:
+            raise CommandError(f"{path}: not a decodable image")
+        sizes[name] = size
+    return sizes
+
+
 def run_reconstruct(args) -> int:
     check_camera_model(args.camera_model)
     keypoints, matches = read_match_files(args.matches, args.pairs)
@@ -96,7 +120,13 @@ def run_reconstruct(args) -> int:
     )
     used = {name for pair in matches for name in pair}
     keypoints = {name: kp for name, kp in keypoints.items() if name in used}
-    result = reconstruct(args.images, keypoints, matches, args.out, options)
+    cameras = None
+    if args.cameras is not None:
+        try:
+            cameras = read_cameras(args.cameras, image_sizes(args.images, keypoints))
+        except ValueError as e:
+            raise CommandError(str(e)) from e
+    result = reconstruct(args.images, keypoints, matches, args.out, options, cameras)
     (args.out / RESULT).write_text(json.dumps(result.to_dict(), indent=1) + "\n")
     s, t = result.stats, result.timings
     line = f"registered {s.num_registered} of {s.num_images} images in {result.num_models} model(s)"

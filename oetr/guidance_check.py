@@ -40,6 +40,7 @@ from oetr.guided import (
     GUIDED,
     PairMatches,
     Window,
+    WindowMatcher,
     match_windows,
     plan_windows,
     widen_box,
@@ -118,7 +119,7 @@ class GuidanceCheck:
 
 
 def checked_match(
-    matcher: Matcher,
+    matcher: Matcher | WindowMatcher,
     image0: np.ndarray,
     image1: np.ndarray,
     estimate_boxes: Callable[[], Boxes],

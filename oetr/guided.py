@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -179,15 +180,30 @@ def plan_windows(
     return windows[0].rescaled(r0), windows[1].rescaled(r1)
 
 
-def match_windows(matcher: Matcher, image0: np.ndarray, image1: np.ndarray, windows: tuple[Window, Window]) -> Matches:
-    """Match the two windows and return keypoints in the original images' pixels (descriptors and
-    detection scores, when the matcher gives them, are those of the windows)."""
+@runtime_checkable
+class WindowMatcher(Protocol):
+    """A matcher that matches windows of two images itself, without cropping them (e.g. on keypoints
+    detected once per image, :class:`oetr.shared_keypoints.PairOfImages`)."""
+
+    def match_windows(self, image0: np.ndarray, image1: np.ndarray, windows: tuple[Window, Window]) -> Matches:
+        """Matches of the windows' content, keypoints in the original images' pixels."""
+        ...
+
+
+def match_windows(
+    matcher: Matcher | WindowMatcher, image0: np.ndarray, image1: np.ndarray, windows: tuple[Window, Window]
+) -> Matches:
+    """Match the two windows and return keypoints in the original images' pixels: a
+    :class:`WindowMatcher` matches them itself, any other matcher the cropped and resized windows
+    (descriptors and detection scores, when it gives them, are then those of the crops)."""
+    if isinstance(matcher, WindowMatcher):
+        return matcher.match_windows(image0, image1, windows)
     m = matcher.match(windows[0].apply(image0), windows[1].apply(image1))
     return replace(m, kpts0=windows[0].to_image(m.kpts0), kpts1=windows[1].to_image(m.kpts1))
 
 
 def match_pair(
-    matcher: Matcher,
+    matcher: Matcher | WindowMatcher,
     image0: np.ndarray,
     image1: np.ndarray,
     box0: ArrayLike | None = None,
@@ -201,7 +217,7 @@ def match_pair(
     """Match two RGB uint8 images ``(H, W, 3)``, guided by their overlap boxes when given.
 
     Args:
-        matcher: any :class:`~oetr.matchers.Matcher`.
+        matcher: any :class:`~oetr.matchers.Matcher` (it sees the crops), or a :class:`WindowMatcher`.
         box0, box1: ``(4,)`` xyxy overlap boxes in the images' pixels, or ``None`` for plain matching.
         long_side: plain matching resizes each image to this long side (``None``: native size);
             guided crops are limited to it.

@@ -2,11 +2,16 @@
 
 For each pair in file order: decode both images, estimate their overlap boxes (``none``, ``model``
 or ``matches``, :func:`oetr.overlap_modes.image_boxes`), match them
-(:func:`oetr.guided.match_pair`: the crops, or the whole images on a fallback; with ``model``, the
-per-pair decision of :func:`oetr.guidance_check.checked_match`, which keeps the crops' result only where
-it has more verified inliers than plain matching) and pool the matched
-keypoints into one keypoint set per image (:mod:`oetr.keypoint_pool`). At the end, write
-``features.h5`` and ``matches.h5`` (:mod:`oetr.hloc_io`) and ``summary.json`` into the output folder.
+(:func:`oetr.guided.match_pair`: the boxes' windows, or the whole images on a fallback; with ``model``,
+the per-pair decision of :func:`oetr.guidance_check.checked_match`, which keeps the guided result only
+where it has more verified inliers than plain matching) and pool the matched keypoints into one
+keypoint set per image (:mod:`oetr.keypoint_pool`). At the end, write ``features.h5`` and
+``matches.h5`` (:mod:`oetr.hloc_io`) and ``summary.json`` into the output folder.
+
+Keypoints (:attr:`MatchSettings.keypoints`): ``per-image`` (the default) detects every image's
+keypoints once per resolution level and the windows choose which are matched
+(:mod:`oetr.shared_keypoints`), so that they chain into tracks; ``per-pair`` detects them in each
+pair's crops (the paper's guided matching, as ``oetr evaluate`` matches).
 
 Every image a pair names is checked before any matching (it exists, its header gives a size within
 the pixel limit), so that a bad input ends the run at once in one line naming the pairs file's line.
@@ -32,11 +37,14 @@ from oetr.image_io import MAX_PIXELS, check_pixels, decode_image, header_size
 from oetr.keypoint_pool import MERGE_RADIUS, FeaturePool
 from oetr.matchers import Matcher
 from oetr.overlap_modes import MATCHES, MODEL, NONE, OverlapSources, image_boxes
+from oetr.shared_keypoints import SharedKeypoints
 
 MATCH_MODES = (NONE, MODEL, MATCHES)  # overlap modes that need no ground truth
 FEATURES, MATCHES_FILE, SUMMARY = "features.h5", "matches.h5", "summary.json"
 ALL_PATHS = (PLAIN, FALLBACK_FEW_MATCHES, *CHECKED_PATHS)  # guided, plain and every fallback, in summary order
 IMAGE_CACHE = 8  # decoded images kept between pairs (sequential pairs reuse their neighbours)
+PER_IMAGE, PER_PAIR = "per-image", "per-pair"
+KEYPOINT_MODES = (PER_IMAGE, PER_PAIR)  # keypoints detected once per image, or in every pair's crops
 
 
 @dataclass(frozen=True)
@@ -45,6 +53,8 @@ class MatchSettings:
 
     Attributes:
         overlap: ``none`` (whole images), ``model`` or ``matches`` (:data:`MATCH_MODES`).
+        keypoints: ``per-image`` (detected once per image and level, shared by its pairs) or
+            ``per-pair`` (detected in each pair's crops); see the module docstring.
         long_side: a pair with an image longer than this is matched as :func:`oetr.guided.match_pair`
             does with it (plain matching resizes both images to this long side, guided crops are capped
             at it); a pair of smaller images at their native size, never enlarged (as hloc's
@@ -60,6 +70,7 @@ class MatchSettings:
     """
 
     overlap: str = NONE
+    keypoints: str = PER_IMAGE
     long_side: int | None = 1024
     min_matches: int = 20
     min_box_side: float = 8.0
@@ -77,6 +88,8 @@ class MatchSettings:
     def __post_init__(self):
         if self.overlap not in MATCH_MODES:
             raise ValueError(f"--overlap must be one of {', '.join(MATCH_MODES)}, got {self.overlap!r}")
+        if self.keypoints not in KEYPOINT_MODES:
+            raise ValueError(f"--keypoints must be one of {', '.join(KEYPOINT_MODES)}, got {self.keypoints!r}")
         if self.long_side is not None and self.long_side < 8:
             raise ValueError(f"the long side must be at least 8 px, got {self.long_side}")
         if not 0 <= self.box_margin <= 1:
@@ -190,7 +203,8 @@ def match_pairs(
 
     Args:
         matcher: any :class:`~oetr.matchers.Matcher` whose matches carry descriptors (those of
-            :func:`oetr.matchers.make_matcher` do).
+            :func:`oetr.matchers.make_matcher` do); ``per-image`` keypoints need a
+            :class:`~oetr.matchers.FeatureMatcher` (an extractor with a budget plus a descriptor matcher).
         sources: the model (``model``) or first pass (``matches``) of the overlap mode.
         info: what else the summary records under ``settings`` (matcher name, checkpoint, ...).
     Raises:
@@ -209,6 +223,7 @@ def match_pairs(
     for name, size in sizes.items():
         pool.add_image(name, size)
     margin = 0.0 if settings.overlap == NONE else settings.box_margin
+    shared = SharedKeypoints(matcher, settings.long_side) if settings.keypoints == PER_IMAGE else None
     pooled, per_pair = [], []
     for pair in tqdm(pairs.pairs, desc="pairs", unit="pair", disable=not progress, smoothing=0.1):
         pair_start = time.perf_counter()
@@ -221,9 +236,10 @@ def match_pairs(
                 raise ValueError(f"{pairs.path}:{pair.line}: {pair.name0} {pair.name1}: {e}") from e
 
         long_side = settings.pair_long_side(image0.shape, image1.shape)
+        pair_matcher = matcher if shared is None else shared.pair(pair.name0, pair.name1)
         if settings.checked:
             result, (box0, box1) = checked_match(
-                matcher,
+                pair_matcher,
                 image0,
                 image1,
                 boxes,
@@ -235,7 +251,7 @@ def match_pairs(
         else:
             box0, box1 = boxes()
             result = match_pair(
-                matcher,
+                pair_matcher,
                 image0,
                 image1,
                 box0,

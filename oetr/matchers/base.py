@@ -69,9 +69,15 @@ class Features:
 
 
 class Extractor(Protocol):
-    """Detects and describes the local features of one RGB uint8 image."""
+    """Detects and describes the local features of one RGB uint8 image, at most ``max_keypoints``."""
+
+    max_keypoints: int
 
     def __call__(self, image: np.ndarray) -> Features: ...
+
+    def with_budget(self, max_keypoints: int) -> Extractor:
+        """The same extractor with another keypoint budget."""
+        ...
 
 
 class DescriptorMatcher(Protocol):

@@ -1,0 +1,174 @@
+"""Guided matching whose keypoints chain into tracks: every image's keypoints are detected once per
+resolution level and shared by all of its pairs; the overlap boxes choose *which* of them are matched,
+and at which level.
+
+Per-pair crops (:func:`oetr.guided.match_windows` with a plain :class:`~oetr.matchers.Matcher`) detect
+keypoints in each pair's own crop, so one physical point gets a slightly different keypoint in every
+pair, or none: on weakly textured images such keypoints do not chain into the tracks structure from
+motion needs. :class:`SharedKeypoints` keeps the guidance and drops the per-pair detection:
+
+* **Levels.** Level ``k`` of an image is the whole image resized by ``f_k = s * LEVEL_STEP ** k``
+  for ``k = 0 .. MAX_LEVEL``, where ``s`` (:func:`base_ratio`) is plain matching's ratio of an image
+  longer than ``long_side``, and 1 for a smaller one (never enlarged, as ``oetr match`` matches a pair
+  of smaller images at their size; a pair that enlarges it is served by a higher level).
+  Its keypoints are detected on demand with the budget scaled by the level's area (``max_keypoints *
+  (f_k / s) ** 2``), so that every level has the keypoint density of level 0, as a crop resized to
+  that level would have. Detections are cached per image and level (least
+  recently used dropped beyond ``cache_bytes``; detection is deterministic, so a recomputed level
+  gives the same keypoints).
+* **Which level.** A guided window (:func:`oetr.guided.plan_windows`) resizes its crop by ``r``
+  (:attr:`~oetr.guided.Window.scale`, averaged over both axes); it is served by the level nearest to
+  ``r`` on a log scale, never below level 0 (plain's resolution) nor above :data:`MAX_LEVEL`.
+* **Which keypoints.** Those of that level whose image coordinates lie inside the window
+  (``x0 <= x < x0 + width``, the same for ``y``), passed to the descriptor matcher in the window's
+  pixels at the level's resolution, with the window's size at that resolution as the image size (as a
+  crop would have been matched).
+
+Every pair's keypoints are then exactly the image's cached keypoints (the same float coordinates), so
+:class:`oetr.keypoint_pool.FeaturePool` merges them across pairs at distance 0 and each physical
+point keeps one keypoint in all of the image's pairs. Pixels are COLMAP's (``(0, 0)`` the top-left
+corner of the image), as everywhere in this package.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from oetr.guided import Window, resize_ratio
+from oetr.matchers import FeatureMatcher, Features, Matches
+
+LEVEL_STEP = math.sqrt(2)  # the finest zoom steps that still halve the number of levels of a ladder of 2
+MAX_LEVEL = 4  # levels up to 4x plain's linear resolution (16x its keypoints), where crops rarely go
+CACHE_BYTES = 2 * 1024**3  # detections kept in memory (~2 MB per image and level of 4096 SIFT keypoints)
+
+
+@dataclass(frozen=True)
+class LevelFeatures:
+    """One image's keypoints at one level.
+
+    Attributes:
+        keypoints: ``(N, 2)`` float64 in the *original* image's pixels.
+        descriptors: ``(N, D)`` as the extractor gives them; scores: ``(N,)`` float32 or ``None``.
+        factor: the level's resize factor, level pixels per original pixel.
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    scores: np.ndarray | None
+    factor: float
+
+    @property
+    def nbytes(self) -> int:
+        scores = 0 if self.scores is None else self.scores.nbytes
+        return self.keypoints.nbytes + self.descriptors.nbytes + scores
+
+
+def base_ratio(size: tuple[int, int], long_side: int | None) -> float:
+    """``s``: level 0's resize factor of an image of ``(W, H)`` pixels, at most 1."""
+    return min(1.0, resize_ratio(*size, long_side))
+
+
+def level_factor(size: tuple[int, int], long_side: int | None, level: int) -> float:
+    """``f_k``: level ``level``'s resize factor of an image of ``(W, H)`` pixels."""
+    return base_ratio(size, long_side) * LEVEL_STEP**level
+
+
+def window_level(window: Window, size: tuple[int, int], long_side: int | None) -> int:
+    """The level that serves ``window`` of an image of ``(W, H)`` pixels (module docstring)."""
+    ratio = float(np.mean(window.scale)) / base_ratio(size, long_side)
+    return min(MAX_LEVEL, max(0, round(math.log(ratio) / math.log(LEVEL_STEP))))
+
+
+class SharedKeypoints:
+    """Detect each image's keypoints once per level and match pairs' windows on them.
+
+    Args:
+        matcher: an extractor plus a descriptor matcher; the extractor's budget is its
+            ``max_keypoints`` and :meth:`with_budget` gives one of another budget.
+        long_side: plain matching's long side (``None``: native size), level 0's resolution.
+        cache_bytes: detections kept in memory, least recently used dropped first.
+    """
+
+    def __init__(self, matcher: FeatureMatcher, long_side: int | None, cache_bytes: int = CACHE_BYTES):
+        self.matcher, self.long_side, self.cache_bytes = matcher, long_side, cache_bytes
+        self.settings = matcher.settings
+        self._cache: OrderedDict[tuple[str, int], LevelFeatures] = OrderedDict()
+        self._extractors: dict[int, object] = {}
+        self.detections = 0  # levels detected (recomputations included)
+
+    def _extractor(self, level: int):
+        if level not in self._extractors:
+            base = self.matcher.extractor
+            self._extractors[level] = base if level == 0 else base.with_budget(base.max_keypoints * 2**level)
+        return self._extractors[level]
+
+    def level(self, name: str, image: np.ndarray, level: int) -> LevelFeatures:
+        """Image ``name``'s (RGB uint8 ``(H, W, 3)``) keypoints at ``level``, from the cache when there."""
+        key = (name, level)
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        size = (image.shape[1], image.shape[0])
+        window = Window(0, 0, *size, *size).rescaled(level_factor(size, self.long_side, level))
+        found: Features = self._extractor(level)(window.apply(image))
+        features = LevelFeatures(window.to_image(found.keypoints), found.descriptors, found.scores, window.scale.mean())
+        self.detections += 1
+        self._cache[key] = features
+        while len(self._cache) > 1 and sum(f.nbytes for f in self._cache.values()) > self.cache_bytes:
+            self._cache.popitem(last=False)
+        return features
+
+    def _select(self, name: str, image: np.ndarray, window: Window) -> tuple[Features, np.ndarray, tuple[int, int]]:
+        """The keypoints of ``window``'s level inside it, in window pixels at that level; their image
+        coordinates; and the window's ``(W, H)`` at that level."""
+        size = (image.shape[1], image.shape[0])
+        features = self.level(name, image, window_level(window, size, self.long_side))
+        xy = features.keypoints
+        inside = (
+            (xy[:, 0] >= window.x0)
+            & (xy[:, 0] < window.x0 + window.width)
+            & (xy[:, 1] >= window.y0)
+            & (xy[:, 1] < window.y0 + window.height)
+        )
+        at_level = window.rescaled(features.factor)
+        scores = None if features.scores is None else features.scores[inside]
+        selected = Features(at_level.from_image(xy[inside]), features.descriptors[inside], scores)
+        return selected, xy[inside], (at_level.out_width, at_level.out_height)
+
+    def pair(self, name0: str, name1: str) -> PairOfImages:
+        """What :func:`oetr.guided.match_pair` and :func:`oetr.guidance_check.checked_match` take as the
+        matcher of the pair of images ``name0`` and ``name1``."""
+        return PairOfImages(self, name0, name1)
+
+
+@dataclass(frozen=True)
+class PairOfImages:
+    """The shared keypoints of one pair of named images, matched window by window
+    (:class:`oetr.guided.WindowMatcher`)."""
+
+    shared: SharedKeypoints
+    name0: str
+    name1: str
+
+    def match_windows(self, image0: np.ndarray, image1: np.ndarray, windows: tuple[Window, Window]) -> Matches:
+        """Match the keypoints of each image's level inside its window; keypoints in image pixels."""
+        f0, xy0, size0 = self.shared._select(self.name0, image0, windows[0])
+        f1, xy1, size1 = self.shared._select(self.name1, image1, windows[1])
+        if len(f0.keypoints) and len(f1.keypoints):
+            matches, scores = self.shared.matcher.matcher(f0, f1, size0, size1)
+        else:
+            matches, scores = np.zeros((0, 2), np.int64), np.zeros(0)
+        return Matches(
+            xy0,
+            xy1,
+            np.asarray(matches, np.int64).reshape(-1, 2),
+            np.asarray(scores, np.float64),
+            f0.descriptors,
+            f1.descriptors,
+            f0.scores,
+            f1.scores,
+        )
