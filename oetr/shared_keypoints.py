@@ -95,8 +95,8 @@ class SharedKeypoints:
 
     def __init__(self, matcher: FeatureMatcher, long_side: int | None, cache_bytes: int = CACHE_BYTES):
         self.matcher, self.long_side, self.cache_bytes = matcher, long_side, cache_bytes
-        self.settings = matcher.settings
         self._cache: OrderedDict[tuple[str, int], LevelFeatures] = OrderedDict()
+        self._cached_bytes = 0
         self._extractors: dict[int, object] = {}
         self.detections = 0  # levels detected (recomputations included)
 
@@ -118,11 +118,12 @@ class SharedKeypoints:
         features = LevelFeatures(window.to_image(found.keypoints), found.descriptors, found.scores, window.scale.mean())
         self.detections += 1
         self._cache[key] = features
-        while len(self._cache) > 1 and sum(f.nbytes for f in self._cache.values()) > self.cache_bytes:
-            self._cache.popitem(last=False)
+        self._cached_bytes += features.nbytes
+        while len(self._cache) > 1 and self._cached_bytes > self.cache_bytes:
+            self._cached_bytes -= self._cache.popitem(last=False)[1].nbytes
         return features
 
-    def _select(self, name: str, image: np.ndarray, window: Window) -> tuple[Features, np.ndarray, tuple[int, int]]:
+    def select(self, name: str, image: np.ndarray, window: Window) -> tuple[Features, np.ndarray, tuple[int, int]]:
         """The keypoints of ``window``'s level inside it, in window pixels at that level; their image
         coordinates; and the window's ``(W, H)`` at that level."""
         size = (image.shape[1], image.shape[0])
@@ -156,8 +157,8 @@ class PairOfImages:
 
     def match_windows(self, image0: np.ndarray, image1: np.ndarray, windows: tuple[Window, Window]) -> Matches:
         """Match the keypoints of each image's level inside its window; keypoints in image pixels."""
-        f0, xy0, size0 = self.shared._select(self.name0, image0, windows[0])
-        f1, xy1, size1 = self.shared._select(self.name1, image1, windows[1])
+        f0, xy0, size0 = self.shared.select(self.name0, image0, windows[0])
+        f1, xy1, size1 = self.shared.select(self.name1, image1, windows[1])
         if len(f0.keypoints) and len(f1.keypoints):
             matches, scores = self.shared.matcher.matcher(f0, f1, size0, size1)
         else:
