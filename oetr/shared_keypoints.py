@@ -11,18 +11,21 @@ motion needs. :class:`SharedKeypoints` keeps the guidance and drops the per-pair
   for ``k = 0 .. MAX_LEVEL``, where ``s`` (:func:`base_ratio`) is plain matching's ratio of an image
   longer than ``long_side``, and 1 for a smaller one (never enlarged, as ``oetr match`` matches a pair
   of smaller images at their size; a pair that enlarges it is served by a higher level).
-  Its keypoints are detected on demand with the budget scaled by the level's area (``max_keypoints *
-  (f_k / s) ** 2``), so that every level has the keypoint density of level 0, as a crop resized to
-  that level would have. Detections are cached per image and level (least
-  recently used dropped beyond ``cache_bytes``; detection is deterministic, so a recomputed level
-  gives the same keypoints).
+  Its keypoints are detected on demand, with a budget of ``max_keypoints * min(DENSITY * (f_k / s) **
+  2, MAX_BUDGET)``: the level's area times :data:`DENSITY`, so that a window covering ``1 / DENSITY``
+  of its level can still get the ``max_keypoints`` a crop would. Detections are cached per image and
+  level (least recently used dropped beyond ``cache_bytes``; detection is deterministic, so a
+  recomputed level gives the same keypoints).
 * **Which level.** A guided window (:func:`oetr.guided.plan_windows`) resizes its crop by ``r``
   (:attr:`~oetr.guided.Window.scale`, averaged over both axes); it is served by the level nearest to
   ``r`` on a log scale, never below level 0 (plain's resolution) nor above :data:`MAX_LEVEL`.
 * **Which keypoints.** Those of that level whose image coordinates lie inside the window
-  (``x0 <= x < x0 + width``, the same for ``y``), passed to the descriptor matcher in the window's
-  pixels at the level's resolution, with the window's size at that resolution as the image size (as a
-  crop would have been matched).
+  (``x0 <= x < x0 + width``, the same for ``y``), the ``max_keypoints`` strongest of them (by detection
+  score, when the extractor gives scores), as a crop detected with that budget would keep; passed to
+  the descriptor matcher in the window's pixels at the level's resolution, with the window's size at
+  that resolution as the image size (as a crop would have been matched). A whole-image window of level
+  0 thus gets the keypoints plain detection finds (the strongest ``max_keypoints`` of the same
+  candidates).
 
 Every pair's keypoints are then exactly the image's cached keypoints (the same float coordinates), so
 :class:`oetr.keypoint_pool.FeaturePool` merges them across pairs at distance 0 and each physical
@@ -43,6 +46,8 @@ from oetr.matchers import FeatureMatcher, Features, Matches
 
 LEVEL_STEP = math.sqrt(2)  # the finest zoom steps that still halve the number of levels of a ladder of 2
 MAX_LEVEL = 4  # levels up to 4x plain's linear resolution (16x its keypoints), where crops rarely go
+DENSITY = 4  # a window down to a quarter of its level's area gets a crop's keypoints
+MAX_BUDGET = 16  # times max_keypoints: a level's budget is capped (detection time, the cache's memory)
 CACHE_BYTES = 2 * 1024**3  # detections kept in memory (~2 MB per image and level of 4096 SIFT keypoints)
 
 
@@ -103,7 +108,7 @@ class SharedKeypoints:
     def _extractor(self, level: int):
         if level not in self._extractors:
             base = self.matcher.extractor
-            self._extractors[level] = base if level == 0 else base.with_budget(base.max_keypoints * 2**level)
+            self._extractors[level] = base.with_budget(base.max_keypoints * min(DENSITY * 2**level, MAX_BUDGET))
         return self._extractors[level]
 
     def level(self, name: str, image: np.ndarray, level: int) -> LevelFeatures:
@@ -136,9 +141,13 @@ class SharedKeypoints:
             & (xy[:, 1] < window.y0 + window.height)
         )
         at_level = window.rescaled(features.factor)
-        scores = None if features.scores is None else features.scores[inside]
-        selected = Features(at_level.from_image(xy[inside]), features.descriptors[inside], scores)
-        return selected, xy[inside], (at_level.out_width, at_level.out_height)
+        index = np.flatnonzero(inside)
+        budget = self.matcher.extractor.max_keypoints
+        if features.scores is not None and len(index) > budget:  # the strongest, in detection order
+            index = np.sort(index[np.argsort(-features.scores[index], kind="stable")[:budget]])
+        scores = None if features.scores is None else features.scores[index]
+        selected = Features(at_level.from_image(xy[index]), features.descriptors[index], scores)
+        return selected, xy[index], (at_level.out_width, at_level.out_height)
 
     def pair(self, name0: str, name1: str) -> PairOfImages:
         """What :func:`oetr.guided.match_pair` and :func:`oetr.guidance_check.checked_match` take as the

@@ -19,8 +19,8 @@ class GridExtractor:
     def __init__(self, max_keypoints: int = 10_000, calls: list | None = None):
         self.max_keypoints, self.calls = max_keypoints, [] if calls is None else calls
 
-    def with_budget(self, max_keypoints: int) -> GridExtractor:
-        return GridExtractor(max_keypoints, self.calls)
+    def with_budget(self, max_keypoints: int):
+        return type(self)(max_keypoints, self.calls)
 
     def __call__(self, image: np.ndarray) -> Features:
         self.calls.append((self.max_keypoints, image.shape[1], image.shape[0]))
@@ -79,7 +79,7 @@ def test_a_window_matches_its_levels_keypoints_inside_it_in_window_pixels():
     image = np.zeros((60, 80, 3), np.uint8)
     window = Window(10, 20, 40, 30, 80, 60)  # zoom 2: level 2 (factor 2) of a 80x60 image
     m = shared.pair("a", "b").match_windows(image, image, (window, Window.whole(80, 60)))
-    assert extractor.calls[0] == (4 * 10_000, 160, 120)  # level 2: 4x the budget at 4x the pixels
+    assert extractor.calls[0] == (16 * 10_000, 160, 120)  # level 2: 4x the pixels, DENSITY x 4 the budget
     f0, _, size0, _ = matcher.seen[0]
     assert size0 == (80, 60)
     level_xy = np.stack(np.meshgrid(np.arange(0, 160, 4), np.arange(0, 120, 4)), -1).reshape(-1, 2) + 0.5
@@ -89,6 +89,33 @@ def test_a_window_matches_its_levels_keypoints_inside_it_in_window_pixels():
     assert (f0.keypoints >= 0).all() and (f0.keypoints[:, 0] < 80).all() and (f0.keypoints[:, 1] < 60).all()
     np.testing.assert_allclose(np.sort(m.kpts0, axis=0), np.sort(image_xy[inside], axis=0))  # image pixels back
     np.testing.assert_array_equal(f0.descriptors, (f0.keypoints / 2 + (10, 20)) * 2)  # descriptors stay aligned
+
+
+class ScoredExtractor(GridExtractor):
+    """The grid keypoints with distinct scores (stronger to the right and down), at most the budget."""
+
+    def __call__(self, image: np.ndarray) -> Features:
+        f = super().__call__(image)
+        scores = (f.keypoints[:, 0] + 1000 * f.keypoints[:, 1]).astype(np.float32)
+        keep = np.sort(np.argsort(-scores)[: self.max_keypoints])
+        return Features(f.keypoints[keep], f.descriptors[keep], scores[keep])
+
+
+def test_a_window_gets_the_strongest_keypoints_a_crop_would_keep():
+    matcher = FirstMatches()
+    shared = SharedKeypoints(FeatureMatcher(ScoredExtractor(50), matcher), None)
+    image = np.zeros((80, 80, 3), np.uint8)
+    whole = Window.whole(80, 80)
+    m = shared.pair("a", "b").match_windows(image, image, (whole, Window(0, 40, 40, 40, 40, 40)))
+    f0, f1 = matcher.seen[0][:2]
+    assert len(f0.keypoints) == 50 and len(f1.keypoints) == 50  # the budget in every window
+    level = shared.level("a", image, 0)
+    assert len(level.keypoints) == 4 * 50  # detected with DENSITY x the budget
+    np.testing.assert_array_equal(np.sort(f0.scores), np.sort(level.scores)[-50:])  # whole: the 50 strongest
+    inside = level.scores[(level.keypoints[:, 0] < 40) & (level.keypoints[:, 1] >= 40)]
+    assert len(inside) > 50
+    np.testing.assert_array_equal(np.sort(f1.scores), np.sort(inside)[-50:])  # the window: its 50 strongest
+    assert len(m.kpts0) == len(f0.keypoints)
 
 
 def test_evicted_levels_are_detected_again_identically():
