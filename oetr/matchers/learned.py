@@ -13,6 +13,7 @@ coordinates.
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +63,12 @@ class DISK:
         self.model = kornia.feature.DISK()
         _load_parameters(self.model, state.get("extractor", state), path)
         self.model.to(self.device)
+
+    def with_budget(self, max_keypoints: int) -> DISK:
+        """A DISK keeping at most ``max_keypoints`` keypoints that shares this one's network (no reload)."""
+        other = copy.copy(self)
+        other.max_keypoints = max_keypoints
+        return other
 
     def __call__(self, image: np.ndarray) -> Features:
         import torch

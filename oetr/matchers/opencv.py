@@ -7,7 +7,7 @@ runs with ``enable_precise_upscale``, without which its keypoints are biased by 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -30,6 +30,10 @@ class SIFT:
             nfeatures=self.max_keypoints, contrastThreshold=self.contrast_threshold, enable_precise_upscale=True
         )
 
+    def with_budget(self, max_keypoints: int) -> SIFT:
+        """The same detector keeping at most ``max_keypoints`` keypoints."""
+        return replace(self, max_keypoints=max_keypoints)
+
     def __call__(self, image: np.ndarray) -> Features:
         keypoints, descriptors = self._sift.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
         if not keypoints:
@@ -47,6 +51,10 @@ class ORB:
 
     def __post_init__(self):
         self._orb = cv2.ORB_create(nfeatures=self.max_keypoints, scaleFactor=self.scale_factor)
+
+    def with_budget(self, max_keypoints: int) -> ORB:
+        """The same detector keeping at most ``max_keypoints`` keypoints."""
+        return replace(self, max_keypoints=max_keypoints)
 
     def __call__(self, image: np.ndarray) -> Features:
         keypoints, descriptors = self._orb.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
