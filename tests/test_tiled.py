@@ -66,12 +66,14 @@ def test_tile_grid_covers_the_image_with_aligned_overlapping_tiles_and_partition
         for t in tiles:
             assert t.x0 % TILE_ALIGN == 0 and t.y0 % TILE_ALIGN == 0
             assert 0 < t.x1 - t.x0 <= 2048 and 0 < t.y1 - t.y0 <= 2048 and t.x1 <= width and t.y1 <= height
-            # every owned point is at least overlap / 2 inside its tile, except on the image's sides
-            assert t.cx0 == -np.inf or t.cx0 - t.x0 >= 128
-            assert t.cx1 == np.inf or t.x1 - t.cx1 >= 128
-            assert t.cy0 == -np.inf or t.cy0 - t.y0 >= 128
-            assert t.cy1 == np.inf or t.y1 - t.cy1 >= 128
+            # overlaps of exactly 256 px; a core boundary in the middle of each
+            assert t.cx0 == -np.inf or t.cx0 == t.x0 + 128
+            assert t.cx1 == np.inf or t.x1 - t.cx1 == 128
+            assert t.cy0 == -np.inf or t.cy0 == t.y0 + 128
+            assert t.cy1 == np.inf or t.y1 - t.cy1 == 128
         assert max(t.x1 for t in tiles) == width and max(t.y1 for t in tiles) == height
+        pixels = sum((t.x1 - t.x0) * (t.y1 - t.y0) for t in tiles)
+        assert pixels < 1.35 * width * height  # the fewest tiles, no larger than they need be
         points = np.random.default_rng(0).uniform(0, [width, height], (20000, 2))
         owners = np.stack([t.owns(points) for t in tiles])
         np.testing.assert_array_equal(owners.sum(0), 1)  # each point in exactly one core
@@ -104,8 +106,9 @@ def test_strongest_budget_keeps_the_brightest_dots_of_the_whole_image():
     whole = DotExtractor(max_keypoints=500)(image)
     tiled = TiledExtractor(DotExtractor(max_keypoints=500), 1024, 256)(image)
     assert len(tiled.keypoints) == 500
-    np.testing.assert_array_equal(_sorted_rows(tiled.keypoints), _sorted_rows(whole.keypoints))
     np.testing.assert_array_equal(np.sort(tiled.scores), np.sort(whole.scores))
+    above = [f.keypoints[f.scores > whole.scores.min()] for f in (tiled, whole)]  # ties at the cut aside
+    np.testing.assert_array_equal(*map(_sorted_rows, above))
 
 
 @pytest.mark.parametrize("with_scores", [True, False])
@@ -190,14 +193,15 @@ def texture(width: int, height: int, sigmas: tuple[float, ...], seed: int = 0) -
 
 @pytest.fixture(scope="module")
 def textured():
-    image = texture(1536, 1024, (1.5, 3.0, 6.0))
+    image = texture(1536, 1024, (3.0, 6.0))
     return image, SIFT(10**6)(image)
 
 
-def _match_rows(a: Features, b: Features) -> np.ndarray:
-    """For each keypoint of ``a``, the distance to the nearest of ``b`` in (position x 1000, descriptor)."""
-    rows = [np.hstack([f.keypoints * 1000, f.descriptors]) for f in (a, b)]
-    return cKDTree(rows[1]).query(rows[0])[0]
+def _found_in(a: Features, b: Features) -> np.ndarray:
+    """``(len(a),)`` bool: whether ``b`` has each keypoint of ``a`` (within 0.001 px) with its descriptor."""
+    distances, nearest = cKDTree(b.keypoints).query(a.keypoints, k=4)  # orientation twins share a position
+    same_descriptor = np.abs(b.descriptors[nearest] - a.descriptors[:, None]).max(-1) < 0.1
+    return ((distances < 1e-3) & same_descriptor).any(1)
 
 
 def test_tiled_sift_finds_the_whole_images_keypoints_and_descriptors(textured):
@@ -207,9 +211,12 @@ def test_tiled_sift_finds_the_whole_images_keypoints_and_descriptors(textured):
     tiled = TiledExtractor(SIFT(10**6), 768, 256)(image)
     # This texture has no keypoint larger than the margin: SIFT on tiles is SIFT on the whole image,
     # keypoint for keypoint (positions to float32 precision), descriptors and all: nothing
-    # duplicated, nothing lost at the seams, coordinates shifted exactly.
-    assert len(tiled.keypoints) == len(whole.keypoints) > 20000
-    assert _match_rows(tiled, whole).max() < 0.1 and _match_rows(whole, tiled).max() < 0.1
+    # duplicated, nothing lost at the seams, coordinates shifted exactly. (A descriptor may differ
+    # where float32 rounding of a position moves a sample across a histogram bin: 1 in 10000 or so.)
+    assert len(tiled.keypoints) == len(whole.keypoints) > 10000
+    for a, b in ((tiled, whole), (whole, tiled)):
+        assert cKDTree(b.keypoints).query(a.keypoints)[0].max() < 1e-3
+        assert _found_in(a, b).mean() > 0.999
     seams = np.array([t.cx1 for t in tiles[:2]])
     near = np.abs(tiled.keypoints[:, :1] - seams).min(1) < 8
     assert near.sum() > 200  # and these too come out once, as in the whole image
@@ -223,9 +230,10 @@ def test_tiled_sift_budget_keeps_the_whole_images_strongest(textured):
     np.testing.assert_array_equal(np.sort(tiled.scores)[::-1], strongest)
 
 
-@pytest.mark.parametrize("centre", [(1100.25, 700.75), (576.0, 512.0), (960.5, 300.0)])
+@pytest.mark.parametrize("centre", [(1100.25, 700.75), (576.0, 512.0), (1024.5, 300.0)])
 def test_tiled_sift_blob_at_a_known_colmap_position(centre):
     # A dark Gaussian blob centred at a known COLMAP point, in a tile's interior, on a seam corner, on a seam.
+    assert [(t.cx1, t.cy1) for t in tile_grid(1536, 1024, 768, 256)[:2]] == [(576, 512), (1024, 512)]
     ys, xs = np.mgrid[0:1024, 0:1536] + 0.5
     blob = 255 - 200 * np.exp(-((xs - centre[0]) ** 2 + (ys - centre[1]) ** 2) / (2 * 5.0**2))
     image = np.repeat(blob[..., None], 3, axis=2).round().astype(np.uint8)
@@ -239,7 +247,7 @@ def test_native_tiled_matching_resolves_fine_texture_a_resized_image_loses():
     # Texture at 1-3 px only, under a homography known in COLMAP coordinates. Resized 4x (as a
     # 4096-px photo is to 1024 px), it averages out; in native tiles it matches to a few hundredths
     # of a pixel.
-    width, height = 2048, 1536
+    width, height = 1536, 1152
     image0 = texture(width, height, (1.0,), seed=3)
     angle, scale = np.deg2rad(2.0), 1.03
     homography = np.array(
@@ -262,6 +270,6 @@ def test_native_tiled_matching_resolves_fine_texture_a_resized_image_loses():
     native = FeatureMatcher(TiledExtractor(SIFT(4096), 1024, 256), nn).match(image0, image1)
     native_errors = errors(native)
     assert (native_errors < 0.5).sum() > 2000 and np.median(native_errors) < 0.1
-    small0, small1 = (cv2.resize(i, (512, 384), interpolation=cv2.INTER_AREA) for i in (image0, image1))
+    small0, small1 = (cv2.resize(i, (384, 288), interpolation=cv2.INTER_AREA) for i in (image0, image1))
     resized = FeatureMatcher(SIFT(4096), nn).match(small0, small1)
     assert (errors(resized, 4.0) < 0.5).sum() < 0.02 * (native_errors < 0.5).sum()

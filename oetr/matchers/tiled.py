@@ -1,10 +1,11 @@
 """Feature extraction on images too large to extract whole: a grid of overlapping tiles, one at a time.
 
-A 50-megapixel photo through OpenCV SIFT builds a float32 scale space of the image doubled in size
-(``enable_precise_upscale``): about 230 bytes per input pixel, 11 GB for 50 MP. Resizing it to a
-manageable size instead throws away the fine detail a survey photo is taken for. :class:`TiledExtractor`
-runs the wrapped extractor on one tile at a time, so memory is that of one tile (plus the uint8 image
-the caller holds), and keeps the native resolution.
+OpenCV SIFT builds a float32 scale space of the image doubled in size: about 215 bytes per input
+pixel (measured: 5.1 GB for a 24 MP photo, so some 11 GB for 50 MP). Resizing the photo to a
+manageable size instead throws away the fine detail a survey photo is taken for.
+:class:`TiledExtractor` runs the wrapped extractor on one tile at a time, so memory is that of one
+tile (plus the uint8 image the caller holds), at native resolution (``bench/tiles.py``: 0.4 GB
+beside the images for SIFT on a 24 MP pair, 1.35 times the whole image's time, the same matches).
 
 Each tile owns its *core*: the tile less half the overlap on every side that borders another tile.
 Cores partition the image, so a keypoint is kept from exactly one tile (no duplicates) and every
@@ -59,25 +60,24 @@ class Tile:
 def _spans(length: int, tile_size: int, overlap: int) -> list[tuple[int, int, float, float]]:
     """Tiles along one axis of ``length`` pixels: ``(start, stop, core_start, core_stop)`` each.
 
-    The fewest tiles of at most ``tile_size`` pixels whose neighbours overlap by at least ``overlap``,
-    with aligned starts evenly spread (the last tile ends at ``length`` and may be shorter); a core
-    boundary sits in the middle of each overlap.
+    The fewest tiles of at most ``tile_size`` pixels that cover the axis with neighbours overlapping
+    by exactly ``overlap``, all of one size (the last one may be shorter) and aligned starts: as
+    little extra work as the alignment allows. A core boundary sits in the middle of each overlap.
     """
     if length <= tile_size:
         return [(0, length, -math.inf, math.inf)]
-    max_step = (tile_size - overlap) // TILE_ALIGN * TILE_ALIGN
-    count = math.ceil((length - tile_size) / max_step) + 1
-    step = math.ceil((length - tile_size) / (count - 1) / TILE_ALIGN) * TILE_ALIGN  # <= max_step
+    count = math.ceil((length - overlap) / ((tile_size - overlap) // TILE_ALIGN * TILE_ALIGN))
+    step = math.ceil((length - overlap) / count / TILE_ALIGN) * TILE_ALIGN  # tiles of step + overlap <= tile_size
     starts = [i * step for i in range(count)]
-    bounds = [-math.inf] + [s + (step + tile_size) / 2 for s in starts[:-1]] + [math.inf]
-    return [(s, min(s + tile_size, length), bounds[i], bounds[i + 1]) for i, s in enumerate(starts)]
+    bounds = [-math.inf] + [s + overlap / 2 for s in starts[1:]] + [math.inf]
+    return [(s, min(s + step + overlap, length), bounds[i], bounds[i + 1]) for i, s in enumerate(starts)]
 
 
 def tile_grid(width: int, height: int, tile_size: int, overlap: int) -> list[Tile]:
     """The tiles of a ``width x height`` image, row by row (one tile when both sides fit).
 
     Raises:
-        ValueError: a ``tile_size`` that leaves no aligned step beyond the overlap.
+        ValueError: a negative overlap, or a ``tile_size`` that leaves no aligned step beyond it.
     """
     if tile_size - overlap < TILE_ALIGN or overlap < 0:
         raise ValueError(f"tile_size {tile_size} must exceed overlap {overlap} by at least {TILE_ALIGN} px")
@@ -110,10 +110,10 @@ class TiledExtractor:
         extractor: any extractor with a ``max_keypoints`` budget (and, for ``budget="area"``, a
             ``with_budget(n)`` method returning a copy with another budget: SIFT, ORB, DISK).
         tile_size: the longest tile side (pixels). 2048 by default: SIFT peaks at about 0.9 GB on a
-            2048 x 2048 tile (0.23 GB at 1024, 11 GB for a whole 50 MP image), is faster per pixel
-            than on smaller tiles (0.67 against 0.85 s/MP measured on one core), and the 256-pixel
-            overlap then costs 30 % more pixels (78 % at 1024).
-        overlap: minimum overlap of neighbouring tiles (pixels); every kept keypoint lies at least
+            2048 x 2048 tile (0.23 GB at 1024), is faster per pixel than on smaller tiles (0.67
+            against 0.85 s/MP measured on one core), and the 256-pixel overlap then adds 27 % to
+            the pixels of a 24 MP image (63 % with 1024-px tiles, 4 % with 4096).
+        overlap: overlap of neighbouring tiles (pixels); every kept keypoint lies at least
             ``overlap / 2`` from its tile's inner edges. 256 by default: a SIFT keypoint's descriptor
             reaches about ``5.3 * size`` pixels, so those up to 24 px in size are described exactly
             as in the whole image, and larger ones with their far side cut at the tile edge.
@@ -149,7 +149,8 @@ class TiledExtractor:
 
     def __call__(self, image: np.ndarray) -> Features:
         """Features of an RGB uint8 ``(H, W, 3)`` image: ``(N, 2)`` float64 keypoints (pixels, COLMAP
-        convention), ``(N, D)`` descriptors, ``(N,)`` scores, ``N <= max_keypoints``."""
+        convention), ``(N, D)`` descriptors, ``(N,)`` scores; ``N <= max_keypoints`` once tiled (an
+        image passed through gets what the extractor gives: OpenCV SIFT keeps ties at its cut)."""
         height, width = image.shape[:2]
         if max(width, height) <= self.tile_size:
             return self.extractor(image)
