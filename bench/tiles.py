@@ -74,7 +74,9 @@ def run_case(case: str, folder: Path, args: argparse.Namespace) -> dict:
     seconds = time.perf_counter() - start
     peak_gb = _peak_rss_gb()
     scaled = [Features(f.keypoints * factor, f.descriptors, f.scores) for f in features]  # COLMAP: corners scale
-    matches, _ = NearestNeighbour("l2", 0.8)(*scaled, None, None)
+    matches = np.zeros((0, 2), np.int64)
+    if all(len(f.keypoints) > 1 for f in scaled):
+        matches, _ = NearestNeighbour("l2", 0.8)(*scaled, None, None)
     p0 = np.c_[scaled[0].keypoints[matches[:, 0]], np.ones(len(matches))] @ HOMOGRAPHY.T
     errors = np.linalg.norm(p0[:, :2] / p0[:, 2:] - scaled[1].keypoints[matches[:, 1]], axis=1)
     correct = errors < 1.0
@@ -115,10 +117,11 @@ def main() -> None:
         for case in args.cases:
             child = subprocess.run(
                 [sys.executable, __file__, *sys.argv[1:], "--case", case, "--folder", tmp],
-                check=True,
                 capture_output=True,
                 text=True,
             )
+            if child.returncode:
+                sys.exit(f"case {case} failed:\n{child.stderr}")
             rows.append(json.loads(child.stdout.strip().splitlines()[-1]))
     megapixels = args.width * args.height / 1e6
     print(
