@@ -65,7 +65,7 @@ class DISK:
         self.model.to(self.device)
 
     def with_budget(self, max_keypoints: int) -> DISK:
-        """The same extractor (sharing its network) with another keypoint budget."""
+        """A DISK keeping at most ``max_keypoints`` keypoints that shares this one's network (no reload)."""
         other = copy.copy(self)
         other.max_keypoints = max_keypoints
         return other

@@ -31,7 +31,7 @@ class SIFT:
         )
 
     def with_budget(self, max_keypoints: int) -> SIFT:
-        """The same extractor with another keypoint budget."""
+        """The same detector keeping at most ``max_keypoints`` keypoints."""
         return replace(self, max_keypoints=max_keypoints)
 
     def __call__(self, image: np.ndarray) -> Features:
@@ -53,7 +53,7 @@ class ORB:
         self._orb = cv2.ORB_create(nfeatures=self.max_keypoints, scaleFactor=self.scale_factor)
 
     def with_budget(self, max_keypoints: int) -> ORB:
-        """The same extractor with another keypoint budget."""
+        """The same detector keeping at most ``max_keypoints`` keypoints."""
         return replace(self, max_keypoints=max_keypoints)
 
     def __call__(self, image: np.ndarray) -> Features:
