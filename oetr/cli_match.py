@@ -19,7 +19,11 @@ from oetr.hloc_match import KEYPOINT_MODES, MATCH_MODES, MatchSettings, match_pa
 from oetr.hloc_pairs import read_pairs
 from oetr.image_io import MAX_PIXELS
 from oetr.keypoint_pool import MERGE_RADIUS
+from oetr.matchers.tiled import tiled_matcher
 from oetr.overlap_modes import MODEL, OverlapSources
+
+TILE_SIZE = 2048  # px: SIFT's scale space of a 2048 x 2048 tile takes about 0.9 GB (oetr/matchers/tiled.py)
+MIN_TILE_SIZE = 512  # px: tiles of a 256-px overlap need room beyond it
 
 
 def add_match(subparsers) -> None:
@@ -61,6 +65,14 @@ def add_match(subparsers) -> None:
         help=f"keypoints of one image this close (original pixels) are one keypoint (default {MERGE_RADIUS:g})",
     )
     p.add_argument(
+        "--tile-size",
+        type=int,
+        default=TILE_SIZE,
+        metavar="PX",
+        help="what the matcher detects on (an image, a resolution level, a crop) is detected in overlapping tiles "
+        f"of at most this long side when larger, one at a time (memory of one tile; default {TILE_SIZE}; 0: never)",
+    )
+    p.add_argument(
         "--max-pixels",
         type=int,
         default=MAX_PIXELS,
@@ -76,6 +88,8 @@ def run_match(args) -> int:
     check_options(args, [args.overlap])
     if args.max_pixels < 1:
         raise CommandError("--max-pixels must be at least 1")
+    if args.tile_size and args.tile_size < MIN_TILE_SIZE:
+        raise CommandError(f"--tile-size must be 0 (never) or at least {MIN_TILE_SIZE} px, got {args.tile_size}")
     settings = MatchSettings(
         overlap=args.overlap,
         keypoints=args.keypoints,
@@ -90,6 +104,8 @@ def run_match(args) -> int:
     pairs = read_pairs(args.pairs)
     device = torch_device(args.device)
     matcher = build_matcher(args, device)
+    if args.tile_size:
+        matcher = tiled_matcher(matcher, args.tile_size)
     model, first_pass = build_overlap_sources(args, [args.overlap], device)
     checkpoint = None if args.overlap != MODEL else str(args.checkpoint or "shipped lite")
     info = {"matcher": matcher.settings, "checkpoint": checkpoint}

@@ -18,7 +18,8 @@ motion needs. :class:`SharedKeypoints` keeps the guidance and drops the per-pair
   recomputed level gives the same keypoints).
 * **Which level.** A guided window (:func:`oetr.guided.plan_windows`) resizes its crop by ``r``
   (:attr:`~oetr.guided.Window.scale`, averaged over both axes); it is served by the level nearest to
-  ``r`` on a log scale, never below level 0 (plain's resolution) nor above :data:`MAX_LEVEL`.
+  ``r`` on a log scale, never below level 0 (plain's resolution) nor above :data:`MAX_LEVEL` or
+  :data:`MAX_UPSAMPLE` times the native resolution (enlarging further shows no more detail).
 * **Which keypoints.** Those of that level whose image coordinates lie inside the window
   (``x0 <= x < x0 + width``, the same for ``y``), the ``max_keypoints`` strongest of them (by detection
   score, when the extractor gives scores), as a crop detected with that budget would keep; passed to
@@ -46,6 +47,7 @@ from oetr.matchers import FeatureMatcher, Features, Matches
 
 LEVEL_STEP = math.sqrt(2)  # the finest zoom steps that still halve the number of levels of a ladder of 2
 MAX_LEVEL = 4  # levels up to 4x plain's linear resolution (16x its keypoints), where crops rarely go
+MAX_UPSAMPLE = 2.0  # no level enlarges the image more than this
 DENSITY = 4  # a window down to a quarter of its level's area gets a crop's keypoints
 MAX_BUDGET = 16  # times max_keypoints: a level's budget is capped (detection time, the cache's memory)
 CACHE_BYTES = 2 * 1024**3  # detections kept in memory (~2 MB per image and level of 4096 SIFT keypoints)
@@ -84,8 +86,9 @@ def level_factor(size: tuple[int, int], long_side: int | None, level: int) -> fl
 
 def window_level(window: Window, size: tuple[int, int], long_side: int | None) -> int:
     """The level that serves ``window`` of an image of ``(W, H)`` pixels (module docstring)."""
-    ratio = float(np.mean(window.scale)) / base_ratio(size, long_side)
-    return min(MAX_LEVEL, max(0, round(math.log(ratio) / math.log(LEVEL_STEP))))
+    base = base_ratio(size, long_side)
+    top = min(MAX_LEVEL, math.floor(math.log(MAX_UPSAMPLE / base) / math.log(LEVEL_STEP) + 1e-9))
+    return min(top, max(0, round(math.log(float(np.mean(window.scale)) / base) / math.log(LEVEL_STEP))))
 
 
 class SharedKeypoints:

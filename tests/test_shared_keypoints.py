@@ -57,6 +57,7 @@ def test_levels_start_at_plain_resolution_and_step_by_root_two():
     assert window_level(Window(0, 0, 100, 100, 1000, 1000), size, 1000) == MAX_LEVEL  # 20x: capped
     assert window_level(Window(0, 0, 1000, 1000, 300, 300), size, 1000) == 0  # coarser than plain: level 0
     assert window_level(Window(0, 0, 100, 100, 140, 140), (640, 480), 1000) == 1  # a small image enlarged
+    assert window_level(Window(0, 0, 100, 100, 400, 400), (640, 480), 1000) == 2  # at most 2x native
 
 
 def test_each_image_is_detected_once_per_level_whatever_its_pairs():

@@ -26,7 +26,7 @@ from typing import Literal
 
 import numpy as np
 
-from oetr.matchers.base import Extractor, Features
+from oetr.matchers.base import Extractor, FeatureMatcher, Features
 
 TILE_ALIGN = 32
 """Tile origins are multiples of this (pixels): octaves 0 to 5 of a tile then sample the whole image's
@@ -197,3 +197,11 @@ def _concatenate(parts: list[Features]) -> Features:
     return Features(
         np.concatenate([p.keypoints for p in parts]), np.concatenate([p.descriptors for p in parts]), scores
     )
+
+
+def tiled_matcher(matcher: FeatureMatcher, tile_size: int, overlap: int = 256) -> FeatureMatcher:
+    """``matcher`` with its extractor run tile by tile on images longer than ``tile_size`` (smaller ones
+    exactly as before); its :attr:`~oetr.matchers.base.FeatureMatcher.settings` record the tiling."""
+    extractor = TiledExtractor(matcher.extractor, tile_size, overlap)
+    settings = None if matcher.settings is None else {**matcher.settings, "tiles": [tile_size, overlap]}
+    return FeatureMatcher(extractor, matcher.matcher, settings)
