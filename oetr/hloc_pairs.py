@@ -8,7 +8,8 @@ again (in either order, as hloc's ``find_unique_new_pairs`` drops it), are told 
 
 Retrieval-free pairs from a folder: :func:`exhaustive_pairs` (every pair once, ``n (n - 1) / 2``)
 and :func:`sequential_pairs` (each image with the next ``n`` in sorted name order, for videos and
-ordered captures).
+ordered captures). :func:`top_pairs` keeps each image's ``n`` best partners by any pair score
+(retrieval similarity, shared 3D points, predicted overlap).
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+
+import numpy as np
 
 # What hloc's extract_features globs for, and a few more formats OpenCV decodes (compared lower-case).
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
@@ -121,6 +124,33 @@ def sequential_pairs(names: Sequence[str], n: int) -> list[tuple[str, str]]:
     if n < 1:
         raise ValueError(f"--sequential needs at least 1 neighbour, got {n}")
     return [(a, b) for i, a in enumerate(names) for b in names[i + 1 : i + 1 + n]]
+
+
+def top_pairs(names: Sequence[str], scores: np.ndarray, n: int) -> list[tuple[str, str]]:
+    """Each image with its ``n`` highest-scoring partners, as unordered pairs listed once.
+
+    Args:
+        names: the ``m`` image names.
+        scores: ``(m, m)`` pair scores, higher is better; ``-inf`` (or any non-finite value) marks a pair
+            that must not be chosen (the diagonal is never chosen). Need not be symmetric: row ``i`` ranks
+            image ``i``'s partners.
+        n: partners per image (fewer where a row has fewer finite scores).
+    Returns:
+        ``(names[i], names[j])`` with ``i < j``, in order of first choice: images in ``names`` order, each
+        one's partners best first, ties broken by name order. The same inputs give the same file.
+    """
+    if n < 1:
+        raise ValueError(f"each image needs at least 1 partner, got {n}")
+    scores = np.array(scores, dtype=np.float64)
+    if scores.shape != (len(names), len(names)):
+        raise ValueError(f"scores must be {len(names)} x {len(names)}, got {scores.shape}")
+    np.fill_diagonal(scores, -np.inf)
+    chosen: dict[tuple[int, int], None] = {}
+    for i, row in enumerate(scores):
+        order = np.argsort(-row, kind="stable")  # best first, ties in name order
+        for j in order[np.isfinite(row[order])][:n].tolist():
+            chosen.setdefault((min(i, j), max(i, j)), None)
+    return [(names[i], names[j]) for i, j in chosen]
 
 
 def write_pairs(path: str | Path, pairs: Sequence[tuple[str, str]]) -> None:

@@ -1,0 +1,120 @@
+"""Global image descriptors for choosing pairs: VLAD of the shipped lite network's XFeat cells.
+
+Each image is resized to a long side of ``long_side`` px (640 by default) and described by the frozen XFeat
+backbone of the shipped ``lite`` OETR network (:meth:`oetr.model.OETR.pretrained`; the weights ship in the
+package, nothing is downloaded): one L2-normalised 64-D descriptor per 8x8 px cell. A vocabulary of
+:data:`VOCABULARY` centres is fitted to the collection's own cells (k-means, seeded: the same images give the
+same pairs), and each image becomes the VLAD of its cells (residuals to their nearest centre summed per centre,
+signed square root, each centre's block L2-normalised, then the whole): ``32 x 64 = 2048`` floats, compared by
+dot product.
+
+Why this one (``bench/pairs.py --descriptors`` measures it): top-N recall, the share of each image's N partners
+sharing the most 3D points in an exhaustive SIFT reconstruction that retrieval's N nearest hold, at N = 3 / 5, and
+milliseconds an image on one core of the 2-core development machine, all at 640 px:
+
+===================================  ===========  ===========  ===========  ===========  ==========
+descriptor                           fountain-P11 Herz-Jesus-P8 Sceaux       Monstree     ms/image
+===================================  ===========  ===========  ===========  ===========  ==========
+XFeat cells, mean                    0.79 / 0.78  0.79 / 0.90  0.48 / 0.62  0.54 / 0.55  40-90
+**XFeat cells, VLAD-32** (chosen)    0.91 / 0.95  0.88 / 0.88  0.76 / 0.78  0.71 / 0.68  70-160
+EfficientNet-Lite0 (ImageNet), GeM   0.88 / 0.87  0.96 / 0.93  0.58 / 0.73  0.62 / 0.66  140-590
+RootSIFT bag of 256 words, tf-idf    0.76 / 0.75  0.83 / 0.80  0.76 / 0.76  0.52 / 0.53  120-590
+===================================  ===========  ===========  ===========  ===========  ==========
+
+VLAD of XFeat cells is best or within 0.08 of the best on every set, and 2-4x cheaper than the ImageNet network
+(whose weights come from another wheel) or SIFT words. XFeat was trained for matching, so its cells describe
+local structure that two views of a place share; the ImageNet network describes what the image is a picture of
+(the same building from every side), which separates places less well on the two walks around an object.
+
+Memory: the cells of every image are kept (float16) until the vocabulary is fitted: about 0.6 MB an image at
+640 px.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from oetr.inference import resize_long_side, to_rgb
+from oetr.model.trunks import FrozenTrunk
+
+VOCABULARY = 32  # VLAD centres
+LONG_SIDE = 640  # px, the images' long side for their descriptors
+FIT_CELLS = 50_000  # at most this many cells (drawn with the seed) fit the vocabulary
+KMEANS_STEPS = 20
+
+
+def shipped_trunk() -> FrozenTrunk:
+    """The XFeat backbone of the shipped lite network, in eval mode (its weights come with the package)."""
+    from oetr.model import OETR
+
+    return OETR.pretrained().backbone
+
+
+@torch.inference_mode()
+def image_cells(trunk: FrozenTrunk, image: np.ndarray, long_side: int = LONG_SIDE, color: str = "bgr") -> np.ndarray:
+    """``(h*w, 64)`` float16 L2-normalised XFeat descriptors of ``image`` (``uint8`` ``(H, W, 3)``) resized to
+    ``long_side`` px, one per 8x8 px cell."""
+    rgb, _ = resize_long_side(to_rgb(image, color), long_side)
+    x = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float()[None] / 255
+    cells = trunk.image_features(x)[0]  # [64, h, w]
+    return cells.flatten(1).T.numpy().astype(np.float16)
+
+
+def _nearest(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Index of each row of ``x`` ``(M, D)``'s nearest centre ``(k, D)`` (Euclidean)."""
+    return np.argmax(x @ centres.T - 0.5 * (centres * centres).sum(1), axis=1)
+
+
+def fit_vocabulary(cells: Sequence[np.ndarray], k: int = VOCABULARY, seed: int = 0) -> np.ndarray:
+    """``(k, D)`` float32 k-means centres of the cells of all images (at most :data:`FIT_CELLS` of them,
+    drawn with ``seed``; initial centres drawn likewise, :data:`KMEANS_STEPS` Lloyd steps)."""
+    x = np.concatenate(cells).astype(np.float32)
+    rng = np.random.default_rng(seed)
+    if len(x) > FIT_CELLS:
+        x = x[np.sort(rng.choice(len(x), FIT_CELLS, replace=False))]
+    if len(x) < k:
+        raise ValueError(f"{len(x)} cells cannot fit {k} centres: the images are too small")
+    centres = x[np.sort(rng.choice(len(x), k, replace=False))].copy()
+    for _ in range(KMEANS_STEPS):
+        nearest = _nearest(x, centres)
+        for j in range(k):
+            members = x[nearest == j]
+            if len(members):  # an empty centre keeps its place
+                centres[j] = members.mean(0)
+    return centres
+
+
+def vlad(cells: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """``(k * D,)`` float32 VLAD of one image's ``(M, D)`` cells: per-centre residual sums, signed square
+    root, each centre's block L2-normalised, then the whole vector."""
+    x = cells.astype(np.float32)
+    nearest = _nearest(x, centres)
+    sums = np.zeros_like(centres)
+    np.add.at(sums, nearest, x - centres[nearest])
+    sums = np.sign(sums) * np.sqrt(np.abs(sums))
+    sums /= np.maximum(np.linalg.norm(sums, axis=1, keepdims=True), 1e-12)
+    flat = sums.ravel()
+    return flat / max(float(np.linalg.norm(flat)), 1e-12)
+
+
+def global_descriptors(
+    read: Callable[[str], np.ndarray],
+    names: Sequence[str],
+    long_side: int = LONG_SIDE,
+    trunk: FrozenTrunk | None = None,
+) -> np.ndarray:
+    """``(n, VOCABULARY * 64)`` unit-norm descriptors of the images ``names`` (``read(name)``: a ``uint8``
+    ``(H, W, 3)`` BGR image), the vocabulary fitted to these images."""
+    trunk = trunk or shipped_trunk()
+    cells = [image_cells(trunk, read(name), long_side) for name in names]
+    centres = fit_vocabulary(cells)
+    return np.stack([vlad(c, centres) for c in cells])
+
+
+def similarity(descriptors: np.ndarray) -> np.ndarray:
+    """``(n, n)`` dot products of the ``(n, D)`` unit-norm descriptors (cosine similarity, in ``[-1, 1]``)."""
+    d = descriptors.astype(np.float64)
+    return d @ d.T
