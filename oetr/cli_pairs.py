@@ -90,11 +90,7 @@ def _check(args: argparse.Namespace) -> None:
 def _retrieval_scores(args: argparse.Namespace, names: list[str]) -> np.ndarray:
     from oetr.retrieval import global_descriptors, similarity
 
-    try:
-        descriptors = global_descriptors(lambda name: read_image(args.images / name), names, args.long_side)
-    except ValueError as e:  # images too small to describe
-        raise CommandError(f"{args.images}: {e}") from e
-    return similarity(descriptors)
+    return similarity(global_descriptors(lambda name: read_image(args.images / name), names, args.long_side))
 
 
 def _covisibility_scores(args: argparse.Namespace, names: list[str]) -> tuple[np.ndarray, str]:

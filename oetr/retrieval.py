@@ -2,11 +2,15 @@
 
 Each image is resized to a long side of ``long_side`` px (640 by default) and described by the frozen XFeat
 backbone of the shipped ``lite`` OETR network (:meth:`oetr.model.OETR.pretrained`; the weights ship in the
-package, nothing is downloaded): one L2-normalised 64-D descriptor per 8x8 px cell. A vocabulary of
-:data:`VOCABULARY` centres is fitted to the collection's own cells (k-means, seeded: the same images give the
-same pairs), and each image becomes the VLAD of its cells (residuals to their nearest centre summed per centre,
-signed square root, each centre's block L2-normalised, then the whole): ``32 x 64 = 2048`` floats, compared by
-dot product.
+package, nothing is downloaded): one L2-normalised 64-D descriptor per 8x8 px cell. Each image becomes the
+VLAD of its cells over a fixed vocabulary of :data:`VOCABULARY` centres (residuals to their nearest centre
+summed per centre, signed square root, each centre's block L2-normalised, then the whole): ``32 x 64 = 2048``
+floats, compared by dot product. The vocabulary ships in ``oetr/weights/xfeat-vlad32.npy`` (``(32, 64)``
+float32, 8 KB): k-means (:func:`fit_vocabulary`, seed 0) of 200 cells drawn from each of 250 BSDS500 photographs
+(every other file of ``../shared/data/photos_bsds500`` by name, at 480 px; ``python bench/descriptors.py
+--fit-vocabulary``). A vocabulary fitted to the collection itself is worse on small sets: its centres are the
+means of the very cells they describe, so the residual sums of a few views of one place cancel (six views of
+two places, made in the tests, paired across the places).
 
 Why this one (``bench/pairs.py --descriptors`` measures it): top-N recall, the share of each image's N partners
 sharing the most 3D points in an exhaustive SIFT reconstruction that retrieval's N nearest hold, at N = 3 / 5, and
@@ -25,14 +29,12 @@ VLAD of XFeat cells is best or within 0.08 of the best on every set, and 2-4x ch
 (whose weights come from another wheel) or SIFT words. XFeat was trained for matching, so its cells describe
 local structure that two views of a place share; the ImageNet network describes what the image is a picture of
 (the same building from every side), which separates places less well on the two walks around an object.
-
-Memory: the cells of every image are kept (float16) until the vocabulary is fitted: about 0.6 MB an image at
-640 px.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -44,6 +46,7 @@ VOCABULARY = 32  # VLAD centres
 LONG_SIDE = 640  # px, the images' long side for their descriptors
 FIT_CELLS = 50_000  # at most this many cells (drawn with the seed) fit the vocabulary
 KMEANS_STEPS = 20
+VOCABULARY_FILE = Path(__file__).parent / "weights" / "xfeat-vlad32.npy"
 
 
 def shipped_trunk() -> FrozenTrunk:
@@ -100,18 +103,26 @@ def vlad(cells: np.ndarray, centres: np.ndarray) -> np.ndarray:
     return flat / max(float(np.linalg.norm(flat)), 1e-12)
 
 
+def shipped_vocabulary() -> np.ndarray:
+    """The ``(VOCABULARY, 64)`` float32 centres of ``oetr/weights/xfeat-vlad32.npy`` (module docstring)."""
+    centres = np.load(VOCABULARY_FILE, allow_pickle=False)
+    if centres.shape != (VOCABULARY, 64) or centres.dtype != np.float32:
+        raise ValueError(f"{VOCABULARY_FILE}: expected ({VOCABULARY}, 64) float32 centres, got {centres.shape}")
+    return centres
+
+
 def global_descriptors(
     read: Callable[[str], np.ndarray],
     names: Sequence[str],
     long_side: int = LONG_SIDE,
     trunk: FrozenTrunk | None = None,
+    centres: np.ndarray | None = None,
 ) -> np.ndarray:
     """``(n, VOCABULARY * 64)`` unit-norm descriptors of the images ``names`` (``read(name)``: a ``uint8``
-    ``(H, W, 3)`` BGR image), the vocabulary fitted to these images."""
+    ``(H, W, 3)`` BGR image), over ``centres`` (default: the shipped vocabulary)."""
     trunk = trunk or shipped_trunk()
-    cells = [image_cells(trunk, read(name), long_side) for name in names]
-    centres = fit_vocabulary(cells)
-    return np.stack([vlad(c, centres) for c in cells])
+    centres = shipped_vocabulary() if centres is None else centres
+    return np.stack([vlad(image_cells(trunk, read(name), long_side), centres) for name in names])
 
 
 def similarity(descriptors: np.ndarray) -> np.ndarray:
