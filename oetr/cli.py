@@ -1,7 +1,9 @@
 """The ``oetr`` command line.
 
     oetr predict [--checkpoint C] IMG0 IMG1 [--out vis.png] [--color R,G,B] [--long-side N] [--device D]
-    oetr pairs --images DIR --out pairs.txt (--exhaustive | --sequential N)
+    oetr pairs --images DIR --out pairs.txt (--exhaustive | --sequential N | --retrieval N
+        | --covisibility N --model DIR
+        | --overlap-score N [--candidates K] [--checkpoint C]) [--long-side PX] [--device D]
     oetr match --images DIR --pairs FILE --out DIR [--overlap model|matches|none] [--checkpoint C]
         [--matcher sift] [--max-keypoints N] [--long-side N|native] [--box-margin F] [--merge-radius PX]
         [--matches-matcher sift] [--matches-long-side PX] [--model-threads N] [--min-matches N] [--device D] [-q]

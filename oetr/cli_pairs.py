@@ -74,7 +74,7 @@ def _check(args: argparse.Namespace) -> None:
     for flag in ("sequential", "retrieval", "covisibility", "overlap_score"):
         value = getattr(args, flag)
         if value is not None and value < 1:
-            raise CommandError(f"--{flag.replace('_', '-')} needs at least 1 partner per image, got {value}")
+            raise CommandError(f"--{flag.replace('_', '-')} needs at least 1 neighbour, got {value}")
     if (args.model is not None) != (args.covisibility is not None):
         raise CommandError("--covisibility and --model go together")
     if args.candidates is not None and args.overlap_score is None:

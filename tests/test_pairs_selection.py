@@ -117,7 +117,7 @@ def test_covisibility_pairs_each_image_with_those_sharing_most_points(covisible,
         ("not a model", "images: not a COLMAP model (no cameras.bin/.txt"),
         ("broken", "broken: not a readable COLMAP model"),
         ("other images", "model: 1 of its images are not in"),
-        ("zero", "--covisibility needs at least 1 partner per image, got 0"),
+        ("zero", "--covisibility needs at least 1 neighbour, got 0"),
         ("no model flag", "--covisibility and --model go together"),
     ],
 )
