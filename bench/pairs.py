@@ -6,8 +6,9 @@ matched and reconstructed first (the reference), then for each N of ``--n`` the 
 ``--retrieval N`` and ``--overlap-score N`` (its candidates: each image's 2N most similar by retrieval), each
 matched with ``oetr match --overlap none --matcher sift --long-side 640`` and reconstructed with
 ``oetr reconstruct --threads 1`` (the commands as users run them, through ``oetr.cli.main``). Columns: pairs,
-seconds to make them, top-N recall (the share of each image's N partners sharing the most 3D points in the
-reference model that the pairs hold), seconds of matching, registered images, 3D points, and the median rotation
+CPU seconds to make them (image decoding included), top-N recall (the share of each image's N partners sharing
+the most 3D points in the reference model that the pairs hold), wall and CPU seconds of matching (CPU time is
+the figure to compare on a shared machine), registered images, 3D points, and the median rotation
 (degrees) and position (share of the scene extent) errors after a similarity alignment, against the
 ground-truth cameras (Strecha) or against the reference model's poses (Sceaux, Monstree: no ground truth).
 Sceaux is reconstructed with one SIMPLE_PINHOLE camera, Monstree with a SIMPLE_RADIAL camera per image (portrait
@@ -63,19 +64,19 @@ def top_n_recall(pairs: list[tuple[str, str]], names: list[str], shared: np.ndar
 
 
 def run_pairs(images: Path, out: Path, flags: list[str]) -> tuple[Path, float]:
-    """``oetr pairs FLAGS`` into ``out/pairs.txt``: the file and the seconds it took."""
+    """``oetr pairs FLAGS`` into ``out/pairs.txt``: the file and the CPU seconds it took."""
     out.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
+    start = time.process_time()
     assert oetr(["pairs", "--images", str(images), "--out", str(out / "pairs.txt"), *flags]) == 0
-    return out / "pairs.txt", time.perf_counter() - start
+    return out / "pairs.txt", time.process_time() - start
 
 
 def match_and_reconstruct(images: Path, pairs: Path, out: Path, long_side: int, sfm_flags: list[str]):
-    """``oetr match`` (plain SIFT) and ``oetr reconstruct``: the result and the seconds of matching."""
-    start = time.perf_counter()
+    """``oetr match`` (plain SIFT) and ``oetr reconstruct``: the result and the (wall, CPU) seconds of matching."""
+    start, cpu = time.perf_counter(), time.process_time()
     match = ["match", "--images", str(images), "--pairs", str(pairs), "--out", str(out / "match")]
     assert oetr([*match, "--overlap", "none", "--matcher", "sift", "--long-side", str(long_side), "-q"]) == 0
-    match_s = time.perf_counter() - start
+    match_s = time.perf_counter() - start, time.process_time() - cpu
     rec = ["reconstruct", "--images", str(images), "--matches", str(out / "match"), "--out", str(out / "sfm")]
     assert oetr([*rec, "--threads", "1", *sfm_flags]) in (0, 2)  # 2: no model, 0 registered
     return load_result(out / "sfm"), match_s
@@ -87,7 +88,8 @@ def row(set_name, method, n, pairs, pairs_s, recall, result, match_s, truth) -> 
     rot = accuracy.median_rotation_error if accuracy else None
     pos = accuracy.median_position_error / accuracy.scene_extent if accuracy and rot is not None else None
     return (
-        f"| {set_name} | {method} | {n} | {pairs} | {pairs_s:.1f} | {recall:.2f} | {match_s:.0f} | "
+        f"| {set_name} | {method} | {n} | {pairs} | {pairs_s:.1f} | {recall:.2f} | "
+        f"{match_s[0]:.0f} | {match_s[1]:.0f} | "
         f"{s.num_registered}/{s.num_images} | {s.num_points3D} | "
         f"{'-' if rot is None else f'{rot:.2f}'} | {'-' if pos is None else f'{100 * pos:.2f}'} |"
     )
@@ -128,12 +130,12 @@ def descriptor_rows(set_name: str, images: Path, names: list[str], shared: np.nd
 
     from oetr.hloc_pairs import top_pairs
 
-    lines = [f"\n| {set_name}: descriptor | ms/image | " + " | ".join(f"top-{n} recall" for n in ns) + " |"]
+    lines = [f"\n| {set_name}: descriptor | CPU ms/image | " + " | ".join(f"top-{n} recall" for n in ns) + " |"]
     lines.append("|---|---|" + "---|" * len(ns))
     for label, describe in CANDIDATES.items():
-        start = time.perf_counter()
+        start = time.process_time()
         descriptors = describe([str(images / n) for n in names], long_side)
-        ms = 1000 * (time.perf_counter() - start) / len(names)
+        ms = 1000 * (time.process_time() - start) / len(names)
         similarity = descriptors @ descriptors.T
         recalls = [top_n_recall(top_pairs(names, similarity, n), names, shared, n) for n in ns]
         lines.append(f"| {label} | {ms:.0f} | " + " | ".join(f"{r:.2f}" for r in recalls) + " |")
@@ -156,8 +158,11 @@ def main() -> None:
             print(f"{name}: {args.data / SETS[name][0]} absent, skipped")
             continue
         rows += bench_set(name, args)
-    print("\n| set | pairs by | N | pairs | pairs s | top-N recall | match s | registered | points | rot° | pos % |")
-    print("|" + "---|" * 11)
+    print(
+        "\n| set | pairs by | N | pairs | pairs CPU s | top-N recall | match s | match CPU s | registered | points | "
+        "rot° | pos % |"
+    )
+    print("|" + "---|" * 12)
     print("\n".join(rows))
 
 

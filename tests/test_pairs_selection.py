@@ -190,3 +190,24 @@ def test_overlap_score_option_checks(two_places, tmp_path, capsys):
     assert "--candidates (2) must be at least --overlap-score (3)" in capsys.readouterr().err
     assert main(["pairs", "--images", str(two_places), "--out", out, "--retrieval", "2", "--candidates", "4"]) == 2
     assert "--candidates is only used by --overlap-score" in capsys.readouterr().err
+
+
+def test_covisibility_leaves_images_outside_the_model_unpaired(covisible, tmp_path, capsys):
+    images, model = covisible
+    cv2.imwrite(str(images / "e.png"), np.full((48, 64, 3), 128, np.uint8))
+    out = tmp_path / "pairs.txt"
+    assert (
+        main(["pairs", "--images", str(images), "--out", str(out), "--covisibility", "2", "--model", str(model)]) == 0
+    )
+    assert all("e.png" not in pair for pair in pairs_of(out))
+    assert "1 image(s) of the folder not in the model, left unpaired" in capsys.readouterr().out
+
+
+def test_overlap_score_cli_runs_the_shipped_network_once_per_candidate(two_places, tmp_path, capsys):
+    out = tmp_path / "pairs.txt"
+    args = ["pairs", "--images", str(two_places), "--out", str(out), "--long-side", str(SIZE)]
+    assert main([*args, "--overlap-score", "1", "--candidates", "2"]) == 0
+    printed = capsys.readouterr().out
+    calls = int(printed.split("; ")[1].split()[0])
+    assert 6 <= calls <= 6 * 2 and "network calls on the 2 most similar images of each" in printed
+    assert 3 <= len(pairs_of(out)) <= 6  # each image's best of its two candidates, listed once
