@@ -31,11 +31,12 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap: the other order breaks cv2's PNG writing)
 import numpy as np
 import torch
+from descriptors import CANDIDATES
 from reconstruct import ground_truth, load_result
 
 from oetr.cli import main as oetr
 from oetr.covisibility_pairs import read_model, shared_points
-from oetr.hloc_pairs import folder_images, read_pairs
+from oetr.hloc_pairs import folder_images, read_pairs, top_pairs
 from oetr.sfm import pose_accuracy
 
 SETS = {  # name: (images folder under --data, ground-truth scene folder or None, reconstruct flags)
@@ -126,10 +127,6 @@ def bench_set(name: str, args: argparse.Namespace) -> list[str]:
 
 def descriptor_rows(set_name: str, images: Path, names: list[str], shared: np.ndarray, ns, long_side: int) -> str:
     """The top-N recall of each candidate global descriptor on one set (a markdown table)."""
-    from descriptors import CANDIDATES
-
-    from oetr.hloc_pairs import top_pairs
-
     lines = [f"\n| {set_name}: descriptor | CPU ms/image | " + " | ".join(f"top-{n} recall" for n in ns) + " |"]
     lines.append("|---|---|" + "---|" * len(ns))
     for label, describe in CANDIDATES.items():
