@@ -12,23 +12,27 @@ float32, 8 KB): k-means (:func:`fit_vocabulary`, seed 0) of 200 cells drawn from
 means of the very cells they describe, so the residual sums of a few views of one place cancel (six views of
 two places, made in the tests, paired across the places).
 
-Why this one (``bench/pairs.py --descriptors`` measures it): top-N recall, the share of each image's N partners
-sharing the most 3D points in an exhaustive SIFT reconstruction that retrieval's N nearest hold, at N = 3 / 5, and
-milliseconds an image on one core of the 2-core development machine, all at 640 px:
+Why this one (``python bench/pairs.py --descriptors`` measures it): top-N recall, the share of each image's N
+partners sharing the most 3D points in an exhaustive SIFT reconstruction (640 px) that the pairs of each image's N
+nearest hold, at N = 3 / 5, and CPU milliseconds an image (its decoding included: most of it for Strecha's 3072 x
+2048 JPEGs), all at 640 px, one torch thread:
 
-===================================  ===========  ===========  ===========  ===========  ==========
-descriptor                           fountain-P11 Herz-Jesus-P8 Sceaux       Monstree     ms/image
-===================================  ===========  ===========  ===========  ===========  ==========
-XFeat cells, mean                    0.79 / 0.78  0.79 / 0.90  0.48 / 0.62  0.54 / 0.55  40-90
-**XFeat cells, VLAD-32** (chosen)    0.91 / 0.95  0.88 / 0.88  0.76 / 0.78  0.71 / 0.68  70-160
-EfficientNet-Lite0 (ImageNet), GeM   0.88 / 0.87  0.96 / 0.93  0.58 / 0.73  0.62 / 0.66  140-590
-RootSIFT bag of 256 words, tf-idf    0.76 / 0.75  0.83 / 0.80  0.76 / 0.76  0.52 / 0.53  120-590
-===================================  ===========  ===========  ===========  ===========  ==========
+===================================  ============  =============  ===========  ===========  ==============
+descriptor                           fountain-P11  Herz-Jesus-P8  Sceaux       Monstree     CPU ms/image
+===================================  ============  =============  ===========  ===========  ==============
+XFeat cells, mean                    0.94 / 0.84   0.88 / 1.00    0.52 / 0.73  0.64 / 0.69  78-195
+**XFeat cells, VLAD-32** (chosen)    0.94 / 1.00   0.92 / 0.95    0.88 / 0.95  0.84 / 0.78  80-159
+EfficientNet-Lite0 (ImageNet), GeM   0.94 / 0.93   0.96 / 0.97    0.70 / 0.80  0.71 / 0.75  145-221
+RootSIFT bag of 256 words, tf-idf    0.73 / 0.85   0.83 / 0.95    0.70 / 0.80  0.49 / 0.54  182-214
+===================================  ============  =============  ===========  ===========  ==============
 
-VLAD of XFeat cells is best or within 0.08 of the best on every set, and 2-4x cheaper than the ImageNet network
-(whose weights come from another wheel) or SIFT words. XFeat was trained for matching, so its cells describe
-local structure that two views of a place share; the ImageNet network describes what the image is a picture of
-(the same building from every side), which separates places less well on the two walks around an object.
+VLAD of XFeat cells is the best on the two walks around an object (Sceaux, Monstree: by 0.03-0.18) and within
+0.05 of the best on Strecha, at about the cost of the plain mean, with weights the package already holds (the
+ImageNet network needs another wheel). XFeat was trained for matching, so its cells describe local structure that
+two views of a place share; the ImageNet network describes what the image is a picture of (the same building from
+every side). In a side run against the same Strecha references and 1024 px reconstructions of Sceaux and
+Monstree, the shipped vocabulary scored 0.94 / 1.00, 0.92 / 0.95, 0.82 / 0.91, 0.86 / 0.79 and one fitted to each
+collection 0.94 / 0.95, 0.96 / 0.93, 0.82 / 0.80, 0.80 / 0.70.
 """
 
 from __future__ import annotations
