@@ -6,19 +6,19 @@ ground-truth overlap is ``min(overlap0, overlap1)`` (the design notes' contract)
 a sliver of the other scores the sliver. It is an upper bound of the true overlap fraction (a box holds its
 overlap and what lies between), in ``[0, 1]``.
 
-Cost: one network call per candidate pair (the shipped ``lite`` network at its 384 px: SIFT evidence on both
-images, the XFeat backbone and the transformer), about 0.15-0.2 CPU s a pair on one core, half of what matching
-the pair with SIFT at 640 px costs. Candidates therefore come from retrieval (each image's ``K`` nearest,
-:mod:`oetr.retrieval`), not from all ``n (n - 1) / 2`` pairs.
+Cost: one network call per candidate pair (the shipped ``lite`` network at its 384 px: SIFT evidence on both images,
+the XFeat backbone and the transformer), 0.16-0.21 CPU s a pair on one core: a third to two thirds of what matching
+the pair with SIFT at 640 px costs (0.29-0.59 CPU s on the sets below). Candidates therefore come from retrieval
+(each image's ``K`` nearest, :mod:`oetr.retrieval`), not from all ``n (n - 1) / 2`` pairs.
 
 Measured (``python bench/pairs.py``, candidates 2N): at the same N it chose no better pairs than retrieval alone.
 Top-N recall of the pairs sharing most 3D points, N = 3 / 5: fountain-P11 0.85 / 0.95 (retrieval 0.94 / 1.00),
-Herz-Jesus-P8 0.88 / 0.95 (0.92 / 0.95), Sceaux 0.39 / 0.56 (0.88 / 0.95), Monstree 0.78 / 0.71 (0.84 / 0.78);
-the same images registered on every set, fewer 3D points on Sceaux (980 against 1438 at N = 3), pose errors
-within each other's noise, for 6-31 CPU s of network calls against 1-2 s for retrieval. The boxes do not rank
-pairs that all overlap: on Sceaux, where every pair shares 3D points, the scores of all 55 pairs lie in 0.63-0.83
-(Spearman 0.41 against shared points), and where SIFT finds little the network falls back on large boxes (its
-prior), which this score reads as a large overlap.
+Herz-Jesus-P8 0.88 / 0.95 (0.92 / 0.95), Sceaux 0.39 / 0.56 (0.88 / 0.95), Monstree 0.78 / 0.71 (0.84 / 0.78); the
+same images registered on every set, fewer 3D points on Sceaux (980 against 1438 at N = 3), pose errors within each
+other's noise, for 6-31 CPU s of network calls against 1-2 s for retrieval. The boxes do not rank pairs that all
+overlap: on Sceaux, where every pair shares 3D points, the scores of all 55 pairs lie in 0.63-0.83 (Spearman 0.41
+against the shared points of a 1024 px reconstruction), and where SIFT finds little the network falls back on large
+boxes (its prior), which this score reads as a large overlap.
 """
 
 from __future__ import annotations
