@@ -1,10 +1,10 @@
 """Pairs chosen by the OETR network's predicted overlap: each candidate pair's boxes, each image's best kept.
 
-The network predicts, for a pair, one box per image around what both images see. The pair's predicted
-overlap is the *smaller* of the two boxes' area fractions (each box's area over its image's), as a pair's
-ground-truth overlap is ``min(overlap0, overlap1)`` (the design notes' contract): a pair where one image sees
-a sliver of the other scores the sliver. It is an upper bound of the true overlap fraction (a box holds its
-overlap and what lies between), in ``[0, 1]``.
+The network predicts, for a pair, one box per image around what both images see. The pair's predicted overlap is the
+*smaller* of the two boxes' area fractions (each box's area over its image's), as a pair's ground-truth overlap is
+``min(overlap0, overlap1)`` (the design notes' contract): a pair where one image sees a sliver of the other scores
+the sliver. For a correct box it is an upper bound of the true overlap fraction (a box holds its overlap and what
+lies between), in ``[0, 1]``.
 
 Cost: one network call per candidate pair (the shipped ``lite`` network at its 384 px: SIFT evidence on both images,
 the XFeat backbone and the transformer), 0.16-0.21 CPU s a pair on one core: a third to two thirds of what matching
@@ -15,10 +15,10 @@ Measured (``python bench/pairs.py``, candidates 2N): at the same N it chose no b
 Top-N recall of the pairs sharing most 3D points, N = 3 / 5: fountain-P11 0.85 / 0.95 (retrieval 0.94 / 1.00),
 Herz-Jesus-P8 0.88 / 0.95 (0.92 / 0.95), Sceaux 0.39 / 0.56 (0.88 / 0.95), Monstree 0.78 / 0.71 (0.84 / 0.78); the
 same images registered on every set, fewer 3D points on Sceaux (980 against 1438 at N = 3), pose errors within each
-other's noise, for 6-31 CPU s of network calls against 1-2 s for retrieval. The boxes do not rank pairs that all
-overlap: on Sceaux, where every pair shares 3D points, the scores of all 55 pairs lie in 0.63-0.83 (Spearman 0.41
-against the shared points of a 1024 px reconstruction), and where SIFT finds little the network falls back on large
-boxes (its prior), which this score reads as a large overlap.
+other's noise, for 6-31 CPU s to make the pairs against 1-2 s for retrieval alone. The boxes do not rank pairs that
+all overlap: on Sceaux, where every pair shares 3D points, the scores of all 55 pairs lie in 0.63-0.83 (Spearman
+0.41 against the shared points of a 1024 px reconstruction), and the larger box of a pair is anti-correlated with
+them (Spearman -0.71): large boxes are the network's prior where it sees little, which this score reads as overlap.
 """
 
 from __future__ import annotations
