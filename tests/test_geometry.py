@@ -32,12 +32,15 @@ def _pose(R, t) -> np.ndarray:
     return T
 
 
-def _scene(rng, n: int, depth=(4.0, 8.0)):
-    """Random points in front of camera 0 that camera 1 (rotated, shifted) also sees in front."""
+def _scene(rng, n: int, depth=(4.0, 8.0), spread: float | None = None):
+    """Random points in front of camera 0 that camera 1 (rotated, shifted) also sees in front: x and y
+    uniform in [-2, 2], or with ``spread`` in [-spread z, spread z] (the same share of the view at any depth)."""
     T = _pose(_rotation([0.2, 1.0, 0.1], 12.0), [0.8, -0.1, 0.2])
     K0 = np.array([[500.0, 0, 320], [0, 510.0, 240], [0, 0, 1]])
     K1 = np.array([[800.0, 0, 300], [0, 800.0, 260], [0, 0, 1]])
-    X0 = np.concatenate([rng.uniform(-2, 2, (n, 2)), rng.uniform(*depth, (n, 1))], axis=1)
+    z = rng.uniform(*depth, (n, 1))
+    lateral = rng.uniform(-2, 2, (n, 2)) if spread is None else rng.uniform(-spread, spread, (n, 2)) * z
+    X0 = np.concatenate([lateral, z], axis=1)
     xy0, _ = project(X0, K0)
     xy1, z1 = project(transform(T, X0), K1)
     assert (z1 > 0).all()
@@ -131,12 +134,15 @@ def test_estimate_relative_pose_with_noise_and_outliers(method):
 
 
 def test_estimate_relative_pose_keeps_distant_points():
-    # Points hundreds of baselines away: OpenCV's default cheirality distance (50) would reject
-    # them all; the estimate must still succeed.
+    # Points 180 to 360 baselines away: OpenCV's default cheirality distance (50 baselines) would
+    # reject them all (no estimate); ours keeps them. They fill the view (spread): points in a few
+    # pixels' patch leave the rotation undetermined at this parallax, and what RANSAC then returns
+    # depends on the OpenCV version's polynomial solver (cv2.solvePoly, fixed in 4.14), not on us.
     rng = np.random.default_rng(3)
-    xy0, xy1, K0, K1, T = _scene(rng, 100, depth=(150.0, 300.0))
+    xy0, xy1, K0, K1, T = _scene(rng, 100, depth=(150.0, 300.0), spread=0.4)
     estimate = estimate_relative_pose(xy0, xy1, K0, K1, threshold=0.5)
     assert estimate is not None
+    assert estimate[2].mean() > 0.9  # in front of both cameras, however far
     assert rotation_error(estimate[0], T[:3, :3]) < 0.5
 
 
