@@ -15,6 +15,9 @@ pair's crops (the paper's guided matching, as ``oetr evaluate`` matches).
 
 Every image a pair names is checked before any matching (it exists, its header gives a size within
 the pixel limit), so that a bad input ends the run at once in one line naming the pairs file's line.
+
+One module, a little over 300 lines: it is the one loop of ``oetr match`` (inputs checked, pairs matched,
+keypoints pooled, files and summary written), each step a call into the module that does it.
 """
 
 from __future__ import annotations
