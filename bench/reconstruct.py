@@ -5,9 +5,11 @@ image sets, with ``--overlap none``, ``model`` and ``matches``, per matcher and 
 The sets: the Strecha scenes (ground-truth cameras), ``sceaux_castle`` and ``monstree`` of ``../shared/data``
 (no ground truth: registered images, points, tracks and reprojection error only), and the rendered scene of
 ``tests/test_guided_reconstruction.py`` at 480 and 960 px (``rendered-480``, ``rendered-960``: ground truth from
-the renderer). For each set, matcher, keypoint mode and overlap mode, every pair of the set's images is matched
-(the three commands as users run them, through ``oetr.cli.main``), reconstructed with pycolmap (cameras from
-the image reader: EXIF or a guess, refined; one mapping thread, so that a run is repeatable), and the model
+the renderer, whose intrinsics ``oetr reconstruct --cameras`` is given, as in the test: without them the
+self-calibration of this weakly textured scene decides what registers). For each set, matcher, keypoint mode
+and overlap mode, every pair of the set's images is matched (the three commands as users run them, through
+``oetr.cli.main``), reconstructed with pycolmap (cameras from the image reader, EXIF or a guess, refined,
+unless known; one mapping thread, so that a run is repeatable), and the model
 is aligned to the ground-truth cameras (similarity of the camera centres) to give rotation and position
 errors (:mod:`oetr.sfm.report` defines every column). One ``report.md``/``report.json`` per set, matcher and
 keypoint mode under ``--out``, and one table of all of them printed (every set on its own row).
@@ -67,9 +69,9 @@ def load_result(folder: Path) -> ReconstructionResult:
     )
 
 
-def rendered(long_side: int, out: Path) -> tuple[Path, dict]:
+def rendered(long_side: int, out: Path) -> tuple[Path, dict, Path]:
     """The scene of ``tests/test_guided_reconstruction.py`` rendered at ``long_side`` under ``out``: its
-    image folder and ``{name: (Camera, cam_from_world)}``."""
+    image folder, ``{name: (Camera, cam_from_world)}`` and a cameras file of its intrinsics."""
     config = SynthConfig(
         scenes=1, views=8, long_side=long_side, seed=2, distance=(8.0, 12.0), supersample=1, photometric=0.0
     )
@@ -77,27 +79,37 @@ def rendered(long_side: int, out: Path) -> tuple[Path, dict]:
         write_synthetic(out, config, progress=False)
     scene = open_source("synthetic", out).load_scene("synth000")
     images = scene.views[0].image_path.parent
-    return images, {v.image_path.relative_to(images).as_posix(): (v.camera, v.cam_from_world) for v in scene.views}
+    truth = {v.image_path.relative_to(images).as_posix(): (v.camera, v.cam_from_world) for v in scene.views}
+    cameras = out / "cameras.txt"
+    lines = [
+        f"{n} PINHOLE {c.width} {c.height} {c.K[0, 0]} {c.K[1, 1]} {c.K[0, 2]} {c.K[1, 2]}"
+        for n, (c, _) in truth.items()
+    ]
+    cameras.write_text("\n".join(lines) + "\n")
+    return images, truth, cameras
 
 
-def image_set(name: str, data: Path, out: Path) -> tuple[Path, dict | None]:
-    """The image folder of set ``name`` and its ground truth (``None`` without)."""
+def image_set(name: str, data: Path, out: Path) -> tuple[Path, dict | None, Path | None]:
+    """The image folder of set ``name``, its ground truth (``None`` without) and known intrinsics (``None``)."""
     if name in RENDERED:
         return rendered(RENDERED[name], out / name / "render")
     if name in REAL:
-        return data / name / "images", None
+        return data / name / "images", None, None
     scene = data / "strecha" / name
-    return scene / "images", ground_truth(scene)
+    return scene / "images", ground_truth(scene), None
 
 
-def run_one(images: Path, pairs: Path, out: Path, flags: list[str], label: str, truth: dict | None) -> Run:
+def run_one(
+    images: Path, pairs: Path, out: Path, flags: list[str], label: str, truth: dict | None, cameras: Path | None
+) -> Run:
     match_dir, sfm_dir = out / "match", out / "sfm"
     shutil.rmtree(out, ignore_errors=True)
     start = time.perf_counter()
     assert oetr(["match", "--images", str(images), "--pairs", str(pairs), "--out", str(match_dir), *flags, "-q"]) == 0
     match_s = time.perf_counter() - start
     reconstruct = ["reconstruct", "--images", str(images), "--matches", str(match_dir), "--out", str(sfm_dir)]
-    code = oetr([*reconstruct, "--threads", "1"])
+    known = [] if cameras is None else ["--cameras", str(cameras)]
+    code = oetr([*reconstruct, "--threads", "1", *known])
     assert code in (0, 2)  # 2: no model, reported as 0 registered
     result = load_result(sfm_dir)
     accuracy = pose_accuracy(result.poses, truth) if truth else None
@@ -136,7 +148,7 @@ def main() -> None:
     )
     rows = []
     for set_name in args.sets.split(","):
-        images, truth = image_set(set_name, args.data, args.out)
+        images, truth, cameras = image_set(set_name, args.data, args.out)
         if not images.is_dir():
             print(f"{set_name}: {images} not found, skipped")
             continue
@@ -149,7 +161,8 @@ def main() -> None:
                 for mode in args.overlap.split(","):
                     out = args.out / set_name / matcher / keypoints / mode
                     flags = ["--matcher", matcher, "--overlap", mode, "--keypoints", keypoints]
-                    runs.append(run_one(images, pairs, out, [*flags, "--long-side", str(args.long_side)], mode, truth))
+                    flags += ["--long-side", str(args.long_side)]
+                    runs.append(run_one(images, pairs, out, flags, mode, truth, cameras))
                     rows.append(row(set_name, matcher, keypoints, runs[-1]))
                     print(rows[-1], flush=True)
                 write_report(runs, args.out / set_name / matcher / keypoints)
