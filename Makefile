@@ -68,7 +68,7 @@ demo: setup
 	$(BIN)/datagen stats $(DEMO)/shards
 	$(BIN)/oetr-train fit -c training/configs/tiny-cpu.yaml --data.shards $(DEMO)/shards \
 		--trainer.default_root_dir $(DEMO)/train --trainer.logger.init_args.save_dir $(DEMO)/train
-	$(BIN)/python -m oetr.box_report --checkpoint $(DEMO)/train/checkpoints/last.ckpt --shards $(DEMO)/shards \
+	$(BIN)/python -m oetr.eval.box_report --checkpoint $(DEMO)/train/checkpoints/last.ckpt --shards $(DEMO)/shards \
 		--reference shipped --out $(DEMO)/report
 	$(BIN)/oetr evaluate --shards $(DEMO)/shards --split val --overlap none,gt,model,matches \
 		--checkpoint $(DEMO)/train/checkpoints/last.ckpt --long-side native --out $(DEMO)/evaluate
@@ -85,7 +85,7 @@ test-lowest: setup-lowest
 
 # The build-safety load test in full: 20 kills at random moments, each resumed, and concurrent builds.
 loadtest: setup
-	OETR_LOAD_KILLS=20 $(BIN)/python -m pytest -m load -s -q tests/test_build_load.py
+	OETR_LOAD_KILLS=20 $(BIN)/python -m pytest -m load -s -q tests/datagen/build/test_build_load.py
 
 lint: setup
 	$(BIN)/ruff check .

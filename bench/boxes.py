@@ -2,12 +2,12 @@
 
     python bench/boxes.py [--checkpoints A.ckpt B.ckpt] [--no-shipped] [--heldout-shards DIR] [--out DIR]
 
-Estimators: the whole image, the ``matches`` baseline (:mod:`oetr.matches_overlap`), the shipped
+Estimators: the whole image, the ``matches`` baseline (:mod:`oetr.guidance.first_pass`), the shipped
 ``lite`` model and any checkpoint given. Pair sets (each printed with its number of pairs; those of
 ``../shared/data`` are skipped when it is absent):
 
 * ``graf``: the Oxford graffiti pair, exact homography;
-* ``megadepth``: the MegaDepth sample pair, boxes from its depth maps (``datagen.overlap``);
+* ``megadepth``: the MegaDepth sample pair, boxes from its depth maps (``datagen.pairs.overlap``);
 * ``7scenes``: every pair of the 12 Kinect frames with an overlap of at least 0.05, boxes from the depth
   maps registered to the colour camera (the depth camera sees only the central ~90 % of the colour
   image, so boxes never reach its outer ~30 px);
@@ -21,7 +21,7 @@ Estimators: the whole image, the ``matches`` baseline (:mod:`oetr.matches_overla
   same kinds of change from the training photos: this set is held out by its photos, not by its kind;
 * ``heldout-synthetic``: the val pairs of a build of the ``photos-heldout`` pipeline, when given.
 
-Boxes are compared by IoU (``oetr.boxes``), both images of every pair. One script for every set and
+Boxes are compared by IoU (``oetr.geometry.boxes``), both images of every pair. One script for every set and
 estimator, so that they are always printed side by side; each set is one function that makes its pairs.
 ``report.json`` and ``report.md`` go to ``--out``.
 """
@@ -43,11 +43,11 @@ import torch
 
 from datagen.synth.appearance import APPEARANCES, changed_appearance
 from datagen.synth.photos import photo_files
-from oetr.boxes import box_metrics
-from oetr.homography import from_centre_convention, homography_boxes, to_centre_convention
-from oetr.matches_overlap import MatchesOverlap
+from oetr.geometry.boxes import box_metrics
+from oetr.geometry.homography import from_centre_convention, homography_boxes, to_centre_convention
+from oetr.geometry.visibility import depth_overlap
+from oetr.guidance.first_pass import MatchesOverlap
 from oetr.model import OETR
-from oetr.visibility import depth_overlap
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 SEVEN_SCENES_RGB_K = np.array([[525.0, 0, 320], [0, 525.0, 240], [0, 0, 1]])
@@ -70,7 +70,7 @@ def graf_pairs(root: Path) -> list[dict]:
 def megadepth_pairs(root: Path) -> list[dict]:
     if not (root / "sample.npz").is_file():
         return []
-    from datagen.overlap import PairScorer
+    from datagen.pairs.overlap import PairScorer
     from datagen.sources import open_source
 
     scene = open_source("megadepth", root, scene_info=root / "sample.npz", trust_pickle=True).load_scene("sample")
@@ -229,7 +229,7 @@ def shard_pairs(build: Path, count: int) -> list[dict]:
         return []
     import webdataset as wds
 
-    from oetr.shard_reader import BadSampleError, decode_sample, resolve_shards
+    from oetr.data.shards import BadSampleError, decode_sample, resolve_shards
 
     urls = resolve_shards(str(build), "val").urls
     samples = list(wds.WebDataset(urls, shardshuffle=False, empty_check=False))

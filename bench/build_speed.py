@@ -27,12 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.build import BuildConfig, run_build
-from datagen.overlap import PairScorer, dense_overlap
+from datagen.build.run import BuildConfig, run_build
+from datagen.pairs.overlap import PairScorer, dense_overlap
 from datagen.sources import open_source
 from datagen.sources.synthetic import SynthConfig, write_synthetic
-from oetr.boxes import box_iou
-from oetr.visibility import sample_depth
+from oetr.geometry.boxes import box_iou
+from oetr.geometry.visibility import sample_depth
 
 
 def naive_scores(views, pairs, rel_tol):

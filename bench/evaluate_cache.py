@@ -20,12 +20,12 @@ import tempfile
 import time
 from pathlib import Path
 
-from oetr.eval_inputs import open_pairs_file, open_shards
-from oetr.evaluate import EvaluationSettings, run_evaluation
-from oetr.match_cache import MatchCache
+from oetr.eval.cache import MatchCache
+from oetr.eval.inputs import open_pairs_file, open_shards
+from oetr.eval.runner import EvaluationSettings, run_evaluation
+from oetr.eval.strecha import write_pairs_file
 from oetr.matchers import make_matcher
 from oetr.model import OETR
-from oetr.strecha import write_pairs_file
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 

@@ -4,12 +4,12 @@
         [--candidates sift@320 ...] [--threads 1] [--out bench_out/evidence]
 
 Every candidate matches the two images of a pair at a low resolution (long side in px after ``@``), keeps
-the RANSAC inliers of the two-view model that explains them (:func:`oetr.two_view.verified_inliers`:
+the RANSAC inliers of the two-view model that explains them (:func:`oetr.geometry.two_view.verified_inliers`:
 MAGSAC++ at 2 px, a homography when it explains 80 % as many matches as the fundamental matrix, at
 least 8 inliers) and takes each image's tight box around its inliers; with no verified model the boxes
 are the whole images. Candidates:
 
-* ``sift@320``, ``sift@384``: :class:`oetr.matches_overlap.MatchesOverlap` with ``matcher="sift"`` (the
+* ``sift@320``, ``sift@384``: :class:`oetr.guidance.first_pass.MatchesOverlap` with ``matcher="sift"`` (the
   project's baseline: OpenCV SIFT, mutual nearest neighbours with Lowe's ratio 0.8);
 * ``evidence@320``, ``evidence@384``: the SIFT pass of the ``lite`` network's correspondence evidence
   (:class:`oetr.model.evidence.MatchEvidence`: no precise upscaling, one-way ratio test), boxed the same way;
@@ -27,7 +27,7 @@ Every pass keeps at most 1024 keypoints per image (``MatchesOverlap``'s default)
 ``7scenes`` (all 57 pairs, or an evenly spaced ``--seven-scenes-pairs``). The synthetic sets' views are
 320 x 240 px, so passes at 384 px see them upsampled (as ``MatchesOverlap`` resizes: to the long side).
 
-Per set and candidate: mean box IoU (:func:`oetr.boxes.box_metrics`, both images of every pair), recall
+Per set and candidate: mean box IoU (:func:`oetr.geometry.boxes.box_metrics`, both images of every pair), recall
 at IoU 0.5, the share of pairs where the pass found a verified model (did not fall back to whole
 images), the shares of pairs whose boxes are better / worse than the whole images (mean IoU of the two
 images higher / lower by more than 0.05: a verified but wrong model makes them worse), the mean verified
@@ -63,14 +63,14 @@ import cv2
 import numpy as np
 import torch
 
-from oetr.boxes import box_iou, box_metrics
-from oetr.guided import Window
+from oetr.geometry.boxes import box_iou, box_metrics
+from oetr.geometry.two_view import verified_inliers
+from oetr.guidance.first_pass import MatchesOverlap
+from oetr.guidance.matching import Window
 from oetr.matchers import FeatureMatcher, Matches, NearestNeighbour
 from oetr.matchers.base import Features
-from oetr.matches_overlap import MatchesOverlap
 from oetr.model.evidence import MatchEvidence
-from oetr.two_view import verified_inliers
-from oetr.wheels import wheel_weights
+from oetr.utils.wheels import wheel_weights
 
 MAX_KEYPOINTS = 1024
 MARGIN = 0.05  # a pair's mean IoU this much above / below the whole images' counts as better / worse

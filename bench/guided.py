@@ -13,8 +13,8 @@ loader would): the thread setting ``oetr evaluate`` uses is chosen from this tab
 
 Pairs: views of freshly rendered synthetic scenes (in a temporary folder) and, when present, the
 real MegaDepth pair of ``../shared/data/megadepth_sample``; ground-truth boxes come from depth
-reprojection (``datagen.overlap``, as in the shards). A pair's time is the best of ``--repeats``
-runs of :func:`oetr.guided.match_pair` (crop, resize, extract, match, map back; not image
+reprojection (``datagen.pairs.overlap``, as in the shards). A pair's time is the best of ``--repeats``
+runs of :func:`oetr.guidance.matching.match_pair` (crop, resize, extract, match, map back; not image
 loading), after one warm-up run per matcher. The pose error of each result is printed beside its
 time, so that speed is never read alone.
 """
@@ -35,16 +35,16 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.overlap import PairScorer
+from datagen.pairs.overlap import PairScorer
 from datagen.sources import open_source
-from oetr.boxes import scale_ratio
-from oetr.cameras import PairGeometry
-from oetr.eval_pairs import Pair
-from oetr.evaluate import EvaluationSettings
-from oetr.guidance_check import GuidanceCheck, checked_match
-from oetr.guided import match_pair
+from oetr.eval.metrics import evaluate_pair
+from oetr.eval.pairs import Pair
+from oetr.eval.runner import EvaluationSettings
+from oetr.geometry.boxes import scale_ratio
+from oetr.geometry.cameras import PairGeometry
+from oetr.guidance.check import GuidanceCheck, checked_match
+from oetr.guidance.matching import match_pair
 from oetr.matchers import make_matcher
-from oetr.metrics import evaluate_pair
 from oetr.model import OETR
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -148,7 +148,7 @@ def busy_core(busy: bool):
 def bench_model(model: OETR, matcher_name: str, pairs: list[Pair], long_side: int, max_keypoints: int,
                 repeats: int, threads: list[int]) -> None:  # fmt: skip
     """Plain matching vs model-guided matching as users run it, per thread count, idle and busy: the
-    default, checked guidance (:func:`oetr.guidance_check.checked_match`: plain first, the network
+    default, checked guidance (:func:`oetr.guidance.check.checked_match`: plain first, the network
     and the crops only where plain matching verifies fewer than ``plain_enough`` inliers) and
     ``--guidance always`` (prediction + crops for every pair)."""
     matcher = make_matcher(matcher_name, max_keypoints=max_keypoints)

@@ -91,10 +91,10 @@ def _images(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
 
 def run_case(case: str, dtype: str, repeats: int, train: bool, queue) -> None:
     """Measure one case in this (fresh) process and put ``(params, ms, mib)`` on ``queue``."""
-    from oetr.device import torch_device
-    from oetr.inference import normalize_image
-    from oetr.losses import OETRLoss
     from oetr.model import OETR
+    from oetr.model.inference import normalize_image
+    from oetr.model.losses import OETRLoss
+    from oetr.utils.device import torch_device
 
     network, size = case.split("@")
     width, height = (int(v) for v in size.split("x"))

@@ -5,7 +5,7 @@ For each set (the Strecha scenes, Sceaux castle, Monstree under ``--data``; abse
 matched and reconstructed first (the reference), then for each N of ``--n`` the pairs of ``--sequential N``,
 ``--retrieval N`` and ``--overlap-score N`` (its candidates: each image's 2N most similar by retrieval), each
 matched with ``oetr match --overlap none --matcher sift --long-side 640`` and reconstructed with
-``oetr reconstruct --threads 1`` (the commands as users run them, through ``oetr.cli.main``). Columns: pairs,
+``oetr reconstruct --threads 1`` (the commands as users run them, through ``oetr.cli.main.main``). Columns: pairs,
 CPU seconds to make them (image decoding included), top-N recall (the share of each image's N partners sharing
 the most 3D points in the reference model that the pairs hold), wall and CPU seconds of matching (CPU time is
 the figure to compare on a shared machine), registered images, 3D points, and the median rotation
@@ -15,7 +15,7 @@ Sceaux is reconstructed with one SIMPLE_PINHOLE camera, Monstree with a SIMPLE_R
 and landscape photos), Strecha with the default, as ``bench/real_sets.py`` does.
 
 ``--descriptors`` also prints, per set, the top-N recall of the global descriptors considered for
-``--retrieval`` (:mod:`oetr.retrieval` explains the choice): XFeat cells averaged, XFeat VLAD (the chosen one),
+``--retrieval`` (:mod:`oetr.pairs.retrieval` explains the choice): XFeat cells averaged, XFeat VLAD (the chosen one),
 EfficientNet-Lite0 (ImageNet) GeM-pooled, RootSIFT bag of words.
 
     python bench/pairs.py [--data ../shared/data] [--sets fountain-P11,Herz-Jesus-P8,sceaux,monstree]
@@ -34,9 +34,9 @@ import torch
 from descriptors import CANDIDATES
 from reconstruct import ground_truth, load_result
 
-from oetr.cli import main as oetr
-from oetr.covisibility_pairs import read_model, shared_points
-from oetr.hloc_pairs import folder_images, read_pairs, top_pairs
+from oetr.cli.main import main as oetr
+from oetr.hloc.pairs import folder_images, read_pairs, top_pairs
+from oetr.pairs.covisibility import read_model, shared_points
 from oetr.sfm import pose_accuracy
 
 SETS = {  # name: (images folder under --data, ground-truth scene folder or None, reconstruct flags)

@@ -6,7 +6,7 @@ per pose estimator at the best threshold of a sweep (as glue-factory reports it)
 
 Sets: Strecha's fountain-P11 and Herz-Jesus-P8 (laser-scan-grade cameras; every pair of consecutive
 views, converted to a SuperGlue pairs file) and the ScanNet sample's pairs file. Each set is run
-through :func:`oetr.evaluate.run_evaluation` with the overlap modes ``none`` (whole images),
+through :func:`oetr.eval.runner.run_evaluation` with the overlap modes ``none`` (whole images),
 ``model`` (the shipped ``lite`` network, or ``--checkpoint``) and ``matches`` (the first-pass
 baseline), side by side on the same pairs. Printed per set and mode: AUC@5/10/20 and precision of
 OpenCV's RANSAC at 1 px (the field's protocol), then each estimator's AUC@5/10/20 at its best threshold
@@ -21,12 +21,12 @@ import argparse
 import os
 from pathlib import Path
 
-from oetr.eval_inputs import open_pairs_file
-from oetr.evaluate import EvaluationSettings, run_evaluation
-from oetr.match_cache import MatchCache
+from oetr.eval.cache import MatchCache
+from oetr.eval.inputs import open_pairs_file
+from oetr.eval.runner import EvaluationSettings, run_evaluation
+from oetr.eval.strecha import write_pairs_file
 from oetr.matchers import make_matcher
 from oetr.model import OETR
-from oetr.strecha import write_pairs_file
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 MODES = ("none", "model", "matches")

@@ -23,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from datagen.build import BuildConfig, run_build
+from datagen.build.run import BuildConfig, run_build
 from datagen.sources.synthetic import SynthConfig, write_synthetic
 
 

@@ -4,17 +4,17 @@
         [--long-side 640] [--checkpoint CKPT] [--out bench_out/real_sets] [--prepare-only]
 
 Two stages. ``prepare`` makes each set an evaluation input under ``OUT/<set>/`` (``input.json`` names it;
-a re-run reuses what is there): an OETR-assets pairs file (``oetr.pairs_file``; ground-truth boxes in
+a re-run reuses what is there): an OETR-assets pairs file (``oetr.eval.pairs_files``; ground-truth boxes in
 image pixels) where boxes can be had, a SuperGlue pairs file otherwise, or datagen shards. Images are read
 from ../shared/data where they are (never copied); what is written goes under ``OUT``. The sets:
 
-* ``strecha``: fountain-P11 and Herz-Jesus-P8, consecutive views (:func:`oetr.strecha.write_pairs_file`); no boxes.
+* ``strecha``: fountain-P11 and Herz-Jesus-P8, consecutive views (:func:`oetr.eval.strecha.write_pairs_file`); no boxes.
 * ``scannet``: the 15 pairs of ``scannet_sample/pairs_with_gt.txt`` (SuperGlue format); no boxes.
 * ``7scenes``: every pair of the 12 Kinect frames with an overlap of at least 0.05; poses from the
   camera-to-world ``.pose.txt`` files, RGB intrinsics fx = fy = 525, cx = 320, cy = 240; boxes from the
   depth registered to the colour camera (``bench/boxes.py``).
 * ``megadepth``: the one MegaDepth pair, T_0to1 = poses[1462] @ inv(poses[1474]), boxes from its depth
-  (``bench/guided.py``, :class:`datagen.overlap.PairScorer`).
+  (``bench/guided.py``, :class:`datagen.pairs.overlap.PairScorer`).
 * ``maupertuis``, ``sceaux``, ``monstree``: COLMAP scenes turned into shards with sparse ground truth
   (boxes of the covisible points) by ``datagen build``; the scene goes to the ``val`` split, images stored
   at a long side of 1024. Maupertuis has its COLMAP model; the other two are reconstructed first with the
@@ -36,11 +36,11 @@ from ../shared/data where they are (never copied); what is written goes under ``
 The script is long because each set needs its own preparation; its one job is the per-set table, and the
 stages share one output layout (``OUT/<set>/``), which is why they stay in one file.
 
-``evaluate`` runs :func:`oetr.evaluate.run_evaluation` (the engine of ``oetr evaluate``) on each set with
+``evaluate`` runs :func:`oetr.eval.runner.run_evaluation` (the engine of ``oetr evaluate``) on each set with
 the overlap modes asked for, the matches cached per set in ``OUT/<set>/cache`` (a re-run matches nothing
 again), each run's own report in ``OUT/<set>/<matcher>-<long side>/``. Printed: the pose AUC@5/10/20 (%,
 OpenCV RANSAC at 1 px, the field's protocol) per set and mode with the mean over sets, then the mean box
-IoU (both images of every pair, :func:`oetr.boxes.box_metrics`) of the whole image, the ``matches`` first
+IoU (both images of every pair, :func:`oetr.geometry.boxes.box_metrics`) of the whole image, the ``matches`` first
 pass and the network, per set with ground-truth boxes. ``OUT/report.json`` and ``OUT/report.md`` hold the
 tables of every matcher and long side run so far. Skipped when ../shared/data is absent.
 """
@@ -61,25 +61,25 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-# cv2 before anything that may import pycolmap (see oetr.cli).
+# cv2 before anything that may import pycolmap (see oetr.cli.main).
 import cv2
 import numpy as np
 
-from oetr.boxes import box_metrics
-from oetr.cli_common import CHECKED, GUIDANCE
-from oetr.estimators import ESTIMATORS
-from oetr.eval_inputs import PairInput, open_pairs_file, open_shards
-from oetr.eval_pairs import Pair
-from oetr.eval_settings import EvaluationSettings
-from oetr.evaluate import run_evaluation
-from oetr.guidance_check import GuidanceCheck
-from oetr.match_cache import MatchCache
+from oetr.cli.common import CHECKED, GUIDANCE
+from oetr.data.record_checks import file_stem
+from oetr.eval.cache import MatchCache
+from oetr.eval.inputs import PairInput, open_pairs_file, open_shards
+from oetr.eval.pairs import Pair
+from oetr.eval.runner import run_evaluation
+from oetr.eval.settings import EvaluationSettings
+from oetr.eval.strecha import write_pairs_file
+from oetr.geometry.boxes import box_metrics
+from oetr.geometry.estimators import ESTIMATORS
+from oetr.geometry.visibility import depth_overlap
+from oetr.guidance.check import GuidanceCheck
+from oetr.guidance.first_pass import MatchesOverlap
 from oetr.matchers import MATCHERS, make_matcher
-from oetr.matches_overlap import MatchesOverlap
 from oetr.model import OETR
-from oetr.record_checks import file_stem
-from oetr.strecha import write_pairs_file
-from oetr.visibility import depth_overlap
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 BIN = Path(sys.executable).parent  # the environment's `oetr` and `datagen`

@@ -4,11 +4,11 @@ image sets, with ``--overlap none``, ``model`` and ``matches``, per matcher and 
 
 The sets: the Strecha scenes (ground-truth cameras), ``sceaux_castle`` and ``monstree`` of ``../shared/data``
 (no ground truth: registered images, points, tracks and reprojection error only), and the rendered scene of
-``tests/test_guided_reconstruction.py`` at 480 and 960 px (``rendered-480``, ``rendered-960``: ground truth from
-the renderer, whose intrinsics ``oetr reconstruct --cameras`` is given, as in the test: without them the
+``tests/oetr/cli/test_guided_reconstruction.py`` at 480 and 960 px (``rendered-480``, ``rendered-960``: ground truth
+from the renderer, whose intrinsics ``oetr reconstruct --cameras`` is given, as in the test: without them the
 self-calibration of this weakly textured scene decides what registers). For each set, matcher, keypoint mode
 and overlap mode, every pair of the set's images is matched (the three commands as users run them, through
-``oetr.cli.main``), reconstructed with pycolmap (cameras from the image reader, EXIF or a guess, refined,
+``oetr.cli.main.main``), reconstructed with pycolmap (cameras from the image reader, EXIF or a guess, refined,
 unless known; one mapping thread, so that a run is repeatable), and the model
 is aligned to the ground-truth cameras (similarity of the camera centres) to give rotation and position
 errors (:mod:`oetr.sfm.report` defines every column). One ``report.md``/``report.json`` per set, matcher and
@@ -31,11 +31,11 @@ import cv2  # noqa: F401  (before pycolmap: the other order breaks cv2's PNG wri
 
 from datagen.sources import open_source
 from datagen.sources.synthetic import SynthConfig, write_synthetic
-from oetr.cli import main as oetr
+from oetr.cli.main import main as oetr
+from oetr.eval.strecha import SCENES, read_camera
 from oetr.sfm import Run, pose_accuracy, write_report
 from oetr.sfm.reconstruct import ReconstructionResult
 from oetr.sfm.stats import ModelStats, registered_poses
-from oetr.strecha import SCENES, read_camera
 
 REAL = ("sceaux_castle", "monstree")  # real collections without ground truth
 RENDERED = {"rendered-480": 480, "rendered-960": 960}  # the guided-reconstruction test's scene, at two sizes
@@ -70,7 +70,7 @@ def load_result(folder: Path) -> ReconstructionResult:
 
 
 def rendered(long_side: int, out: Path) -> tuple[Path, dict, Path]:
-    """The scene of ``tests/test_guided_reconstruction.py`` rendered at ``long_side`` under ``out``: its
+    """The scene of ``tests/oetr/cli/test_guided_reconstruction.py`` rendered at ``long_side`` under ``out``: its
     image folder, ``{name: (Camera, cam_from_world)}`` and a cameras file of its intrinsics."""
     config = SynthConfig(
         scenes=1, views=8, long_side=long_side, seed=2, distance=(8.0, 12.0), supersample=1, photometric=0.0

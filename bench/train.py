@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 import yaml
 
-from datagen.build import BuildConfig, run_build
+from datagen.build.run import BuildConfig, run_build
 from datagen.sources.synthetic import SynthConfig, write_synthetic
 from training.augment import Augmentation
 from training.data import ShardDataModule

@@ -15,13 +15,13 @@ import sys
 from pathlib import Path
 
 from datagen import __version__
-from datagen.build_config import BuildConfig, add_build_arguments, flag_values
+from datagen.build.pipelines import find_pipelines_file, load_pipeline
+from datagen.config import BuildConfig, add_build_arguments, flag_values
 from datagen.errors import BadInputError, ClusterError, SkipCounter
-from datagen.pipelines import find_pipelines_file, load_pipeline
+from datagen.report.tables import print_build_summary, print_scene_table
 from datagen.scene import select_scenes
 from datagen.sources import load_scenes, open_source
 from datagen.sources.synthetic import SynthConfig, write_synthetic
-from datagen.tables import print_build_summary, print_scene_table
 
 # What `show` and `stats` read; a string, not a Path, which would turn s3://bucket into s3:/bucket.
 SHARDS_HELP = "a build folder, local or a URL (s3://bucket/prefix), or shard files, a glob or a URL of them"
@@ -138,14 +138,14 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(report, indent=2))
         print(f"summary written to {args.json}")
     if args.preview and scenes:
-        from datagen.preview import write_sheets
+        from datagen.report.preview import write_sheets
 
         print(f"preview written to {write_sheets(scenes[: args.preview_scenes], args.preview)}")
     return 0 if rows else 2
 
 
 def cmd_build(args: argparse.Namespace) -> int:
-    from datagen.build import run_build
+    from datagen.build.run import run_build
 
     name, root, options, settings = source_settings(args)
     values = dict(settings.get("build") or {})
@@ -161,7 +161,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         raise SystemExit("error: give --out DIR (or a pipeline with an 'out' entry)")
     config = BuildConfig(source=name, root=root, source_options=options, scenes=args.scenes, **values)
     if args.executor == "ray":
-        from datagen.ray_executor import MISSING, ray_available
+        from datagen.build.ray import MISSING, ray_available
 
         if not ray_available():
             print(f"error: {MISSING}", file=sys.stderr)
@@ -191,15 +191,15 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from datagen.show import show
+    from datagen.report.show import show
 
     print(f"{args.n} pairs drawn to {show(args.out, args.n, args.split, args.seed, args.png)}")
     return 0
 
 
 def cmd_stats(args: argparse.Namespace) -> int:
-    from datagen.show import default_output
-    from datagen.stats import plot, read_records, summarize
+    from datagen.report.show import default_output
+    from datagen.report.stats import plot, read_records, summarize
 
     records = read_records(args.out)
     print(summarize(records))

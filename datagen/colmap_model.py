@@ -19,7 +19,7 @@ import pycolmap
 from datagen.errors import BadInputError, SkipCounter
 from datagen.io import IMAGE_SUFFIXES
 from datagen.scene import View
-from oetr.cameras import Camera, Pose
+from oetr.geometry.cameras import Camera, Pose
 
 DepthLookup = Callable[[str], "tuple[Path, str] | None"]
 
@@ -230,7 +230,7 @@ def write_model(out_dir: Path, cameras, images, points) -> None:
     """Write a binary model.
 
     Args:
-        cameras: one :class:`~oetr.cameras.Camera` per image (camera id = index + 1).
+        cameras: one :class:`~oetr.geometry.cameras.Camera` per image (camera id = index + 1).
         images: list of ``(name, cam_from_world (Pose), keypoints (N, 2))``; image id = index + 1.
         points: list of ``(xyz (3,), [(image_index, keypoint_index), ...])``.
     """

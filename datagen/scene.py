@@ -2,7 +2,7 @@
 
 Conventions (the same in the whole package):
 
-* cameras and poses are :mod:`oetr.cameras`' (COLMAP pixels, ``K`` to those pixels, a view's
+* cameras and poses are :mod:`oetr.geometry.cameras`' (COLMAP pixels, ``K`` to those pixels, a view's
   ``cam_from_world`` maps world to camera coordinates; cameras look down +z, y down);
 * depth is z-depth in scene units (arbitrary SfM scale), float32, ``0`` = invalid.
 """
@@ -18,7 +18,7 @@ import scipy.sparse as sp
 
 from datagen.errors import BadInputError, SkipCounter
 from datagen.io import read_colmap_depth, read_depth_h5, read_image
-from oetr.cameras import Camera, Pose
+from oetr.geometry.cameras import Camera, Pose
 
 DEPTH_READERS = {"h5": read_depth_h5, "colmap": read_colmap_depth}
 

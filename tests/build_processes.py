@@ -23,8 +23,8 @@ def small_scenes(root: Path, seed: int) -> Path:
 
 
 def small_config(root: Path):
-    """The :class:`~datagen.build.BuildConfig` of a small build of ``root`` (:data:`PAIRS` per scene)."""
-    from datagen.build import BuildConfig
+    """The :class:`~datagen.build.run.BuildConfig` of a small build of ``root`` (:data:`PAIRS` per scene)."""
+    from datagen.build.run import BuildConfig
 
     return BuildConfig(source="synthetic", root=str(root), pairs_per_scene=PAIRS)
 

@@ -10,9 +10,9 @@ from datagen.synth.cameras import intrinsics, look_at
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import random_world
-from oetr.cameras import Camera, PairGeometry, Pose
-from oetr.eval_pairs import Pair
-from oetr.visibility import depth_overlap
+from oetr.eval.pairs import Pair
+from oetr.geometry.cameras import Camera, PairGeometry, Pose
+from oetr.geometry.visibility import depth_overlap
 
 
 def texture(rng: np.random.Generator, size: int) -> np.ndarray:

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from datagen.synth.cameras import intrinsics, look_at
-from oetr.cameras import Camera, Pose
+from oetr.geometry.cameras import Camera, Pose
 
 WIDTH, HEIGHT = 320, 240
 

@@ -11,17 +11,17 @@ import numpy as np
 import pytest
 import webdataset as wds
 
-from datagen.build import BuildConfig, run_build
+from datagen.build.run import BuildConfig, run_build
 from datagen.errors import BadInputError
-from datagen.show import show
-from datagen.stats import read_records
-from oetr.cli import main as oetr_main
-from oetr.drawing import draw_box
-from oetr.eval_inputs import BAD_SAMPLE, InputError, Skipped, open_shards
-from oetr.pairs_file import parse_pairs_file
-from oetr.record_checks import check_record
-from oetr.records import PairRecord
-from oetr.shard_reader import ShardReadError, SkipLog, decoded_samples
+from datagen.report.show import show
+from datagen.report.stats import read_records
+from oetr.cli.main import main as oetr_main
+from oetr.data.record_checks import check_record
+from oetr.data.records import PairRecord
+from oetr.data.shards import ShardReadError, SkipLog, decoded_samples
+from oetr.eval.inputs import BAD_SAMPLE, InputError, Skipped, open_shards
+from oetr.eval.pairs_files import parse_pairs_file
+from oetr.utils.drawing import draw_box
 from training.cli import main as train_main
 from training.data import ShardPairs
 from training.processing import PairProcessor

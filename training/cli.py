@@ -14,7 +14,7 @@ import cv2  # noqa: F401  (imported before anything that may import pycolmap)
 import torch.distributed as dist
 from lightning.pytorch.cli import LightningCLI
 
-from oetr.shard_reader import ShardReadError, ShardSpecError
+from oetr.data.shards import ShardReadError, ShardSpecError
 from training.data import ShardDataModule
 from training.module import OETRModule
 

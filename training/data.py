@@ -1,7 +1,7 @@
 """The LightningDataModule over datagen's webdataset shards: loading, per rank and worker.
 
-Shards are named as :func:`oetr.shard_reader.resolve_shards` reads them, samples decoded by
-:func:`oetr.shard_reader.decode_sample` and made into tensors by
+Shards are named as :func:`oetr.data.shards.resolve_shards` reads them, samples decoded by
+:func:`oetr.data.shards.decode_sample` and made into tensors by
 :class:`training.processing.PairProcessor`. Under DDP every rank gets the same number of batches
 per epoch (resampled shards, a fixed epoch length), each (seed, epoch, rank, worker) draws its own
 reproducible stream, and a corrupt sample is skipped and counted (``batch["skipped"]``), never fatal.
@@ -19,7 +19,7 @@ import torch
 import webdataset as wds
 from torch.utils.data import IterableDataset
 
-from oetr.shard_reader import (
+from oetr.data.shards import (
     UNREADABLE_SHARD,
     BadSampleError,
     BrokenShard,

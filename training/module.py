@@ -1,6 +1,6 @@
 """The LightningModule: OETR, its loss (paper Eq. 4), AdamW with a step schedule, box metrics.
 
-Validation metrics, over both images of every valid pair (``oetr.boxes`` conventions):
+Validation metrics, over both images of every valid pair (``oetr.geometry.boxes`` conventions):
 
 * ``val/iou``: mean IoU of predicted and ground-truth boxes;
 * ``val/recall@t``: share of boxes with IoU >= t, for t = 0.5, 0.75, 0.9;
@@ -9,7 +9,7 @@ Validation metrics, over both images of every valid pair (``oetr.boxes`` convent
   a trained model must beat;
 * ``val/auc@{5,10,20}_{plain,guided}`` (with ``guided_val_pairs``): relative-pose AUC of SIFT
   matching on the first validation pairs, plain and guided by the predicted boxes
-  (:func:`oetr.guided.match_pair`, :func:`oetr.metrics.evaluate_pair`): what the boxes buy.
+  (:func:`oetr.guidance.matching.match_pair`, :func:`oetr.eval.metrics.evaluate_pair`): what the boxes buy.
 
 Image panels (pairs with ground truth in green, predictions in red) go to TensorBoard when the
 logger has ``add_image``, and to PNG files under the log folder otherwise.
@@ -26,16 +26,16 @@ import numpy as np
 import torch
 from torchmetrics import MeanMetric, SumMetric
 
-from oetr.boxes import RECALL_THRESHOLDS, box_area, box_iou, intersection
-from oetr.drawing import draw_box, fit_height
-from oetr.evaluate import EvaluationSettings
-from oetr.guided import match_pair
-from oetr.inference import IMAGENET_MEAN, IMAGENET_STD
-from oetr.losses import LossWeights, OETRLoss
+from oetr.eval.metrics import AUC_THRESHOLDS, evaluate_pair, pose_auc
+from oetr.eval.runner import EvaluationSettings
+from oetr.geometry.boxes import RECALL_THRESHOLDS, box_area, box_iou, intersection
+from oetr.guidance.matching import match_pair
 from oetr.matchers import make_matcher
-from oetr.metrics import AUC_THRESHOLDS, evaluate_pair, pose_auc
 from oetr.model import OETR
 from oetr.model.checkpoint import SHIPPED_WEIGHTS
+from oetr.model.inference import IMAGENET_MEAN, IMAGENET_STD
+from oetr.model.losses import LossWeights, OETRLoss
+from oetr.utils.drawing import draw_box, fit_height
 
 logger = logging.getLogger("training")
 GUIDE_BOX_MARGIN = EvaluationSettings.box_margin  # predicted boxes are widened as `oetr evaluate` does

@@ -5,7 +5,7 @@ side ``pad_to`` (with padding masks), their ground-truth boxes and cameras carri
 training, augmentations (:mod:`training.augment`) come first: random crops, which change the
 overlap and its scale ratio, with the boxes of *both* images recomputed exactly from the depth
 stored in the shard; photometric jitter; mirroring of the pair and swapping its two views (exact,
-with the cameras and the pose changed to match, :mod:`oetr.cameras`).
+with the cameras and the pose changed to match, :mod:`oetr.geometry.cameras`).
 """
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ import cv2
 import numpy as np
 import torch
 
-from oetr.boxes import box_size
-from oetr.cameras import Camera, Pose
+from oetr.data.records import PairRecord
+from oetr.data.shards import ShardSample
+from oetr.geometry.boxes import box_size
+from oetr.geometry.cameras import Camera, Pose
+from oetr.geometry.visibility import depth_overlap
 from oetr.model.evidence import CELL, EVIDENCE_CHANNELS, MatchEvidence, pair_evidence
-from oetr.records import PairRecord
-from oetr.shard_reader import ShardSample
-from oetr.visibility import depth_overlap
 from training.augment import Augmentation, photometric, random_crop
 
 

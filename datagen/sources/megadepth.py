@@ -26,7 +26,7 @@ from datagen.errors import BadInputError, SkipCounter
 from datagen.io import image_size
 from datagen.scene import Scene, View
 from datagen.sources import require_dir
-from oetr.cameras import Camera, Pose
+from oetr.geometry.cameras import Camera, Pose
 
 SFM_DIR = "Undistorted_SfM"
 DEPTH_DIRS = ("phoenix/S6/zl548/MegaDepth_v1/{scene}", "depth_undistorted/{scene}")

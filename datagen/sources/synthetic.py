@@ -30,7 +30,6 @@ from datagen import __version__
 from datagen.colmap_model import write_model
 from datagen.errors import BadInputError
 from datagen.io import write_depth_h5, write_image
-from datagen.pool import WorkerPool
 from datagen.scene import Scene
 from datagen.sources.megadepth import SFM_DIR, MegaDepthSource
 from datagen.synth.appearance import CHANGED, changed_appearance
@@ -39,7 +38,8 @@ from datagen.synth.photos import PHOTO_SPLITS, photo_files
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import World, planar_world, random_world
-from oetr.cameras import Camera, Pose
+from datagen.workers.pool import WorkerPool
+from oetr.geometry.cameras import Camera, Pose
 
 MARKER = "synthetic.json"
 SCENE_STAMP = "synth_config.json"  # in each finished scene folder: the configuration that rendered it
@@ -154,7 +154,7 @@ def write_synthetic(out: str | Path, config: SynthConfig, progress: bool = True,
 
 def _render_in_parallel(out: Path, scenes: list[tuple[str, int]], config: SynthConfig, workers: int, bar) -> None:
     """Render ``(scene_id, index)`` scenes in ``workers`` processes that die with this one
-    (:class:`datagen.pool.WorkerPool`); the first that fails stops the others and is raised (its folders
+    (:class:`datagen.workers.pool.WorkerPool`); the first that fails stops the others and is raised (its folders
     are not in place, the finished scenes are kept)."""
     with WorkerPool(min(workers, len(scenes)), "datagen.sources.synthetic:render_task") as pool:
         for _ in pool.run([(out, scene_id, i, config) for scene_id, i in scenes], on_progress=lambda *_: None):

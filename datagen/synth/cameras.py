@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from datagen.synth.world import World
-from oetr.cameras import Camera, Pose
+from oetr.geometry.cameras import Camera, Pose
 
 # (W, H) choices: landscape and portrait, as in photo collections.
 IMAGE_SHAPES = ((4, 3), (3, 4), (3, 2), (2, 3), (16, 9), (1, 1))

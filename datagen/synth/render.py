@@ -14,7 +14,7 @@ import open3d as o3d
 
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import World
-from oetr.cameras import Camera, Pose
+from oetr.geometry.cameras import Camera, Pose
 
 SKY_HORIZON = np.array([0.86, 0.88, 0.92], np.float32)
 SKY_ZENITH = np.array([0.45, 0.62, 0.90], np.float32)

@@ -20,10 +20,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from oetr.device import torch_device
 from oetr.matchers.base import Extractor, FeatureMatcher, Features, Matcher, Matches
 from oetr.matchers.nearest import NearestNeighbour, hamming_distances, l2_distances, mutual_nearest_neighbours
 from oetr.matchers.opencv import ORB, SIFT
+from oetr.utils.device import torch_device
 
 __all__ = [
     "MATCHERS",

@@ -2,7 +2,7 @@
 :class:`FeatureMatcher` (an extractor plus a descriptor matcher).
 
 Images are RGB ``(H, W, 3)`` uint8 numpy arrays, matched as given (resizing and cropping are the
-caller's business, see :mod:`oetr.guided`). Keypoints are ``(x, y)`` pixels in COLMAP's convention,
+caller's business, see :mod:`oetr.guidance.matching`). Keypoints are ``(x, y)`` pixels in COLMAP's convention,
 as everywhere in this package: ``(0, 0)`` is the top-left corner of the top-left pixel.
 """
 
@@ -97,7 +97,7 @@ class FeatureMatcher:
     Attributes:
         settings: what identifies its matches (name, keypoint budget, device, weights digests), as
             :func:`oetr.matchers.make_matcher` records it; ``None`` for a matcher assembled by hand.
-            The match cache (:mod:`oetr.match_cache`) keys on it.
+            The match cache (:mod:`oetr.eval.cache`) keys on it.
     """
 
     extractor: Extractor

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from oetr.device import torch_device
 from oetr.matchers.base import Features
-from oetr.wheels import wheel_weights
+from oetr.utils.device import torch_device
+from oetr.utils.wheels import wheel_weights
 
 
 def _read_weights(path: str | Path | None, name: str) -> tuple[Path, dict]:

@@ -13,7 +13,7 @@ point of the image is at least ``overlap / 2`` pixels inside the tile that owns 
 is detected there is what the whole image would give, as long as the feature's support fits in that
 margin). Tile origins are multiples of :data:`TILE_ALIGN` pixels, so that the decimated octaves of a
 tile sample the same pixels as those of the whole image: SIFT then finds the very keypoints and
-descriptors of the whole image (to float precision, checked by ``tests/test_tiled.py``), except
+descriptors of the whole image (to float precision, checked by ``tests/oetr/matchers/test_tiled.py``), except
 features larger than the margin (descriptor radius about ``10.6 * size / 2`` pixels) and octaves
 that do not fit in a tile.
 """

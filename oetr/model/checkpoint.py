@@ -1,7 +1,7 @@
 """Checkpoint contents into a network: the config checked, the weights checked and loaded.
 
 The file format itself (``torch.save``'d ``{"oetr_config", "state_dict"}``, Lightning prefixes) is read
-by :func:`oetr.inference.read_checkpoint`. Parameter names are those of the modules as they are (the
+by :func:`oetr.model.inference.read_checkpoint`. Parameter names are those of the modules as they are (the
 shipped weights and training checkpoints hold them), so no key is renamed on loading.
 
 Nothing a checkpoint describes is allocated before it is checked: the config against
@@ -16,7 +16,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .. import inference
+from oetr.model import inference
+
 from .config import OETRConfig
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "oetr-lite.pt"  # see weights/MODEL_CARD.md
@@ -29,7 +30,7 @@ def checkpoint_config(path: str | Path, config: dict) -> OETRConfig:
     """The :class:`OETRConfig` stored in checkpoint ``path`` (fields it lacks take the ``paper`` defaults).
 
     Raises:
-        oetr.inference.CheckpointError: unknown fields, or values of the wrong type or out of bounds.
+        oetr.model.inference.CheckpointError: unknown fields, or values of the wrong type or out of bounds.
     """
     try:
         return OETRConfig.from_dict(config)
@@ -43,7 +44,7 @@ def check_weights(skeleton: nn.Module, state: dict[str, torch.Tensor], path: str
     that floating-point weights are finite (in that order: a tensor is only read once its shape fits).
 
     Raises:
-        oetr.inference.CheckpointError: what is wrong, naming ``path`` and the first offending key.
+        oetr.model.inference.CheckpointError: what is wrong, naming ``path`` and the first offending key.
     """
     expected = skeleton.state_dict()
     count = sum(t.numel() for t in expected.values())
@@ -75,7 +76,7 @@ def load_weights(model: nn.Module, state: dict[str, torch.Tensor], path: str | P
     """Load ``state``, checked by :func:`check_weights`, into ``model`` strictly.
 
     Raises:
-        oetr.inference.CheckpointError: what ``load_state_dict`` still refuses (``path`` names the file).
+        oetr.model.inference.CheckpointError: what ``load_state_dict`` still refuses (``path`` names the file).
     """
     try:
         model.load_state_dict(state)

@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..wheels import load_strictly
+from oetr.utils.wheels import load_strictly
 
 # (expand ratio, kernel, stride, output channels, repeats) per stage
 LITE0_STAGES = ((1, 3, 1, 16, 1), (6, 3, 2, 24, 2), (6, 5, 2, 40, 2), (6, 3, 2, 80, 3),

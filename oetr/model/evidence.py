@@ -5,7 +5,7 @@ on a CPU budget it learns the prior ("about the whole image") and little of the 
 the ``lite`` network is also given explicit, geometrically verified correspondences, computed
 without parameters and without gradients: SIFT keypoints (scale and rotation invariant, which the
 extreme-zoom and rotated pairs need), nearest neighbours passing Lowe's ratio test, and the
-RANSAC inliers of the two-view model that explains them (:func:`oetr.two_view.verified_inliers`: a
+RANSAC inliers of the two-view model that explains them (:func:`oetr.geometry.two_view.verified_inliers`: a
 fundamental matrix, or a homography for a planar scene). Each inlier marks the stride-8 cell of
 its keypoint in both images with ``EVIDENCE_CHANNELS`` values:
 
@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..two_view import verified_inliers
+from oetr.geometry.two_view import verified_inliers
 
 EVIDENCE_CHANNELS = 6
 CELL = 8  # pixels of a grid cell (the stride-8 feature maps)

@@ -28,7 +28,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .. import inference
+from oetr.model import inference
+
 from .attention import CorrelationEncoder, sine_positional_encoding
 from .backbone import ResNetTrunk, load_imagenet_weights
 from .checkpoint import SHIPPED_WEIGHTS, check_weights, checkpoint_config, load_weights
@@ -84,7 +85,7 @@ class OETR(nn.Module):
         """Load the backbone's pretrained weights from ``path``, or by default from where they are
         found offline: torchvision ResNet-50 ImageNet weights from torch hub's cache
         (:func:`oetr.model.backbone.load_imagenet_weights`), XFeat and EfficientNet-Lite0 weights from
-        their wheels (:mod:`oetr.wheels`). Returns the file used."""
+        their wheels (:mod:`oetr.utils.wheels`). Returns the file used."""
         if self.conf.backbone == RESNET:
             return load_imagenet_weights(self.backbone, path)
         return self.backbone.load_pretrained(path)
@@ -94,7 +95,7 @@ class OETR(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """
         Args:
-            image0: ``[B, 3, H0, W0]`` ImageNet-normalised RGB (``oetr.inference.normalize_image``).
+            image0: ``[B, 3, H0, W0]`` ImageNet-normalised RGB (``oetr.model.inference.normalize_image``).
             image1: ``[B, 3, H1, W1]``, likewise.
             mask0, mask1: ``[B, H, W]`` bool, True on image pixels, which must fill a top-left
                 rectangle (padding at the bottom and right); ``None``: nothing padded. Padded pixels
@@ -215,9 +216,9 @@ class OETR(nn.Module):
         Args:
             image0, image1: ``uint8`` ``(H, W, 3)`` images in ``color`` order (``"rgb"`` or
                 ``"bgr"``, e.g. from ``cv2.imread``); grey and 4-channel images are accepted (see
-                :mod:`oetr.inference`). Each side must be at least 32 px.
+                :mod:`oetr.model.inference`). Each side must be at least 32 px.
             long_side: resize so that the long side has this many pixels (default: the config's).
-            threads: torch intra-op threads for this call (see :func:`oetr.inference.torch_threads`).
+            threads: torch intra-op threads for this call (see :func:`oetr.model.inference.torch_threads`).
                 Default: 1 on a CPU for a network with correspondence evidence (the evidence runs in
                 OpenCV beside the backbone; more torch threads wait for it: 125 vs 160-175 ms per
                 640x480 pair on 2 cores), torch's setting otherwise.
@@ -258,7 +259,7 @@ class OETR(nn.Module):
             self.to(memory_format=torch.channels_last)
 
     def save_checkpoint(self, path: str | Path) -> None:
-        """Write ``{"oetr_config", "state_dict"}`` (see :mod:`oetr.inference`) to ``path``."""
+        """Write ``{"oetr_config", "state_dict"}`` (see :mod:`oetr.model.inference`) to ``path``."""
         inference.write_checkpoint(path, self.conf.to_dict(), self.state_dict())
 
     @classmethod
@@ -266,7 +267,7 @@ class OETR(nn.Module):
         """The ``lite`` model shipped inside the package (``oetr/weights/``, see its model card), in eval mode.
 
         Raises:
-            oetr.inference.CheckpointError: the package was installed without its weights.
+            oetr.model.inference.CheckpointError: the package was installed without its weights.
         """
         return cls.from_checkpoint(SHIPPED_WEIGHTS, map_location)
 
@@ -278,7 +279,7 @@ class OETR(nn.Module):
         the config and the weights are checked (:mod:`oetr.model.checkpoint`).
 
         Raises:
-            oetr.inference.CheckpointError: a missing file, or one that is not an OETR checkpoint: a
+            oetr.model.inference.CheckpointError: a missing file, or one that is not an OETR checkpoint: a
                 config out of bounds, weights that do not fit it or are not finite.
         """
         config, state = inference.read_checkpoint(path, map_location)

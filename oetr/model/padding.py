@@ -1,7 +1,7 @@
 """Padding masks as per-sample valid extents, carried through strided layers.
 
 A padded image holds its pixels in the top-left ``h x w`` rectangle of the ``H x W`` input (padding at
-the bottom and right only, as :func:`oetr.inference.pad_batch` makes it). The valid region is
+the bottom and right only, as :func:`oetr.model.inference.pad_batch` makes it). The valid region is
 therefore described exactly by its *extent* ``[B, 2]`` = ``(h, w)`` in the cells of the current
 feature map. Each strided layer maps an extent with the convolution size formula, which is also
 what the layer does to an unpadded image of that size. Zeroing the features outside the extent

@@ -7,7 +7,7 @@ with their extent in cells, ``ceil(h / 8) x ceil(w / 8)``. Frozen means: no grad
 running statistics, in training too; the weights still live in the state dict, so a checkpoint is
 self-contained.
 
-Inputs are ImageNet-normalised RGB (:func:`oetr.inference.normalize_image`), as for every backbone of
+Inputs are ImageNet-normalised RGB (:func:`oetr.model.inference.normalize_image`), as for every backbone of
 :class:`oetr.model.OETR`; each trunk converts them to what its weights expect.
 """
 
@@ -19,7 +19,8 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the usual name)
 from torch import nn
 
-from ..inference import IMAGENET_MEAN, IMAGENET_STD
+from oetr.model.inference import IMAGENET_MEAN, IMAGENET_STD
+
 from .efficientnet import EfficientNetLite0, load_efficientnet_weights
 from .xfeat import XFeatBackbone, load_xfeat_weights
 

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the usual name)
 from torch import nn
 
-from ..wheels import load_strictly
+from oetr.utils.wheels import load_strictly
 
 HEADS = ("heatmap_head.", "keypoint_head.", "fine_matcher.")  # weights in the file that are not used here
 

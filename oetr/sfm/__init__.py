@@ -9,7 +9,7 @@ are compared side by side (:mod:`oetr.sfm.report`)::
     acc = pose_accuracy(result.poses, ground_truth)  # ground_truth: {name: (Camera, cam_from_world Pose)}
     write_report([Run("none", result, acc, match_time=12.3)], report_dir)
 
-Pixels are COLMAP's (the toolkit's, :mod:`oetr.cameras`); poses are world-to-camera. pycolmap is imported
+Pixels are COLMAP's (the toolkit's, :mod:`oetr.geometry.cameras`); poses are world-to-camera. pycolmap is imported
 inside the functions that use it, after cv2 (the other order breaks ``cv2.imwrite`` of PNG files).
 """
 

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oetr.cameras import Camera, Pose
-from oetr.geometry import rotation_error
+from oetr.geometry.cameras import Camera, Pose
+from oetr.geometry.pinhole import rotation_error
 from oetr.sfm.alignment import Similarity, align_centers
 
 ROTATION_THRESHOLDS = (1.0, 5.0, 10.0)  # degrees
@@ -106,7 +106,7 @@ def pose_accuracy(
         estimated: ``{image name: cam_from_world}`` (world-to-camera) of the registered images, in the model's
             frame (:attr:`oetr.sfm.ReconstructionResult.poses`). Images without ground truth are ignored.
         ground_truth: ``{image name: (camera, cam_from_world)}``; the camera is not used (intrinsics are not
-            compared) but is part of the ground truth as readers give it (:func:`oetr.strecha.read_camera`).
+            compared) but is part of the ground truth as readers give it (:func:`oetr.eval.strecha.read_camera`).
         rotation_thresholds: degrees.
         position_thresholds: fractions of the scene extent.
     Returns:

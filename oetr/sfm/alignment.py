@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oetr.cameras import Pose
+from oetr.geometry.cameras import Pose
 
 MIN_CENTERS = 3  # a similarity needs three non-collinear centres: two leave a rotation about their baseline
 # Relative size of the second singular value of the cross-covariance below which the points count as collinear.

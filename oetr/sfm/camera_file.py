@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oetr.cameras import Camera
+from oetr.geometry.cameras import Camera
 
 PARAMS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4}  # number of parameters of each accepted model
 

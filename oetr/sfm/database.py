@@ -6,7 +6,7 @@ guesses ``1.2 * max(W, H)`` otherwise, and makes the rig and frame that COLMAP 4
 Known intrinsics replace its guesses afterwards, as PINHOLE cameras with a prior focal length.
 
 Conventions: keypoints are in COLMAP's pixels, ``(0, 0)`` the top-left corner of the top-left pixel and
-pixel centres at ``+0.5`` (the toolkit's convention, :mod:`oetr.cameras`), and are stored unchanged
+pixel centres at ``+0.5`` (the toolkit's convention, :mod:`oetr.geometry.cameras`), and are stored unchanged
 (float32); hloc's keypoints, whose ``(0, 0)`` is the centre of the top-left pixel, need ``+0.5`` first.
 Matches are stored as given; verification (:mod:`oetr.sfm.reconstruct`) fills the two-view geometries.
 """
@@ -16,11 +16,11 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
-# cv2 before anything that may import pycolmap (see oetr.cli).
+# cv2 before anything that may import pycolmap (see oetr.cli.main).
 import cv2  # noqa: F401
 import numpy as np
 
-from oetr.cameras import Camera
+from oetr.geometry.cameras import Camera
 
 CAMERA_MODES = ("per_image", "per_folder", "single")  # one camera per image, per folder of images, for all
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oetr.cameras import Camera, Pose
+from oetr.geometry.cameras import Camera, Pose
 from oetr.sfm.database import check_inputs, write_database
 from oetr.sfm.stats import ModelStats, model_stats, registered_poses
 

@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from oetr.cameras import Pose
+from oetr.geometry.cameras import Pose
 
 
 @dataclass(frozen=True)

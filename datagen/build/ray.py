@@ -1,0 +1,248 @@
+"""``datagen build --executor ray``: a build's scenes as Ray tasks, on a local instance or a cluster.
+
+Each scene is a small graph of tasks, so that one huge scene does not hold up a cluster:
+
+* a *plan* task loads the scene and finds the candidate pairs to score (:func:`datagen.pairs.selection.plan_pairs`);
+* a scene with more than ``score_chunk`` candidates has them scored by several *chunk* tasks, each a
+  slice of the plan (:func:`datagen.pairs.selection.score_chunk`), in parallel wherever the cluster has room;
+* a *write* task chooses the pairs from the chunks (or, for a smaller scene, scores them itself) and
+  writes the scene's shards and done file into the shared output folder, exactly as a local worker does.
+
+The chosen pairs do not depend on how the plan is cut (:func:`datagen.pairs.selection.choose_pairs` takes the
+chunks in order), so the output is byte-identical to a local build. Each task declares one CPU and
+the memory it is estimated to need from the scene's image and depth sizes. A scene that fails for its
+data comes back as a ``SceneFailure`` result, not an exception, so Ray does not retry it; a worker lost
+to the cluster (killed, out of memory, node gone) is retried by Ray (``MAX_RETRIES``), and a retried
+write task builds the scene's shards from scratch (``SceneShardWriter`` clears the work folder of the
+attempt that died). Ray is an optional extra: it is imported here, inside functions only.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from datagen.build.run import SceneFailure, load_scene, write_scene
+from datagen.config import BuildConfig
+from datagen.errors import BadInputError, ClusterError, logger
+from datagen.pairs.overlap import PairScorer
+from datagen.pairs.selection import PairPlan, ScoredChunk, choose_pairs, plan_pairs, score_chunk
+from datagen.timing import StageTimer
+
+MISSING = '--executor ray needs Ray: pip install "oetr[ray]"'
+MAX_RETRIES = 3
+# Test hook: a folder of "kill tickets" (``<scene>``, ``<scene>.1``, ...). A scene's write task that finds
+# one takes it and kills its own worker process, as a cluster losing the worker would
+# (tests/datagen/build/test_build_ray.py).
+KILL_TICKETS = "OETR_RAY_KILL_TICKETS"
+
+SCORE_CHUNK = 500  # candidate pairs per chunk task (about 10 to 30 s of scoring at MegaDepth's sizes)
+
+# Memory a task declares: the worker's own (interpreter, numpy, open3d, cv2), plus the caches of the
+# views it reads (depth maps up to the scorer's 1 GiB, JPEGs up to 512 MiB) and a pair in flight.
+WORKER_BYTES = 1 << 30
+DEPTH_CACHE_BYTES, IMAGE_CACHE_BYTES = 1 << 30, 1 << 29
+
+
+def ray_available() -> bool:
+    """Whether Ray can be imported (without importing it)."""
+    return importlib.util.find_spec("ray") is not None
+
+
+@dataclass(frozen=True)
+class ScenePlan:
+    """A planned scene: its candidates to score, and ``pixels`` of each view (width x height), from
+    which its tasks' memory is estimated."""
+
+    plan: PairPlan
+    pixels: list[int]
+
+    def chunks(self, size: int) -> list[tuple[int, int]]:
+        """``[start, stop)`` slices of at most ``size`` candidates; none when one task can score them all."""
+        n = len(self.plan)
+        return [] if n <= size else [(start, min(start + size, n)) for start in range(0, n, size)]
+
+    def write_memory(self) -> int:
+        """Bytes the write task needs: every view's depth and JPEG (to the caches' bounds), a pair."""
+        return _task_memory(self.pixels, images=True)
+
+    def chunk_memory(self, start: int, stop: int) -> int:
+        """Bytes a chunk task needs: the depth maps of the views its pairs use, a pair in flight."""
+        views = set(self.plan.pairs[start:stop].ravel().tolist())
+        return _task_memory([self.pixels[i] for i in sorted(views)], images=False)
+
+
+def _task_memory(pixels: list[int], images: bool) -> int:
+    depths = min(sum(4 * p for p in pixels), DEPTH_CACHE_BYTES)  # float32 maps
+    jpegs = min(sum(p // 4 for p in pixels), IMAGE_CACHE_BYTES) if images else 0  # compressed RGB, generously
+    pair = 2 * max(pixels, default=0) * (3 + 4 + 16)  # decoded RGB, depth, and the scorer's float64 grids
+    return WORKER_BYTES + depths + jpegs + pair
+
+
+def _kill_on_ticket(scene_id: str) -> None:
+    tickets = os.environ.get(KILL_TICKETS)
+    if not tickets:
+        return
+    for ticket in sorted(Path(tickets).glob(f"{scene_id}*")):
+        if ticket.name != scene_id and not ticket.name.startswith(f"{scene_id}."):
+            continue
+        try:
+            ticket.unlink()  # only one attempt can take a ticket
+        except FileNotFoundError:
+            continue
+        os._exit(1)
+
+
+def _ignore_progress(*_) -> None:
+    """Progress within a task stays in the worker: the driver's bars count finished tasks."""
+
+
+def plan_task(config: BuildConfig, scene_id: str) -> ScenePlan | SceneFailure:
+    """The body of a scene's plan task."""
+    try:
+        scene = load_scene(config, scene_id, StageTimer())
+        return ScenePlan(plan_pairs(scene, config), [v.camera.width * v.camera.height for v in scene.views])
+    except BadInputError as e:
+        return SceneFailure(e.reason, str(e))
+
+
+def chunk_task(config: BuildConfig, scene_id: str, plan: ScenePlan, start: int, stop: int):
+    """The body of a chunk task: ``(ScoredChunk, seconds per stage)``, or a ``SceneFailure``."""
+    timer = StageTimer()
+    try:
+        scene = load_scene(config, scene_id, timer)
+    except BadInputError as e:  # it loaded for the plan: changed since
+        return SceneFailure(e.reason, str(e))
+    scorer = PairScorer(scene.views, config.stride, config.depth_tolerance, timer=timer)
+    return score_chunk(scene, plan.plan, scorer, start, stop, _ignore_progress), dict(timer.seconds)
+
+
+def write_task(config: BuildConfig, scene_id: str, split: str, out: Path, plan: ScenePlan, *chunks):
+    """The body of a scene's write task: ``((scene, statistics or SceneFailure), node id)``. With no
+    ``chunks`` it scores the whole plan itself."""
+    import ray
+
+    _kill_on_ticket(scene_id)
+    node = ray.get_runtime_context().get_node_id()
+    failure = next((c for c in chunks if isinstance(c, SceneFailure)), None)
+    if failure:
+        return (scene_id, failure), node
+    timer = StageTimer()
+    for _, seconds in chunks:
+        timer.add(seconds)
+    try:
+        scene = load_scene(config, scene_id, timer)
+        scorer = PairScorer(scene.views, config.stride, config.depth_tolerance, timer=timer)
+        scored: list[ScoredChunk] = [chunk for chunk, _ in chunks] or [
+            score_chunk(scene, plan.plan, scorer, 0, len(plan.plan), _ignore_progress)
+        ]
+        selection = choose_pairs(scene_id, config, plan.plan, scored)
+        return (scene_id, write_scene(config, scene, split, out, selection, scorer, timer, _ignore_progress)), node
+    except BadInputError as e:
+        return (scene_id, SceneFailure(e.reason, str(e))), node
+
+
+def _connect(address: str | None, workers: int) -> bool:
+    """Join the cluster at ``address``, or start a local instance with ``workers`` CPUs; reuse a Ray
+    this process is connected to already. Returns whether we connected (and so must disconnect)."""
+    import ray
+
+    if ray.is_initialized():
+        return False
+    try:
+        if address:
+            ray.init(address=address, logging_level=logging.WARNING)
+        else:
+            ray.init(num_cpus=max(1, workers), include_dashboard=False, logging_level=logging.WARNING)
+    except ConnectionError as e:
+        raise ClusterError(f"cannot connect to the Ray cluster at {address or 'a new local instance'}: {e}") from e
+    return True
+
+
+def _largest_node_memory() -> int:
+    """The ``memory`` resource of the largest node: a task asking more could never be scheduled."""
+    import ray
+
+    return int(max(node["Resources"].get("memory", 0) for node in ray.nodes() if node["Alive"]))
+
+
+Report = Callable[[str, str, int, int], None]  # (scene, stage, done, total)
+
+
+def run_scenes(
+    config: BuildConfig,
+    jobs: list[tuple[str, str]],
+    out: Path,
+    workers: int = 1,
+    address: str | None = None,
+    score_chunk_pairs: int = SCORE_CHUNK,
+    report: Report = _ignore_progress,
+) -> Iterator[tuple[str, object]]:
+    """Yield ``(scene, statistics or SceneFailure)`` for each ``(scene, split)`` of ``jobs`` as its
+    write task finishes (in any order); ``report`` hears of each scene's finished chunks. An exception
+    raised by a task (a refused file operation) is raised here as itself; a task whose worker was lost
+    more than ``MAX_RETRIES`` times raises ``ClusterError``."""
+    if not jobs:  # a finished build resumed: no cluster to start
+        return
+    import ray
+    from ray.exceptions import RayError, RayTaskError
+
+    started = _connect(address, workers)
+    remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False)
+    plan_remote, chunk_remote, write_remote = remote(plan_task), remote(chunk_task), remote(write_task)
+    try:
+        ceiling = _largest_node_memory()
+        splits = dict(jobs)
+        plan_options = {"memory": min(WORKER_BYTES, ceiling)}
+        # ref -> (kind, scene): what each pending task is
+        pending = {plan_remote.options(**plan_options).remote(config, s): ("plan", s) for s, _ in jobs}
+        scored: dict[str, list[int]] = {}  # scene -> [chunks finished, chunks]
+        try:
+            while pending:
+                (ref,), _ = ray.wait(list(pending), num_returns=1)
+                kind, scene_id = pending.pop(ref)
+                try:
+                    value = ray.get(ref)
+                except RayTaskError as e:
+                    raise e.cause from None
+                except RayError as e:  # workers lost more than MAX_RETRIES times, a node gone, ...
+                    raise ClusterError(f"scene {scene_id}: {kind} task failed on the cluster: {_first_line(e)}") from e
+                if kind == "plan":
+                    if isinstance(value, SceneFailure):
+                        yield scene_id, value
+                        continue
+                    chunks = value.chunks(score_chunk_pairs)
+                    chunk_refs = [
+                        chunk_remote.options(memory=min(value.chunk_memory(a, b), ceiling)).remote(
+                            config, scene_id, ref, a, b
+                        )
+                        for a, b in chunks
+                    ]
+                    pending.update({c: ("chunk", scene_id) for c in chunk_refs})
+                    scored[scene_id] = [0, len(chunks)]
+                    report(scene_id, "score", 0, len(chunks) or 1)
+                    write = write_remote.options(memory=min(value.write_memory(), ceiling))
+                    write_ref = write.remote(config, scene_id, splits[scene_id], out, ref, *chunk_refs)
+                    pending[write_ref] = ("write", scene_id)
+                elif kind == "chunk":
+                    scored[scene_id][0] += 1
+                    report(scene_id, "score", *scored[scene_id])
+                else:
+                    result, node = value
+                    logger.info("scene %s ran on node %s", scene_id, node)
+                    yield result
+        finally:
+            for ref in pending:  # interrupted or failed: stop the other tasks
+                ray.cancel(ref, force=True)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _first_line(error: Exception) -> str:
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__

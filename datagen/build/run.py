@@ -1,0 +1,378 @@
+"""``datagen build``: scenes -> candidate pairs -> ground-truth overlap -> sampled pairs -> shards.
+
+Per scene (independent, so scenes run in parallel and a scene's result does not depend on the
+others): load the scene; find candidate pairs from covisible sparse points; pre-sample candidates
+by their proxy overlap; score them (dense depth reprojection, or sparse points); keep pairs whose
+overlap lies in the range and whose boxes are not degenerate; sample them balanced over overlap
+bins; write the images, reduced depth and records to shards; write the scene's done file.
+A bad view or pair is skipped and counted; a bad scene is skipped and counted; nothing written is
+lost, and a re-run with the same configuration resumes where the last one stopped (a finished scene
+whose shards are damaged or missing is built again). The output folder is locked for the whole build.
+An output URL (``s3://bucket/prefix``) is built in a local staging folder and published scene by
+scene (:mod:`datagen.build.remote`).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from datagen import __version__
+from datagen.build.lock import BuildLock
+from datagen.build.progress import ProgressBoard
+from datagen.build.remote import (
+    RemoteOutput,
+    default_stage,
+    fetch_config,
+    fetch_scenes,
+    is_url,
+    local_path,
+    publish_scene,
+    remote_damage,
+)
+from datagen.build.samples import StoredViews, key_prefix, pair_sample
+from datagen.build.shards import (
+    SCENES_DIR,
+    WORK_DIR,
+    SceneShardWriter,
+    damaged_shards,
+    read_scene_done,
+    remove_entries,
+    scene_done_path,
+    write_atomic,
+    write_scene_done,
+)
+from datagen.config import BuildConfig
+from datagen.errors import BadInputError, logger
+from datagen.pairs.overlap import PairScorer
+from datagen.pairs.sampling import overlap_edges
+from datagen.pairs.selection import Selection, select_pairs
+from datagen.pairs.splits import assign_splits, default_exclusion, default_val_scenes
+from datagen.scene import Scene, select_scenes
+from datagen.sources import open_source
+from datagen.timing import StageTimer
+from datagen.workers.pool import WorkerPool
+from oetr.data.records import PairRecord, record_line
+from oetr.geometry.boxes import SCALE_STRATUM_NAMES, scale_stratum
+
+__all__ = ["BuildConfig", "build_scene", "run_build"]
+
+Report = Callable[[str, str, int, int], None]  # (scene, stage, done, total)
+
+
+# --------------------------------------------------------------------------------------------------
+# One scene
+
+
+def _check_keys_are_unique(scene_ids: list[str], root: Path) -> None:
+    """Refuse scene ids that would give the same sample keys (``0008.0`` and ``0008_0``)."""
+    by_prefix: dict[str, list[str]] = {}
+    for scene_id in scene_ids:
+        by_prefix.setdefault(key_prefix(scene_id), []).append(scene_id)
+    clashes = [" and ".join(ids) for ids in by_prefix.values() if len(ids) > 1]
+    if clashes:
+        raise BadInputError(
+            root,
+            f"scenes {'; '.join(clashes)} would share sample keys ('.' becomes '_'); select one with --scenes",
+            "key-clash",
+        )
+
+
+def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, report: Report) -> dict:
+    """Build one scene into ``out``; returns its statistics (also in ``scenes/<scene>.json``).
+
+    Raises ``BadInputError`` when the scene as a whole cannot be used.
+    """
+    timer = StageTimer()
+    report(scene_id, "load", 0, 1)
+    scene = load_scene(config, scene_id, timer)
+    scorer = PairScorer(scene.views, config.stride, config.depth_tolerance, timer=timer)
+    selection = select_pairs(scene, config, scorer, lambda stage, done, total: report(scene_id, stage, done, total))
+    return write_scene(config, scene, split, out, selection, scorer, timer, report)
+
+
+def load_scene(config: BuildConfig, scene_id: str, timer: StageTimer) -> Scene:
+    """The scene as the build's source reads it; raises ``BadInputError``."""
+    with timer("load_scene"):
+        return open_source(config.source, config.root, **config.source_options).load_scene(scene_id)
+
+
+def write_scene(
+    config: BuildConfig,
+    scene: Scene,
+    split: str,
+    out: Path,
+    selection: Selection,
+    scorer: PairScorer,
+    timer: StageTimer,
+    report: Report,
+) -> dict:
+    """Write the chosen pairs of ``selection`` to the scene's shards and its done file; returns its
+    statistics. ``scorer`` reads the chosen pairs' depth maps (dense ground truth)."""
+    dense = scene.has_dense_depth
+    pair_skips, bad_views, chosen = selection.skips, dict(selection.bad_views), selection.pairs
+    stored = StoredViews(scene, config, timer)
+    records: list[PairRecord] = []
+    with SceneShardWriter(out, split, scene.id, config.shard_size) as writer:
+        for n, pair in enumerate(chosen):
+            if n % 8 == 0:
+                report(scene.id, "write", n, len(chosen))
+            try:
+                record, files = pair_sample(scene, stored, scorer if dense else None, config, split, pair)
+            except BadInputError as e:
+                pair_skips.add(e.reason)
+                bad_views[str(e.path)] = e.reason
+                continue
+            with timer("write_shards"):
+                writer.write(record, files)
+            records.append(record)
+        shards = writer.close()
+    report(scene.id, "done", len(chosen), len(chosen))
+    for path, reason in sorted(bad_views.items()):
+        logger.warning("skipped view %s (%s): its pairs were dropped", path, reason)
+    stats = {
+        "scene": scene.id,
+        "split": split,
+        "gt": "dense" if dense else "sparse",
+        "views": len(scene.views),
+        "views_skipped": scene.skipped.as_dict(),
+        "bad_views": len(bad_views),
+        "candidates": selection.candidates,
+        "candidate_method": selection.candidate_method,
+        "scored": selection.scored,
+        "in_range": selection.in_range,
+        "pairs": len(records),
+        "pairs_skipped": pair_skips.as_dict(),
+        "strata": dict(Counter(scale_stratum(r.scale_ratio) for r in records)),
+        "shards": shards,
+        "seconds": timer.as_dict(),
+        "version": __version__,  # per scene: a resumed build may hold scenes of several versions
+    }
+    write_scene_done(out, scene.id, stats, records, writer.digests)
+    return stats
+
+
+# --------------------------------------------------------------------------------------------------
+# The whole build
+
+
+@dataclass(frozen=True)
+class SceneFailure:
+    """A scene that could not be built: ``reason`` a short key for the manifest, ``message`` says why."""
+
+    reason: str
+    message: str
+
+
+def scene_task(
+    config: BuildConfig, scene_id: str, split: str, out: Path, report: Report
+) -> tuple[str, dict | SceneFailure]:
+    """One scene, in this process or a worker's: its statistics, or why it could not be built."""
+    try:
+        return scene_id, build_scene(config, scene_id, split, out, report)
+    except BadInputError as e:
+        return scene_id, SceneFailure(e.reason, str(e))
+
+
+OWNED = ("train", "val", SCENES_DIR, WORK_DIR, "pairs.jsonl", "manifest.json", "build.json")
+
+
+def _prepare_out(out: Path, fingerprint: dict, overwrite: bool, where: str | None = None) -> bool:
+    """Refuse a different configuration in ``out`` unless ``overwrite`` (then clear ours, and say so),
+    and warn when the same configuration is resumed by another package version. ``where`` names the
+    build file in messages (the URL's, for a staging folder)."""
+    cleared = False
+    build_file = out / "build.json"
+    if build_file.is_file():
+        previous = json.loads(build_file.read_text())
+        if previous.get("config") != fingerprint["config"]:
+            if not overwrite:
+                changed = sorted(
+                    k
+                    for k in set(previous.get("config", {})) | set(fingerprint["config"])
+                    if previous.get("config", {}).get(k) != fingerprint["config"].get(k)
+                )
+                raise BadInputError(
+                    where or build_file,
+                    f"holds a build with another configuration (differs in: "
+                    f"{', '.join(changed)}); pass --overwrite to replace it, or another --out",
+                    "config-mismatch",
+                )
+            remove_entries(out, OWNED)
+            cleared = True
+        elif previous.get("version") != fingerprint["version"]:
+            # Same configuration, other code: finished scenes are kept, so labels may mix versions.
+            logger.warning(
+                "%s: resuming a build started by datagen %s with datagen %s; its finished scenes are kept "
+                "as they were (pass --overwrite to rebuild them all)",
+                where or build_file,
+                previous.get("version"),
+                fingerprint["version"],
+            )
+    write_atomic(build_file, json.dumps(fingerprint, indent=2))
+    return cleared
+
+
+def run_build(
+    config: BuildConfig,
+    out: str | Path,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+    executor: str = "local",
+    ray_address: str | None = None,
+    stage: str | Path | None = None,
+    score_chunk: int | None = None,
+) -> dict:
+    """Build (or resume) ``out``; returns the manifest (also written to ``out/manifest.json``).
+
+    ``executor`` is ``"local"`` (``workers`` processes here) or ``"ray"`` (a task per scene on the Ray
+    cluster at ``ray_address``, or on a local Ray instance with ``workers`` CPUs, a scene's candidates
+    scored in tasks of ``score_chunk`` pairs); the output is the same.
+    ``out`` may be a URL fsspec reaches: the build is made in ``stage`` (default: one folder per URL in
+    the user's cache) and published there scene by scene, the manifest last.
+    """
+    remote = RemoteOutput(out) if is_url(out) else None
+    out = Path(stage or default_stage(remote.url)) if remote else local_path(out)
+    try:
+        overlap_edges(config.min_overlap, config.max_overlap, config.overlap_bins)
+    except ValueError as e:  # checked before any scene is read: each would fail the same way
+        raise BadInputError("--min-overlap/--max-overlap/--overlap-bins", str(e), "bad-config") from e
+    source = open_source(config.source, config.root, **config.source_options)
+    scene_ids = select_scenes(source.scene_ids(), config.scenes, source.root)
+    _check_keys_are_unique(scene_ids, source.root)
+    config = replace(
+        config,
+        exclude=config.exclude or default_exclusion(config.source),
+        val_scenes=config.val_scenes if config.val_scenes is not None else default_val_scenes(config.source, scene_ids),
+    )
+    try:
+        splits = assign_splits(scene_ids, config.exclude, config.val_scenes)
+    except ValueError as e:
+        raise BadInputError(source.root, str(e), "bad-splits") from e
+    built = [s for s in scene_ids if splits[s] != "excluded"]
+    out.mkdir(parents=True, exist_ok=True)
+    with BuildLock(out) as lock:
+        published = None  # with a URL: its objects and their sizes, listed once before building
+        if remote:
+            fetch_config(remote, out, OWNED)
+        fingerprint = {"config": config.to_json(), "version": __version__}
+        cleared = _prepare_out(out, fingerprint, overwrite, f"{remote.url}/build.json" if remote else None)
+        if remote:
+            if cleared:
+                remote.remove(OWNED)
+            remote.put_atomic(out / "build.json", "build.json")
+            published = remote.object_sizes()
+            fetch_scenes(remote, out, built, published)
+        results, rebuilt = _finished_scenes(out, built, published)
+        todo = [s for s in built if s not in results]
+        if results:
+            logger.info("resuming: %d finished scene(s) kept, %d to build", len(results), len(todo))
+        if remote:
+            for scene_id in results:  # finished here by an earlier run, maybe killed before it published them
+                publish_scene(remote, out, scene_id, published)
+        failed: dict[str, str] = {}
+        board = ProgressBoard(len(todo), enabled=progress)
+
+        def finished(scene_id: str, result: dict | SceneFailure) -> None:
+            _collect(scene_id, result, results, failed)
+            if remote and not isinstance(result, SceneFailure):
+                publish_scene(remote, out, scene_id)
+            board.scene_done(scene_id)
+
+        try:
+            if executor == "ray":
+                from datagen.build.ray import SCORE_CHUNK, run_scenes
+
+                jobs = [(s, splits[s]) for s in todo]
+                chunk = score_chunk or SCORE_CHUNK
+                for scene_id, result in run_scenes(config, jobs, out, workers, ray_address, chunk, board.update):
+                    finished(scene_id, result)
+            elif workers <= 1:
+                for scene_id in todo:
+                    finished(*scene_task(config, scene_id, splits[scene_id], out, board.update))
+            else:
+                # Spawned interpreters, not forks: fork is unsafe with open3d/BLAS threads.
+                with WorkerPool(min(workers, len(todo)), "datagen.build.run:scene_task", (lock.fileno(),)) as pool:
+                    for _, (scene_id, result) in pool.run([(config, s, splits[s], out) for s in todo], board.update):
+                        finished(scene_id, result)
+        finally:
+            board.close()
+        manifest = _finish(out, config, scene_ids, splits, results, failed, rebuilt)
+        if remote:
+            remote.put_atomic(out / "pairs.jsonl", "pairs.jsonl")
+            remote.put_atomic(out / "manifest.json", "manifest.json")  # last: a reader trusts what it lists
+        return manifest
+
+
+def _finished_scenes(
+    out: Path, scene_ids: list[str], published: dict[str, int] | None = None
+) -> tuple[dict[str, dict], dict[str, dict[str, str]]]:
+    """The statistics of the scenes finished by an earlier run whose shards are intact, and the scenes
+    to build again because a shard is missing or damaged (scene -> shard -> what is wrong). Their done
+    files are removed, so that an interruption now cannot make them look finished. With ``published``
+    (a URL's objects and sizes), a shard absent from the staging folder is checked at the URL."""
+    results, rebuilt = {}, {}
+    for scene_id in scene_ids:
+        done = read_scene_done(out, scene_id)
+        if done is None:
+            continue
+        damaged = damaged_shards(out, done)
+        if published is not None:
+            damaged = remote_damage(done, damaged, published)
+        if damaged:
+            logger.warning(
+                "scene %s: %s; building it again",
+                scene_id,
+                ", ".join(f"{name} ({problem})" for name, problem in sorted(damaged.items())),
+            )
+            rebuilt[scene_id] = damaged
+            scene_done_path(out, scene_id).unlink()
+        else:
+            results[scene_id] = done["stats"]
+    return results, rebuilt
+
+
+def _collect(scene_id: str, result: dict | SceneFailure, results: dict, failed: dict) -> None:
+    if isinstance(result, SceneFailure):
+        failed[scene_id] = result.reason
+        logger.warning("skipped scene %s: %s", scene_id, result.message)
+    else:
+        results[scene_id] = result
+
+
+def _finish(out: Path, config: BuildConfig, scene_ids, splits, results, failed, rebuilt) -> dict:
+    """Assemble ``pairs.jsonl`` and ``manifest.json`` from the finished scenes, in scene order."""
+    lines = []
+    split_info: dict[str, dict] = {}
+    for scene_id in scene_ids:
+        if scene_id not in results:
+            continue
+        done = read_scene_done(out, scene_id)
+        lines += [record_line(r) for r in done["records"]]
+        stats = results[scene_id]
+        info = split_info.setdefault(stats["split"], {"shards": [], "pairs": 0, "scenes": []})
+        info["shards"] += stats["shards"]
+        info["pairs"] += stats["pairs"]
+        info["scenes"].append(scene_id)
+    write_atomic(out / "pairs.jsonl", "".join(line + "\n" for line in lines))
+    strata = Counter()
+    for stats in results.values():
+        strata.update(stats["strata"])
+    manifest = {
+        "version": __version__,
+        "config": config.to_json(),
+        "seed": config.seed,
+        "splits": split_info,
+        "pairs": len(lines),
+        "strata": {k: strata.get(k, 0) for k in SCALE_STRATUM_NAMES},
+        "excluded_scenes": sorted(s for s, split in splits.items() if split == "excluded"),
+        "skipped_scenes": dict(sorted(failed.items())),
+        "rebuilt_scenes": dict(sorted(rebuilt.items())),  # by this run, because a shard was missing or damaged
+        "scenes": {s: results[s] for s in scene_ids if s in results},
+    }
+    write_atomic(out / "manifest.json", json.dumps(manifest, indent=2))
+    return manifest

@@ -1,0 +1,1 @@
+"""A scene's pairs: candidates, ground-truth overlap, selection, sampling, splits."""

@@ -1,0 +1,1 @@
+"""What scenes and builds look like: previews, shard pictures, statistics, tables."""

@@ -1,0 +1,1 @@
+"""Worker processes that never outlive the command that started them."""

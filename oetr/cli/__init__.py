@@ -1,0 +1,1 @@
+"""The ``oetr`` command and its subcommands."""

@@ -1,0 +1,62 @@
+"""The ``oetr`` command line.
+
+    oetr predict [--checkpoint C] IMG0 IMG1 [--out vis.png] [--color R,G,B] [--long-side N] [--device D]
+    oetr pairs --images DIR --out pairs.txt (--exhaustive | --sequential N | --retrieval N
+        | --covisibility N --model DIR
+        | --overlap-score N [--candidates K] [--checkpoint C]) [--long-side PX] [--device D]
+    oetr match --images DIR --pairs FILE --out DIR [--overlap model|matches|none] [--checkpoint C]
+        [--matcher sift] [--max-keypoints N] [--long-side N|native] [--box-margin F] [--merge-radius PX]
+        [--matches-matcher sift] [--matches-long-side PX] [--model-threads N] [--min-matches N] [--device D] [-q]
+    oetr reconstruct --images DIR --matches DIR --out DIR [--pairs FILE] [--camera-mode per_image|per_folder|single]
+        [--camera-model M] [--min-model-size N] [--threads N] [--seed N] [-v]
+    oetr evaluate (--shards SPEC [--split val] | --pairs FILE --images DIR) --out DIR
+        [--overlap none,gt,model,matches] [--checkpoint C] [--matcher sift] [--max-keypoints N] [--long-side N|native]
+        [--matches-matcher sift] [--matches-long-side PX] [--box-margin F] [--model-threads N]
+        [--estimator ransac,magsac,poselib] [--ransac-threshold PX] [--sweep PX,PX,..] [--min-matches N]
+        [--max-pairs N] [--match-pictures N] [--cache DIR] [--overwrite] [--device D] [-q]
+
+Each subcommand is a module (:mod:`oetr.cli.predict`, :mod:`oetr.cli.evaluate`, :mod:`oetr.cli.pairs`,
+:mod:`oetr.cli.match`) whose ``add_<name>(subparsers)``
+registers its arguments and its ``run(args) -> int``. A problem with the inputs ends in one line
+``error: ...`` on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+# cv2 before anything that may import pycolmap: the other order aborts in cv2.imwrite(".png").
+import cv2  # noqa: F401
+
+from oetr.cli.common import CommandError
+from oetr.cli.evaluate import add_evaluate
+from oetr.cli.match import add_match
+from oetr.cli.pairs import add_pairs
+from oetr.cli.predict import add_predict
+from oetr.cli.reconstruct import add_reconstruct
+from oetr.model.inference import CheckpointError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="oetr", description="Overlap estimation (OETR) to guide feature matching.")
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    add_predict(subparsers)
+    add_evaluate(subparsers)
+    add_pairs(subparsers)
+    add_match(subparsers)
+    add_reconstruct(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except (CommandError, CheckpointError, ValueError) as e:  # ValueError: inputs a command cannot use
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""``oetr match``: match the pairs of a pairs file, guided by overlap boxes, into hloc's ``features.h5``
+and ``matches.h5`` (:func:`oetr.hloc.match.match_pairs`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from oetr.cli.common import (
+    CommandError,
+    add_matching_options,
+    add_overlap_options,
+    build_matcher,
+    build_overlap_sources,
+    check_options,
+    guidance_check,
+)
+from oetr.data.images import MAX_PIXELS
+from oetr.guidance.modes import MODEL, OverlapSources
+from oetr.hloc.keypoint_pool import MERGE_RADIUS
+from oetr.hloc.match import KEYPOINT_MODES, MATCH_MODES, MatchSettings, match_pairs, summary_text
+from oetr.hloc.pairs import read_pairs
+from oetr.matchers.tiled import tiled_matcher
+from oetr.utils.device import torch_device
+
+TILE_SIZE = 2048  # px: SIFT's scale space of a 2048 x 2048 tile takes about 0.9 GB (oetr/matchers/tiled.py)
+MIN_TILE_SIZE = 512  # px: tiles of a 256-px overlap need room beyond it
+
+
+def add_match(subparsers) -> None:
+    p = subparsers.add_parser(
+        "match",
+        help="match image pairs guided by overlap boxes into hloc's features.h5 and matches.h5",
+        description="Match every pair of --pairs (hloc's format: 'name0 name1' a line, names relative to "
+        "--images), each guided by its overlap boxes (--overlap model: an OETR network; matches: a "
+        "low-resolution first matching pass; none: whole images), and write features.h5, matches.h5 (hloc's "
+        "layout, one keypoint set per image: matched keypoints of all its pairs, merged within "
+        "--merge-radius) and summary.json into --out.",
+    )
+    p.add_argument("--images", type=Path, required=True, metavar="DIR", help="the folder the names are relative to")
+    p.add_argument("--pairs", type=Path, required=True, metavar="FILE", help="pairs file: 'name0 name1' a line")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--overlap", choices=MATCH_MODES, default=MODEL, help="what guides matching (default model: the network)"
+    )
+    p.add_argument(
+        "--keypoints",
+        choices=KEYPOINT_MODES,
+        default=MatchSettings.keypoints,
+        help="per-image (default): each image's keypoints are detected once per resolution level and "
+        "the boxes choose which are matched and at which level, so that they chain into tracks; per-pair: "
+        "detected in each pair's crops (the paper's guided matching)",
+    )
+    add_overlap_options(p, MatchSettings.box_margin)
+    add_matching_options(
+        p,
+        default_long_side=MatchSettings.long_side,
+        long_side_help="pairs with an image longer than this are matched at this long side (guided crops capped "
+        "at it), smaller pairs at their size, never enlarged",
+    )
+    p.add_argument(
+        "--merge-radius",
+        type=float,
+        default=MERGE_RADIUS,
+        metavar="PX",
+        help=f"keypoints of one image this close (original pixels) are one keypoint (default {MERGE_RADIUS:g})",
+    )
+    p.add_argument(
+        "--tile-size",
+        type=int,
+        default=TILE_SIZE,
+        metavar="PX",
+        help="what the matcher detects on (an image, a resolution level, a crop) is detected in overlapping tiles "
+        f"of at most this long side when larger, one at a time (memory of one tile; default {TILE_SIZE}; 0: never)",
+    )
+    p.add_argument(
+        "--max-pixels",
+        type=int,
+        default=MAX_PIXELS,
+        metavar="N",
+        help=f"refuse images of more pixels, read from their header first (default {MAX_PIXELS:,})",
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=run_match)
+
+
+def run_match(args) -> int:
+    """Match, write the files into ``--out`` and print the summary."""
+    check_options(args, [args.overlap])
+    if args.max_pixels < 1:
+        raise CommandError("--max-pixels must be at least 1")
+    if args.tile_size and args.tile_size < MIN_TILE_SIZE:
+        raise CommandError(f"--tile-size must be 0 (never) or at least {MIN_TILE_SIZE} px, got {args.tile_size}")
+    settings = MatchSettings(
+        overlap=args.overlap,
+        keypoints=args.keypoints,
+        long_side=args.long_side,
+        min_matches=args.min_matches,
+        box_margin=args.box_margin,
+        merge_radius=args.merge_radius,
+        model_threads=args.model_threads,
+        max_pixels=args.max_pixels,
+        check=guidance_check(args),
+    )
+    pairs = read_pairs(args.pairs)
+    device = torch_device(args.device)
+    matcher = build_matcher(args, device)
+    if args.tile_size:
+        matcher = tiled_matcher(matcher, args.tile_size)
+    model, first_pass = build_overlap_sources(args, [args.overlap], device)
+    checkpoint = None if args.overlap != MODEL else str(args.checkpoint or "shipped lite")
+    info = {"matcher": matcher.settings, "checkpoint": checkpoint}
+    if first_pass is not None:
+        info["first_pass"] = first_pass.settings()
+    summary = match_pairs(
+        args.images,
+        pairs,
+        args.out,
+        matcher,
+        settings,
+        OverlapSources(model=model, first_pass=first_pass),
+        progress=not args.quiet,
+        info=info,
+    )
+    print(summary_text(summary))
+    return 0

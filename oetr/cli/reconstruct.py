@@ -1,0 +1,145 @@
+"""``oetr reconstruct``: a COLMAP model from the files of ``oetr match`` (or hloc's), with pycolmap alone
+(:func:`oetr.sfm.reconstruct`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from oetr.cli.common import CommandError
+from oetr.data.images import header_size
+from oetr.hloc.io import list_images, list_pairs, read_colmap_keypoints, read_matches
+from oetr.hloc.match import FEATURES, MATCHES_FILE
+from oetr.hloc.pairs import read_pairs
+from oetr.sfm import ReconstructionOptions, reconstruct
+from oetr.sfm.camera_file import read_cameras
+
+RESULT = "reconstruction.json"
+CAMERA_MODES = ("per_image", "per_folder", "single")
+
+
+def add_reconstruct(subparsers) -> None:
+    p = subparsers.add_parser(
+        "reconstruct",
+        help="reconstruct a COLMAP model from oetr match's features.h5 and matches.h5 (pycolmap)",
+        description="Import the keypoints and matches of --matches (features.h5, matches.h5: oetr match's or "
+        "hloc's) into a COLMAP database, verify every matched pair geometrically and map incrementally, all "
+        "with pycolmap; writes database.db, the models largest first in sparse/0, sparse/1, ... and "
+        f"{RESULT} (registered images, points, track length, reprojection error, times) into --out.",
+    )
+    p.add_argument("--images", type=Path, required=True, metavar="DIR", help="the folder the image names are in")
+    p.add_argument(
+        "--matches", type=Path, required=True, metavar="DIR", help=f"folder of {FEATURES} and {MATCHES_FILE}"
+    )
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--pairs", type=Path, metavar="FILE", help="only these pairs (default: every pair in matches.h5)")
+    p.add_argument(
+        "--camera-mode",
+        choices=CAMERA_MODES,
+        default=ReconstructionOptions.camera_mode,
+        help="a camera per image (default), per folder of images, or one for all",
+    )
+    p.add_argument(
+        "--camera-model",
+        default=ReconstructionOptions.camera_model,
+        help="COLMAP camera model, focal length from EXIF or 1.2 x the long side (default SIMPLE_RADIAL)",
+    )
+    p.add_argument(
+        "--cameras",
+        type=Path,
+        metavar="FILE",
+        help="known intrinsics, kept fixed: a line 'name SIMPLE_PINHOLE|PINHOLE W H params...' per image "
+        "(hloc's format), or one 3x3 matrix for images of one size (a K.txt); default: EXIF or a guess, refined",
+    )
+    p.add_argument(
+        "--min-model-size", type=int, metavar="N", help="keep models of at least N images (default: COLMAP's)"
+    )
+    p.add_argument("--threads", type=int, default=-1, help="CPU threads of verification and mapping (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of RANSAC and mapping (default 0)")
+    p.add_argument("-v", "--verbose", action="store_true", help="pycolmap's own log")
+    p.set_defaults(run=run_reconstruct)
+
+
+def read_match_files(folder: Path, pairs_file: Path | None = None):
+    """``({name: (N, 2) COLMAP keypoints}, {(name0, name1): (M, 2) indices})`` of ``folder``'s files, for
+    the pairs of ``pairs_file`` or every stored pair; raises ``CommandError`` or ``ValueError`` naming the file."""
+    features, matches_file = folder / FEATURES, folder / MATCHES_FILE
+    for path in (features, matches_file):
+        if not path.is_file():
+            raise CommandError(f"{path}: not found (run oetr match --out {folder} first)")
+    try:
+        names = list_images(features)
+        if pairs_file is None:
+            pairs = list_pairs(matches_file, names)
+        else:
+            pairs = [(p.name0, p.name1) for p in read_pairs(pairs_file).pairs]
+        keypoints = {name: read_colmap_keypoints(features, name) for name in names}
+        matches = {(a, b): read_matches(matches_file, a, b)[0] for a, b in pairs}
+    except OSError as e:  # h5py: not an HDF5 file, truncated
+        raise CommandError(f"{features.parent}: cannot read the match files ({e})") from e
+    if not matches:
+        raise CommandError(f"{matches_file}: no pair to reconstruct from")
+    return keypoints, matches
+
+
+def check_camera_model(name: str) -> None:
+    """Refuse a camera model pycolmap does not know, naming the ones it does (before anything is read)."""
+    import pycolmap
+
+    known = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
+    if name not in known:
+        raise CommandError(f"--camera-model {name}: not a COLMAP camera model; one of {', '.join(known)}")
+
+
+def image_sizes(folder: Path, names) -> dict[str, tuple[int, int]]:
+    """``{name: (W, H)}`` from the images' headers; raises ``CommandError`` naming a missing or undecodable one."""
+    sizes = {}
+    for name in names:
+        path = folder / name
+        try:
+            size = header_size(path.read_bytes())
+        except OSError as e:
+            raise CommandError(f"{path}: cannot read the image ({e.strerror or e})") from e
+        if size is None:
+            raise CommandError(f"{path}: not a decodable image")
+        sizes[name] = size
+    return sizes
+
+
+def run_reconstruct(args) -> int:
+    check_camera_model(args.camera_model)
+    keypoints, matches = read_match_files(args.matches, args.pairs)
+    mapping = {} if args.min_model_size is None else {"min_model_size": args.min_model_size}
+    options = ReconstructionOptions(
+        camera_mode=args.camera_mode,
+        camera_model=args.camera_model,
+        num_threads=args.threads,
+        seed=args.seed,
+        mapping=mapping,
+        verbose=args.verbose,
+    )
+    used = {name for pair in matches for name in pair}
+    keypoints = {name: kp for name, kp in keypoints.items() if name in used}
+    cameras = None
+    if args.cameras is not None:
+        try:
+            cameras = read_cameras(args.cameras, image_sizes(args.images, keypoints))
+        except ValueError as e:
+            raise CommandError(str(e)) from e
+    result = reconstruct(args.images, keypoints, matches, args.out, options, cameras)
+    (args.out / RESULT).write_text(json.dumps(result.to_dict(), indent=1) + "\n")
+    s, t = result.stats, result.timings
+    line = f"registered {s.num_registered} of {s.num_images} images in {result.num_models} model(s)"
+    if s.num_points3D:
+        line += (
+            f"; {s.num_points3D} points, mean track length {s.mean_track_length:.2f}, "
+            f"mean reprojection error {s.mean_reprojection_error:.3f} px"
+        )
+    print(line)
+    print(
+        f"{result.num_verified_pairs} of {result.num_pairs} pairs verified, "
+        f"{result.num_inlier_matches} inlier matches; "
+        f"import {t['import']:.1f} s, verification {t['verification']:.1f} s, mapping {t['mapping']:.1f} s"
+    )
+    print(f"wrote {args.out / 'database.db'}, {result.model_dir or 'no model'} and {args.out / RESULT}")
+    return 0 if result.model_dir is not None else 2

@@ -1,0 +1,1 @@
+"""The shard format: pair records, their checks, shard and image reading, object stores."""

@@ -1,0 +1,207 @@
+"""Box-accuracy report of a trained checkpoint on held-out shards, against the trivial baseline.
+
+    python -m oetr.eval.box_report --checkpoint runs/tiny-cpu/.../last.ckpt --shards demo/shards --out demo/report
+
+For every pair of the split, the checkpoint's boxes come from the public inference path
+(:meth:`oetr.model.OETR.predict` on the images as stored in the shards) and are compared with the
+ground truth (:func:`oetr.geometry.boxes.box_metrics`: mean IoU, recall at IoU 0.5/0.75/0.9, overall IoU),
+overall and per scale-ratio stratum, beside two baselines: the whole image, and the tight boxes of
+the RANSAC inliers of a low-resolution SIFT pass (:mod:`oetr.guidance.first_pass`, what users try first).
+``--reference`` adds a second network (e.g. the shipped model beside a freshly trained one). Writes
+``report.json``, ``report.md`` and ``pairs.png`` (ground truth green, prediction red, the reference
+blue) into ``--out`` and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from oetr.data.shards import (
+    BadSampleError,
+    BrokenShard,
+    ShardReadError,
+    ShardSpecError,
+    SkipLog,
+    decode_sample,
+    decoded_samples,
+    raw_samples,
+    resolve_shards,
+)
+from oetr.geometry.boxes import SCALE_STRATUM_NAMES, box_metrics, scale_stratum
+from oetr.guidance.first_pass import MatchesOverlap
+from oetr.model import OETR
+from oetr.model.inference import CheckpointError
+from oetr.utils.drawing import draw_box, fit_height
+
+
+def predict_split(
+    model: OETR,
+    urls: list[str],
+    long_side: int | None,
+    max_pairs: int | None,
+    reference: OETR | None = None,
+    first_pass: MatchesOverlap | None = None,
+) -> tuple[list[dict], dict[str, int]]:
+    """Per pair: key, scale ratio, image sizes, ground-truth, predicted (``pred``), reference network
+    (``ref``) and first-pass (``matches``) boxes, stored-image pixels; and the samples skipped
+    (undecodable images, bad records), counted by reason."""
+    rows, skips = [], SkipLog("the shards of the report")
+    first_pass = first_pass or MatchesOverlap()
+    for decoded in tqdm(decoded_samples(urls, skips, depth=False), desc="predict", unit="pair"):
+        record, (image0, image1) = decoded.record, decoded.images
+        boxes = model.predict(image0, image1, color="rgb", long_side=long_side)
+        matches = first_pass(image0, image1)
+        row = {
+            "key": record.key,
+            "scale_ratio": record.scale_ratio,
+            "size0": list(record.size0),
+            "size1": list(record.size1),
+            "gt0": list(record.box0),
+            "gt1": list(record.box1),
+            "pred0": boxes["box0"].tolist(),
+            "pred1": boxes["box1"].tolist(),
+            "matches0": matches[0].tolist(),
+            "matches1": matches[1].tolist(),
+        }
+        if reference is not None:
+            ref = reference.predict(image0, image1, color="rgb")
+            row.update(ref0=ref["box0"].tolist(), ref1=ref["box1"].tolist())
+        rows.append(row)
+        if max_pairs and len(rows) >= max_pairs:
+            break
+    return rows, dict(skips.counts)
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Metrics of the model and of the whole-image baseline, overall and per stratum."""
+
+    def metrics(subset: list[dict]) -> dict:
+        gt = [r[f"gt{k}"] for r in subset for k in "01"]
+        out = {"pairs": len(subset), "model": box_metrics([r[f"pred{k}"] for r in subset for k in "01"], gt)}
+        if subset and "ref0" in subset[0]:
+            out["reference"] = box_metrics([r[f"ref{k}"] for r in subset for k in "01"], gt)
+        out["matches"] = box_metrics([r[f"matches{k}"] for r in subset for k in "01"], gt)
+        out["whole_image"] = box_metrics([[0, 0, *r[f"size{k}"]] for r in subset for k in "01"], gt)
+        return out
+
+    strata = {name: [r for r in rows if scale_stratum(r["scale_ratio"]) == name] for name in SCALE_STRATUM_NAMES}
+    return {"overall": metrics(rows), "strata": {name: metrics(rs) for name, rs in strata.items() if rs}}
+
+
+ESTIMATORS = ("model", "reference", "matches", "whole_image")
+
+
+def markdown(summary: dict, checkpoint: str, reference: str | None = None) -> str:
+    names = list(summary["overall"]["model"])
+    lines = [
+        f"# Overlap boxes of `{checkpoint}`",
+        "",
+        f"{summary['overall']['pairs']} held-out pairs, both images each. Baselines: the whole image, and "
+        f"`matches` (tight boxes of the RANSAC inliers of a {MatchesOverlap.long_side}-px SIFT pass)"
+        + (f"; reference: `{reference}`." if reference else "."),
+        "",
+        "| | pairs | " + " | ".join(names) + " |",
+        "|---|---|" + "---|" * len(names),
+    ]
+    groups = [("all", summary["overall"]), *summary["strata"].items()]
+    for label, group in groups:
+        for who in (w for w in ESTIMATORS if w in group):
+            values = " | ".join(f"{group[who][n]:.3f}" for n in names)
+            lines.append(f"| {label} {who.replace('_', ' ')} | {group['pairs']} | {values} |")
+    return "\n".join(lines) + "\n"
+
+
+def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path | None:
+    """The first ``n`` pairs with ground truth (green) and prediction (red); ``None`` (nothing
+    written) when there is no pair to draw."""
+    wanted = {r["key"]: r for r in rows[: max(n, 0)]}
+    if not wanted:
+        return None
+    tiles = []
+    for raw in raw_samples(urls):  # bad samples and broken shards: counted by predict_split, passed over here
+        if isinstance(raw, BrokenShard):
+            continue
+        try:
+            sample = decode_sample(raw, depth=False)
+        except BadSampleError:
+            continue
+        row = wanted.get(sample.record.key)
+        if row is None:
+            continue
+        pair = []
+        for k, rgb in zip("01", sample.images, strict=True):
+            image, s = fit_height(np.ascontiguousarray(rgb[..., ::-1]), 240)
+            drawn = [(row[f"gt{k}"], (0, 200, 0)), (row[f"pred{k}"], (0, 0, 255))]
+            if f"ref{k}" in row:
+                drawn.append((row[f"ref{k}"], (255, 128, 0)))
+            for box, colour in drawn:
+                draw_box(image, box, colour, s)
+            pair += [image, np.zeros((240, 4, 3), np.uint8)]
+        tiles.append(np.concatenate(pair, axis=1))
+        if len(tiles) == len(wanted):
+            break
+    if not tiles:
+        return None
+    width = max(t.shape[1] for t in tiles)
+    sheet = np.concatenate([np.pad(t, ((0, 4), (0, width - t.shape[1]), (0, 0))) for t in tiles], axis=0)
+    cv2.imwrite(str(path), sheet)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m oetr.eval.box_report", description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", required=True, help="an OETR or Lightning checkpoint")
+    parser.add_argument(
+        "--reference",
+        help="a second network to show beside it (at its own long side): a checkpoint, or 'shipped' for the "
+        "shipped lite model",
+    )
+    parser.add_argument("--shards", required=True, help="a datagen build folder, or shard URLs/patterns")
+    parser.add_argument("--split", default="val", help="split of a build folder (default: val)")
+    parser.add_argument("--out", type=Path, required=True, help="report folder")
+    parser.add_argument("--long-side", type=int, help="inference long side (default: the model's)")
+    parser.add_argument("--max-pairs", type=int, help="at most this many pairs")
+    parser.add_argument("--pictures", type=int, default=8, help="pairs drawn in pairs.png (default 8)")
+    args = parser.parse_args(argv)
+    try:
+        model = OETR.from_checkpoint(args.checkpoint)
+        reference = None
+        if args.reference is not None:
+            reference = OETR.pretrained() if args.reference == "shipped" else OETR.from_checkpoint(args.reference)
+        urls = resolve_shards(args.shards, args.split).urls
+    except (CheckpointError, ShardSpecError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        rows, skipped = predict_split(model, urls, args.long_side, args.max_pairs, reference)
+    except ShardReadError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    summary = summarize(rows)
+    args.out.mkdir(parents=True, exist_ok=True)
+    report = {"checkpoint": str(args.checkpoint), "shards": args.shards, "split": args.split, "skipped": skipped}
+    report.update(summary)
+    (args.out / "report.json").write_text(json.dumps(report, indent=2))
+    (args.out / "pairs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    table = markdown(summary, args.checkpoint, args.reference)
+    (args.out / "report.md").write_text(table)
+    draw(rows, urls, args.pictures, args.out / "pairs.png")
+    print(table)
+    overall = summary["overall"]
+    others = ", ".join(f"{overall[w]['iou']:.3f} ({w.replace('_', ' ')})" for w in ESTIMATORS[1:] if w in overall)
+    model_iou = overall["model"]["iou"]
+    print(f"mean IoU {model_iou:.3f} (model) vs {others} on {overall['pairs']} pairs; report in {args.out}")
+    if skipped:
+        print(f"skipped samples: {', '.join(f'{k} {v}' for k, v in skipped.items())}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

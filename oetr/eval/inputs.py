@@ -1,0 +1,84 @@
+"""The image pairs ``oetr evaluate`` reads: datagen shards, SuperGlue pairs files, OETR-assets pairs files.
+
+Every input becomes a :class:`~oetr.eval.pairs.PairInput`: a stream of :class:`~oetr.eval.pairs.Pair`
+(images decoded, ground truth for those images) or :class:`~oetr.eval.pairs.Skipped` (a pair that
+cannot be used: an undecodable image, a broken shard sample), with how many pairs to expect and
+whether they carry boxes. Shards (:func:`open_shards`) are read with :mod:`oetr.data.shards`;
+pairs files (:func:`~oetr.eval.pairs_files.open_pairs_file`) with :mod:`oetr.eval.pairs_files`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from oetr.data.images import MAX_PIXELS
+from oetr.data.shards import (
+    BadSampleError,
+    BrokenShard,
+    ShardSpecError,
+    SkipLog,
+    decode_sample,
+    raw_samples,
+    resolve_shards,
+)
+from oetr.eval.pairs import BAD_SAMPLE, UNREADABLE_IMAGE, UNREADABLE_SHARD, InputError, Pair, PairInput, Skipped
+from oetr.eval.pairs_files import open_pairs_file
+
+__all__ = [
+    "BAD_SAMPLE",
+    "UNREADABLE_IMAGE",
+    "UNREADABLE_SHARD",
+    "InputError",
+    "Pair",
+    "PairInput",
+    "Skipped",
+    "open_pairs_file",
+    "open_shards",
+    "shard_pair",
+]
+
+
+def shard_pair(sample: dict, max_pixels: int = MAX_PIXELS) -> Pair | Skipped:
+    """A raw webdataset sample (field name -> bytes) -> :class:`Pair`, or :class:`Skipped` (:data:`BAD_SAMPLE`)."""
+    try:
+        decoded = decode_sample(sample, depth=False, max_pixels=max_pixels)
+    except BadSampleError as e:
+        return Skipped(e.key, BAD_SAMPLE, str(e))
+    r = decoded.record
+    boxes = np.array(r.box0, np.float64), np.array(r.box1, np.float64)
+    return Pair(r.key, r.image0, r.image1, *decoded.images, r.geometry, *boxes)
+
+
+def open_shards(spec: str | Path, split: str = "val", max_pixels: int = MAX_PIXELS) -> PairInput:
+    """The pairs of datagen shards (see :func:`oetr.data.shards.resolve_shards` for ``spec``), in
+    shard order; local files only.
+
+    A shard that breaks while being read ends with a :class:`Skipped` (:data:`UNREADABLE_SHARD`,
+    keyed by the shard) after the samples read before the break; a bad sample is skipped alone.
+
+    Raises:
+        InputError: ``spec`` names no usable shards.
+    """
+    try:
+        shards = resolve_shards(str(spec), split)
+    except ShardSpecError as e:
+        raise InputError(str(e)) from e
+
+    def read() -> Iterator[Pair | Skipped]:
+        skips = SkipLog(str(spec))  # stops a run over shards that yield nothing usable
+        for sample in raw_samples(shards.urls):
+            if isinstance(sample, BrokenShard):
+                item = Skipped(Path(sample.url).name, UNREADABLE_SHARD, sample.message)
+            else:
+                item = shard_pair(sample, max_pixels)
+            if isinstance(item, Skipped):
+                skips.skip(item.reason, item.message)
+            else:
+                skips.good()
+            yield item
+
+    where = f"{spec} ({split} split)" if Path(spec).is_dir() else str(spec)
+    return PairInput(f"{where}: {len(shards.urls)} shard(s)", read(), shards.pairs, has_boxes=True)

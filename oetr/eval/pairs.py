@@ -1,0 +1,86 @@
+"""What ``oetr evaluate`` consumes: a stream of image pairs with their ground truth, or counted skips."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from oetr.geometry.boxes import scale_ratio
+from oetr.geometry.cameras import PairGeometry
+
+UNREADABLE_IMAGE = "unreadable-image"
+BAD_SAMPLE = "bad-sample"
+UNREADABLE_SHARD = "unreadable-shard"
+
+
+class InputError(ValueError):
+    """An input that cannot be evaluated at all; the message names the file (and line)."""
+
+
+@dataclass
+class Pair:
+    """One evaluation pair with its images decoded.
+
+    Attributes:
+        key: identifier, no dots or path separators (it names files).
+        name0, name1: the images as the input names them.
+        image0, image1: ``(H, W, 3)`` uint8 RGB, as matched (turned, for a SuperGlue rotation).
+        geometry: the cameras of these images and ``T_0to1`` (``K0``, ``K1``, ``T_0to1``: its arrays).
+        box0, box1: ``(4,)`` ground-truth overlap boxes (xyxy, image pixels), or ``None``.
+    """
+
+    key: str
+    name0: str
+    name1: str
+    image0: np.ndarray
+    image1: np.ndarray
+    geometry: PairGeometry
+    box0: np.ndarray | None = None
+    box1: np.ndarray | None = None
+
+    @property
+    def K0(self) -> np.ndarray:
+        return self.geometry.camera0.K
+
+    @property
+    def K1(self) -> np.ndarray:
+        return self.geometry.camera1.K
+
+    @property
+    def T_0to1(self) -> np.ndarray:
+        return self.geometry.T_0to1.matrix
+
+    @property
+    def scale_ratio(self) -> float | None:
+        """Paper Eq. 5 on the ground-truth boxes (the scale-ratio strata), ``None`` without boxes."""
+        if self.box0 is None or self.box1 is None:
+            return None
+        return float(scale_ratio(self.box0, self.box1))
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """A pair (or a shard) that could not be evaluated: ``reason`` is a short key, ``message`` says why."""
+
+    key: str
+    reason: str
+    message: str
+
+
+@dataclass
+class PairInput:
+    """An opened input.
+
+    Attributes:
+        description: what was read (for the report).
+        pairs: the stream of pairs, read lazily and once.
+        total: the number of pairs the input holds, when known before reading it.
+        has_boxes: whether its pairs carry ground-truth boxes.
+    """
+
+    description: str
+    pairs: Iterable[Pair | Skipped]
+    total: int | None
+    has_boxes: bool

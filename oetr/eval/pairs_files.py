@@ -1,0 +1,207 @@
+"""Pairs files of the field, one pair a line: SuperGlue's and the official OETR code's assets.
+
+Fields are separated by white space; blank lines and lines starting with ``#`` are ignored; the
+format is told by the number of fields:
+
+* SuperGlue (38): ``name0 name1 rot0 rot1 K0(9) K1(9) T_0to1(16)``, matrices row-major. ``rot`` is
+  a number of quarter turns, 0 to 3, applied as SuperGlue does: the image is turned
+  counter-clockwise (``np.rot90``) before matching and its intrinsics and pose turn with it, so
+  that the ground truth describes the turned images (:func:`turned_view`). No boxes.
+* OETR assets (44): ``name0 name1 K0(9) K1(9) T_0to1(16) box0(4) box1(4)``, boxes xyxy in image
+  pixels (this package's convention, ``(0, 0)`` the top-left corner of the top-left pixel; the
+  files of the official OETR code hold the index of the last pixel as ``x1``/``y1``, one pixel
+  short of that, which changes nothing measurable).
+
+Names are image paths relative to the images folder. ``T_0to1`` maps camera-0 coordinates to
+camera-1 coordinates; ``K`` is the pinhole matrix of the image file as stored (pixels as COLMAP:
+``(0, 0)`` is the top-left corner of the top-left pixel).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from oetr.data.images import MAX_PIXELS, decode_image
+from oetr.data.record_checks import check_camera_matrix, check_rigid, file_stem
+from oetr.eval.pairs import UNREADABLE_IMAGE, InputError, Pair, PairInput, Skipped
+from oetr.geometry.cameras import Camera, PairGeometry, Pose
+
+SUPERGLUE = "superglue"
+OETR_ASSETS = "oetr-assets"
+FIELD_COUNTS = {38: SUPERGLUE, 44: OETR_ASSETS}
+FORMAT_FIELDS = {
+    SUPERGLUE: "name0 name1 rot0 rot1 K0(9) K1(9) T_0to1(16)",
+    OETR_ASSETS: "name0 name1 K0(9) K1(9) T_0to1(16) box0(4) box1(4)",
+}
+# A stored matrix is rounded (the SuperGlue files keep 5 decimals): this much is tolerated.
+MATRIX_TOLERANCE = 1e-3
+ROTATION_TEXT_TOLERANCE = 1e-2
+
+
+@dataclass(frozen=True)
+class PairLine:
+    """One parsed line of a pairs file.
+
+    Attributes:
+        line: 1-based line number; name0, name1: image paths relative to the images folder.
+        rotation0, rotation1: counter-clockwise quarter turns (SuperGlue format; 0 otherwise).
+        K0, K1: ``(3, 3)``; T_0to1: ``(4, 4)``; box0, box1: ``(4,)`` xyxy or ``None`` (SuperGlue).
+    """
+
+    line: int
+    name0: str
+    name1: str
+    rotation0: int
+    rotation1: int
+    K0: np.ndarray
+    K1: np.ndarray
+    T_0to1: np.ndarray
+    box0: np.ndarray | None
+    box1: np.ndarray | None
+
+
+def parse_pairs_file(path: str | Path) -> tuple[str, list[PairLine]]:
+    """Read a pairs file: its format (:data:`SUPERGLUE` or :data:`OETR_ASSETS`, told by the first
+    pair line, which every other line must follow) and its lines.
+
+    Raises:
+        InputError: an unreadable or empty file, or a malformed line (``"FILE:LINE: ..."``).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read the pairs file ({getattr(e, 'strerror', None) or e})") from e
+    fmt, lines = None, []
+    for number, raw in enumerate(text.splitlines(), 1):
+        fields = raw.split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        if fmt is None:
+            fmt = FIELD_COUNTS.get(len(fields))
+            if fmt is None:
+                raise InputError(
+                    f"{path}:{number}: {len(fields)} fields; a SuperGlue line has 38 "
+                    f"({FORMAT_FIELDS[SUPERGLUE]}), an OETR-assets line 44 ({FORMAT_FIELDS[OETR_ASSETS]})"
+                )
+        lines.append(parse_pairs_line(fields, fmt, f"{path}:{number}", number))
+    if not lines:
+        raise InputError(f"{path}: no pairs in the pairs file")
+    return fmt, lines
+
+
+def parse_pairs_line(fields: list[str], fmt: str, where: str, number: int = 0) -> PairLine:
+    """One line's fields in format ``fmt``; ``where`` (``"FILE:LINE"``) starts every error message.
+
+    Raises:
+        InputError: a wrong field count, a field that is not a finite number, a rotation that is
+            not 0..3, an intrinsics or pose matrix that is not one, an empty box.
+    """
+    expected = 38 if fmt == SUPERGLUE else 44
+    if len(fields) != expected:
+        raise InputError(f"{where}: {len(fields)} fields, expected {expected} ({fmt} format: {FORMAT_FIELDS[fmt]})")
+    name0, name1 = fields[:2]
+    numbers = []
+    for index, field in enumerate(fields[2:], 3):
+        try:
+            value = float(field)
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value):
+            raise InputError(f"{where}: field {index} ({field!r}) is not a finite number")
+        numbers.append(value)
+    values = np.array(numbers)
+    rotations = (0, 0)
+    if fmt == SUPERGLUE:
+        if not all(v in (0, 1, 2, 3) for v in values[:2]):
+            raise InputError(f"{where}: rotations must be 0, 1, 2 or 3 quarter turns, got {fields[2]} {fields[3]}")
+        rotations, values = (int(values[0]), int(values[1])), values[2:]
+    K0, K1, T = values[:9].reshape(3, 3), values[9:18].reshape(3, 3), values[18:34].reshape(4, 4)
+    try:  # the same checks as shard records, with the tolerance of rounded text
+        check_camera_matrix(K0, "K0", MATRIX_TOLERANCE)
+        check_camera_matrix(K1, "K1", MATRIX_TOLERANCE)
+        check_rigid(T, "T_0to1", ROTATION_TEXT_TOLERANCE)
+    except ValueError as e:
+        raise InputError(f"{where}: {e}") from e
+    boxes = (None, None)
+    if fmt == OETR_ASSETS:
+        boxes = values[34:38], values[38:42]
+        for name, box in zip(("box0", "box1"), boxes, strict=True):
+            if not (box[0] < box[2] and box[1] < box[3]):
+                raise InputError(f"{where}: {name} {box.tolist()} is not a non-empty x0 y0 x1 y1 box")
+    return PairLine(number, name0, name1, *rotations, K0, K1, T, *boxes)
+
+
+def pair_key(name0: str, name1: str) -> str:
+    """``<stem0>_<stem1>`` made a safe file stem (:func:`oetr.data.record_checks.file_stem`)."""
+    return file_stem(f"{Path(name0).stem}_{Path(name1).stem}")
+
+
+def turned_view(image: np.ndarray, K: np.ndarray, turns: int) -> tuple[np.ndarray, Camera, Pose]:
+    """``image`` turned ``turns`` quarter turns counter-clockwise (``np.rot90``), its camera and the turn
+    of the camera frame (see :meth:`oetr.geometry.cameras.Camera.rot90`)."""
+    camera, turn = Camera(K, image.shape[1], image.shape[0]).rot90(turns)
+    return np.ascontiguousarray(np.rot90(image, turns % 4)), camera, turn
+
+
+def _unique_keys(lines: list[PairLine]) -> list[str]:
+    keys, seen = [], set()
+    for line in lines:
+        key = pair_key(line.name0, line.name1)
+        if key in seen:
+            key = f"{key}_L{line.line}"
+        seen.add(key)
+        keys.append(key)
+    return keys
+
+
+def open_pairs_file(pairs: str | Path, images: str | Path, max_pixels: int = MAX_PIXELS) -> PairInput:
+    """A pairs file (either format) over the images under ``images``; an image of more than
+    ``max_pixels`` pixels (read from its header) counts as undecodable.
+
+    Every named image must exist (checked here, before anything is matched); one that exists but
+    does not decode skips its pair (:data:`UNREADABLE_IMAGE`).
+
+    Raises:
+        InputError: see :func:`parse_pairs_file`; a missing images folder or image files.
+    """
+    pairs, images = Path(pairs), Path(images)
+    fmt, lines = parse_pairs_file(pairs)
+    if not images.is_dir():
+        raise InputError(f"{images}: no such images folder")
+    names = list(dict.fromkeys(n for line in lines for n in (line.name0, line.name1)))
+    missing = [n for n in names if not (images / n).is_file()]
+    if missing:
+        raise InputError(
+            f"{images}: {len(missing)} of the {len(names)} images named in {pairs} are missing, "
+            f"e.g. {missing[0]} (line {next(ln.line for ln in lines if missing[0] in (ln.name0, ln.name1))})"
+        )
+
+    def read() -> Iterator[Pair | Skipped]:
+        for key, line in zip(_unique_keys(lines), lines, strict=True):
+            loaded = []
+            for name in (line.name0, line.name1):
+                try:
+                    image = decode_image(np.fromfile(images / name, np.uint8), max_pixels=max_pixels)
+                except OSError:
+                    image = None
+                loaded.append(image)
+            bad = [n for n, im in zip((line.name0, line.name1), loaded, strict=True) if im is None]
+            if bad:
+                yield Skipped(key, UNREADABLE_IMAGE, f"{images / bad[0]}: not a decodable image")
+                continue
+            (image0, camera0, turn0), (image1, camera1, turn1) = (
+                turned_view(loaded[0], line.K0, line.rotation0),
+                turned_view(loaded[1], line.K1, line.rotation1),
+            )
+            geometry = PairGeometry(camera0, camera1, turn1 @ Pose(line.T_0to1) @ turn0.inv())
+            yield Pair(key, line.name0, line.name1, image0, image1, geometry, line.box0, line.box1)
+
+    count = f"{len(lines)} pair" + ("s" if len(lines) != 1 else "")
+    description = f"{pairs} ({fmt} format, {count}, images in {images})"
+    return PairInput(description, read(), len(lines), has_boxes=fmt == OETR_ASSETS)

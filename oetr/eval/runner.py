@@ -1,0 +1,299 @@
+"""What overlap guidance buys: match every pair with and without boxes and measure the poses.
+
+The overlap modes (:mod:`oetr.guidance.modes`) run side by side over the same pairs (a pair that
+cannot run in one mode is skipped in all of them). Each pair is matched once per mode with
+:func:`oetr.guidance.matching.match_pair` (plain matching resizes each image to ``long_side``; guided matching
+crops and rescales, falling back to plain matching for degenerate boxes or too few matches), or, in the
+``model`` mode, with the per-pair decision between guided and plain matching of
+:func:`oetr.guidance.check.checked_match` (:attr:`EvaluationSettings.check`), the matches optionally
+cached (:mod:`oetr.eval.cache`), and then measured with every pose estimator of
+:attr:`EvaluationSettings.estimators` (:mod:`oetr.geometry.estimators`) at every threshold of the sweep.
+
+Thresholds are given in pixels at the plain matching resolution, the field's protocol (e.g. 1 px at
+640 px), and passed to the estimators in normalised units (:func:`oetr.geometry.estimators.normalized_threshold`),
+the same for every mode: modes then differ in their matches only. The report's main metrics are those
+of the first estimator at :attr:`EvaluationSettings.ransac_threshold`; its ``"poses"`` section gives
+each estimator's AUC at the best threshold of the sweep, as glue-factory reports it. A pair's scale
+ratio (for the strata of the paper's Table 2) is Eq. 5 of its ground-truth boxes, unknown without them.
+
+:func:`run_evaluation` writes into its output folder: ``report.json`` (every metric of
+:mod:`oetr.eval.metrics`, overall and per stratum, per mode; the sweep; the skipped pairs), ``pairs.jsonl``
+(one line per pair and mode: the :class:`~oetr.eval.metrics.PairResult` plus the boxes used, what the
+matcher saw, the time and every estimator's pose error), ``report.md``, ``pose_error.png`` and
+``matches/<key>_<mode>.png`` for the first pairs.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+# cv2 before anything that may import pycolmap (see oetr.cli.main).
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from oetr import __version__
+from oetr.data.record_checks import file_stem
+from oetr.eval.cache import CachedMatches, MatchCache, entry_identity, image_digest, matcher_settings, model_digest
+from oetr.eval.inputs import Pair, PairInput, Skipped
+from oetr.eval.metrics import PairResult, PoseErrors, pair_result, pose_errors
+from oetr.eval.report import (
+    markdown_report,
+    match_picture,
+    mode_summary,
+    pair_record,
+    plot_pose_errors,
+    skipped_summary,
+    sweep_summary,
+)
+from oetr.eval.settings import EvaluationSettings
+from oetr.geometry.estimators import make_estimator, normalized_threshold
+from oetr.guidance.check import checked_match
+from oetr.guidance.first_pass import MatchesOverlap
+from oetr.guidance.matching import PairMatches, Window, match_pair
+from oetr.guidance.modes import (
+    MATCHES,
+    MODEL,
+    MODEL_INPUT,
+    NONE,
+    ModelInputError,
+    OverlapSources,
+    check_modes,
+    overlap_boxes,
+)
+from oetr.matchers import Matcher
+
+
+@dataclass
+class ModeOutcome:
+    """One pair matched in one overlap mode.
+
+    Attributes:
+        box0, box1: the boxes that guided matching (xyxy, image pixels), ``None`` for ``none``.
+        matched: keypoints and matches (original pixels), the matching path and windows.
+        result: the pair's metrics (first estimator, main threshold).
+        poses: every estimator's pose at every threshold: ``{estimator: {threshold px: PoseErrors}}``.
+        seconds: wall time of boxes (model prediction) plus matching, when they were computed.
+        cached: the matches came from the cache.
+    """
+
+    mode: str
+    box0: np.ndarray | None
+    box1: np.ndarray | None
+    matched: PairMatches
+    result: PairResult
+    poses: dict[str, dict[float, PoseErrors]]
+    seconds: float
+    cached: bool = False
+
+
+@dataclass
+class PairOutcome:
+    """A pair and its outcome in every mode (in the order the modes were asked for)."""
+
+    pair: Pair
+    modes: dict[str, ModeOutcome]
+
+
+def _match_mode(
+    pair: Pair,
+    mode: str,
+    matcher: Matcher,
+    settings: EvaluationSettings,
+    sources: OverlapSources,
+    plain: CachedMatches | None = None,
+) -> CachedMatches:
+    """Boxes and matches of ``pair`` in ``mode``; a checked mode starts from ``plain`` (the ``none``
+    mode's entry) when given, its seconds counted in."""
+    start = time.perf_counter() - (plain.seconds if plain is not None else 0.0)
+    check = settings.check_of(mode)
+    if check is None:
+        box0, box1 = overlap_boxes(mode, pair, sources, settings.model_threads)
+        matched = match_pair(matcher, pair.image0, pair.image1, box0, box1, **settings.matching(mode))
+    else:
+        matched, (box0, box1) = checked_match(
+            matcher,
+            pair.image0,
+            pair.image1,
+            lambda: overlap_boxes(mode, pair, sources, settings.model_threads),
+            check,
+            long_side=settings.long_side,
+            min_box_side=settings.min_box_side,
+            box_margin=settings.box_margin,
+            plain=None if plain is None else plain.matched.matches,
+        )
+    return CachedMatches(box0, box1, matched, time.perf_counter() - start)
+
+
+def evaluate_pair_modes(
+    pair: Pair,
+    matcher: Matcher,
+    modes: Sequence[str],
+    settings: EvaluationSettings,
+    sources: OverlapSources | None = None,
+    cache: MatchCache | None = None,
+) -> PairOutcome:
+    """Match (or load from ``cache``) and measure one pair in every mode (see the module docstring);
+    ``sources`` has what the estimated modes need."""
+    sources = sources or OverlapSources()
+    plain0 = Window.whole(pair.image0.shape[1], pair.image0.shape[0], settings.long_side)
+    plain1 = Window.whole(pair.image1.shape[1], pair.image1.shape[0], settings.long_side)
+    thresholds = {t: normalized_threshold(t, pair.K0, pair.K1, plain0.scale, plain1.scale) for t in settings.thresholds}
+    estimators = {name: make_estimator(name) for name in settings.estimators}
+    images = image_digest(pair.image0, pair.image1) if cache is not None else None
+    outcomes, plain_entry = {}, None  # the none mode's entry, where a checked mode starts from
+    for mode in modes:
+        entry, identity = None, None
+        if cache is not None:
+            identity = entry_identity(
+                pair.key, images, mode, matcher_settings(matcher), settings.matching(mode), sources.identity(mode, pair)
+            )
+            entry = cache.load(identity)
+        cached = entry is not None
+        if entry is None:
+            plain = plain_entry if settings.check_of(mode) is not None else None
+            entry = _match_mode(pair, mode, matcher, settings, sources, plain)
+            if cache is not None:
+                cache.store(identity, entry)
+        if mode == NONE:
+            plain_entry = entry
+        m = entry.matched.matches
+        poses = {
+            name: {
+                t: pose_errors(m.mkpts0, m.mkpts1, pair.K0, pair.K1, pair.T_0to1, estimator, normalized)
+                for t, normalized in thresholds.items()
+            }
+            for name, estimator in estimators.items()
+        }
+        main = poses[settings.estimators[0]][settings.ransac_threshold]
+        result = pair_result(
+            m.mkpts0,
+            m.mkpts1,
+            pair.K0,
+            pair.K1,
+            pair.T_0to1,
+            len(m.kpts0),
+            len(m.kpts1),
+            main,
+            key=pair.key,
+            scale_ratio=pair.scale_ratio,
+            path=entry.matched.path,
+        )
+        outcomes[mode] = ModeOutcome(mode, entry.box0, entry.box1, entry.matched, result, poses, entry.seconds, cached)
+    return PairOutcome(pair, outcomes)
+
+
+def evaluate_pairs(
+    pairs: Iterable[Pair | Skipped],
+    matcher: Matcher,
+    modes: Sequence[str],
+    settings: EvaluationSettings,
+    sources: OverlapSources | None = None,
+    cache: MatchCache | None = None,
+) -> Iterator[PairOutcome | Skipped]:
+    """:func:`evaluate_pair_modes` over a stream of pairs; skips pass through, and a pair whose images
+    the model cannot take becomes one (:data:`oetr.guidance.modes.MODEL_INPUT`)."""
+    for pair in pairs:
+        if isinstance(pair, Skipped):
+            yield pair
+            continue
+        try:
+            yield evaluate_pair_modes(pair, matcher, modes, settings, sources, cache)
+        except ModelInputError as e:
+            yield Skipped(pair.key, MODEL_INPUT, str(e))
+
+
+def run_evaluation(
+    pair_input: PairInput,
+    matcher: Matcher,
+    modes: Sequence[str],
+    out: str | Path,
+    settings: EvaluationSettings | None = None,
+    *,
+    model=None,
+    max_pairs: int | None = None,
+    match_pictures: int = 3,
+    progress: bool = True,
+    info: dict | None = None,
+    first_pass: MatchesOverlap | None = None,
+    cache: MatchCache | None = None,
+) -> dict:
+    """Evaluate the first ``max_pairs`` pairs of an input (all by default) in every mode and write the
+    outputs of the module docstring into ``out``; returns the report (``report.json``).
+
+    Args:
+        modes: overlap modes (:data:`oetr.guidance.modes.OVERLAP_MODES`), in the order of the report's rows.
+        model: an :class:`oetr.model.OETR` for the ``model`` mode.
+        first_pass: the estimator of the ``matches`` mode (default: :class:`MatchesOverlap`'s defaults).
+        match_pictures: pairs to draw (the first ones), every mode each.
+        info: extra settings to record in the report (e.g. the matcher's name and options).
+        cache: where matches are looked up and stored (``None``: match everything, store nothing); the
+            matcher must then record its settings (:func:`matcher_settings`).
+    Raises:
+        ValueError: an unknown or repeated mode, ``gt`` for an input without boxes, ``model`` without a model.
+    """
+    settings = settings or EvaluationSettings()
+    modes = check_modes(modes, pair_input, model)
+    first_pass = first_pass or MatchesOverlap()
+    digest = model_digest(model) if cache is not None and MODEL in modes else None
+    if cache is not None:
+        matcher_settings(matcher)  # fail before any work
+    sources = OverlapSources(model if MODEL in modes else None, first_pass, digest)
+    out = Path(out)
+    pictures = out / "matches"
+    pictures.mkdir(parents=True, exist_ok=True)
+    for stale in pictures.glob("*.png"):  # from an earlier run into the same folder
+        stale.unlink()
+
+    pairs = itertools.islice(pair_input.pairs, max_pairs)
+    total = pair_input.total if max_pairs is None else min(max_pairs, pair_input.total or max_pairs)
+    results: dict[str, list[PairResult]] = {mode: [] for mode in modes}
+    seconds: dict[str, list[float]] = {mode: [] for mode in modes}
+    errors = {mode: {e: {t: [] for t in settings.thresholds} for e in settings.estimators} for mode in modes}
+    skipped: list[Skipped] = []
+    outcomes = evaluate_pairs(pairs, matcher, modes, settings, sources, cache)
+    bar = tqdm(outcomes, total=total, unit="pair", disable=not progress)
+    with open(out / "pairs.jsonl", "w") as lines:
+        for item in bar:
+            if isinstance(item, Skipped):
+                skipped.append(item)
+                bar.set_postfix(skipped=len(skipped))
+                continue
+            drawn = len(results[modes[0]]) < match_pictures
+            for mode, outcome in item.modes.items():
+                results[mode].append(outcome.result)
+                seconds[mode].append(outcome.seconds)
+                for estimator, by_threshold in outcome.poses.items():
+                    for t, pose in by_threshold.items():
+                        errors[mode][estimator][t].append(pose.error_pose)
+                lines.write(json.dumps(pair_record(item.pair, outcome)) + "\n")
+                if drawn:
+                    picture = pictures / f"{file_stem(item.pair.key)}_{mode}.png"  # keys come from untrusted inputs
+                    cv2.imwrite(str(picture), match_picture(item.pair, outcome))
+    bar.close()
+
+    report = {
+        "oetr_version": __version__,
+        "input": pair_input.description,
+        "settings": {
+            **(info or {}),
+            **asdict(settings),
+            **({"matches": first_pass.settings()} if MATCHES in modes else {}),
+        },
+        "overlap_modes": modes,
+        "pairs": len(results[modes[0]]),
+        "skipped": skipped_summary(skipped),
+        "modes": {mode: mode_summary(results[mode], seconds[mode]) for mode in modes},
+        "poses": {mode: sweep_summary(errors[mode]) for mode in modes},
+    }
+    if cache is not None:
+        report["cache"] = {"folder": str(cache.folder), "hits": cache.hits, "misses": cache.misses}
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "report.md").write_text(markdown_report(report))
+    plot_pose_errors({mode: [r.error_pose for r in results[mode]] for mode in modes}, out / "pose_error.png")
+    return report

@@ -1,0 +1,1 @@
+"""Overlap-guided matching: crops to boxes, the first-pass boxes, the modes, the check."""

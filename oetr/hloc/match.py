@@ -1,0 +1,328 @@
+"""``oetr match``'s work: match every pair of a pairs file, guided by overlap boxes, into hloc's files.
+
+For each pair in file order: decode both images, estimate their overlap boxes (``none``, ``model``
+or ``matches``, :func:`oetr.guidance.modes.image_boxes`), match them
+(:func:`oetr.guidance.matching.match_pair`: the boxes' windows, or the whole images on a fallback; with ``model``,
+the per-pair decision of :func:`oetr.guidance.check.checked_match`, which keeps the guided result only
+where it has more verified inliers than plain matching) and pool the matched keypoints into one
+keypoint set per image (:mod:`oetr.hloc.keypoint_pool`). At the end, write ``features.h5`` and
+``matches.h5`` (:mod:`oetr.hloc.io`) and ``summary.json`` into the output folder.
+
+Keypoints (:attr:`MatchSettings.keypoints`): ``per-image`` (the default) detects every image's
+keypoints once per resolution level and the windows choose which are matched
+(:mod:`oetr.guidance.shared_keypoints`), so that they chain into tracks; ``per-pair`` detects them in each
+pair's crops (the paper's guided matching, as ``oetr evaluate`` matches).
+
+Every image a pair names is checked before any matching (it exists, its header gives a size within
+the pixel limit), so that a bad input ends the run at once in one line naming the pairs file's line.
+
+One module, a little over 300 lines: it is the one loop of ``oetr match`` (inputs checked, pairs matched,
+keypoints pooled, files and summary written), each step a call into the module that does it.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from collections import Counter, OrderedDict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from oetr.data.images import MAX_PIXELS, check_pixels, decode_image, header_size
+from oetr.guidance.check import CHECKED_PATHS, GuidanceCheck, checked_match
+from oetr.guidance.matching import FALLBACK_FEW_MATCHES, PLAIN, match_pair
+from oetr.guidance.modes import MATCHES, MODEL, NONE, OverlapSources, image_boxes
+from oetr.guidance.shared_keypoints import SharedKeypoints
+from oetr.hloc.io import PairIndices, write_features, write_matches
+from oetr.hloc.keypoint_pool import MERGE_RADIUS, FeaturePool
+from oetr.hloc.pairs import PairsFile
+from oetr.matchers import Matcher
+
+MATCH_MODES = (NONE, MODEL, MATCHES)  # overlap modes that need no ground truth
+FEATURES, MATCHES_FILE, SUMMARY = "features.h5", "matches.h5", "summary.json"
+ALL_PATHS = (PLAIN, FALLBACK_FEW_MATCHES, *CHECKED_PATHS)  # guided, plain and every fallback, in summary order
+IMAGE_CACHE = 8  # decoded images kept between pairs (sequential pairs reuse their neighbours)
+PER_IMAGE, PER_PAIR = "per-image", "per-pair"
+KEYPOINT_MODES = (PER_IMAGE, PER_PAIR)  # keypoints detected once per image, or in every pair's crops
+
+
+@dataclass(frozen=True)
+class MatchSettings:
+    """How every pair is matched.
+
+    Attributes:
+        overlap: ``none`` (whole images), ``model`` or ``matches`` (:data:`MATCH_MODES`).
+        keypoints: ``per-image`` (detected once per image and level, shared by its pairs) or
+            ``per-pair`` (detected in each pair's crops); see the module docstring.
+        long_side: a pair with an image longer than this is matched as :func:`oetr.guidance.matching.match_pair`
+            does with it (plain matching resizes both images to this long side, guided crops are capped
+            at it); a pair of smaller images at their native size, never enlarged (as hloc's
+            ``resize_max``). ``None``: native size always.
+        min_matches, min_box_side: guided matching's fallback rules (:func:`oetr.guidance.matching.match_pair`).
+        box_margin: boxes are widened by this fraction of their size on every side before guiding.
+        merge_radius: keypoints of one image within this many pixels are one (:mod:`oetr.hloc.keypoint_pool`).
+        model_threads: torch threads of the model's predictions.
+        max_pixels: images of more pixels are refused (read from their header first).
+        check: with ``overlap="model"``, the per-pair decision between the guided and the plain result
+            (:func:`oetr.guidance.check.checked_match`); ``None``: always the crops, falling back only on
+            the rules of :func:`oetr.guidance.matching.match_pair` (as ``matches`` is matched).
+    """
+
+    overlap: str = NONE
+    keypoints: str = PER_IMAGE
+    long_side: int | None = 1024
+    min_matches: int = 20
+    min_box_side: float = 8.0
+    box_margin: float = 0.1
+    merge_radius: float = MERGE_RADIUS
+    model_threads: int | None = 1
+    max_pixels: int = MAX_PIXELS
+    check: GuidanceCheck | None = GuidanceCheck()
+
+    @property
+    def checked(self) -> bool:
+        """Whether pairs are matched with the guidance check."""
+        return self.overlap == MODEL and self.check is not None
+
+    def __post_init__(self):
+        if self.overlap not in MATCH_MODES:
+            raise ValueError(f"--overlap must be one of {', '.join(MATCH_MODES)}, got {self.overlap!r}")
+        if self.keypoints not in KEYPOINT_MODES:
+            raise ValueError(f"--keypoints must be one of {', '.join(KEYPOINT_MODES)}, got {self.keypoints!r}")
+        if self.long_side is not None and self.long_side < 8:
+            raise ValueError(f"the long side must be at least 8 px, got {self.long_side}")
+        if not 0 <= self.box_margin <= 1:
+            raise ValueError(f"the box margin must lie in [0, 1], got {self.box_margin}")
+        if not self.merge_radius >= 0:
+            raise ValueError(f"the merge radius must be at least 0 px, got {self.merge_radius}")
+        if self.min_matches < 0:
+            raise ValueError(f"--min-matches must not be negative, got {self.min_matches}")
+
+    def pair_long_side(self, shape0: tuple[int, ...], shape1: tuple[int, ...]) -> int | None:
+        """The long side a pair of images of ``(H, W, ...)`` shapes is matched at (``None``: native)."""
+        if self.long_side is None or max(*shape0[:2], *shape1[:2]) <= self.long_side:
+            return None
+        return self.long_side
+
+
+class _Images:
+    """Decoded RGB images by name, the last :data:`IMAGE_CACHE` kept; errors name the pairs file's line."""
+
+    def __init__(self, folder: Path, pairs: PairsFile, max_pixels: int):
+        self.folder, self.pairs, self.max_pixels = folder, pairs, max_pixels
+        self.cache: OrderedDict[str, np.ndarray] = OrderedDict()
+
+    def _where(self, line: int, name: str) -> str:
+        return f"{self.pairs.path}:{line}: {self.folder / name}"
+
+    def _bytes(self, name: str, line: int) -> np.ndarray:
+        path = self.folder / name
+        if not path.is_file():
+            raise ValueError(f"{self.pairs.path}:{line}: image {name} not found in {self.folder}")
+        try:
+            return np.fromfile(path, np.uint8)
+        except OSError as e:
+            raise ValueError(f"{self._where(line, name)}: cannot read the image ({e.strerror or e})") from e
+
+    def size(self, name: str, line: int) -> tuple[int, int]:
+        """``(W, H)`` from the header (nothing decoded)."""
+        data = self._bytes(name, line)
+        size = header_size(data) if data.size else None
+        if size is None:
+            raise ValueError(f"{self._where(line, name)}: not a decodable image")
+        try:
+            check_pixels(size, self.max_pixels)
+        except ValueError as e:
+            raise ValueError(f"{self._where(line, name)}: {e} (--max-pixels raises it)") from e
+        return size
+
+    def __call__(self, name: str, line: int) -> np.ndarray:
+        """``(H, W, 3)`` uint8 RGB."""
+        if name in self.cache:
+            self.cache.move_to_end(name)
+            return self.cache[name]
+        image = decode_image(self._bytes(name, line), max_pixels=self.max_pixels)
+        if image is None:
+            raise ValueError(f"{self._where(line, name)}: not a decodable image")
+        self.cache[name] = image
+        if len(self.cache) > IMAGE_CACHE:
+            self.cache.popitem(last=False)
+        return image
+
+
+def check_images(folder: Path, pairs: PairsFile, images: _Images) -> dict[str, tuple[int, int]]:
+    """``{name: (W, H)}`` of every image the pairs name (in the order first named), all checked.
+
+    Raises:
+        ValueError: a missing folder or image, an undecodable or too large one, or two names that
+            hloc's pair names cannot tell apart (it writes ``/`` in names as ``-``).
+    """
+    if not folder.is_dir():
+        raise ValueError(f"{folder}: the images folder does not exist")
+    sizes, spelled = {}, {}
+    for pair in pairs.pairs:
+        for name in (pair.name0, pair.name1):
+            if name in sizes:
+                continue
+            sizes[name] = images.size(name, pair.line)
+            other = spelled.setdefault(name.replace("/", "-"), name)
+            if other != name:
+                raise ValueError(
+                    f"{pairs.path}:{pair.line}: images {other} and {name} get the same name in hloc's "
+                    "matches file (it writes / in names as -); rename one"
+                )
+    return sizes
+
+
+def _stats(values: list[int]) -> dict:
+    if not values:
+        return {"total": 0, "mean": 0.0, "median": 0.0, "min": 0, "max": 0}
+    return {
+        "total": int(sum(values)),
+        "mean": round(statistics.fmean(values), 1),
+        "median": float(statistics.median(values)),
+        "min": int(min(values)),
+        "max": int(max(values)),
+    }
+
+
+def match_pairs(
+    folder: str | Path,
+    pairs: PairsFile,
+    out: str | Path,
+    matcher: Matcher,
+    settings: MatchSettings,
+    sources: OverlapSources | None = None,
+    *,
+    progress: bool = True,
+    info: dict | None = None,
+) -> dict:
+    """Match every pair of ``pairs`` (image names relative to ``folder``) and write ``features.h5``,
+    ``matches.h5`` and ``summary.json`` into ``out``; returns the summary.
+
+    Args:
+        matcher: any :class:`~oetr.matchers.Matcher` whose matches carry descriptors (those of
+            :func:`oetr.matchers.make_matcher` do); ``per-image`` keypoints need a
+            :class:`~oetr.matchers.FeatureMatcher` (an extractor with a budget plus a descriptor matcher).
+        sources: the model (``model``) or first pass (``matches``) of the overlap mode.
+        info: what else the summary records under ``settings`` (matcher name, checkpoint, ...).
+    Raises:
+        ValueError: bad input (the message names the file, and the pairs file's line).
+    """
+    start = time.perf_counter()
+    folder, out = Path(folder), Path(out)
+    sources = sources or OverlapSources()
+    images = _Images(folder, pairs, settings.max_pixels)
+    sizes = check_images(folder, pairs, images)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"{out}: cannot create the output folder ({e.strerror or e})") from e
+    pool = FeaturePool(settings.merge_radius)
+    for name, size in sizes.items():
+        pool.add_image(name, size)
+    margin = 0.0 if settings.overlap == NONE else settings.box_margin
+    shared = SharedKeypoints(matcher, settings.long_side) if settings.keypoints == PER_IMAGE else None
+    pooled, per_pair = [], []
+    for pair in tqdm(pairs.pairs, desc="pairs", unit="pair", disable=not progress, smoothing=0.1):
+        pair_start = time.perf_counter()
+        image0, image1 = images(pair.name0, pair.line), images(pair.name1, pair.line)
+
+        def boxes(image0=image0, image1=image1, pair=pair):
+            try:
+                return image_boxes(settings.overlap, image0, image1, sources, settings.model_threads)
+            except ValueError as e:  # e.g. an image the model cannot take
+                raise ValueError(f"{pairs.path}:{pair.line}: {pair.name0} {pair.name1}: {e}") from e
+
+        long_side = settings.pair_long_side(image0.shape, image1.shape)
+        pair_matcher = matcher if shared is None else shared.pair(pair.name0, pair.name1)
+        if settings.checked:
+            result, (box0, box1) = checked_match(
+                pair_matcher,
+                image0,
+                image1,
+                boxes,
+                settings.check,
+                long_side=long_side,
+                min_box_side=settings.min_box_side,
+                box_margin=margin,
+            )
+        else:
+            box0, box1 = boxes()
+            result = match_pair(
+                pair_matcher,
+                image0,
+                image1,
+                box0,
+                box1,
+                long_side=long_side,
+                min_matches=settings.min_matches,
+                min_box_side=settings.min_box_side,
+                box_margin=margin,
+            )
+        pixel_sizes = tuple(float(np.mean(1 / w.scale)) for w in result.windows)
+        matched = pool.add_pair(pair.name0, pair.name1, result.matches, pixel_sizes)
+        pooled.append(PairIndices(pair.name0, pair.name1, matched.matches, matched.scores))
+        per_pair.append(
+            {
+                "line": pair.line,
+                "name0": pair.name0,
+                "name1": pair.name1,
+                "path": result.path,
+                "reason": result.reason,
+                "verified": result.verified,
+                "matches": len(matched.matches),
+                "duplicates": matched.duplicates,
+                "conflicts": matched.conflicts,
+                "boxes": [None if b is None else [round(float(v), 2) for v in b] for b in (box0, box1)],
+                "seconds": round(time.perf_counter() - pair_start, 4),
+            }
+        )
+    features = pool.features()
+    write_features(out / FEATURES, features)
+    write_matches(out / MATCHES_FILE, pooled, {name: len(f.keypoints) for name, f in features.items()})
+    seconds = time.perf_counter() - start
+    paths = Counter(p["path"] for p in per_pair)
+    keypoints = {name: len(f.keypoints) for name, f in features.items()}
+    summary = {
+        "images": str(folder),
+        "pairs_file": str(pairs.path),
+        "out": str(out),
+        "files": {"features": FEATURES, "matches": MATCHES_FILE},
+        "settings": {**asdict(settings), **(info or {})},
+        "pairs": len(per_pair),
+        "duplicate_lines": pairs.duplicates,
+        "paths": {path: paths.get(path, 0) for path in ALL_PATHS},
+        "matches": {
+            **_stats([p["matches"] for p in per_pair]),
+            "duplicates": sum(p["duplicates"] for p in per_pair),
+            "conflicts": sum(p["conflicts"] for p in per_pair),
+        },
+        "keypoints": {**_stats(list(keypoints.values())), "images": len(keypoints), "per_image": keypoints},
+        "seconds": {"total": round(seconds, 3), "per_pair": round(seconds / max(len(per_pair), 1), 4)},
+        "per_pair": per_pair,
+    }
+    (out / SUMMARY).write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def summary_text(summary: dict) -> str:
+    """A few lines for the terminal."""
+    paths, m, k = summary["paths"], summary["matches"], summary["keypoints"]
+    taken = ", ".join(f"{path} {n}" for path, n in paths.items() if n)
+    lines = [
+        f"matched {summary['pairs']} pairs in {summary['seconds']['total']:.1f} s "
+        f"({summary['seconds']['per_pair']:.2f} s a pair): {taken or 'no pairs'}",
+        f"matches per pair: mean {m['mean']:g}, median {m['median']:g}, min {m['min']}, max {m['max']} "
+        f"({m['total']} in all; after merging keypoints, {m['duplicates']} duplicates and "
+        f"{m['conflicts']} conflicting matches dropped)",
+        f"keypoints per image: mean {k['mean']:g}, min {k['min']}, max {k['max']} ({k['images']} images)",
+    ]
+    if summary["duplicate_lines"]:
+        lines.append(f"skipped {len(summary['duplicate_lines'])} lines naming a pair again")
+    lines.append(f"wrote {FEATURES}, {MATCHES_FILE} and {SUMMARY} into {summary['out']}")
+    return "\n".join(lines)

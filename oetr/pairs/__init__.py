@@ -1,0 +1,1 @@
+"""Which image pairs to match: retrieval, predicted overlap, covisibility."""

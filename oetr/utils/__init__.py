@@ -1,0 +1,1 @@
+"""Leaf helpers: the torch device, weights inside wheels, drawing."""

@@ -1,0 +1,82 @@
+"""A scene's pair selection cut into scoring chunks (as ``--executor ray`` spreads a huge scene over a
+cluster) chooses exactly the pairs of one uncut pass, whatever the cut."""
+
+from __future__ import annotations
+
+import pytest
+from build_processes import small_config, small_scenes
+
+from datagen.build.ray import ScenePlan, chunk_task
+from datagen.build.run import load_scene
+from datagen.pairs.overlap import PairScorer
+from datagen.pairs.selection import choose_pairs, plan_pairs, score_chunk, select_pairs
+from datagen.timing import StageTimer
+
+
+def _ignore(*_):
+    pass
+
+
+@pytest.fixture(scope="module")
+def scene_and_config(tmp_path_factory):
+    config = small_config(small_scenes(tmp_path_factory.mktemp("chunks"), seed=3))
+    return load_scene(config, "synth001", StageTimer()), config
+
+
+def _scorer(scene, config):
+    return PairScorer(scene.views, config.stride, config.depth_tolerance)
+
+
+def _as_tuple(selection):
+    return (
+        [(p.i, p.j, p.covisible, p.overlap.overlap, *p.overlap.box0, *p.overlap.box1) for p in selection.pairs],
+        selection.candidates,
+        selection.candidate_method,
+        selection.scored,
+        selection.in_range,
+        selection.skips.as_dict(),
+        selection.bad_views,
+    )
+
+
+@pytest.mark.parametrize("size", [1, 4, 7, 1000])
+def test_any_cut_into_chunks_chooses_the_same_pairs(scene_and_config, size):
+    scene, config = scene_and_config
+    whole = select_pairs(scene, config, _scorer(scene, config), _ignore)
+    plan = plan_pairs(scene, config)
+    assert len(plan) >= 12  # six views: most pairs are candidates, none pre-sampled away
+    # Each chunk scored by a scorer of its own, as in separate tasks.
+    chunks = [
+        score_chunk(scene, plan, _scorer(scene, config), start, min(start + size, len(plan)), _ignore)
+        for start in range(0, len(plan), size)
+    ]
+    assert _as_tuple(choose_pairs(scene.id, config, plan, chunks)) == _as_tuple(whole)
+    assert whole.pairs, "the scene chose no pair: nothing was compared"
+
+
+def test_chunks_that_do_not_cover_the_plan_are_refused(scene_and_config):
+    scene, config = scene_and_config
+    plan = plan_pairs(scene, config)
+    n = len(plan)
+    first, last = (score_chunk(scene, plan, _scorer(scene, config), a, b, _ignore) for a, b in [(0, 5), (6, n)])
+    with pytest.raises(ValueError, match=f"do not cover its {n} pairs"):
+        choose_pairs(scene.id, config, plan, [first, last])
+    with pytest.raises(ValueError, match="do not cover"):
+        choose_pairs(scene.id, config, plan, [last, first])
+
+
+def test_scene_plan_cuts_and_memory(scene_and_config):
+    scene, config = scene_and_config
+    planned = ScenePlan(plan_pairs(scene, config), [v.camera.width * v.camera.height for v in scene.views])
+    n = len(planned.plan)
+    assert planned.chunks(n) == []  # one task scores them all
+    assert planned.chunks(4) == [(start, min(start + 4, n)) for start in range(0, n, 4)]
+    # A chunk reads only its pairs' views: never more than the write task, which reads them all.
+    assert planned.chunk_memory(0, 1) < planned.chunk_memory(0, n) < planned.write_memory()
+
+
+def test_a_chunk_of_a_scene_gone_since_its_plan_is_a_scene_failure(scene_and_config, tmp_path):
+    scene, config = scene_and_config
+    planned = ScenePlan(plan_pairs(scene, config), [1] * len(scene.views))
+    failure = chunk_task(config, "synth999", planned, 0, 4)
+    assert failure.reason and "synth999" in failure.message

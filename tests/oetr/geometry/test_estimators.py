@@ -1,0 +1,105 @@
+"""Pose estimators (OpenCV RANSAC / MAGSAC, PoseLib) on normalised points of a scene with a known pose."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from oetr.geometry.estimators import ESTIMATORS, OpenCVEstimator, make_estimator
+from oetr.geometry.pinhole import estimate_relative_pose, pose_error, project, to_normalized, transform
+
+
+def _rotation(axis, degrees: float) -> np.ndarray:
+    rvec = np.asarray(axis, np.float64) / np.linalg.norm(axis) * np.radians(degrees)
+    return cv2.Rodrigues(rvec)[0]
+
+
+def _known_pose_scene(rng, n: int = 300, noise_px: float = 0.5, outliers: int = 60):
+    """Matches of random points seen by two cameras whose relative pose is 15 degrees about a tilted
+    axis and a unit-length sideways step; ``outliers`` of them replaced by uniform pixels."""
+    T = np.eye(4)
+    T[:3, :3] = _rotation([0.3, 1.0, -0.2], 15.0)
+    T[:3, 3] = np.array([1.0, 0.2, -0.3]) / np.linalg.norm([1.0, 0.2, -0.3])
+    K0 = np.array([[700.0, 0, 320], [0, 700.0, 240], [0, 0, 1]])
+    K1 = np.array([[900.0, 0, 330], [0, 905.0, 250], [0, 0, 1]])
+    X0 = np.concatenate([rng.uniform(-2, 2, (n, 2)), rng.uniform(5, 10, (n, 1))], axis=1)
+    xy0, _ = project(X0, K0)
+    xy1, z1 = project(transform(T, X0), K1)
+    assert (z1 > 0).all()
+    xy0 = xy0 + rng.normal(0, noise_px, xy0.shape)
+    xy1 = xy1 + rng.normal(0, noise_px, xy1.shape)
+    wrong = rng.choice(n, outliers, replace=False)
+    xy1[wrong] = rng.uniform([0, 0], [640, 480], (outliers, 2))
+    is_outlier = np.zeros(n, bool)
+    is_outlier[wrong] = True
+    return to_normalized(xy0, K0), to_normalized(xy1, K1), T, is_outlier, np.mean([700, 700, 900, 905])
+
+
+@pytest.mark.parametrize("name", list(ESTIMATORS))
+def test_every_estimator_recovers_a_known_pose(name):
+    x0, x1, T, is_outlier, focal = _known_pose_scene(np.random.default_rng(0))
+    R, t, inliers = make_estimator(name)(x0, x1, 1.5 / focal)
+    err_R, err_t, _ = pose_error(T, R, t)
+    assert err_R < 1.0 and err_t < 3.0, (err_R, err_t)
+    assert np.linalg.norm(t) == pytest.approx(1.0) and np.dot(t, T[:3, 3]) > 0  # the true sign
+    assert inliers.shape == (len(x0),) and inliers.dtype == bool
+    assert inliers[~is_outlier].mean() > 0.9 and inliers[is_outlier].mean() < 0.1
+
+
+def test_poselib_refinement_beats_opencv_ransac_on_noisy_matches():
+    """PoseLib refines on all inliers; over a few seeds its mean rotation error is the smaller one."""
+    errors = {"ransac": [], "poselib": []}
+    for seed in range(4):
+        x0, x1, T, _, focal = _known_pose_scene(np.random.default_rng(seed), noise_px=1.0)
+        for name in errors:
+            R, t, _ = make_estimator(name)(x0, x1, 1.5 / focal)
+            errors[name].append(pose_error(T, R, t)[0])
+    assert np.mean(errors["poselib"]) < np.mean(errors["ransac"]), errors
+
+
+def test_poselib_on_normalised_points_is_poselib_on_pixels():
+    """Identity cameras and a normalised threshold give PoseLib's own result for pixels and real cameras
+    (equal focal lengths: PoseLib then scales the threshold as the mean focal length does)."""
+    import poselib
+
+    x0, x1, *_ = _known_pose_scene(np.random.default_rng(5), noise_px=1.0)
+    f, c = 800.0, np.array([320.0, 240.0])
+    camera = {"model": "PINHOLE", "width": 640, "height": 480, "params": [f, f, *c]}
+    pose, info = poselib.estimate_relative_pose(x0 * f + c, x1 * f + c, camera, camera, {"max_epipolar_error": 1.5})
+    R, t, inliers = make_estimator("poselib")(x0, x1, 1.5 / f)
+    np.testing.assert_allclose(R, pose.R, atol=1e-9)
+    np.testing.assert_allclose(t, pose.t / np.linalg.norm(pose.t), atol=1e-6)
+    np.testing.assert_array_equal(inliers, info["inliers"])
+
+
+@pytest.mark.parametrize("name", list(ESTIMATORS))
+def test_too_few_matches_give_no_pose(name):
+    x0, x1, *_ = _known_pose_scene(np.random.default_rng(1), n=4, outliers=0)
+    assert make_estimator(name)(x0, x1, 1e-3) is None
+
+
+def test_the_threshold_is_in_normalised_units():
+    """A threshold far below the noise finds no consensus worth the name; the noise level does."""
+    x0, x1, _, is_outlier, focal = _known_pose_scene(np.random.default_rng(2), noise_px=1.0)
+    estimator = make_estimator("poselib")
+    tight, loose = estimator(x0, x1, 0.01 / focal), estimator(x0, x1, 3.0 / focal)
+    assert loose[2][~is_outlier].mean() > 0.9
+    assert tight is None or tight[2].sum() < 0.2 * loose[2].sum()
+
+
+def test_the_pixel_wrapper_divides_by_the_mean_focal_length():
+    rng = np.random.default_rng(3)
+    x0, x1, *_ = _known_pose_scene(rng)
+    K0 = np.array([[700.0, 0, 320], [0, 700.0, 240], [0, 0, 1]])
+    K1 = np.array([[900.0, 0, 330], [0, 905.0, 250], [0, 0, 1]])
+    px0, px1 = (np.concatenate([x, np.ones((len(x), 1))], 1) @ K.T for x, K in ((x0, K0), (x1, K1)))
+    by_pixels = estimate_relative_pose(px0[:, :2], px1[:, :2], K0, K1, threshold=1.0)
+    direct = OpenCVEstimator()(to_normalized(px0[:, :2], K0), to_normalized(px1[:, :2], K1), 1.0 / 801.25)
+    for a, b in zip(by_pixels, direct, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_unknown_estimator_is_named():
+    with pytest.raises(ValueError, match="unknown pose estimator 'lmeds'; choose one of ransac, magsac, poselib"):
+        make_estimator("lmeds")
