@@ -26,7 +26,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from datagen.build.run import SceneFailure, load_scene, write_scene
+from datagen.build.scene import SceneFailure, load_scene, write_scene
 from datagen.config import BuildConfig
 from datagen.errors import BadInputError, ClusterError, logger
 from datagen.pairs.overlap import PairScorer

@@ -16,8 +16,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 from datagen import __version__
@@ -33,38 +32,28 @@ from datagen.build.remote import (
     publish_scene,
     remote_damage,
 )
-from datagen.build.samples import StoredViews, key_prefix, pair_sample
+from datagen.build.samples import key_prefix
+from datagen.build.scene import SceneFailure, build_scene, scene_task
 from datagen.build.shards import (
     SCENES_DIR,
     WORK_DIR,
-    SceneShardWriter,
     damaged_shards,
     read_scene_done,
     remove_entries,
     scene_done_path,
     write_atomic,
-    write_scene_done,
 )
 from datagen.config import BuildConfig
 from datagen.errors import BadInputError, logger
-from datagen.pairs.overlap import PairScorer
 from datagen.pairs.sampling import overlap_edges
-from datagen.pairs.selection import Selection, select_pairs
 from datagen.pairs.splits import assign_splits, default_exclusion, default_val_scenes
-from datagen.scene import Scene, select_scenes
+from datagen.scene import select_scenes
 from datagen.sources import open_source
-from datagen.timing import StageTimer
 from datagen.workers.pool import WorkerPool
-from oetr.data.records import PairRecord, record_line
-from oetr.geometry.boxes import SCALE_STRATUM_NAMES, scale_stratum
+from oetr.data.records import record_line
+from oetr.geometry.boxes import SCALE_STRATUM_NAMES
 
 __all__ = ["BuildConfig", "build_scene", "run_build"]
-
-Report = Callable[[str, str, int, int], None]  # (scene, stage, done, total)
-
-
-# --------------------------------------------------------------------------------------------------
-# One scene
 
 
 def _check_keys_are_unique(scene_ids: list[str], root: Path) -> None:
@@ -81,100 +70,8 @@ def _check_keys_are_unique(scene_ids: list[str], root: Path) -> None:
         )
 
 
-def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, report: Report) -> dict:
-    """Build one scene into ``out``; returns its statistics (also in ``scenes/<scene>.json``).
-
-    Raises ``BadInputError`` when the scene as a whole cannot be used.
-    """
-    timer = StageTimer()
-    report(scene_id, "load", 0, 1)
-    scene = load_scene(config, scene_id, timer)
-    scorer = PairScorer(scene.views, config.stride, config.depth_tolerance, timer=timer)
-    selection = select_pairs(scene, config, scorer, lambda stage, done, total: report(scene_id, stage, done, total))
-    return write_scene(config, scene, split, out, selection, scorer, timer, report)
-
-
-def load_scene(config: BuildConfig, scene_id: str, timer: StageTimer) -> Scene:
-    """The scene as the build's source reads it; raises ``BadInputError``."""
-    with timer("load_scene"):
-        return open_source(config.source, config.root, **config.source_options).load_scene(scene_id)
-
-
-def write_scene(
-    config: BuildConfig,
-    scene: Scene,
-    split: str,
-    out: Path,
-    selection: Selection,
-    scorer: PairScorer,
-    timer: StageTimer,
-    report: Report,
-) -> dict:
-    """Write the chosen pairs of ``selection`` to the scene's shards and its done file; returns its
-    statistics. ``scorer`` reads the chosen pairs' depth maps (dense ground truth)."""
-    dense = scene.has_dense_depth
-    pair_skips, bad_views, chosen = selection.skips, dict(selection.bad_views), selection.pairs
-    stored = StoredViews(scene, config, timer)
-    records: list[PairRecord] = []
-    with SceneShardWriter(out, split, scene.id, config.shard_size) as writer:
-        for n, pair in enumerate(chosen):
-            if n % 8 == 0:
-                report(scene.id, "write", n, len(chosen))
-            try:
-                record, files = pair_sample(scene, stored, scorer if dense else None, config, split, pair)
-            except BadInputError as e:
-                pair_skips.add(e.reason)
-                bad_views[str(e.path)] = e.reason
-                continue
-            with timer("write_shards"):
-                writer.write(record, files)
-            records.append(record)
-        shards = writer.close()
-    report(scene.id, "done", len(chosen), len(chosen))
-    for path, reason in sorted(bad_views.items()):
-        logger.warning("skipped view %s (%s): its pairs were dropped", path, reason)
-    stats = {
-        "scene": scene.id,
-        "split": split,
-        "gt": "dense" if dense else "sparse",
-        "views": len(scene.views),
-        "views_skipped": scene.skipped.as_dict(),
-        "bad_views": len(bad_views),
-        "candidates": selection.candidates,
-        "candidate_method": selection.candidate_method,
-        "scored": selection.scored,
-        "in_range": selection.in_range,
-        "pairs": len(records),
-        "pairs_skipped": pair_skips.as_dict(),
-        "strata": dict(Counter(scale_stratum(r.scale_ratio) for r in records)),
-        "shards": shards,
-        "seconds": timer.as_dict(),
-        "version": __version__,  # per scene: a resumed build may hold scenes of several versions
-    }
-    write_scene_done(out, scene.id, stats, records, writer.digests)
-    return stats
-
-
 # --------------------------------------------------------------------------------------------------
 # The whole build
-
-
-@dataclass(frozen=True)
-class SceneFailure:
-    """A scene that could not be built: ``reason`` a short key for the manifest, ``message`` says why."""
-
-    reason: str
-    message: str
-
-
-def scene_task(
-    config: BuildConfig, scene_id: str, split: str, out: Path, report: Report
-) -> tuple[str, dict | SceneFailure]:
-    """One scene, in this process or a worker's: its statistics, or why it could not be built."""
-    try:
-        return scene_id, build_scene(config, scene_id, split, out, report)
-    except BadInputError as e:
-        return scene_id, SceneFailure(e.reason, str(e))
 
 
 OWNED = ("train", "val", SCENES_DIR, WORK_DIR, "pairs.jsonl", "manifest.json", "build.json")
@@ -296,7 +193,7 @@ def run_build(
                     finished(*scene_task(config, scene_id, splits[scene_id], out, board.update))
             else:
                 # Spawned interpreters, not forks: fork is unsafe with open3d/BLAS threads.
-                with WorkerPool(min(workers, len(todo)), "datagen.build.run:scene_task", (lock.fileno(),)) as pool:
+                with WorkerPool(min(workers, len(todo)), "datagen.build.scene:scene_task", (lock.fileno(),)) as pool:
                     for _, (scene_id, result) in pool.run([(config, s, splits[s], out) for s in todo], board.update):
                         finished(scene_id, result)
         finally:

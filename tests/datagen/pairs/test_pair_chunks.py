@@ -7,7 +7,7 @@ import pytest
 from build_processes import small_config, small_scenes
 
 from datagen.build.ray import ScenePlan, chunk_task
-from datagen.build.run import load_scene
+from datagen.build.scene import load_scene
 from datagen.pairs.overlap import PairScorer
 from datagen.pairs.selection import choose_pairs, plan_pairs, score_chunk, select_pairs
 from datagen.timing import StageTimer

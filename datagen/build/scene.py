@@ -1,0 +1,120 @@
+"""One scene of a build: load it, choose and score its pairs, write them to its shards and done file.
+
+The half of a build that the local worker pool (:mod:`datagen.build.run`) and the Ray executor
+(:mod:`datagen.build.ray`) share: :func:`scene_task` is the pool's task (``"datagen.build.scene:scene_task"``);
+Ray runs :func:`load_scene`, the scoring chunks and :func:`write_scene` as tasks of their own.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from datagen import __version__
+from datagen.build.samples import StoredViews, pair_sample
+from datagen.build.shards import SceneShardWriter, write_scene_done
+from datagen.config import BuildConfig
+from datagen.errors import BadInputError, logger
+from datagen.pairs.overlap import PairScorer
+from datagen.pairs.selection import Selection, select_pairs
+from datagen.scene import Scene
+from datagen.sources import open_source
+from datagen.timing import StageTimer
+from oetr.data.records import PairRecord
+from oetr.geometry.boxes import scale_stratum
+
+Report = Callable[[str, str, int, int], None]  # (scene, stage, done, total)
+
+
+def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, report: Report) -> dict:
+    """Build one scene into ``out``; returns its statistics (also in ``scenes/<scene>.json``).
+
+    Raises ``BadInputError`` when the scene as a whole cannot be used.
+    """
+    timer = StageTimer()
+    report(scene_id, "load", 0, 1)
+    scene = load_scene(config, scene_id, timer)
+    scorer = PairScorer(scene.views, config.stride, config.depth_tolerance, timer=timer)
+    selection = select_pairs(scene, config, scorer, lambda stage, done, total: report(scene_id, stage, done, total))
+    return write_scene(config, scene, split, out, selection, scorer, timer, report)
+
+
+def load_scene(config: BuildConfig, scene_id: str, timer: StageTimer) -> Scene:
+    """The scene as the build's source reads it; raises ``BadInputError``."""
+    with timer("load_scene"):
+        return open_source(config.source, config.root, **config.source_options).load_scene(scene_id)
+
+
+def write_scene(
+    config: BuildConfig,
+    scene: Scene,
+    split: str,
+    out: Path,
+    selection: Selection,
+    scorer: PairScorer,
+    timer: StageTimer,
+    report: Report,
+) -> dict:
+    """Write the chosen pairs of ``selection`` to the scene's shards and its done file; returns its
+    statistics. ``scorer`` reads the chosen pairs' depth maps (dense ground truth)."""
+    dense = scene.has_dense_depth
+    pair_skips, bad_views, chosen = selection.skips, dict(selection.bad_views), selection.pairs
+    stored = StoredViews(scene, config, timer)
+    records: list[PairRecord] = []
+    with SceneShardWriter(out, split, scene.id, config.shard_size) as writer:
+        for n, pair in enumerate(chosen):
+            if n % 8 == 0:
+                report(scene.id, "write", n, len(chosen))
+            try:
+                record, files = pair_sample(scene, stored, scorer if dense else None, config, split, pair)
+            except BadInputError as e:
+                pair_skips.add(e.reason)
+                bad_views[str(e.path)] = e.reason
+                continue
+            with timer("write_shards"):
+                writer.write(record, files)
+            records.append(record)
+        shards = writer.close()
+    report(scene.id, "done", len(chosen), len(chosen))
+    for path, reason in sorted(bad_views.items()):
+        logger.warning("skipped view %s (%s): its pairs were dropped", path, reason)
+    stats = {
+        "scene": scene.id,
+        "split": split,
+        "gt": "dense" if dense else "sparse",
+        "views": len(scene.views),
+        "views_skipped": scene.skipped.as_dict(),
+        "bad_views": len(bad_views),
+        "candidates": selection.candidates,
+        "candidate_method": selection.candidate_method,
+        "scored": selection.scored,
+        "in_range": selection.in_range,
+        "pairs": len(records),
+        "pairs_skipped": pair_skips.as_dict(),
+        "strata": dict(Counter(scale_stratum(r.scale_ratio) for r in records)),
+        "shards": shards,
+        "seconds": timer.as_dict(),
+        "version": __version__,  # per scene: a resumed build may hold scenes of several versions
+    }
+    write_scene_done(out, scene.id, stats, records, writer.digests)
+    return stats
+
+
+@dataclass(frozen=True)
+class SceneFailure:
+    """A scene that could not be built: ``reason`` a short key for the manifest, ``message`` says why."""
+
+    reason: str
+    message: str
+
+
+def scene_task(
+    config: BuildConfig, scene_id: str, split: str, out: Path, report: Report
+) -> tuple[str, dict | SceneFailure]:
+    """One scene, in this process or a worker's: its statistics, or why it could not be built."""
+    try:
+        return scene_id, build_scene(config, scene_id, split, out, report)
+    except BadInputError as e:
+        return scene_id, SceneFailure(e.reason, str(e))
