@@ -1,4 +1,5 @@
-"""What ``oetr evaluate`` consumes: a stream of image pairs with their ground truth, or counted skips."""
+"""What ``oetr evaluate`` consumes: a stream of image pairs with their ground truth, or counted skips; and
+what it makes of each pair: its outcome in every overlap mode (:class:`PairOutcome`, :class:`ModeOutcome`)."""
 
 from __future__ import annotations
 
@@ -7,8 +8,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oetr.eval.metrics import PairResult, PoseErrors
 from oetr.geometry.boxes import scale_ratio
 from oetr.geometry.cameras import PairGeometry
+from oetr.guidance.matching import PairMatches
 
 UNREADABLE_IMAGE = "unreadable-image"
 BAD_SAMPLE = "bad-sample"
@@ -84,3 +87,34 @@ class PairInput:
     pairs: Iterable[Pair | Skipped]
     total: int | None
     has_boxes: bool
+
+
+@dataclass
+class ModeOutcome:
+    """One pair matched in one overlap mode.
+
+    Attributes:
+        box0, box1: the boxes that guided matching (xyxy, image pixels), ``None`` for ``none``.
+        matched: keypoints and matches (original pixels), the matching path and windows.
+        result: the pair's metrics (first estimator, main threshold).
+        poses: every estimator's pose at every threshold: ``{estimator: {threshold px: PoseErrors}}``.
+        seconds: wall time of boxes (model prediction) plus matching, when they were computed.
+        cached: the matches came from the cache.
+    """
+
+    mode: str
+    box0: np.ndarray | None
+    box1: np.ndarray | None
+    matched: PairMatches
+    result: PairResult
+    poses: dict[str, dict[float, PoseErrors]]
+    seconds: float
+    cached: bool = False
+
+
+@dataclass
+class PairOutcome:
+    """A pair and its outcome in every mode (in the order the modes were asked for)."""
+
+    pair: Pair
+    modes: dict[str, ModeOutcome]

@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -26,12 +25,9 @@ from oetr.eval.metrics import (
     pose_auc,
     summarize,
 )
+from oetr.eval.pairs import ModeOutcome, Pair
 from oetr.geometry.boxes import scale_stratum
 from oetr.utils.drawing import draw_box
-
-if TYPE_CHECKING:
-    from oetr.eval.inputs import Pair
-    from oetr.eval.runner import ModeOutcome
 
 UNKNOWN_STRATUM = "unknown"
 PICTURE_HEIGHT = 480  # px, height of each image in a match picture

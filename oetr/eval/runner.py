@@ -29,19 +29,19 @@ import itertools
 import json
 import time
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 # cv2 before anything that may import pycolmap (see oetr.cli.main).
 import cv2
-import numpy as np
 from tqdm import tqdm
 
 from oetr import __version__
 from oetr.data.record_checks import file_stem
 from oetr.eval.cache import CachedMatches, MatchCache, entry_identity, image_digest, matcher_settings, model_digest
 from oetr.eval.inputs import Pair, PairInput, Skipped
-from oetr.eval.metrics import PairResult, PoseErrors, pair_result, pose_errors
+from oetr.eval.metrics import PairResult, pair_result, pose_errors
+from oetr.eval.pairs import ModeOutcome, PairOutcome
 from oetr.eval.report import (
     markdown_report,
     match_picture,
@@ -55,7 +55,7 @@ from oetr.eval.settings import EvaluationSettings
 from oetr.geometry.estimators import make_estimator, normalized_threshold
 from oetr.guidance.check import checked_match
 from oetr.guidance.first_pass import MatchesOverlap
-from oetr.guidance.matching import PairMatches, Window, match_pair
+from oetr.guidance.matching import Window, match_pair
 from oetr.guidance.modes import (
     MATCHES,
     MODEL,
@@ -67,37 +67,6 @@ from oetr.guidance.modes import (
     overlap_boxes,
 )
 from oetr.matchers import Matcher
-
-
-@dataclass
-class ModeOutcome:
-    """One pair matched in one overlap mode.
-
-    Attributes:
-        box0, box1: the boxes that guided matching (xyxy, image pixels), ``None`` for ``none``.
-        matched: keypoints and matches (original pixels), the matching path and windows.
-        result: the pair's metrics (first estimator, main threshold).
-        poses: every estimator's pose at every threshold: ``{estimator: {threshold px: PoseErrors}}``.
-        seconds: wall time of boxes (model prediction) plus matching, when they were computed.
-        cached: the matches came from the cache.
-    """
-
-    mode: str
-    box0: np.ndarray | None
-    box1: np.ndarray | None
-    matched: PairMatches
-    result: PairResult
-    poses: dict[str, dict[float, PoseErrors]]
-    seconds: float
-    cached: bool = False
-
-
-@dataclass
-class PairOutcome:
-    """A pair and its outcome in every mode (in the order the modes were asked for)."""
-
-    pair: Pair
-    modes: dict[str, ModeOutcome]
 
 
 def _match_mode(
