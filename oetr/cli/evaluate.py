@@ -15,12 +15,8 @@ from oetr.cli.common import (
     guidance_check,
 )
 from oetr.data.images import MAX_PIXELS
-from oetr.data.shards import is_fsspec_url
-from oetr.eval.cache import MatchCache
-from oetr.eval.inputs import open_pairs_file, open_shards
 from oetr.eval.metrics import RANSAC_THRESHOLD
-from oetr.eval.report import markdown_report
-from oetr.eval.runner import EvaluationSettings, run_evaluation
+from oetr.eval.settings import EvaluationSettings
 from oetr.geometry.estimators import ESTIMATORS
 from oetr.guidance.modes import MODEL, NONE, OVERLAP_MODES, check_modes
 from oetr.utils.device import torch_device
@@ -129,6 +125,8 @@ def add_evaluate(subparsers) -> None:
 
 
 def _check_evaluate_args(args, modes: list[str]) -> None:
+    from oetr.data.shards import is_fsspec_url
+
     if args.pairs is not None and args.images is None:
         raise CommandError("--pairs needs --images DIR, the folder its image names are relative to")
     if args.shards is not None and args.images is not None:
@@ -145,6 +143,13 @@ def _check_evaluate_args(args, modes: list[str]) -> None:
 
 def run_evaluate(args) -> int:
     """Evaluate, write the outputs into ``--out`` and print the markdown summary."""
+    # The evaluation stack (shard reading, the runner, its report) loads only for this command, not for
+    # every command that builds the parser (``oetr match``, ``oetr predict``, ...).
+    from oetr.eval.cache import MatchCache
+    from oetr.eval.inputs import open_pairs_file, open_shards
+    from oetr.eval.report import markdown_report
+    from oetr.eval.runner import run_evaluation
+
     modes = check_modes(dict.fromkeys(m for group in args.overlap or [[NONE]] for m in group))
     _check_evaluate_args(args, modes)
     settings = EvaluationSettings(

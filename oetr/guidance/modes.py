@@ -1,20 +1,25 @@
-"""The overlap modes of ``oetr evaluate``, checked in one place, and the boxes each one guides with.
+"""The overlap modes of guided matching (``--overlap`` of ``oetr evaluate`` and ``oetr match``), checked in
+one place, and the boxes each one guides with.
 
 * ``none``: plain matching of the whole images;
 * ``gt``: matching guided by the ground-truth boxes (the upper bound of guidance);
 * ``model``: matching guided by the boxes an OETR checkpoint predicts;
 * ``matches``: matching guided by the boxes of a cheap first matching pass (the baseline users try
   first, :mod:`oetr.guidance.first_pass`).
+
+What the modes read of a pair and of a stream of pairs is stated here (:class:`GuidedPair`,
+:class:`PairSource`) rather than imported: the evaluation's :class:`oetr.eval.pairs.Pair` and
+:class:`~oetr.eval.pairs.PairInput` are such objects, and guidance does not import the evaluation.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
-from oetr.eval.inputs import Pair, PairInput
 from oetr.guidance.first_pass import MatchesOverlap
 
 NONE, GT, MODEL, MATCHES = "none", "gt", "model", "matches"
@@ -22,11 +27,28 @@ OVERLAP_MODES = (NONE, GT, MODEL, MATCHES)
 MODEL_INPUT = "model-input"  # skip reason: the network cannot take one of the images
 
 
+class GuidedPair(Protocol):
+    """A pair as the modes read it: ``(H, W, 3)`` uint8 RGB images and, for ``gt``, ``(4,)`` xyxy boxes."""
+
+    key: str
+    image0: np.ndarray
+    image1: np.ndarray
+    box0: np.ndarray | None
+    box1: np.ndarray | None
+
+
+class PairSource(Protocol):
+    """A stream of pairs as :func:`check_modes` reads it: whether its pairs carry boxes, and its name."""
+
+    has_boxes: bool
+    description: str
+
+
 class ModelInputError(ValueError):
     """The model cannot take a pair's images (e.g. one is smaller than the network stride)."""
 
 
-def check_modes(modes: Sequence[str], pair_input: PairInput | None = None, model=None) -> list[str]:
+def check_modes(modes: Sequence[str], pair_input: PairSource | None = None, model=None) -> list[str]:
     """``modes`` as a list, or a ``ValueError`` naming the problem: no mode, an unknown or repeated one;
     with ``pair_input``, also what the modes need: ground-truth boxes in its pairs for ``gt``, a
     ``model`` for ``model``."""
@@ -55,7 +77,7 @@ class OverlapSources:
     first_pass: MatchesOverlap | None = None
     model_digest: str | None = None
 
-    def identity(self, mode: str, pair: Pair):
+    def identity(self, mode: str, pair: GuidedPair):
         """The overlap source of ``mode`` in a cache identity (see :mod:`oetr.eval.cache`)."""
         if mode == GT:
             return [None if box is None else [float(v) for v in box] for box in (pair.box0, pair.box1)]
@@ -67,7 +89,7 @@ class OverlapSources:
 
 
 def overlap_boxes(
-    mode: str, pair: Pair, sources: OverlapSources, model_threads: int | None = None
+    mode: str, pair: GuidedPair, sources: OverlapSources, model_threads: int | None = None
 ) -> tuple[np.ndarray | None, np.ndarray | None]:
     """The ``(4,)`` xyxy boxes (image pixels) that guide matching in ``mode``: none, the ground truth,
     or those of :func:`image_boxes`.
