@@ -24,7 +24,7 @@ from datagen.colmap_model import (
 )
 from datagen.errors import BadInputError, SkipCounter
 from datagen.scene import Scene
-from datagen.sources import require_dir
+from datagen.sources.base import require_dir
 
 DEPTH_KINDS = ("geometric", "photometric")
 

@@ -25,7 +25,7 @@ from datagen.colmap_model import find_model_dir, read_model, views_from_model
 from datagen.errors import BadInputError, SkipCounter
 from datagen.io import image_size
 from datagen.scene import Scene, View
-from datagen.sources import require_dir
+from datagen.sources.base import require_dir
 from oetr.geometry.cameras import Camera, Pose
 
 SFM_DIR = "Undistorted_SfM"
