@@ -68,7 +68,7 @@ demo: setup
 	$(BIN)/datagen stats $(DEMO)/shards
 	$(BIN)/oetr-train fit -c training/configs/tiny-cpu.yaml --data.shards $(DEMO)/shards \
 		--trainer.default_root_dir $(DEMO)/train --trainer.logger.init_args.save_dir $(DEMO)/train
-	$(BIN)/python -m oetr.eval.box_report --checkpoint $(DEMO)/train/checkpoints/last.ckpt --shards $(DEMO)/shards \
+	$(BIN)/oetr box-report --checkpoint $(DEMO)/train/checkpoints/last.ckpt --shards $(DEMO)/shards \
 		--reference shipped --out $(DEMO)/report
 	$(BIN)/oetr evaluate --shards $(DEMO)/shards --split val --overlap none,gt,model,matches \
 		--checkpoint $(DEMO)/train/checkpoints/last.ckpt --long-side native --out $(DEMO)/evaluate

@@ -77,7 +77,7 @@ photos:
     val_scenes: [synth312, synth313, synth314, synth315, synth316, synth317, synth318, synth319]
 
 # The same kinds of worlds made from the held-out fifth of the photos, never seen in training: every
-# scene is in the val split, for evaluation only (`oetr evaluate`, `python -m oetr.eval.box_report`).
+# scene is in the val split, for evaluation only (`oetr evaluate`, `oetr box-report`).
 photos-heldout:
   source: synthetic
   root: data/photos-heldout

@@ -14,9 +14,11 @@
         [--matches-matcher sift] [--matches-long-side PX] [--box-margin F] [--model-threads N]
         [--estimator ransac,magsac,poselib] [--ransac-threshold PX] [--sweep PX,PX,..] [--min-matches N]
         [--max-pairs N] [--match-pictures N] [--cache DIR] [--overwrite] [--device D] [-q]
+    oetr box-report --checkpoint C --shards SPEC [--split val] --out DIR [--reference C|shipped] [--long-side N]
+        [--max-pairs N] [--pictures N]
 
-Each subcommand is a module (:mod:`oetr.cli.predict`, :mod:`oetr.cli.evaluate`, :mod:`oetr.cli.pairs`,
-:mod:`oetr.cli.match`) whose ``add_<name>(subparsers)``
+Each subcommand is a module of this folder (:mod:`oetr.cli.predict`, :mod:`oetr.cli.pairs`, :mod:`oetr.cli.match`,
+:mod:`oetr.cli.reconstruct`, :mod:`oetr.cli.evaluate`, :mod:`oetr.cli.box_report`) whose ``add_<name>(subparsers)``
 registers its arguments and its ``run(args) -> int``. A problem with the inputs ends in one line
 ``error: ...`` on stderr and exit status 2.
 """
@@ -29,6 +31,7 @@ import sys
 # cv2 before anything that may import pycolmap: the other order aborts in cv2.imwrite(".png").
 import cv2  # noqa: F401
 
+from oetr.cli.box_report import add_box_report
 from oetr.cli.common import CommandError
 from oetr.cli.evaluate import add_evaluate
 from oetr.cli.match import add_match
@@ -46,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_pairs(subparsers)
     add_match(subparsers)
     add_reconstruct(subparsers)
+    add_box_report(subparsers)
     return parser
 
 

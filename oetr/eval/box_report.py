@@ -1,6 +1,6 @@
 """Box-accuracy report of a trained checkpoint on held-out shards, against the trivial baseline.
 
-    python -m oetr.eval.box_report --checkpoint runs/tiny-cpu/.../last.ckpt --shards demo/shards --out demo/report
+    oetr box-report --checkpoint runs/tiny-cpu/.../last.ckpt --shards demo/shards --out demo/report
 
 For every pair of the split, the checkpoint's boxes come from the public inference path
 (:meth:`oetr.model.OETR.predict` on the images as stored in the shards) and are compared with the
@@ -9,14 +9,12 @@ overall and per scale-ratio stratum, beside two baselines: the whole image, and 
 the RANSAC inliers of a low-resolution SIFT pass (:mod:`oetr.guidance.first_pass`, what users try first).
 ``--reference`` adds a second network (e.g. the shipped model beside a freshly trained one). Writes
 ``report.json``, ``report.md`` and ``pairs.png`` (ground truth green, prediction red, the reference
-blue) into ``--out`` and prints the table.
+blue) into ``--out`` and prints the table. The command is :mod:`oetr.cli.box_report`.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
 import cv2
@@ -26,18 +24,14 @@ from tqdm import tqdm
 from oetr.data.shards import (
     BadSampleError,
     BrokenShard,
-    ShardReadError,
-    ShardSpecError,
     SkipLog,
     decode_sample,
     decoded_samples,
     raw_samples,
-    resolve_shards,
 )
 from oetr.geometry.boxes import SCALE_STRATUM_NAMES, box_metrics, scale_stratum
 from oetr.guidance.first_pass import MatchesOverlap
 from oetr.model import OETR
-from oetr.model.inference import CheckpointError
 from oetr.utils.drawing import draw_box, fit_height
 
 
@@ -155,53 +149,32 @@ def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path | None:
     return path
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m oetr.eval.box_report", description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", required=True, help="an OETR or Lightning checkpoint")
-    parser.add_argument(
-        "--reference",
-        help="a second network to show beside it (at its own long side): a checkpoint, or 'shipped' for the "
-        "shipped lite model",
-    )
-    parser.add_argument("--shards", required=True, help="a datagen build folder, or shard URLs/patterns")
-    parser.add_argument("--split", default="val", help="split of a build folder (default: val)")
-    parser.add_argument("--out", type=Path, required=True, help="report folder")
-    parser.add_argument("--long-side", type=int, help="inference long side (default: the model's)")
-    parser.add_argument("--max-pairs", type=int, help="at most this many pairs")
-    parser.add_argument("--pictures", type=int, default=8, help="pairs drawn in pairs.png (default 8)")
-    args = parser.parse_args(argv)
-    try:
-        model = OETR.from_checkpoint(args.checkpoint)
-        reference = None
-        if args.reference is not None:
-            reference = OETR.pretrained() if args.reference == "shipped" else OETR.from_checkpoint(args.reference)
-        urls = resolve_shards(args.shards, args.split).urls
-    except (CheckpointError, ShardSpecError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    try:
-        rows, skipped = predict_split(model, urls, args.long_side, args.max_pairs, reference)
-    except ShardReadError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+def write_box_report(
+    model: OETR,
+    urls: list[str],
+    out: Path,
+    description: dict,
+    long_side: int | None = None,
+    max_pairs: int | None = None,
+    reference: OETR | None = None,
+    reference_name: str | None = None,
+    pictures: int = 8,
+) -> tuple[dict, str]:
+    """Predict the pairs of the shards ``urls`` (:func:`predict_split`) and write into ``out``: ``report.json``
+    (``description``: the checkpoint, shards and split it names; then the summary), ``pairs.jsonl``,
+    ``report.md`` (``reference_name`` names the ``reference`` network) and ``pairs.png`` (``pictures`` pairs).
+    Returns the summary (with the ``skipped`` sample counts) and the markdown table.
+
+    Raises:
+        oetr.data.shards.ShardReadError: shards that yield nothing usable.
+    """
+    rows, skipped = predict_split(model, urls, long_side, max_pairs, reference)
     summary = summarize(rows)
-    args.out.mkdir(parents=True, exist_ok=True)
-    report = {"checkpoint": str(args.checkpoint), "shards": args.shards, "split": args.split, "skipped": skipped}
-    report.update(summary)
-    (args.out / "report.json").write_text(json.dumps(report, indent=2))
-    (args.out / "pairs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    table = markdown(summary, args.checkpoint, args.reference)
-    (args.out / "report.md").write_text(table)
-    draw(rows, urls, args.pictures, args.out / "pairs.png")
-    print(table)
-    overall = summary["overall"]
-    others = ", ".join(f"{overall[w]['iou']:.3f} ({w.replace('_', ' ')})" for w in ESTIMATORS[1:] if w in overall)
-    model_iou = overall["model"]["iou"]
-    print(f"mean IoU {model_iou:.3f} (model) vs {others} on {overall['pairs']} pairs; report in {args.out}")
-    if skipped:
-        print(f"skipped samples: {', '.join(f'{k} {v}' for k, v in skipped.items())}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    out.mkdir(parents=True, exist_ok=True)
+    report = {**description, "skipped": skipped, **summary}
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "pairs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    table = markdown(summary, description["checkpoint"], reference_name)
+    (out / "report.md").write_text(table)
+    draw(rows, urls, pictures, out / "pairs.png")
+    return {**summary, "skipped": skipped}, table

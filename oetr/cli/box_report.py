@@ -1,0 +1,51 @@
+"""``oetr box-report``: the box accuracy of a checkpoint on held-out shards (:mod:`oetr.eval.box_report`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def add_box_report(subparsers) -> None:
+    p = subparsers.add_parser(
+        "box-report",
+        help="box accuracy of a checkpoint on held-out shards, against the trivial baselines",
+        description="Box-accuracy report of a trained checkpoint on held-out shards, against the trivial baseline.",
+    )
+    p.add_argument("--checkpoint", required=True, help="an OETR or Lightning checkpoint")
+    p.add_argument(
+        "--reference",
+        help="a second network to show beside it (at its own long side): a checkpoint, or 'shipped' for the "
+        "shipped lite model",
+    )
+    p.add_argument("--shards", required=True, help="a datagen build folder, or shard URLs/patterns")
+    p.add_argument("--split", default="val", help="split of a build folder (default: val)")
+    p.add_argument("--out", type=Path, required=True, help="report folder")
+    p.add_argument("--long-side", type=int, help="inference long side (default: the model's)")
+    p.add_argument("--max-pairs", type=int, help="at most this many pairs")
+    p.add_argument("--pictures", type=int, default=8, help="pairs drawn in pairs.png (default 8)")
+    p.set_defaults(run=run_box_report)
+
+
+def run_box_report(args) -> int:
+    """Write the report into ``--out`` and print its table; bad checkpoints and shards raise (one line)."""
+    from oetr.data.shards import resolve_shards
+    from oetr.eval.box_report import ESTIMATORS, write_box_report
+    from oetr.model import OETR
+
+    model = OETR.from_checkpoint(args.checkpoint)
+    reference = None
+    if args.reference is not None:
+        reference = OETR.pretrained() if args.reference == "shipped" else OETR.from_checkpoint(args.reference)
+    urls = resolve_shards(args.shards, args.split).urls
+    description = {"checkpoint": str(args.checkpoint), "shards": args.shards, "split": args.split}
+    summary, table = write_box_report(
+        model, urls, args.out, description, args.long_side, args.max_pairs, reference, args.reference, args.pictures
+    )
+    print(table)
+    overall = summary["overall"]
+    others = ", ".join(f"{overall[w]['iou']:.3f} ({w.replace('_', ' ')})" for w in ESTIMATORS[1:] if w in overall)
+    model_iou = overall["model"]["iou"]
+    print(f"mean IoU {model_iou:.3f} (model) vs {others} on {overall['pairs']} pairs; report in {args.out}")
+    if summary["skipped"]:
+        print(f"skipped samples: {', '.join(f'{k} {v}' for k, v in summary['skipped'].items())}")
+    return 0
