@@ -1,1 +1,11 @@
-"""Overlap-guided matching: crops to boxes, the first-pass boxes, the modes, the check."""
+"""Overlap-guided matching: what the boxes of a pair buy a matcher.
+
+:mod:`.matching` (crop both images to their boxes, match, map back: the paper's inference), :mod:`.first_pass`
+(boxes from a cheap first matching pass, the baseline users try first), :mod:`.modes` (the overlap modes
+``none``, ``gt``, ``model``, ``matches`` and the boxes each guides with), :mod:`.check` (keep the guided result
+only where it is verifiably better), :mod:`.shared_keypoints` (keypoints detected once per image, so that
+matches chain into tracks).
+
+May import: :mod:`oetr.geometry`, :mod:`oetr.matchers`, :mod:`oetr.utils`. Not the evaluation (``oetr match``
+guides without it): what a mode reads of a pair is a protocol of :mod:`.modes`.
+"""

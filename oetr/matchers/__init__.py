@@ -11,6 +11,8 @@ every one of them through the same signature:
 
 Keypoints are pixels in COLMAP's convention (``(0, 0)`` is the top-left corner of the top-left pixel).
 Every matcher records its :attr:`FeatureMatcher.settings`, which the match cache keys on.
+
+May import: :mod:`oetr.utils`.
 """
 
 from __future__ import annotations

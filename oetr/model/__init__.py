@@ -1,4 +1,9 @@
-"""The OETR network: ``OETR("paper")`` or ``OETR("small")``, ``OETR.from_checkpoint(path)``."""
+"""The OETR network: ``OETR("paper")`` or ``OETR("small")``, ``OETR.from_checkpoint(path)``.
+
+Also the network's inputs and checkpoint files (:mod:`.inference`), and its training loss (:mod:`.losses`).
+
+May import: :mod:`oetr.utils`, :mod:`oetr.geometry`.
+"""
 
 from .backbone import load_imagenet_weights
 from .config import PRESETS, OETRConfig

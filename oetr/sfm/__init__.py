@@ -11,6 +11,8 @@ are compared side by side (:mod:`oetr.sfm.report`)::
 
 Pixels are COLMAP's (the toolkit's, :mod:`oetr.geometry.cameras`); poses are world-to-camera. pycolmap is imported
 inside the functions that use it, after cv2 (the other order breaks ``cv2.imwrite`` of PNG files).
+
+May import: :mod:`oetr.geometry`, :mod:`oetr.utils`.
 """
 
 from oetr.sfm.accuracy import PoseAccuracy, pose_accuracy
