@@ -14,6 +14,9 @@ zooms up to 8, strong perspective and in-plane rotation (views related by homogr
 
 and ``synthetic.json`` at the root last, as the mark of a complete dataset. The same config and
 seed give the same files.
+
+Over 300 lines because it is the one writer of that layout (scenes, views, depth maps, worlds and the
+marker) and its reader; the rendering itself lives in :mod:`datagen.synth`.
 """
 
 from __future__ import annotations

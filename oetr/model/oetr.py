@@ -18,6 +18,9 @@ Example:
     model = OETR.pretrained()  # the shipped lite model; or OETR.from_checkpoint("oetr.ckpt")
     boxes = model.predict(image0, image1, color="rgb")  # numpy uint8 images
     boxes["box0"], boxes["box1"]                          # xyxy in each image's own pixels
+
+Just over 300 lines: the network's stages in the order its forward pass runs them, with ``predict`` and
+the loaders, which read best together.
 """
 
 from __future__ import annotations
