@@ -11,7 +11,12 @@ key and a digest of both images' pixels), the mode, the matcher's settings
 (:attr:`oetr.matchers.FeatureMatcher.settings`), the matching settings, and the overlap source: the
 ground-truth boxes for ``gt``, a digest of the network's weights and configuration for ``model``, the
 first pass's settings for ``matches``. The identity is stored in the entry too and compared on
-loading, so an entry is used only for exactly the inputs it was made from. Not part of it: the torch
+loading, so an entry is used only for exactly the inputs it was made from.
+
+Entries are untrusted on reading (:func:`check_entry`): a file that is truncated, empty, not a zip,
+from another layout, or whose arrays have the wrong shapes, dtypes, non-finite values or match indices
+out of range is an *invalid* entry: logged with its file, counted (:attr:`MatchCache.invalid`, also a
+miss), matched again and rewritten atomically. Not part of it: the torch
 threads of the model's predictions (which may move its boxes in the last bits) and the pose estimator
 and thresholds (which do not touch the matches).
 """
@@ -20,7 +25,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +36,8 @@ import numpy as np
 from oetr.data.record_checks import file_stem
 from oetr.guidance.matching import PairMatches, Window
 from oetr.matchers import Matcher, Matches
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -93,7 +102,8 @@ def _boxes(box: np.ndarray | None) -> np.ndarray:
 class MatchCache:
     """Cache entries in ``folder``; with ``overwrite``, every entry asked for is recomputed and rewritten.
 
-    :attr:`hits` and :attr:`misses` count the lookups of this object.
+    :attr:`hits` and :attr:`misses` count the lookups of this object; :attr:`invalid` the misses
+    that found an unusable entry (module docstring).
     """
 
     def __init__(self, folder: str | Path, overwrite: bool = False):
@@ -101,6 +111,7 @@ class MatchCache:
         self.overwrite = overwrite
         self.hits = 0
         self.misses = 0
+        self.invalid = 0
 
     def path(self, identity: dict) -> Path:
         """Where the entry of ``identity`` lives."""
@@ -109,10 +120,15 @@ class MatchCache:
         return self.folder / file_stem(identity["mode"]) / f"{file_stem(identity['pair'])}-{digest}.npz"
 
     def load(self, identity: dict) -> CachedMatches | None:
-        """The entry of ``identity``; ``None`` when absent, unreadable, made from other inputs, or when
-        overwriting."""
+        """The entry of ``identity``; ``None`` when absent, invalid (logged and counted), or when overwriting."""
         path = self.path(identity)
-        entry = None if self.overwrite else _read(path, json.dumps(identity, sort_keys=True))
+        entry = None
+        if not self.overwrite and path.is_file():
+            try:
+                entry = _read(path, json.dumps(identity, sort_keys=True))
+            except InvalidEntryError as e:
+                self.invalid += 1
+                log.warning("%s: unusable cache entry (%s); matching again", path, e)
         if entry is None:
             self.misses += 1
         else:
@@ -145,18 +161,60 @@ class MatchCache:
         os.replace(partial, path)
 
 
-def _read(path: Path, identity: str) -> CachedMatches | None:
+class InvalidEntryError(ValueError):
+    """A cache entry that cannot be used (the message says why)."""
+
+
+def check_entry(data: dict[str, np.ndarray]) -> None:
+    """Raise :class:`InvalidEntryError` unless the arrays of an entry are what :meth:`MatchCache.store` writes:
+    ``kpts0`` ``(N, 2)`` and ``kpts1`` ``(M, 2)`` finite floats, ``matches`` ``(K, 2)`` integers indexing them,
+    ``scores`` ``(K,)`` finite, ``windows`` ``(2, 6)`` integers (origin >= 0, sizes >= 1), boxes empty or
+    ``(4,)`` finite, ``seconds`` a finite number >= 0."""
+    k0, k1, matches, scores = data["kpts0"], data["kpts1"], data["matches"], data["scores"]
+    for name, kpts in (("kpts0", k0), ("kpts1", k1)):
+        if kpts.ndim != 2 or kpts.shape[1] != 2 or kpts.dtype.kind != "f" or not np.isfinite(kpts).all():
+            raise InvalidEntryError(f"{name}: {kpts.dtype} {kpts.shape}, not finite (N, 2) floats")
+    if matches.ndim != 2 or matches.shape[1] != 2 or matches.dtype.kind not in "iu":
+        raise InvalidEntryError(f"matches: {matches.dtype} {matches.shape}, not (K, 2) integers")
+    if len(matches) and (matches.min() < 0 or matches[:, 0].max() >= len(k0) or matches[:, 1].max() >= len(k1)):
+        raise InvalidEntryError(f"matches: indices out of range of {len(k0)} and {len(k1)} keypoints")
+    if scores.shape != (len(matches),) or scores.dtype.kind != "f" or not np.isfinite(scores).all():
+        raise InvalidEntryError(f"scores: {scores.dtype} {scores.shape}, not {len(matches)} finite floats")
+    windows = data["windows"]
+    whole = windows.shape == (2, 6) and windows.dtype.kind in "iu"
+    if not whole or (windows[:, :2] < 0).any() or (windows[:, 2:] < 1).any():
+        raise InvalidEntryError(f"windows: {windows.dtype} {windows.shape}, not two windows of whole pixels")
+    for name in ("box0", "box1"):
+        box = data[name]
+        if box.shape not in ((0,), (4,)) or not np.isfinite(box).all():
+            raise InvalidEntryError(f"{name}: {box.shape}, not empty or 4 finite numbers")
+    seconds = data["seconds"]
+    if seconds.shape != () or not np.isfinite(seconds) or seconds < 0:
+        raise InvalidEntryError("seconds: not a finite number >= 0")
+
+
+def _read(path: Path, identity: str) -> CachedMatches:
+    """The entry at ``path``, checked, and made from ``identity`` (its file name holds the identity's
+    digest, so another identity there is a damaged or forged file)."""
     try:
         with np.load(path, allow_pickle=False) as data:
             if str(data["identity"]) != identity:
-                return None
-            matches = Matches(data["kpts0"], data["kpts1"], data["matches"], data["scores"])
-            windows = tuple(Window(*(int(v) for v in w)) for w in data["windows"])
-            boxes = [data[k] if data[k].size else None for k in ("box0", "box1")]
-            # Entries written before the guidance check have neither field (and no check in their identity).
-            reason = str(data["reason"]) if "reason" in data else ""
-            verified = json.loads(str(data["verified"])) if "verified" in data else None
-            matched = PairMatches(matches, str(data["path"]), windows, reason, verified)
-            return CachedMatches(boxes[0], boxes[1], matched, float(data["seconds"]))
-    except (OSError, KeyError, ValueError):  # absent, truncated or from another layout: recompute
-        return None
+                raise InvalidEntryError("made from other inputs than its name says")
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as e:  # truncated, empty, not a zip
+        raise InvalidEntryError(f"unreadable: {type(e).__name__}: {e}") from e
+    try:
+        check_entry(arrays)
+        text = {k: str(arrays[k]) for k in ("path", "reason", "verified") if k in arrays}
+        # Entries written before the guidance check have neither reason nor verified (nor a check in their identity).
+        verified = json.loads(text["verified"]) if "verified" in text else None
+        matching_path = text["path"]
+    except KeyError as e:
+        raise InvalidEntryError(f"no {e} array") from e
+    except json.JSONDecodeError as e:
+        raise InvalidEntryError(f"verified: not JSON ({e})") from e
+    matches = Matches(arrays["kpts0"], arrays["kpts1"], arrays["matches"].astype(np.int64), arrays["scores"])
+    windows = tuple(Window(*(int(v) for v in w)) for w in arrays["windows"])
+    boxes = [arrays[k] if arrays[k].size else None for k in ("box0", "box1")]
+    matched = PairMatches(matches, matching_path, windows, text.get("reason", ""), verified)
+    return CachedMatches(boxes[0], boxes[1], matched, float(arrays["seconds"]))

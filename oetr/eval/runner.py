@@ -261,7 +261,12 @@ def run_evaluation(
         "poses": {mode: sweep_summary(errors[mode]) for mode in modes},
     }
     if cache is not None:
-        report["cache"] = {"folder": str(cache.folder), "hits": cache.hits, "misses": cache.misses}
+        report["cache"] = {
+            "folder": str(cache.folder),
+            "hits": cache.hits,
+            "misses": cache.misses,
+            "invalid": cache.invalid,
+        }
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "report.md").write_text(markdown_report(report))
     plot_pose_errors({mode: [r.error_pose for r in results[mode]] for mode in modes}, out / "pose_error.png")

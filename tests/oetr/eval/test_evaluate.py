@@ -383,6 +383,46 @@ def test_overwrite_matches_again_and_a_broken_entry_is_recomputed(build, tmp_pat
     assert matcher.calls == 1 and report["cache"] == {**report["cache"], "hits": 3, "misses": 1}
 
 
+def _flip_a_byte(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def _forge(path, **arrays):
+    """Rewrite the entry with some arrays replaced: a valid zip (its CRCs right), other contents."""
+    with np.load(path) as data:
+        entry = {k: data[k] for k in data.files}
+    np.savez(path, **{**entry, **arrays})
+
+
+CORRUPTIONS = {
+    "flipped byte": _flip_a_byte,
+    "truncated": lambda path: path.write_bytes(path.read_bytes()[: path.stat().st_size // 2]),
+    "empty": lambda path: path.write_bytes(b""),
+    "indices out of range": lambda path: _forge(path, matches=np.array([[0, 10**6]], np.int64), scores=np.ones(1)),
+    "NaN keypoints": lambda path: _forge(path, kpts0=np.full((3, 2), np.nan)),
+    "wrong dtype": lambda path: _forge(path, kpts1=np.array([["a", "b"]])),
+}
+
+
+@pytest.mark.parametrize("corruption", list(CORRUPTIONS))
+def test_an_unusable_cache_entry_is_counted_matched_again_and_rewritten(build, tmp_path, corruption, caplog):
+    matcher = _CountingSIFT()
+    _, first_lines = _run(build, tmp_path / "a", matcher, ["none"], MatchCache(tmp_path / "cache"))
+    entry = sorted((tmp_path / "cache" / "none").glob("*.npz"))[0]
+    CORRUPTIONS[corruption](entry)
+    matcher.calls = 0
+    report, lines = _run(build, tmp_path / "b", matcher, ["none"], MatchCache(tmp_path / "cache"))
+    assert matcher.calls == 1, corruption
+    assert {k: report["cache"][k] for k in ("hits", "misses", "invalid")} == {"hits": 3, "misses": 1, "invalid": 1}
+    assert f"{entry}: unusable cache entry" in caplog.text
+    strip = [{k: v for k, v in line.items() if k != "seconds"} for line in _figures(lines)]
+    assert strip == [{k: v for k, v in line.items() if k != "seconds"} for line in _figures(first_lines)]
+    report, _ = _run(build, tmp_path / "c", matcher, ["none"], MatchCache(tmp_path / "cache"))  # rewritten
+    assert matcher.calls == 1 and report["cache"]["hits"] == 4 and report["cache"]["invalid"] == 0
+
+
 def test_a_cache_needs_a_matcher_that_records_its_settings(build, tmp_path):
     with pytest.raises(ValueError, match="match cache needs a matcher that records its settings"):
         _run(build, tmp_path / "a", _GridMatcher(), ["none"], MatchCache(tmp_path / "cache"))
