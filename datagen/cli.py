@@ -2,6 +2,9 @@
 
 Every command prints one clear line and exits with status 2 on bad input or a refused file operation
 (disk full, read-only folder, permissions), and 130 when interrupted; details are logged.
+
+Over 300 lines, most of it ``build_parser``: every subcommand's options in one place, so that ``--help``
+and the option checks read alike. Splitting the parser by subcommand is still to be done.
 """
 
 from __future__ import annotations
