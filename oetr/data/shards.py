@@ -5,9 +5,8 @@ of a sample and of its record is :mod:`oetr.data.records`; a build folder's ``ma
 split's shards under ``splits.<split>.shards`` (paths relative to the folder) and their pair count
 under ``splits.<split>.pairs``.
 
-Over 300 lines because it holds two jobs, finding the shards a spec names and decoding a sample; they
-are to be split in two modules (the layout work's item on two-job modules). Until then they stay here
-together, since every reader needs both.
+Over 300 lines because it holds two jobs, finding the shards a spec names and decoding a sample, which
+are still to be split into two modules; every reader needs both.
 """
 
 from __future__ import annotations
