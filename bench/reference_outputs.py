@@ -8,9 +8,10 @@ JSON with the wall-clock fields removed for reports). Run it on two commits and 
     python bench/reference_outputs.py --json /tmp/after.json --compare /tmp/before.json
 
 Covered: ``datagen synth``; ``datagen build`` of the synthetic and COLMAP sources (``pairs.jsonl``,
-every shard); ``oetr evaluate`` with every overlap mode on those shards and on a pairs file (``report.json``, ``pairs.jsonl``); ``oetr pairs`` and
-``oetr match`` in both keypoint modes (``pairs.txt``, ``features.h5``, ``matches.h5``); the first training
-batches of ``training.data.ShardDataModule`` and the losses of a few training steps of the small network.
+every shard); ``oetr evaluate`` with every overlap mode on those shards and on a pairs file (``report.json``,
+``pairs.jsonl``); ``oetr pairs`` and ``oetr match`` in both keypoint modes (``pairs.txt``, ``features.h5``,
+``matches.h5``); the first training batches of ``training.data.ShardDataModule`` and the losses of a few
+training steps of the small network.
 """
 
 from __future__ import annotations
@@ -109,8 +110,9 @@ def evaluations(work: Path) -> dict[str, str]:
     digests = tree_digests(work / "eval", "eval", ("report.json", "pairs.jsonl"))
     scannet = SHARED / "scannet_sample"
     if scannet.is_dir():
-        run("oetr", "evaluate", "-q", "--pairs", str(scannet / "pairs_with_gt.txt"), "--images", str(scannet / "images"),
-            "--overlap", "none,model", "--max-pairs", "4", "--out", "eval-scannet", cwd=work)  # fmt: skip
+        run("oetr", "evaluate", "-q", "--pairs", str(scannet / "pairs_with_gt.txt"),
+            "--images", str(scannet / "images"), "--overlap", "none,model", "--max-pairs", "4",
+            "--out", "eval-scannet", cwd=work)  # fmt: skip
         digests |= tree_digests(work / "eval-scannet", "eval-scannet", ("report.json", "pairs.jsonl"))
     return digests
 
