@@ -39,6 +39,7 @@ from oetr.cli.pairs import add_pairs
 from oetr.cli.predict import add_predict
 from oetr.cli.reconstruct import add_reconstruct
 from oetr.model.inference import CheckpointError
+from oetr.utils.files import os_error_line
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         return args.run(args)
     except (CommandError, CheckpointError, ValueError) as e:  # ValueError: inputs a command cannot use
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a full disk, a read-only folder: naming the file
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
         return 2
 
 

@@ -7,12 +7,13 @@ import json
 from pathlib import Path
 
 from oetr.cli.common import CommandError
-from oetr.data.images import header_size
+from oetr.data.images import MAX_PIXELS, check_pixels, header_size
 from oetr.hloc.io import list_images, list_pairs, read_colmap_keypoints, read_matches
 from oetr.hloc.match import FEATURES, MATCHES_FILE
-from oetr.hloc.pairs import read_pairs
+from oetr.hloc.pairs import check_name, read_pairs
 from oetr.sfm import ReconstructionOptions, reconstruct
 from oetr.sfm.camera_file import read_cameras
+from oetr.utils.files import write_text_atomically
 
 RESULT = "reconstruction.json"
 CAMERA_MODES = ("per_image", "per_folder", "single")
@@ -54,6 +55,13 @@ def add_reconstruct(subparsers) -> None:
     p.add_argument(
         "--min-model-size", type=int, metavar="N", help="keep models of at least N images (default: COLMAP's)"
     )
+    p.add_argument(
+        "--max-pixels",
+        type=int,
+        default=MAX_PIXELS,
+        metavar="N",
+        help=f"refuse images of more pixels, read from their header first (default {MAX_PIXELS:,})",
+    )
     p.add_argument("--threads", type=int, default=-1, help="CPU threads of verification and mapping (default: all)")
     p.add_argument("--seed", type=int, default=0, help="random seed of RANSAC and mapping (default 0)")
     p.add_argument("-v", "--verbose", action="store_true", help="pycolmap's own log")
@@ -62,19 +70,31 @@ def add_reconstruct(subparsers) -> None:
 
 def read_match_files(folder: Path, pairs_file: Path | None = None):
     """``({name: (N, 2) COLMAP keypoints}, {(name0, name1): (M, 2) indices})`` of ``folder``'s files, for
-    the pairs of ``pairs_file`` or every stored pair; raises ``CommandError`` or ``ValueError`` naming the file."""
+    the pairs of ``pairs_file`` or every stored pair. The files are untrusted (:mod:`oetr.hloc.h5_checks`):
+    image names must be relative paths inside the images folder, as in a pairs file.
+
+    Raises:
+        CommandError, ValueError: naming the file and the problem.
+    """
     features, matches_file = folder / FEATURES, folder / MATCHES_FILE
     for path in (features, matches_file):
         if not path.is_file():
             raise CommandError(f"{path}: not found (run oetr match --out {folder} first)")
     try:
         names = list_images(features)
+        for name in names:
+            if why := check_name(name):
+                raise CommandError(f"{features}: image {name}: {why}")
         if pairs_file is None:
             pairs = list_pairs(matches_file, names)
         else:
             pairs = [(p.name0, p.name1) for p in read_pairs(pairs_file).pairs]
+            if missing := next((n for pair in pairs for n in pair if n not in names), None):
+                raise CommandError(f"{features}: no features of image {missing}, named in {pairs_file}")
         keypoints = {name: read_colmap_keypoints(features, name) for name in names}
-        matches = {(a, b): read_matches(matches_file, a, b)[0] for a, b in pairs}
+        matches = {
+            (a, b): read_matches(matches_file, a, b, (len(keypoints[a]), len(keypoints[b])))[0] for a, b in pairs
+        }
     except OSError as e:  # h5py: not an HDF5 file, truncated
         raise CommandError(f"{features.parent}: cannot read the match files ({e})") from e
     if not matches:
@@ -91,8 +111,9 @@ def check_camera_model(name: str) -> None:
         raise CommandError(f"--camera-model {name}: not a COLMAP camera model; one of {', '.join(known)}")
 
 
-def image_sizes(folder: Path, names) -> dict[str, tuple[int, int]]:
-    """``{name: (W, H)}`` from the images' headers; raises ``CommandError`` naming a missing or undecodable one."""
+def image_sizes(folder: Path, names, max_pixels: int = MAX_PIXELS) -> dict[str, tuple[int, int]]:
+    """``{name: (W, H)}`` from the images' headers (nothing decoded); raises ``CommandError`` naming a
+    missing or undecodable image, or one of more than ``max_pixels`` pixels."""
     sizes = {}
     for name in names:
         path = folder / name
@@ -102,12 +123,18 @@ def image_sizes(folder: Path, names) -> dict[str, tuple[int, int]]:
             raise CommandError(f"{path}: cannot read the image ({e.strerror or e})") from e
         if size is None:
             raise CommandError(f"{path}: not a decodable image")
+        try:
+            check_pixels(size, max_pixels)
+        except ValueError as e:
+            raise CommandError(f"{path}: {e} (--max-pixels raises it)") from e
         sizes[name] = size
     return sizes
 
 
 def run_reconstruct(args) -> int:
     check_camera_model(args.camera_model)
+    if args.max_pixels < 1:
+        raise CommandError("--max-pixels must be at least 1")
     keypoints, matches = read_match_files(args.matches, args.pairs)
     mapping = {} if args.min_model_size is None else {"min_model_size": args.min_model_size}
     options = ReconstructionOptions(
@@ -120,14 +147,15 @@ def run_reconstruct(args) -> int:
     )
     used = {name for pair in matches for name in pair}
     keypoints = {name: kp for name, kp in keypoints.items() if name in used}
+    sizes = image_sizes(args.images, keypoints, args.max_pixels)
     cameras = None
     if args.cameras is not None:
         try:
-            cameras = read_cameras(args.cameras, image_sizes(args.images, keypoints))
+            cameras = read_cameras(args.cameras, sizes)
         except ValueError as e:
             raise CommandError(str(e)) from e
     result = reconstruct(args.images, keypoints, matches, args.out, options, cameras)
-    (args.out / RESULT).write_text(json.dumps(result.to_dict(), indent=1) + "\n")
+    write_text_atomically(args.out / RESULT, json.dumps(result.to_dict(), indent=1) + "\n")
     s, t = result.stats, result.timings
     line = f"registered {s.num_registered} of {s.num_images} images in {result.num_models} model(s)"
     if s.num_points3D:

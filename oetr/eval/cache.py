@@ -26,7 +26,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +35,7 @@ import numpy as np
 from oetr.data.record_checks import file_stem
 from oetr.guidance.matching import PairMatches, Window
 from oetr.matchers import Matcher, Matches
+from oetr.utils.files import os_error_line, replace_atomically
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,8 @@ class MatchCache:
     """Cache entries in ``folder``; with ``overwrite``, every entry asked for is recomputed and rewritten.
 
     :attr:`hits` and :attr:`misses` count the lookups of this object; :attr:`invalid` the misses
-    that found an unusable entry (module docstring).
+    that found an unusable entry (module docstring); :attr:`unwritten` the entries a full or read-only
+    folder did not take.
     """
 
     def __init__(self, folder: str | Path, overwrite: bool = False):
@@ -112,6 +113,7 @@ class MatchCache:
         self.hits = 0
         self.misses = 0
         self.invalid = 0
+        self.unwritten = 0
 
     def path(self, identity: dict) -> Path:
         """Where the entry of ``identity`` lives."""
@@ -136,9 +138,9 @@ class MatchCache:
         return entry
 
     def store(self, identity: dict, entry: CachedMatches) -> None:
-        """Write the entry of ``identity`` (atomically: a half-written file is never read)."""
+        """Write the entry of ``identity`` (atomically: a half-written file is never read). A folder that cannot
+        be written (read-only, full) is logged once and counted (:attr:`unwritten`), not an error."""
         path = self.path(identity)
-        path.parent.mkdir(parents=True, exist_ok=True)
         m = entry.matched.matches
         windows = [[w.x0, w.y0, w.width, w.height, w.out_width, w.out_height] for w in entry.matched.windows]
         arrays = {
@@ -155,10 +157,13 @@ class MatchCache:
             "box1": _boxes(entry.box1),
             "seconds": np.array(entry.seconds),
         }
-        partial = path.with_name(path.name + f".{os.getpid()}.tmp")
-        with open(partial, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(partial, path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            replace_atomically(path, lambda f: np.savez(f, **arrays))
+        except OSError as e:  # the matches are right; only the next run pays for the missing entry
+            self.unwritten += 1
+            if self.unwritten == 1:
+                log.warning("%s; cache entries are not written (counted in report.json)", os_error_line(e))
 
 
 class InvalidEntryError(ValueError):

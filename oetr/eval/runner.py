@@ -266,6 +266,7 @@ def run_evaluation(
             "hits": cache.hits,
             "misses": cache.misses,
             "invalid": cache.invalid,
+            "unwritten": cache.unwritten,
         }
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "report.md").write_text(markdown_report(report))

@@ -43,13 +43,15 @@ Over 300 lines because the writers and the readers of both files share what they
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
+
+from oetr.hloc.h5_checks import FLOAT, INTEGER, MAX_DESCRIPTOR_SIZE, NUMBER, read_dataset
+from oetr.utils.files import replace_atomically
 
 HLOC_TO_COLMAP = 0.5  # px added to hloc's keypoints to get COLMAP's (module docstring)
 INT16_INDICES = 2**15  # matches0 stays int16 while image 1 has at most this many keypoints
@@ -112,16 +114,19 @@ def to_colmap(xy: np.ndarray) -> np.ndarray:
 
 
 def _replace_atomically(path: Path, write) -> None:
-    """Run ``write(h5py.File)`` on a temporary file next to ``path``, then move it into place: an
-    interrupted write leaves the previous file (or none), never half of one."""
-    path = Path(path)
-    partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
-    try:
-        with h5py.File(partial, "w", libver="latest") as f:
+    """Run ``write(h5py.File)`` on a file beside ``path`` that replaces it once complete (an interrupted or failed
+    write leaves the previous file, or none). HDF5 writes through a Python file object: its own driver, on a
+    full disk, raises from the library's destructors and ends the process with a segmentation fault.
+
+    Raises:
+        OSError: naming ``path`` (full disk, read-only folder).
+    """
+
+    def write_hdf5(file) -> None:
+        with h5py.File(file, "w", libver="latest") as f:
             write(f)
-        os.replace(partial, path)
-    finally:
-        partial.unlink(missing_ok=True)
+
+    replace_atomically(path, write_hdf5)
 
 
 def write_features(path: str | Path, features: Mapping[str, ImageFeatures]) -> None:
@@ -189,10 +194,7 @@ def _group(f: h5py.File, name: str, path: Path) -> h5py.Group:
 
 
 def _keypoints(group: h5py.Group, name: str, path: Path) -> np.ndarray:
-    keypoints = group["keypoints"][()]
-    if keypoints.ndim != 2 or keypoints.shape[1] != 2:
-        raise ValueError(f"{path}: keypoints of image {name} have shape {keypoints.shape}, not (N, 2)")
-    return keypoints.astype(np.float64)
+    return read_dataset(group, "keypoints", path, f"image {name}", FLOAT, (None, 2)).astype(np.float64)
 
 
 def read_keypoints(path: str | Path, name: str) -> np.ndarray:
@@ -221,22 +223,29 @@ def read_features(path: str | Path, name: str) -> ImageFeatures:
         ValueError: no such image, or datasets of inconsistent shapes.
     """
     path = Path(path)
+    owner = f"image {name}"
     with h5py.File(path, "r") as f:
         group = _group(f, name, path)
         keypoints = _keypoints(group, name, path)
         n = len(keypoints)
-        descriptors = group["descriptors"][()].T if "descriptors" in group else np.zeros((n, 0), np.float32)
-        scores = group["scores"][()].astype(np.float32) if "scores" in group else np.ones(n, np.float32)
-        size = group["image_size"][()] if "image_size" in group else None
+        if "descriptors" in group:
+            descriptors = read_dataset(group, "descriptors", path, owner, NUMBER, (None, n), MAX_DESCRIPTOR_SIZE).T
+        else:
+            descriptors = np.zeros((n, 0), np.float32)
+        scores = read_dataset(group, "scores", path, owner, FLOAT, (n,)) if "scores" in group else np.ones(n)
+        if "image_size" not in group:
+            raise ValueError(f"{path}: image {name} has no image_size (W, H)")
+        size = read_dataset(group, "image_size", path, owner, INTEGER, (2,))
         uncertainty = group["keypoints"].attrs.get("uncertainty")
-    if descriptors.ndim != 2 or len(descriptors) != n or scores.shape != (n,):
-        raise ValueError(f"{path}: image {name} has {n} keypoints but descriptors/scores of other sizes")
-    if size is None or np.shape(size) != (2,):
-        raise ValueError(f"{path}: image {name} has no image_size (W, H)")
+    if size.min() < 1:
+        raise ValueError(f"{path}: image {name}: image_size {size.tolist()}, not a size in pixels")
+    value = np.asarray(uncertainty)
+    if uncertainty is not None and not (value.shape == () and value.dtype.kind in "fiu" and np.isfinite(value)):
+        raise ValueError(f"{path}: image {name}: keypoints uncertainty {uncertainty!r}, not a finite number")
     return ImageFeatures(
         to_colmap(keypoints),
         descriptors,
-        scores,
+        scores.astype(np.float32),
         (int(size[0]), int(size[1])),
         None if uncertainty is None else float(uncertainty),
     )
@@ -269,15 +278,20 @@ def find_pair(f: h5py.File, name0: str, name1: str) -> tuple[str, bool] | None:
     return None
 
 
-def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
+def read_matches(
+    path: str | Path, name0: str, name1: str, num_keypoints: tuple[int, int] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The matches of pair ``(name0, name1)``, in either order or the legacy format, as hloc's
     ``get_matches`` reads them.
 
+    Args:
+        num_keypoints: ``(N0, N1)``, the keypoints of both images: ``matches0`` must have one entry per
+            keypoint of its first image and indices below the other's count (checked before reading).
     Returns:
         ``(M, 2)`` int64 indices ``(into name0's keypoints, into name1's)`` and ``(M,)`` float32 scores
         (ones where the file has no ``matching_scores0``).
     Raises:
-        ValueError: the pair is not in the file, or its datasets have other shapes.
+        ValueError: the pair is not in the file, or its datasets have other shapes, dtypes or indices.
     """
     path = Path(path)
     with h5py.File(path, "r") as f:
@@ -285,12 +299,17 @@ def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, 
         if found is None:
             raise ValueError(f"{path}: no matches of the pair {name0} {name1} (in either order)")
         key, reverse = found
-        matches0 = f[key]["matches0"][()]
-        scores0 = f[key]["matching_scores0"][()] if "matching_scores0" in f[key] else np.ones(len(matches0))
-    if matches0.ndim != 1 or scores0.shape != matches0.shape or not np.issubdtype(matches0.dtype, np.integer):
-        raise ValueError(f"{path}: pair {key} has matches0 {matches0.shape} {matches0.dtype}, scores {scores0.shape}")
+        n0, n1 = (None, None) if num_keypoints is None else num_keypoints[::-1] if reverse else num_keypoints
+        owner = f"pair {key}"
+        matches0 = read_dataset(f[key], "matches0", path, owner, INTEGER, (n0,))
+        if "matching_scores0" in f[key]:
+            scores0 = read_dataset(f[key], "matching_scores0", path, owner, FLOAT, (len(matches0),))
+        else:
+            scores0 = np.ones(len(matches0))
     if len(matches0) and matches0.min() < -1:  # e.g. indices that wrapped around in int16
         raise ValueError(f"{path}: pair {key} has negative indices other than -1 in matches0")
+    if n1 is not None and len(matches0) and matches0.max() >= n1:
+        raise ValueError(f"{path}: pair {key}: matches0 indices beyond the {n1} keypoints of its second image")
     idx = np.flatnonzero(matches0 != -1)
     matches = np.stack([idx, matches0[idx].astype(np.int64)], axis=1)
     if reverse:

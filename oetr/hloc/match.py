@@ -41,6 +41,7 @@ from oetr.hloc.io import PairIndices, write_features, write_matches
 from oetr.hloc.keypoint_pool import MERGE_RADIUS, FeaturePool
 from oetr.hloc.pairs import PairsFile
 from oetr.matchers import Matcher
+from oetr.utils.files import write_text_atomically
 
 MATCH_MODES = (NONE, MODEL, MATCHES)  # overlap modes that need no ground truth
 FEATURES, MATCHES_FILE, SUMMARY = "features.h5", "matches.h5", "summary.json"
@@ -306,7 +307,7 @@ def match_pairs(
         "seconds": {"total": round(seconds, 3), "per_pair": round(seconds / max(len(per_pair), 1), 4)},
         "per_pair": per_pair,
     }
-    (out / SUMMARY).write_text(json.dumps(summary, indent=1) + "\n")
+    write_text_atomically(out / SUMMARY, json.dumps(summary, indent=1) + "\n")
     return summary
 
 

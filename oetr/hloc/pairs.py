@@ -20,6 +20,8 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
+from oetr.utils.files import write_text_atomically
+
 # What hloc's extract_features globs for, and a few more formats OpenCV decodes (compared lower-case).
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -154,5 +156,9 @@ def top_pairs(names: Sequence[str], scores: np.ndarray, n: int) -> list[tuple[st
 
 
 def write_pairs(path: str | Path, pairs: Sequence[tuple[str, str]]) -> None:
-    """Write ``name0 name1`` lines, nothing else (hloc's readers know no comments)."""
-    Path(path).write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    """Write ``name0 name1`` lines, nothing else (hloc's readers know no comments), atomically.
+
+    Raises:
+        OSError: naming ``path`` (full disk, read-only folder); no file is left under ``path`` then.
+    """
+    write_text_atomically(path, "".join(f"{a} {b}\n" for a, b in pairs))

@@ -6,11 +6,16 @@ its incremental mapping, no COLMAP binary.
 * ``database.db``: images, cameras, keypoints, matches and the verified two-view geometries;
 * ``sparse/0``: the largest model (most registered images) in COLMAP's binary format, ``sparse/1`` ... the
   other models, largest first (COLMAP starts a new model where the incremental mapping cannot go on).
+
+A run that fails (bad input, a full disk, a read-only folder, an interrupt) removes the database it began:
+no half-written ``database.db`` is left to be taken for a finished one.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import os
 import shutil
 import tempfile
 import time
@@ -23,6 +28,8 @@ import numpy as np
 from oetr.geometry.cameras import Camera, Pose
 from oetr.sfm.database import check_inputs, write_database
 from oetr.sfm.stats import ModelStats, model_stats, registered_poses
+
+FULL_DISK = 1 << 20  # bytes free below which a failed SQLite write is taken for a full disk
 
 
 @dataclass
@@ -160,6 +167,18 @@ def _map(database: Path, images_dir: Path, out_dir: Path, refine: bool, options:
     return [rec for _, rec in ranked]
 
 
+def _write_error(database: Path, error: RuntimeError) -> Exception:
+    """What a pycolmap ``RuntimeError`` most likely was (SQLite's "No registered database factory succeeded"
+    hides it): a read-only folder or a full disk as an ``OSError`` naming the database, otherwise the error."""
+    folder = database.parent
+    if not os.access(folder, os.W_OK):
+        code = errno.EROFS if os.statvfs(folder).f_flag & os.ST_RDONLY else errno.EACCES
+        return OSError(code, os.strerror(code), str(database))
+    if shutil.disk_usage(folder).free < FULL_DISK:
+        return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(database))
+    return error
+
+
 def reconstruct(
     images_dir: str | Path,
     keypoints: Mapping[str, np.ndarray],
@@ -182,6 +201,7 @@ def reconstruct(
         The :class:`ReconstructionResult`; a mapping that makes no model gives 0 registered images, no error.
     Raises:
         ValueError: a bad input, naming it (a missing image, a keypoint index out of range, ...).
+        OSError: the database or a model could not be written (full disk, read-only folder), naming the file.
     """
     options = options or ReconstructionOptions()
     images_dir, out_dir = Path(images_dir), Path(out_dir)
@@ -189,16 +209,23 @@ def reconstruct(
     refine = cameras is None if options.refine_intrinsics is None else options.refine_intrinsics
     out_dir.mkdir(parents=True, exist_ok=True)
     database = out_dir / "database.db"
-    with _colmap_log(options.verbose):
-        start = time.perf_counter()
-        write_database(database, images_dir, keypoints, matches, cameras, options.camera_mode, options.camera_model)
-        imported = time.perf_counter()
-        _verify(database, options)
-        verified = time.perf_counter()
-        num_verified_pairs, num_inlier_matches = _verified_counts(database)
-        mapping_start = time.perf_counter()
-        models = _map(database, images_dir, out_dir, refine, options)
-        mapped = time.perf_counter()
+    try:
+        with _colmap_log(options.verbose):
+            start = time.perf_counter()
+            write_database(database, images_dir, keypoints, matches, cameras, options.camera_mode, options.camera_model)
+            imported = time.perf_counter()
+            _verify(database, options)
+            verified = time.perf_counter()
+            num_verified_pairs, num_inlier_matches = _verified_counts(database)
+            mapping_start = time.perf_counter()
+            models = _map(database, images_dir, out_dir, refine, options)
+            mapped = time.perf_counter()
+    except BaseException as e:
+        for path in (database, *(database.with_name(database.name + end) for end in ("-shm", "-wal", "-journal"))):
+            path.unlink(missing_ok=True)
+        if isinstance(e, RuntimeError):  # pycolmap's C++ errors name neither the file nor the cause
+            raise _write_error(database, e) from e
+        raise
     largest = models[0] if models else None
     return ReconstructionResult(
         out_dir=out_dir,

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from failing_disks import full_disk, read_only
 
 from datagen.build.run import BuildConfig, run_build
 from oetr.cli.main import main
@@ -421,6 +422,25 @@ def test_an_unusable_cache_entry_is_counted_matched_again_and_rewritten(build, t
     assert strip == [{k: v for k, v in line.items() if k != "seconds"} for line in _figures(first_lines)]
     report, _ = _run(build, tmp_path / "c", matcher, ["none"], MatchCache(tmp_path / "cache"))  # rewritten
     assert matcher.calls == 1 and report["cache"]["hits"] == 4 and report["cache"]["invalid"] == 0
+
+
+@pytest.mark.parametrize("disk", ["read-only", "full"])
+def test_a_cache_that_cannot_be_written_is_logged_once_and_counted(build, tmp_path, disk, caplog, monkeypatch):
+    plain, plain_lines = _run(build, tmp_path / "plain", _CountingSIFT(), ["none"], None)
+    cache = tmp_path / "cache"
+    if disk == "read-only":
+        read_only(monkeypatch, cache)
+    else:
+        full_disk(monkeypatch, limit=100)
+    report, lines = _run(build, tmp_path / "a", _CountingSIFT(), ["none"], MatchCache(cache))
+    assert report["cache"]["unwritten"] == report["cache"]["misses"] == 4
+    assert report["poses"] == plain["poses"]
+    untimed = [{k: v for k, v in line.items() if k != "seconds"} for line in _figures(lines)]
+    assert untimed == [{k: v for k, v in line.items() if k != "seconds"} for line in _figures(plain_lines)]
+    warnings = [r.getMessage() for r in caplog.records if "cache entries are not written" in r.getMessage()]
+    reason = "Read-only file system (EROFS)" if disk == "read-only" else "No space left on device (ENOSPC)"
+    assert len(warnings) == 1 and warnings[0].startswith(f"{cache}/none") and reason in warnings[0]
+    assert not cache.exists() or not [p for p in cache.rglob("*") if p.is_file()], "a partial entry was left"
 
 
 def test_a_cache_needs_a_matcher_that_records_its_settings(build, tmp_path):
