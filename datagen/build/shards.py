@@ -19,6 +19,7 @@ and read through as a complete tar archive).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -134,8 +135,11 @@ class SceneShardWriter:
         return moved
 
     def abort(self) -> None:
+        """Drop the unfinished shard. Closing it can fail again (the full disk that stopped the scene makes its
+        flush fail too): the file goes anyway, and the first error, which names it, is the one to report."""
         if self._writer is not None:
-            self._writer.close()
+            with contextlib.suppress(OSError):
+                self._writer.close()
         shutil.rmtree(self.work, ignore_errors=True)
 
     def __enter__(self) -> SceneShardWriter:

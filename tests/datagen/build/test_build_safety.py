@@ -174,6 +174,20 @@ def test_full_disk_is_one_line_naming_the_file_and_a_resume_recovers(dataset, re
     assert output_differences(out, reference) == []
 
 
+def test_a_full_disk_that_also_fails_the_shards_close_still_names_the_shard(dataset, tmp_path, capsys, monkeypatch):
+    # A real full disk fails the write and then the flush of closing the aborted shard, both without a file name.
+    out = tmp_path / "out"
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(wds.TarWriter, "write", full)
+    monkeypatch.setattr(wds.TarWriter, "close", full)
+    assert main(_cli_args(dataset, out, "--pairs-per-scene", str(PAIRS))) == 2
+    line = _one_line(capsys)
+    assert line.startswith(f"error: {out}/.work/") and line.endswith(".tar.tmp: No space left on device (ENOSPC)")
+
+
 def test_read_only_output_folder_is_one_line(dataset, tmp_path, capsys, monkeypatch):
     # Root ignores chmod 0o555, so the kernel's answer for a read-only folder is injected: EROFS from
     # opening the lock file, the first file a build creates.
