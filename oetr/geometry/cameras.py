@@ -40,6 +40,27 @@ class Pose:
     def identity(cls) -> Pose:
         return cls(np.eye(4))
 
+    @classmethod
+    def from_rt(cls, R: np.ndarray, t: np.ndarray) -> Pose:
+        """``[[R, t], [0, 0, 0, 1]]`` of a ``(3, 3)`` rotation ``R`` and a ``(3,)`` translation ``t``."""
+        matrix = np.eye(4)
+        matrix[:3, :3], matrix[:3, 3] = R, t
+        return cls(matrix)
+
+    @classmethod
+    def from_center(cls, R: np.ndarray, center: np.ndarray) -> Pose:
+        """The ``cam_from_world`` of a camera at ``center`` (``(3,)``, world frame) turned by ``R`` (``(3, 3)``,
+        world axes to camera axes): ``t = -R C``, so that :attr:`center` gives ``C`` back."""
+        return cls.from_rt(R, -R @ np.asarray(center, np.float64))
+
+    @classmethod
+    def from_rigid3d(cls, rigid) -> Pose:
+        """A pycolmap ``Rigid3d`` (e.g. ``image.cam_from_world()``): its ``(3, 4)`` ``matrix()`` ``[R, t]``,
+        the same convention (``x_b = R x_a + t``), made ``(4, 4)``."""
+        matrix = np.eye(4)
+        matrix[:3] = rigid.matrix()
+        return cls(matrix)
+
     @property
     def R(self) -> np.ndarray:
         """``(3, 3)`` rotation."""
@@ -94,6 +115,12 @@ class Camera:
     def size(self) -> tuple[int, int]:
         """``(W, H)`` in pixels."""
         return self.width, self.height
+
+    @property
+    def pinhole_params(self) -> list[float]:
+        """COLMAP's ``PINHOLE`` parameters ``[fx, fy, cx, cy]`` (pixels); a skew ``K[0, 1]`` has no place in them."""
+        K = self.K
+        return [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
 
     def resized(self, width: int, height: int) -> Camera:
         """The camera of the image resized to ``width x height``: ``K' = diag(sx, sy, 1) K``,
@@ -169,6 +196,13 @@ class PairGeometry:
     def from_views(cls, camera0: Camera, cam0_from_world: Pose, camera1: Camera, cam1_from_world: Pose) -> PairGeometry:
         """The pair of two posed views: ``T_0to1 = cam1_from_world @ cam0_from_world^-1``."""
         return cls(camera0, camera1, cam1_from_world @ cam0_from_world.inv())
+
+    @property
+    def mean_focal_length(self) -> float:
+        """``mean(fx0, fy0, fx1, fy1)`` in pixels: what the field divides a pixel threshold by to make it a
+        threshold in normalised image coordinates (SuperGlue, LoFTR, OETR)."""
+        K0, K1 = self.camera0.K, self.camera1.K
+        return float(np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]]))
 
     def swapped(self) -> PairGeometry:
         """The same pair with its images swapped: cameras exchanged, ``T_1to0 = T_0to1^-1``."""

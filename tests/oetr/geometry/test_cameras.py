@@ -85,6 +85,39 @@ def test_pose_composition_inverse_and_centre():
     np.testing.assert_allclose(Pose.identity().matrix, np.eye(4))
 
 
+QUARTER_TURN = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 degrees about z
+
+
+def test_pose_from_rotation_and_translation_or_centre():
+    pose = Pose.from_rt(QUARTER_TURN, [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(pose.matrix, [[0, -1, 0, 1], [1, 0, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]])
+    np.testing.assert_array_equal(pose.transform(np.array([1.0, 0.0, 0.0])), [1.0, 3.0, 3.0])  # R x = (0, 1, 0)
+    # A camera at C = (1, 2, 3): t = -R C = -(-2, 1, 3); C maps to the camera's origin and is its centre.
+    camera = Pose.from_center(QUARTER_TURN, [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(camera.R, QUARTER_TURN)
+    np.testing.assert_array_equal(camera.t, [2.0, -1.0, -3.0])
+    np.testing.assert_array_equal(camera.transform(np.array([1.0, 2.0, 3.0])), [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(camera.center, [1.0, 2.0, 3.0])
+
+
+def test_pose_from_a_pycolmap_rigid3d_keeps_its_convention():
+    import cv2  # noqa: F401  (before pycolmap: the other order breaks cv2's PNG writing)
+    import pycolmap
+
+    rigid = pycolmap.Rigid3d(pycolmap.Rotation3d(QUARTER_TURN), np.array([1.0, 2.0, 3.0]))
+    pose = Pose.from_rigid3d(rigid)
+    np.testing.assert_array_equal(pose.matrix[3], [0, 0, 0, 1])
+    np.testing.assert_allclose(pose.matrix, Pose.from_rt(QUARTER_TURN, [1.0, 2.0, 3.0]).matrix, atol=1e-15)
+    x = np.array([0.3, -0.2, 3.0])
+    np.testing.assert_allclose(pose.transform(x), rigid * x, atol=1e-15)  # x_b = R x_a + t, as pycolmap's
+
+
+def test_pinhole_parameters_and_mean_focal_length():
+    assert CAMERA.pinhole_params == [400.0, 410.0, 170.0, 95.0]  # [fx, fy, cx, cy]
+    other = Camera(np.array([[800.0, 0.0, 320.0], [0.0, 810.0, 240.0], [0.0, 0.0, 1.0]]), 640, 480)
+    assert PairGeometry(CAMERA, other, Pose.identity()).mean_focal_length == (400 + 410 + 800 + 810) / 4  # 605 px
+
+
 def test_pair_geometry_from_views_and_swapped():
     world = np.array([0.5, 0.2, 6.0])
     cam0, cam1 = _pose(0.1, 1, [0.0, 0.0, 0.0]), _pose(-0.3, 1, [1.0, 0.0, 0.2])
