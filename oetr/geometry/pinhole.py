@@ -7,10 +7,7 @@ poses are ``(4, 4)`` ``cam_from_world`` matrices (``x_cam = R x_world + t``); de
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
-
-from oetr.geometry.estimators import OpenCVEstimator
 
 
 def pixel_centers(width: int, height: int, stride: int = 1) -> np.ndarray:
@@ -53,7 +50,7 @@ def project(points_cam: np.ndarray, K: np.ndarray, eps: float = 1e-12) -> tuple[
     return xy, z
 
 
-# --- Epipolar geometry and relative pose ---------------------------------------------------------
+# --- Epipolar geometry and pose errors ---------------------------------------------------------
 
 
 def to_normalized(xy: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -134,29 +131,3 @@ def pose_error(T_0to1: np.ndarray, R: np.ndarray | None, t: np.ndarray | None) -
     err_R = rotation_error(R, T_0to1[:3, :3])
     err_t = translation_error(t, T_0to1[:3, 3])
     return err_R, err_t, max(err_R, err_t)
-
-
-def estimate_relative_pose(
-    kpts0: np.ndarray,
-    kpts1: np.ndarray,
-    K0: np.ndarray,
-    K1: np.ndarray,
-    threshold: float = 1.0,
-    confidence: float = 0.99999,
-    method: int = cv2.RANSAC,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Relative pose from matched *pixels*: OpenCV's estimator of :mod:`oetr.geometry.estimators` on K-normalised
-    points, with the pixel ``threshold`` divided by the mean focal length ``mean(fx0, fy0, fx1, fy1)``.
-
-    Args:
-        kpts0, kpts1: ``(N, 2)`` matched pixel coordinates; K0, K1: ``(3, 3)``.
-        threshold: RANSAC threshold in pixels; confidence: RANSAC confidence.
-        method: ``cv2.RANSAC`` (the field's protocol) or ``cv2.USAC_MAGSAC``.
-    Returns:
-        ``(R (3, 3), t (3,) unit vector, inliers (N,) bool)`` mapping camera 0 to camera 1, or ``None``
-        (see :class:`oetr.geometry.estimators.OpenCVEstimator`).
-    """
-    focal = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
-    x0 = to_normalized(np.asarray(kpts0, np.float64), K0)
-    x1 = to_normalized(np.asarray(kpts1, np.float64), K1)
-    return OpenCVEstimator(method, confidence)(x0, x1, threshold / focal)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from oetr.geometry.estimators import ESTIMATORS, OpenCVEstimator, make_estimator
-from oetr.geometry.pinhole import estimate_relative_pose, pose_error, project, to_normalized, transform
+from oetr.geometry.pinhole import pose_error, project, rotation_error, to_normalized, transform
 
 
 def _rotation(axis, degrees: float) -> np.ndarray:
@@ -88,16 +88,32 @@ def test_the_threshold_is_in_normalised_units():
     assert tight is None or tight[2].sum() < 0.2 * loose[2].sum()
 
 
-def test_the_pixel_wrapper_divides_by_the_mean_focal_length():
+def test_opencv_keeps_distant_points():
+    """Points 180 to 360 baselines away: OpenCV's default cheirality distance (50 baselines) would reject them
+    all (no estimate); ours keeps them. They fill the view: points in a few pixels' patch leave the rotation
+    undetermined at this parallax, and what RANSAC then returns depends on the OpenCV version's polynomial
+    solver (cv2.solvePoly, fixed in 4.14), not on us."""
     rng = np.random.default_rng(3)
-    x0, x1, *_ = _known_pose_scene(rng)
-    K0 = np.array([[700.0, 0, 320], [0, 700.0, 240], [0, 0, 1]])
-    K1 = np.array([[900.0, 0, 330], [0, 905.0, 250], [0, 0, 1]])
-    px0, px1 = (np.concatenate([x, np.ones((len(x), 1))], 1) @ K.T for x, K in ((x0, K0), (x1, K1)))
-    by_pixels = estimate_relative_pose(px0[:, :2], px1[:, :2], K0, K1, threshold=1.0)
-    direct = OpenCVEstimator()(to_normalized(px0[:, :2], K0), to_normalized(px1[:, :2], K1), 1.0 / 801.25)
-    for a, b in zip(by_pixels, direct, strict=True):
-        np.testing.assert_array_equal(a, b)
+    R, t = _rotation([0.2, 1.0, 0.1], 12.0), np.array([0.8, -0.1, 0.2])
+    z = rng.uniform(150.0, 300.0, (100, 1))
+    X0 = np.concatenate([rng.uniform(-0.4, 0.4, (100, 2)) * z, z], axis=1)  # 0.4 z either way: the whole view
+    X1 = X0 @ R.T + t
+    estimate = OpenCVEstimator()(X0[:, :2] / X0[:, 2:], X1[:, :2] / X1[:, 2:], 0.5 / 652.5)  # 0.5 px at f = 652.5
+    assert estimate is not None
+    assert estimate[2].mean() > 0.9  # in front of both cameras, however far
+    assert rotation_error(estimate[0], R) < 0.5
+
+
+@pytest.mark.parametrize("name", ["ransac", "magsac"])
+def test_degenerate_matches_give_no_pose_instead_of_an_opencv_error(monkeypatch, name):
+    """OpenCV's 5-point solver asserts on some degenerate inputs: that pair fails, the run goes on."""
+
+    def solver_assert(*args, **kwargs):
+        raise cv2.error("solvePoly: assertion failed")
+
+    monkeypatch.setattr(cv2, "findEssentialMat", solver_assert)
+    x0 = np.random.default_rng(0).uniform(-0.5, 0.5, (30, 2))
+    assert make_estimator(name)(x0, x0 + 0.01, 1e-3) is None
 
 
 def test_unknown_estimator_is_named():

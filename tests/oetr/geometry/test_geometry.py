@@ -1,14 +1,12 @@
-"""Epipolar geometry, pose errors and relative pose estimation against hand-computed cases."""
+"""Epipolar geometry and pose errors against hand-computed cases."""
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
 
 from oetr.geometry.pinhole import (
     essential_from_pose,
-    estimate_relative_pose,
     pose_error,
     project,
     rotation_error,
@@ -32,15 +30,14 @@ def _pose(R, t) -> np.ndarray:
     return T
 
 
-def _scene(rng, n: int, depth=(4.0, 8.0), spread: float | None = None):
-    """Random points in front of camera 0 that camera 1 (rotated, shifted) also sees in front: x and y
-    uniform in [-2, 2], or with ``spread`` in [-spread z, spread z] (the same share of the view at any depth)."""
+def _scene(rng, n: int):
+    """Random points in front of camera 0 (x and y uniform in [-2, 2], z in [4, 8]) that camera 1 (rotated,
+    shifted) also sees in front."""
     T = _pose(_rotation([0.2, 1.0, 0.1], 12.0), [0.8, -0.1, 0.2])
     K0 = np.array([[500.0, 0, 320], [0, 510.0, 240], [0, 0, 1]])
     K1 = np.array([[800.0, 0, 300], [0, 800.0, 260], [0, 0, 1]])
-    z = rng.uniform(*depth, (n, 1))
-    lateral = rng.uniform(-2, 2, (n, 2)) if spread is None else rng.uniform(-spread, spread, (n, 2)) * z
-    X0 = np.concatenate([lateral, z], axis=1)
+    z = rng.uniform(4.0, 8.0, (n, 1))
+    X0 = np.concatenate([rng.uniform(-2, 2, (n, 2)), z], axis=1)
     xy0, _ = project(X0, K0)
     xy1, z1 = project(transform(T, X0), K1)
     assert (z1 > 0).all()
@@ -115,49 +112,3 @@ def test_pose_error_is_the_max_and_failure_is_inf():
     assert err_t == pytest.approx(np.degrees(0.1))  # -t direction, 5.73 degrees off
     assert err == pytest.approx(max(4.0, np.degrees(0.1)))
     assert pose_error(T, None, None) == (np.inf, np.inf, np.inf)
-
-
-@pytest.mark.parametrize("method", [cv2.RANSAC, cv2.USAC_MAGSAC], ids=["ransac", "magsac"])
-def test_estimate_relative_pose_with_noise_and_outliers(method):
-    rng = np.random.default_rng(2)
-    xy0, xy1, K0, K1, T = _scene(rng, 300)
-    xy1 = xy1 + rng.normal(0, 0.3, xy1.shape)
-    outliers = rng.choice(300, 60, replace=False)
-    xy1[outliers] = rng.uniform([0, 0], [640, 480], (60, 2))
-    R, t, inliers = estimate_relative_pose(xy0, xy1, K0, K1, threshold=1.0, method=method)
-    assert pose_error(T, R, t)[2] < 2.0
-    assert np.linalg.norm(t) == pytest.approx(1.0)
-    assert np.dot(t, T[:3, 3]) > 0  # cheirality picks the true sign
-    is_outlier = np.zeros(300, bool)
-    is_outlier[outliers] = True
-    assert inliers[~is_outlier].mean() > 0.9 and inliers[is_outlier].mean() < 0.1
-
-
-def test_estimate_relative_pose_keeps_distant_points():
-    # Points 180 to 360 baselines away: OpenCV's default cheirality distance (50 baselines) would
-    # reject them all (no estimate); ours keeps them. They fill the view (spread): points in a few
-    # pixels' patch leave the rotation undetermined at this parallax, and what RANSAC then returns
-    # depends on the OpenCV version's polynomial solver (cv2.solvePoly, fixed in 4.14), not on us.
-    rng = np.random.default_rng(3)
-    xy0, xy1, K0, K1, T = _scene(rng, 100, depth=(150.0, 300.0), spread=0.4)
-    estimate = estimate_relative_pose(xy0, xy1, K0, K1, threshold=0.5)
-    assert estimate is not None
-    assert estimate[2].mean() > 0.9  # in front of both cameras, however far
-    assert rotation_error(estimate[0], T[:3, :3]) < 0.5
-
-
-def test_estimate_relative_pose_needs_five_matches():
-    xy0, xy1, K0, K1, _ = _scene(np.random.default_rng(4), 4)
-    assert estimate_relative_pose(xy0, xy1, K0, K1) is None
-
-
-def test_degenerate_matches_give_no_pose_instead_of_an_opencv_error(monkeypatch):
-    """OpenCV's 5-point solver asserts on some degenerate inputs: that pair fails, the run goes on."""
-
-    def solver_assert(*args, **kwargs):
-        raise cv2.error("solvePoly: assertion failed")
-
-    monkeypatch.setattr(cv2, "findEssentialMat", solver_assert)
-    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
-    points = np.random.default_rng(0).uniform(0, 400, (30, 2))
-    assert estimate_relative_pose(points, points + 5, K, K) is None
