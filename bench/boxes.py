@@ -44,6 +44,7 @@ import torch
 from datagen.synth.appearance import APPEARANCES, changed_appearance
 from datagen.synth.photos import photo_files
 from oetr.geometry.boxes import box_metrics
+from oetr.geometry.cameras import Camera, PairGeometry, Pose
 from oetr.geometry.homography import from_centre_convention, homography_boxes, to_centre_convention
 from oetr.geometry.visibility import depth_overlap
 from oetr.guidance.first_pass import MatchesOverlap
@@ -99,6 +100,13 @@ def registered_depth(depth_mm: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
+def seven_scenes_geometry(depth0: np.ndarray, T0: np.ndarray, depth1: np.ndarray, T1: np.ndarray) -> PairGeometry:
+    """Two 7-Scenes frames: their registered depth (:func:`registered_depth`) and world-to-camera poses
+    ``(4, 4)`` -> the pair's geometry, the colour camera at the size of each map."""
+    camera0, camera1 = (Camera(SEVEN_SCENES_RGB_K, d.shape[1], d.shape[0]) for d in (depth0, depth1))
+    return PairGeometry.from_views(camera0, Pose(T0), camera1, Pose(T1))
+
+
 def seven_scenes_pairs(root: Path, min_overlap: float = 0.05) -> list[dict]:
     frames = []
     for pose in sorted(root.glob("seq-*/frame-*.pose.txt")):
@@ -108,8 +116,7 @@ def seven_scenes_pairs(root: Path, min_overlap: float = 0.05) -> list[dict]:
         frames.append((f"{pose.parent.name}/{stem}", image, depth, np.linalg.inv(np.loadtxt(pose))))
     pairs = []
     for (n0, im0, d0, T0), (n1, im1, d1, T1) in itertools.combinations(frames, 2):
-        K = SEVEN_SCENES_RGB_K
-        o0, o1, box0, box1 = depth_overlap(d0, K, d1, K, T1 @ np.linalg.inv(T0), 0.05, 2)
+        o0, o1, box0, box1 = depth_overlap(d0, d1, seven_scenes_geometry(d0, T0, d1, T1), 0.05, 2)
         if min(o0, o1) >= min_overlap and box0 is not None and box1 is not None:
             pairs.append({"key": f"{n0}-{n1}", "image0": im0, "image1": im1, "gt0": box0, "gt1": box1})
     return pairs

@@ -40,7 +40,7 @@ def naive_scores(views, pairs, rel_tol):
     out = []
     for i, j in pairs:
         d0, d1 = views[i].load_depth(), views[j].load_depth()
-        s0, s1 = sample_depth(d0, views[i].camera.K, 1), sample_depth(d1, views[j].camera.K, 1)
+        s0, s1 = sample_depth(d0, views[i].camera, 1), sample_depth(d1, views[j].camera, 1)
         out.append(dense_overlap(views[i], views[j], s0, s1, d0, d1, rel_tol))
     return out
 

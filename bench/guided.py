@@ -112,7 +112,7 @@ def bench(matcher_name: str, pairs: list[Pair], long_side: int, max_keypoints: i
             run = partial(match_pair, matcher, pair.image0, pair.image1, *boxes, long_side=long_side)
             seconds, result = best_time(run, repeats)
             m = result.matches
-            metrics = evaluate_pair(m.mkpts0, m.mkpts1, pair.K0, pair.K1, pair.T_0to1, len(m.kpts0), len(m.kpts1))
+            metrics = evaluate_pair(m.mkpts0, m.mkpts1, pair.geometry, len(m.kpts0), len(m.kpts1))
             row.append((seconds, len(m), metrics.error_pose, result.path))
         (tp, np_, ep, _), (tg, ng, eg, path) = row
         totals += (tp, tg)

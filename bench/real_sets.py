@@ -150,10 +150,10 @@ def prepare_7scenes(root: Path, folder: Path) -> dict:
         frames.append((f"{pose.parent.name}/{stem}.color.jpg", depth, world_to_camera))
     lines = []
     for (n0, d0, T0), (n1, d1, T1) in itertools.combinations(frames, 2):
-        T_0to1 = T1 @ np.linalg.inv(T0)
-        o0, o1, box0, box1 = depth_overlap(d0, K, d1, K, T_0to1, 0.05, 2)
+        geometry = boxes.seven_scenes_geometry(d0, T0, d1, T1)
+        o0, o1, box0, box1 = depth_overlap(d0, d1, geometry, 0.05, 2)
         if min(o0, o1) >= SEVEN_SCENES_MIN_OVERLAP and box0 is not None and box1 is not None:
-            lines.append((n0, n1, K, K, T_0to1, box0, box1))
+            lines.append((n0, n1, K, K, geometry.T_0to1.matrix, box0, box1))
     return {"pairs": str(write_assets(lines, folder / "pairs.txt")), "images": str(root)}
 
 
@@ -162,7 +162,8 @@ def prepare_megadepth(root: Path, folder: Path) -> dict:
     pair = bench_module("guided").megadepth_pair(root)
     if pair is None:
         raise RuntimeError(f"{root}: the MegaDepth pair has no usable ground-truth boxes")
-    line = (pair.name0, pair.name1, pair.K0, pair.K1, pair.T_0to1, pair.box0, pair.box1)
+    K0, K1, T_0to1 = pair.geometry.camera0.K, pair.geometry.camera1.K, pair.geometry.T_0to1.matrix
+    line = (pair.name0, pair.name1, K0, K1, T_0to1, pair.box0, pair.box1)
     return {"pairs": str(write_assets([line], folder / "pairs.txt")), "images": str(root)}
 
 

@@ -236,10 +236,10 @@ def write_model(out_dir: Path, cameras, images, points) -> None:
     """
     rec = pycolmap.Reconstruction()
     for i, camera in enumerate(cameras):
-        K = camera.K
-        params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
         rec.add_camera_with_trivial_rig(
-            pycolmap.Camera(model="PINHOLE", width=camera.width, height=camera.height, params=params, camera_id=i + 1)
+            pycolmap.Camera(
+                model="PINHOLE", width=camera.width, height=camera.height, params=camera.pinhole_params, camera_id=i + 1
+            )
         )
     for i, (name, T, keypoints) in enumerate(images):
         image = pycolmap.Image(
@@ -290,7 +290,7 @@ def views_from_model(
                 name=image.name,
                 image_path=path,
                 camera=Camera(pinhole_K(camera, model_dir), int(camera.width), int(camera.height)),
-                cam_from_world=Pose(np.vstack([image.cam_from_world().matrix(), [0, 0, 0, 1]])),  # 3x4 -> 4x4
+                cam_from_world=Pose.from_rigid3d(image.cam_from_world()),
                 depth_path=depth[0] if depth else None,
                 depth_format=depth[1] if depth else None,
                 keypoints=np.array([xy for xy, _ in observed], dtype=np.float64).reshape(-1, 2),

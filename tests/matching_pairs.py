@@ -11,7 +11,7 @@ from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import random_world
 from oetr.eval.pairs import Pair
-from oetr.geometry.cameras import Camera, PairGeometry, Pose
+from oetr.geometry.cameras import Camera, PairGeometry
 from oetr.geometry.visibility import depth_overlap
 
 
@@ -55,9 +55,9 @@ def render_scale_pair(
 
     camera = Camera(intrinsics(*size, 50.0), *size)
     T0, T1 = look_at(eye(near, azimuth0), target), look_at(eye(near * distance_ratio, azimuth1), target)
-    image0, depth0 = renderer.render(camera, Pose(T0), rng=rng)
-    image1, depth1 = renderer.render(camera, Pose(T1), rng=rng)
-    geometry = PairGeometry.from_views(camera, Pose(T0), camera, Pose(T1))
+    image0, depth0 = renderer.render(camera, T0, rng=rng)
+    image1, depth1 = renderer.render(camera, T1, rng=rng)
+    geometry = PairGeometry.from_views(camera, T0, camera, T1)
     # The package's own ground truth (the test pairs then have the boxes datagen would write).
-    _, _, box0, box1 = depth_overlap(depth0, camera.K, depth1, camera.K, geometry.T_0to1.matrix, rel_tol=0.02)
+    _, _, box0, box1 = depth_overlap(depth0, depth1, geometry, rel_tol=0.02)
     return Pair(f"scale-{seed}", "image0", "image1", image0, image1, geometry, box0, box1)

@@ -41,7 +41,7 @@ def make_scene(
     for i in range(views):
         angle = np.radians(-35 + 70 * i / (views - 1))
         eye = [4 * np.sin(angle), 0.4 * np.cos(3 * angle), -4 * np.cos(angle)]
-        pose = Pose(look_at(np.array(eye), np.zeros(3), up=(0.0, -1.0, 0.0)))
+        pose = look_at(np.array(eye), np.zeros(3), up=(0.0, -1.0, 0.0))
         xy, z = camera.project(pose.transform(points))
         visible = np.flatnonzero((z > 0) & camera.contains(xy))
         name = f"f{i % folders}/view{i}.png" if folders > 1 else f"view{i}.png"

@@ -29,6 +29,7 @@ from torchmetrics import MeanMetric, SumMetric
 from oetr.eval.metrics import AUC_THRESHOLDS, evaluate_pair, pose_auc
 from oetr.eval.runner import EvaluationSettings
 from oetr.geometry.boxes import RECALL_THRESHOLDS, box_area, box_iou, intersection
+from oetr.geometry.cameras import Camera, PairGeometry, Pose
 from oetr.guidance.matching import match_pair
 from oetr.matchers import make_matcher
 from oetr.model import OETR
@@ -167,15 +168,16 @@ class OETRModule(pl.LightningModule):
         for b in torch.nonzero(valid).flatten().tolist():
             if len(self._pose_errors["plain"]) >= self.hparams.guided_val_pairs:
                 return
-            images, boxes = [], []
+            images, boxes, cameras = [], [], []
             for k in "01":
                 w, h = (int(v) for v in batch[f"size{k}"][b])
                 images.append(np.ascontiguousarray(batch[f"image{k}"][b, :, :h, :w].permute(1, 2, 0).cpu().numpy()))
                 boxes.append(pred[f"box{k}"][b].detach().float().cpu().numpy())
-            K0, K1, T = (batch[name][b].cpu().numpy() for name in ("K0", "K1", "T_0to1"))
+                cameras.append(Camera(batch[f"K{k}"][b].cpu().numpy(), w, h))
+            geometry = PairGeometry(*cameras, Pose(batch["T_0to1"][b].cpu().numpy()))
             for mode, guide in (("plain", (None, None)), ("guided", tuple(boxes))):
                 m = match_pair(matcher, images[0], images[1], *guide, box_margin=GUIDE_BOX_MARGIN).matches
-                result = evaluate_pair(m.mkpts0, m.mkpts1, K0, K1, T, len(m.kpts0), len(m.kpts1))
+                result = evaluate_pair(m.mkpts0, m.mkpts1, geometry, len(m.kpts0), len(m.kpts1))
                 self._pose_errors[mode].append(result.error_pose)
 
     def _log_pose_auc(self) -> None:

@@ -20,7 +20,7 @@ import torch
 from oetr.data.records import PairRecord
 from oetr.data.shards import ShardSample
 from oetr.geometry.boxes import box_size
-from oetr.geometry.cameras import Camera, Pose
+from oetr.geometry.cameras import Camera, PairGeometry, Pose
 from oetr.geometry.visibility import depth_overlap
 from oetr.model.evidence import CELL, EVIDENCE_CHANNELS, MatchEvidence, pair_evidence
 from training.augment import Augmentation, photometric, random_crop
@@ -40,15 +40,9 @@ def crop_labels(record: PairRecord, depths, crops) -> tuple[np.ndarray, np.ndarr
         for c, s in zip(cameras, (geometry.camera0, geometry.camera1), strict=True)
     ]
     regions = [np.asarray(crops[k], float) * np.tile(scale[k], 2) for k in (0, 1)]
+    at_depth = PairGeometry(*cameras, geometry.T_0to1)  # the cameras of the stored depth maps
     overlap0, overlap1, box0, box1 = depth_overlap(
-        depths[0],
-        cameras[0].K,
-        depths[1],
-        cameras[1].K,
-        geometry.T_0to1.matrix,
-        record.depth_tolerance or 0.02,
-        1,
-        *regions,
+        depths[0], depths[1], at_depth, record.depth_tolerance or 0.02, 1, *regions
     )
     if box0 is None or box1 is None:
         return None, None, overlap0, overlap1

@@ -18,6 +18,7 @@ from datagen.scene import Scene
 from datagen.timing import StageTimer
 from oetr.data.records import DEPTH_FIELDS, IMAGE_FIELDS, PairRecord
 from oetr.geometry.boxes import scale_ratio
+from oetr.geometry.cameras import PairGeometry
 
 FLOAT16_HEADROOM = 32768.0  # stored depth stays below this (float16 max is 65504)
 
@@ -105,6 +106,7 @@ def pair_sample(
     v0, v1 = scene.views[i], scene.views[j]
     files = {IMAGE_FIELDS[0]: stored.image(i), IMAGE_FIELDS[1]: stored.image(j)}
     camera0, camera1 = v0.camera.resized(*stored.stored_size(i)), v1.camera.resized(*stored.stored_size(j))
+    geometry = PairGeometry.from_views(camera0, v0.cam_from_world, camera1, v1.cam_from_world)
     s0 = np.array([camera0.width / v0.camera.width, camera0.height / v0.camera.height] * 2)
     s1 = np.array([camera1.width / v1.camera.width, camera1.height / v1.camera.height] * 2)
     box0, box1 = overlap.box0 * s0, overlap.box1 * s1
@@ -124,7 +126,7 @@ def pair_sample(
         size1=list(camera1.size),
         K0=camera0.K.tolist(),
         K1=camera1.K.tolist(),
-        T_0to1=(v1.cam_from_world @ v0.cam_from_world.inv()).matrix.tolist(),
+        T_0to1=geometry.T_0to1.matrix.tolist(),
         box0=_round(box0),
         box1=_round(box1),
         overlap0=round(overlap.overlap0, 4),

@@ -70,7 +70,7 @@ def frustum_candidates(scene: Scene, skips: SkipCounter) -> Candidates:
             skips.skip(e)
             continue
         stride = max(1, max(view.camera.size) // FRUSTUM_SAMPLES)
-        points = sample_depth(depth, view.camera.K, stride).points.astype(np.float64)
+        points = sample_depth(depth, view.camera, stride).points.astype(np.float64)
         pose = view.cam_from_world
         world[i] = (points - pose.t) @ pose.R  # x_world = R^T (x_cam - t), row-vector form
     # Every view at once (one matrix product per source view): stacked poses and cameras.

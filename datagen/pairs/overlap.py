@@ -22,6 +22,7 @@ from datagen.cache import ByteLRU
 from datagen.errors import BadInputError
 from datagen.scene import View
 from datagen.timing import StageTimer
+from oetr.geometry.cameras import PairGeometry
 from oetr.geometry.visibility import DepthSamples, sample_depth, samples_overlap
 
 DEFAULT_GRID_SAMPLES = 200  # samples along the long side when the stride is automatic
@@ -67,9 +68,8 @@ def dense_overlap(
     ``region0``/``region1`` (xyxy, depth pixels) restrict each view to a crop; the samples must
     then have been made with the same region.
     """
-    T01 = (view1.cam_from_world @ view0.cam_from_world.inv()).matrix
-    K0, K1 = view0.camera.K, view1.camera.K
-    result = samples_overlap(samples0, samples1, depth0, K0, depth1, K1, T01, rel_tol, region0, region1)
+    geometry = PairGeometry.from_views(view0.camera, view0.cam_from_world, view1.camera, view1.cam_from_world)
+    result = samples_overlap(samples0, samples1, depth0, depth1, geometry, rel_tol, region0, region1)
     return Overlap(*result, "dense")
 
 
@@ -149,7 +149,7 @@ class PairScorer:
         if i not in self._samples:
             depth = self.depth(i)
             with self.timer("score"):
-                self._samples[i] = sample_depth(depth, self.views[i].camera.K, self.stride_of(i))
+                self._samples[i] = sample_depth(depth, self.views[i].camera, self.stride_of(i))
         return self._samples[i]
 
     def score(self, i: int, j: int) -> Overlap:

@@ -11,8 +11,8 @@ from oetr.geometry.cameras import Camera, Pose
 IMAGE_SHAPES = ((4, 3), (3, 4), (3, 2), (2, 3), (16, 9), (1, 1))
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0), roll: float = 0.0) -> np.ndarray:
-    """``(4, 4)`` cam_from_world of a camera at ``eye`` looking at ``target`` (x right, y down)."""
+def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0), roll: float = 0.0) -> Pose:
+    """The cam_from_world of a camera at ``eye`` looking at ``target`` (x right, y down)."""
     forward = np.asarray(target, float) - np.asarray(eye, float)
     forward /= np.linalg.norm(forward)
     right = np.cross(forward, up)
@@ -20,11 +20,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0), roll: float
     down = np.cross(forward, right)
     c, s = np.cos(roll), np.sin(roll)
     right, down = c * right + s * down, -s * right + c * down
-    R = np.stack([right, down, forward])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ np.asarray(eye, float)
-    return T
+    return Pose.from_center(np.stack([right, down, forward]), eye)
 
 
 def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
@@ -57,7 +53,7 @@ def random_cameras(
         scale = long_side / max(aspect)
         width, height = round(aspect[0] * scale), round(aspect[1] * scale)
         K = intrinsics(width, height, float(rng.uniform(35, 75)))
-        cameras.append((Camera(K, width, height), Pose(look_at(eye, target, roll=float(rng.normal(0, 0.05))))))
+        cameras.append((Camera(K, width, height), look_at(eye, target, roll=float(rng.normal(0, 0.05)))))
     return cameras
 
 
@@ -90,5 +86,5 @@ def planar_cameras(
         width, height = round(aspect[0] * scale), round(aspect[1] * scale)
         K = intrinsics(width, height, float(rng.uniform(40, 65)))
         roll = np.radians(rng.uniform(-max_roll_deg, max_roll_deg))
-        cameras.append((Camera(K, width, height), Pose(look_at(target + d * direction, target, roll=roll))))
+        cameras.append((Camera(K, width, height), look_at(target + d * direction, target, roll=roll)))
     return cameras

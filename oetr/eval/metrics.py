@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from oetr.geometry.boxes import SCALE_STRATUM_NAMES, scale_stratum
+from oetr.geometry.cameras import PairGeometry
 from oetr.geometry.estimators import OpenCVEstimator, PoseEstimator
 from oetr.geometry.pinhole import essential_from_pose, pose_error, symmetric_epipolar_distance, to_normalized
 
@@ -67,14 +68,19 @@ def mean_average_accuracy(errors: Sequence[float], max_threshold: int = 10) -> f
     return float(np.mean(errors[None, :] < thresholds[:, None]))
 
 
-def epipolar_errors(
-    kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, T_0to1: np.ndarray
-) -> np.ndarray:
+def _normalized(mkpts0: np.ndarray, mkpts1: np.ndarray, geometry: PairGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """Matched pixels ``(N, 2)`` of the pair's two images -> ``(N, 2)`` normalised coordinates of each."""
+    x0 = to_normalized(np.asarray(mkpts0, np.float64), geometry.camera0.K)
+    x1 = to_normalized(np.asarray(mkpts1, np.float64), geometry.camera1.K)
+    return x0, x1
+
+
+def epipolar_errors(kpts0: np.ndarray, kpts1: np.ndarray, geometry: PairGeometry) -> np.ndarray:
     """``(N,)`` squared symmetric epipolar distances of matched pixels ``(N, 2)`` under the true pose."""
     if len(kpts0) == 0:
         return np.zeros(0)
-    x0, x1 = to_normalized(np.asarray(kpts0, np.float64), K0), to_normalized(np.asarray(kpts1, np.float64), K1)
-    return symmetric_epipolar_distance(x0, x1, essential_from_pose(T_0to1))
+    x0, x1 = _normalized(kpts0, kpts1, geometry)
+    return symmetric_epipolar_distance(x0, x1, essential_from_pose(geometry.T_0to1.matrix))
 
 
 @dataclass
@@ -126,29 +132,19 @@ class PoseErrors:
 
 
 def pose_errors(
-    mkpts0: np.ndarray,
-    mkpts1: np.ndarray,
-    K0: np.ndarray,
-    K1: np.ndarray,
-    T_0to1: np.ndarray,
-    estimator: PoseEstimator,
-    threshold: float,
+    mkpts0: np.ndarray, mkpts1: np.ndarray, geometry: PairGeometry, estimator: PoseEstimator, threshold: float
 ) -> PoseErrors:
     """Estimate the pose of matched pixels ``(K, 2)`` with ``estimator`` at the *normalised* inlier
-    ``threshold`` (:func:`oetr.geometry.estimators.normalized_threshold`) and measure it against ``T_0to1``."""
-    x0 = to_normalized(np.asarray(mkpts0, np.float64), K0)
-    x1 = to_normalized(np.asarray(mkpts1, np.float64), K1)
-    estimate = estimator(x0, x1, threshold)
+    ``threshold`` (:func:`oetr.geometry.estimators.normalized_threshold`) and measure it against the true pose."""
+    estimate = estimator(*_normalized(mkpts0, mkpts1, geometry), threshold)
     R, t, inliers = estimate if estimate is not None else (None, None, np.zeros(0, bool))
-    return PoseErrors(*pose_error(T_0to1, R, t), int(inliers.sum()))
+    return PoseErrors(*pose_error(geometry.T_0to1.matrix, R, t), int(inliers.sum()))
 
 
 def pair_result(
     mkpts0: np.ndarray,
     mkpts1: np.ndarray,
-    K0: np.ndarray,
-    K1: np.ndarray,
-    T_0to1: np.ndarray,
+    geometry: PairGeometry,
     num_keypoints0: int,
     num_keypoints1: int,
     pose: PoseErrors,
@@ -159,7 +155,7 @@ def pair_result(
     epipolar_threshold: float = EPIPOLAR_THRESHOLD,
 ) -> PairResult:
     """The :class:`PairResult` of matched pixels ``(K, 2)`` whose pose was measured as ``pose``."""
-    correct = epipolar_errors(mkpts0, mkpts1, K0, K1, T_0to1) < epipolar_threshold
+    correct = epipolar_errors(mkpts0, mkpts1, geometry) < epipolar_threshold
     num_correct = int(correct.sum())
     return PairResult(
         key=key,
@@ -181,9 +177,7 @@ def pair_result(
 def evaluate_pair(
     mkpts0: np.ndarray,
     mkpts1: np.ndarray,
-    K0: np.ndarray,
-    K1: np.ndarray,
-    T_0to1: np.ndarray,
+    geometry: PairGeometry,
     num_keypoints0: int,
     num_keypoints1: int,
     *,
@@ -194,27 +188,25 @@ def evaluate_pair(
     estimator: PoseEstimator | None = None,
     epipolar_threshold: float = EPIPOLAR_THRESHOLD,
 ) -> PairResult:
-    """Every per-pair metric of matched pixels ``mkpts0``/``mkpts1`` ``(K, 2)`` against the true ``T_0to1``.
+    """Every per-pair metric of matched pixels ``mkpts0``/``mkpts1`` ``(K, 2)`` against the true pose.
 
     Args:
-        K0, K1: ``(3, 3)`` intrinsics of the images the keypoints are in; T_0to1: ``(4, 4)``.
+        geometry: the cameras of the images the keypoints are in, and their true relative pose.
         num_keypoints0, num_keypoints1: keypoints detected in each image (the matching-score denominator).
         threshold: the estimator's inlier threshold in normalised units; by default
-            :data:`RANSAC_THRESHOLD` pixels of the keypoints' images over the mean focal length of ``K0``, ``K1``
+            :data:`RANSAC_THRESHOLD` pixels of the keypoints' images over the pair's mean focal length
             (when the keypoints were matched at another resolution, see
             :func:`oetr.geometry.estimators.normalized_threshold`).
         estimator: a pose estimator of :mod:`oetr.geometry.estimators` (OpenCV's RANSAC by default).
         epipolar_threshold: squared normalised distance of a correct match.
     """
     if threshold is None:
-        threshold = RANSAC_THRESHOLD / np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
-    pose = pose_errors(mkpts0, mkpts1, K0, K1, T_0to1, estimator or OpenCVEstimator(), threshold)
+        threshold = RANSAC_THRESHOLD / geometry.mean_focal_length
+    pose = pose_errors(mkpts0, mkpts1, geometry, estimator or OpenCVEstimator(), threshold)
     return pair_result(
         mkpts0,
         mkpts1,
-        K0,
-        K1,
-        T_0to1,
+        geometry,
         num_keypoints0,
         num_keypoints1,
         pose,

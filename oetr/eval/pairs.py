@@ -30,7 +30,7 @@ class Pair:
         key: identifier, no dots or path separators (it names files).
         name0, name1: the images as the input names them.
         image0, image1: ``(H, W, 3)`` uint8 RGB, as matched (turned, for a SuperGlue rotation).
-        geometry: the cameras of these images and ``T_0to1`` (``K0``, ``K1``, ``T_0to1``: its arrays).
+        geometry: the cameras of these images and ``T_0to1``.
         box0, box1: ``(4,)`` ground-truth overlap boxes (xyxy, image pixels), or ``None``.
     """
 
@@ -42,18 +42,6 @@ class Pair:
     geometry: PairGeometry
     box0: np.ndarray | None = None
     box1: np.ndarray | None = None
-
-    @property
-    def K0(self) -> np.ndarray:
-        return self.geometry.camera0.K
-
-    @property
-    def K1(self) -> np.ndarray:
-        return self.geometry.camera1.K
-
-    @property
-    def T_0to1(self) -> np.ndarray:
-        return self.geometry.T_0to1.matrix
 
     @property
     def scale_ratio(self) -> float | None:

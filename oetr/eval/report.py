@@ -274,7 +274,7 @@ def match_picture(pair: Pair, outcome: ModeOutcome) -> np.ndarray:
     """The match picture of one mode: correct matches (epipolar test of :mod:`oetr.eval.metrics`) in green,
     wrong ones in red, the guiding boxes thick and the ground-truth boxes thin; BGR."""
     m = outcome.matched.matches
-    correct = epipolar_errors(m.mkpts0, m.mkpts1, pair.K0, pair.K1, pair.T_0to1) < EPIPOLAR_THRESHOLD
+    correct = epipolar_errors(m.mkpts0, m.mkpts1, pair.geometry) < EPIPOLAR_THRESHOLD
     boxes = [(pair.box0, pair.box1, GT_BOX_BGR, 1), (outcome.box0, outcome.box1, GUIDE_BOX_BGR, 2)]
     caption = match_caption(pair.key, outcome.mode, outcome.result)
     return draw_matches(pair.image0, pair.image1, m.mkpts0, m.mkpts1, correct, boxes, caption)

@@ -112,7 +112,7 @@ def evaluate_pair_modes(
     sources = sources or OverlapSources()
     plain0 = Window.whole(pair.image0.shape[1], pair.image0.shape[0], settings.long_side)
     plain1 = Window.whole(pair.image1.shape[1], pair.image1.shape[0], settings.long_side)
-    thresholds = {t: normalized_threshold(t, pair.K0, pair.K1, plain0.scale, plain1.scale) for t in settings.thresholds}
+    thresholds = {t: normalized_threshold(t, pair.geometry, plain0.scale, plain1.scale) for t in settings.thresholds}
     estimators = {name: make_estimator(name) for name in settings.estimators}
     images = image_digest(pair.image0, pair.image1) if cache is not None else None
     outcomes, plain_entry = {}, None  # the none mode's entry, where a checked mode starts from
@@ -134,7 +134,7 @@ def evaluate_pair_modes(
         m = entry.matched.matches
         poses = {
             name: {
-                t: pose_errors(m.mkpts0, m.mkpts1, pair.K0, pair.K1, pair.T_0to1, estimator, normalized)
+                t: pose_errors(m.mkpts0, m.mkpts1, pair.geometry, estimator, normalized)
                 for t, normalized in thresholds.items()
             }
             for name, estimator in estimators.items()
@@ -143,9 +143,7 @@ def evaluate_pair_modes(
         result = pair_result(
             m.mkpts0,
             m.mkpts1,
-            pair.K0,
-            pair.K1,
-            pair.T_0to1,
+            pair.geometry,
             len(m.kpts0),
             len(m.kpts1),
             main,

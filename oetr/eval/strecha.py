@@ -21,10 +21,8 @@ def read_camera(path: str | Path) -> tuple[Camera, Pose]:
     """The camera and the world-to-camera pose of a ``.camera`` file."""
     rows = [line.split() for line in Path(path).read_text().splitlines() if line.strip()]
     K, R, C = np.array(rows[0:3], float), np.array(rows[4:7], float), np.array(rows[7], float)
-    cam_from_world = np.eye(4)
-    cam_from_world[:3, :3], cam_from_world[:3, 3] = R.T, -R.T @ C
     width, height = (int(float(v)) for v in rows[8][:2])
-    return Camera(K, width, height), Pose(cam_from_world)
+    return Camera(K, width, height), Pose.from_center(R.T, C)
 
 
 def write_pairs_file(root: str | Path, out: str | Path, scenes=SCENES) -> Path:

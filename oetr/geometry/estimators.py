@@ -32,6 +32,8 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from oetr.geometry.cameras import PairGeometry
+
 PoseEstimate = tuple[np.ndarray, np.ndarray, np.ndarray]  # R (3, 3), unit t (3,), inliers (N,) bool
 MIN_MATCHES = 5  # the minimal sample of the five-point solvers
 
@@ -136,20 +138,20 @@ def make_estimator(name: str) -> PoseEstimator:
 
 
 def normalized_threshold(
-    threshold: float, K0: np.ndarray, K1: np.ndarray, scale0: Sequence[float], scale1: Sequence[float]
+    threshold: float, geometry: PairGeometry, scale0: Sequence[float], scale1: Sequence[float]
 ) -> float:
     """An inlier threshold in pixels at the matching resolution -> normalised units.
 
     The field's protocol divides a pixel threshold by the mean focal length of the two cameras
-    (``mean(fx0, fy0, fx1, fy1)``); at the matching resolution those are the resized cameras, whose
-    focal lengths are ``sx fx`` and ``sy fy``. Every overlap mode of :mod:`oetr.eval.runner` uses the plain
-    resize of each image here, so that the modes differ in their matches only.
+    (:attr:`oetr.geometry.cameras.PairGeometry.mean_focal_length`); at the matching resolution those are the
+    resized cameras, whose focal lengths are ``sx fx`` and ``sy fy``. Every overlap mode of :mod:`oetr.eval.runner`
+    uses the plain resize of each image here, so that the modes differ in their matches only.
 
     Args:
         threshold: pixels of the images as the matcher saw them whole (e.g. 1 px at 640 px).
-        K0, K1: ``(3, 3)`` intrinsics of the original images.
+        geometry: the cameras of the original images.
         scale0, scale1: ``(sx, sy)`` resized / original pixels of each image
             (:attr:`oetr.guidance.matching.Window.scale`).
     """
-    resized = np.mean([scale0[0] * K0[0, 0], scale0[1] * K0[1, 1], scale1[0] * K1[0, 0], scale1[1] * K1[1, 1]])
-    return float(threshold / resized)
+    resized = PairGeometry(geometry.camera0.scaled(*scale0), geometry.camera1.scaled(*scale1), geometry.T_0to1)
+    return float(threshold / resized.mean_focal_length)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oetr.geometry.pinhole import unproject
+from oetr.geometry.cameras import Camera, PairGeometry, Pose
 
 # A point is rejected as back-facing when cos(normal, direction to camera j) is below this: only
 # clearly back-facing points, since normals from a depth map are noisy.
@@ -55,8 +55,8 @@ def _grid_axis(length: int, stride: int) -> tuple[np.ndarray, np.ndarray, np.nda
     return starts, ends, (starts + ends - 1) // 2
 
 
-def sample_depth(depth: np.ndarray, K: np.ndarray, stride: int, region=None) -> DepthSamples:
-    """Valid samples of a ``(H, W)`` z-depth map on a stride grid, unprojected with ``K``.
+def sample_depth(depth: np.ndarray, camera: Camera, stride: int, region=None) -> DepthSamples:
+    """Valid samples of a ``(H, W)`` z-depth map on a stride grid, unprojected by the map's ``camera``.
 
     ``region`` (xyxy, depth-map pixels) keeps only the samples whose pixel centre lies inside it
     and clips their cells to it: the samples of a crop of the image, without cropping the map.
@@ -74,17 +74,17 @@ def sample_depth(depth: np.ndarray, K: np.ndarray, stride: int, region=None) -> 
         keep = (cols + 0.5 >= rx0) & (cols + 0.5 < rx1) & (rows + 0.5 >= ry0) & (rows + 0.5 < ry1)
         rows, cols = rows[keep], cols[keep]
         cells = np.clip(cells[keep], [rx0, ry0, rx0, ry0], [rx1, ry1, rx1, ry1])
-    points = _unproject_pixels(depth, K, rows, cols)
-    normals = depth_normals(depth, K, rows, cols, points)
+    points = _unproject_pixels(depth, camera, rows, cols)
+    normals = depth_normals(depth, camera, rows, cols, points)
     return DepthSamples(points.astype(np.float32), normals.astype(np.float32), cells, stride)
 
 
-def _unproject_pixels(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+def _unproject_pixels(depth: np.ndarray, camera: Camera, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     xy = np.stack([cols + 0.5, rows + 0.5], axis=1)
-    return unproject(xy, depth[rows, cols].astype(np.float64), K)
+    return camera.unproject(xy, depth[rows, cols].astype(np.float64))
 
 
-def depth_normals(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.ndarray, points: np.ndarray):
+def depth_normals(depth: np.ndarray, camera: Camera, rows: np.ndarray, cols: np.ndarray, points: np.ndarray):
     """``(N, 3)`` unit normals at pixels ``(rows, cols)`` of a depth map, oriented towards the camera.
 
     Tangents are differences to the horizontal and vertical neighbour whose depth is closer to the
@@ -101,7 +101,7 @@ def depth_normals(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.n
         gap_b = np.where(db > 0, np.abs(db - centre), np.inf)
         forward = gap_a <= gap_b
         # Unproject only the chosen neighbour; (p_b - p) * -1 == p - p_b exactly.
-        neighbour = _unproject_pixels(depth, K, np.where(forward, ra, rb), np.where(forward, ca, cb))
+        neighbour = _unproject_pixels(depth, camera, np.where(forward, ra, rb), np.where(forward, ca, cb))
         tangents.append((neighbour - points) * np.where(forward, 1.0, -1.0)[:, None])
     normals = np.cross(tangents[0], tangents[1])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
@@ -112,8 +112,8 @@ def depth_normals(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.n
 
 def visible_in(
     samples: DepthSamples,
-    T_to_other: np.ndarray,
-    K_other: np.ndarray,
+    T_to_other: Pose,
+    camera_other: Camera,
     depth_other: np.ndarray,
     rel_tol: float,
     bounds=None,
@@ -121,13 +121,15 @@ def visible_in(
     """``(N,)`` bool: which samples are visible in the other view (the four tests of the module doc).
 
     Args:
-        T_to_other: ``(4, 4)`` transform from this view's camera frame to the other's.
+        T_to_other: the transform from this view's camera frame to the other's.
+        camera_other: the camera of the other view's depth map.
         depth_other: ``(H', W')`` z-depth of the other view, 0 = invalid.
         bounds: xyxy region of the other view a point must land in (default: the whole map), e.g.
             a crop of it.
     """
-    R = T_to_other[:3, :3].astype(np.float32)
-    t = T_to_other[:3, 3].astype(np.float32)
+    R = T_to_other.R.astype(np.float32)
+    t = T_to_other.t.astype(np.float32)
+    K_other = camera_other.K
     p = samples.points @ R.T + t
     idx = np.flatnonzero(p[:, 2] > 0)
     p = p[idx]
@@ -170,10 +172,8 @@ def samples_overlap(
     samples0: DepthSamples,
     samples1: DepthSamples,
     depth0: np.ndarray,
-    K0: np.ndarray,
     depth1: np.ndarray,
-    K1: np.ndarray,
-    T_0to1: np.ndarray,
+    geometry: PairGeometry,
     rel_tol: float,
     region0=None,
     region1=None,
@@ -183,8 +183,8 @@ def samples_overlap(
 
     Args:
         samples0, samples1: :func:`sample_depth` of ``depth0`` and ``depth1`` (with ``region0`` / ``region1``).
-        depth0, depth1: ``(H_k, W_k)`` z-depth, 0 = invalid; K0, K1: their ``(3, 3)`` intrinsics.
-        T_0to1: ``(4, 4)`` camera-0 -> camera-1 transform.
+        depth0, depth1: ``(H_k, W_k)`` z-depth, 0 = invalid.
+        geometry: the cameras of the two depth maps and the camera-0 -> camera-1 transform.
         rel_tol: relative depth tolerance.
         region0, region1: xyxy regions (depth pixels) the views are restricted to (crops), or ``None``.
     Returns:
@@ -192,8 +192,8 @@ def samples_overlap(
         other (0 for a view without samples), and ``(4,)`` float64 xyxy boxes in depth pixels
         (``None`` when nothing is visible).
     """
-    keep0 = visible_in(samples0, T_0to1, K1, depth1, rel_tol, region1)
-    keep1 = visible_in(samples1, np.linalg.inv(T_0to1), K0, depth0, rel_tol, region0)
+    keep0 = visible_in(samples0, geometry.T_0to1, geometry.camera1, depth1, rel_tol, region1)
+    keep1 = visible_in(samples1, geometry.T_0to1.inv(), geometry.camera0, depth0, rel_tol, region0)
     return (
         float(keep0.mean()) if samples0.count else 0.0,
         float(keep1.mean()) if samples1.count else 0.0,
@@ -204,10 +204,8 @@ def samples_overlap(
 
 def depth_overlap(
     depth0: np.ndarray,
-    K0: np.ndarray,
     depth1: np.ndarray,
-    K1: np.ndarray,
-    T_0to1: np.ndarray,
+    geometry: PairGeometry,
     rel_tol: float,
     stride: int = 1,
     region0=None,
@@ -215,6 +213,6 @@ def depth_overlap(
 ):
     """Overlap of two views from their z-depth maps, in both directions: :func:`samples_overlap` on
     the views' samples at ``stride`` (arguments and result as there)."""
-    samples0 = sample_depth(depth0, K0, stride, region0)
-    samples1 = sample_depth(depth1, K1, stride, region1)
-    return samples_overlap(samples0, samples1, depth0, K0, depth1, K1, T_0to1, rel_tol, region0, region1)
+    samples0 = sample_depth(depth0, geometry.camera0, stride, region0)
+    samples1 = sample_depth(depth1, geometry.camera1, stride, region1)
+    return samples_overlap(samples0, samples1, depth0, depth1, geometry, rel_tol, region0, region1)

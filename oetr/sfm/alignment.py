@@ -47,9 +47,7 @@ class Similarity:
         ``x_cam' = (R_c R^T) x_tgt + (scale t_c - R_c R^T t)``; its centre is ``apply(centre)``.
         """
         R = cam_from_src.R @ self.R.T
-        matrix = np.eye(4)
-        matrix[:3, :3], matrix[:3, 3] = R, self.scale * cam_from_src.t - R @ self.t
-        return Pose(matrix)
+        return Pose.from_rt(R, self.scale * cam_from_src.t - R @ self.t)
 
 
 def align_centers(src: np.ndarray, tgt: np.ndarray) -> Similarity | None:

@@ -82,9 +82,8 @@ def _pinhole(camera: Camera, camera_id: int, name: str):
     K = camera.K
     if abs(K[0, 1]) > 1e-9 * K[0, 0] or K[1, 0] or K[2, 0] or K[2, 1] or K[2, 2] != 1:
         raise ValueError(f"camera of {name}: a PINHOLE camera needs K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
-    params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
     colmap_camera = pycolmap.Camera(
-        model="PINHOLE", width=camera.width, height=camera.height, params=params, camera_id=camera_id
+        model="PINHOLE", width=camera.width, height=camera.height, params=camera.pinhole_params, camera_id=camera_id
     )
     colmap_camera.has_prior_focal_length = True
     return colmap_camera

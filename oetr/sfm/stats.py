@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-import numpy as np
-
 from oetr.geometry.cameras import Pose
 
 
@@ -54,10 +52,5 @@ def model_stats(rec, num_images: int) -> ModelStats:
 
 def registered_poses(rec) -> dict[str, Pose]:
     """``{image name: cam_from_world}`` (world-to-camera, the model's frame and units) of the registered images."""
-    poses = {}
-    for image_id in sorted(rec.reg_image_ids()):
-        image = rec.images[image_id]
-        matrix = np.eye(4)
-        matrix[:3] = image.cam_from_world().matrix()
-        poses[image.name] = Pose(matrix)
-    return poses
+    images = (rec.images[image_id] for image_id in sorted(rec.reg_image_ids()))
+    return {image.name: Pose.from_rigid3d(image.cam_from_world()) for image in images}

@@ -141,7 +141,7 @@ def test_boxes_recomputed_after_a_crop_match_datagen_on_the_cropped_images(shard
             depths.append(view.load_depth()[y0:y1, x0:x1])
         truth = dense_overlap(
             *cropped,
-            *(sample_depth(d, v.camera.K, 1) for d, v in zip(depths, cropped, strict=True)),
+            *(sample_depth(d, v.camera, 1) for d, v in zip(depths, cropped, strict=True)),
             *depths,
             record.depth_tolerance,
         )

@@ -86,16 +86,16 @@ def test_occluded_pixels_are_not_covisible():
     """A wall between camera 1 and part of the ground: the hidden ground is not in box0."""
     ground = Primitive("plane", (60.0, 60.0, 0.0), (0.0, 0.0, 0.0))
     wall = Primitive("box", (3.0, 0.3, 3.0), (1.5, -2.0, 1.5))
-    K0, K1 = intrinsics(200, 150, 60.0), intrinsics(120, 160, 60.0)
     T0 = look_at(np.array([0.0, -0.5, 12.0]), np.array([0.0, 0.0, 0.0]), up=(0.0, 1.0, 0.0))
     T1 = look_at(np.array([2.0, -7.0, 2.0]), np.array([0.0, 0.0, 0.0]))
+    v0 = View("a", None, Camera(intrinsics(200, 150, 60.0), 200, 150), T0)
+    v1 = View("b", None, Camera(intrinsics(120, 160, 60.0), 120, 160), T1)
     results = {}
     for name, prims in (("open", [ground]), ("occluded", [ground, wall])):
         renderer = Renderer(World(prims), TextureBank.procedural(1, np.random.default_rng(0), size=16))
-        v0 = View("a", None, Camera(K0, 200, 150), Pose(T0))
-        v1 = View("b", None, Camera(K1, 120, 160), Pose(T1))
         d0, d1 = renderer.depth(v0.camera, v0.cam_from_world), renderer.depth(v1.camera, v1.cam_from_world)
-        ours = dense_overlap(v0, v1, sample_depth(d0, K0, 1), sample_depth(d1, K1, 1), d0, d1, 0.02)
+        samples0, samples1 = sample_depth(d0, v0.camera, 1), sample_depth(d1, v1.camera, 1)
+        ours = dense_overlap(v0, v1, samples0, samples1, d0, d1, 0.02)
         truth = exact_overlap(renderer, v0, v1)
         results[name] = ours
         assert truth.strict - 0.02 < ours.overlap0 < truth.loose + 0.02
@@ -247,7 +247,7 @@ def test_stored_depth_recomputes_the_labels(dataset, tmp_path):
             T = np.eye(4) if k == "0" else np.array(meta["T_0to1"])
             views.append(View(k, None, Camera(K, wd, hd), Pose(T)))
             depths.append(depth)
-            samples.append(sample_depth(depth, K, 1))
+            samples.append(sample_depth(depth, views[-1].camera, 1))
         o = dense_overlap(views[0], views[1], samples[0], samples[1], depths[0], depths[1], meta["depth_tolerance"])
         for k, box in (("0", o.box0), ("1", o.box1)):
             (w, h), (wd, hd) = meta[f"size{k}"], meta[f"depth_size{k}"]

@@ -59,7 +59,7 @@ def _seven_scenes(root):
 
 def test_seven_scenes_rgbd(shared_data):
     views, depths = _seven_scenes(shared_data / "7scenes_stairs")
-    samples = [sample_depth(d, v.camera.K, 4) for v, d in zip(views, depths, strict=True)]
+    samples = [sample_depth(d, v.camera, 4) for v, d in zip(views, depths, strict=True)]
     overlap = np.eye(len(views))
     for i in range(len(views)):
         for j in range(len(views)):

@@ -30,8 +30,8 @@ def _plane_world():
 
 def _cameras():
     K0, K1 = intrinsics(160, 120, 60.0), intrinsics(90, 130, 45.0)
-    T0 = look_at(np.array([1.0, -8.0, 6.0]), np.array([0.5, 0.0, 0.0]))
-    T1 = look_at(np.array([-3.0, -5.0, 3.0]), np.array([0.0, 1.0, 0.5]), roll=0.1)
+    T0 = look_at(np.array([1.0, -8.0, 6.0]), np.array([0.5, 0.0, 0.0])).matrix
+    T1 = look_at(np.array([-3.0, -5.0, 3.0]), np.array([0.0, 1.0, 0.5]), roll=0.1).matrix
     return (K0, T0, 160, 120), (K1, T1, 90, 130)
 
 

@@ -207,13 +207,17 @@ def _old_pixel_threshold(threshold, K0, K1, scale0, scale1) -> float:
     return float(threshold * focal / resized) / focal
 
 
+def _geometry(K0, K1) -> PairGeometry:
+    return PairGeometry(Camera(K0, 1280, 960), Camera(K1, 1280, 960), Pose.identity())
+
+
 def test_normalized_threshold_is_the_pixel_threshold_over_the_resized_focal_length():
     K = np.array([[1000.0, 0, 640], [0, 1000.0, 480], [0, 0, 1]])
-    assert normalized_threshold(1.0, K, K, (0.5, 0.5), (0.5, 0.5)) == pytest.approx(1.0 / 500)
-    assert normalized_threshold(1.5, K, K, (1, 1), (1, 1)) == pytest.approx(1.5 / 1000)
+    assert normalized_threshold(1.0, _geometry(K, K), (0.5, 0.5), (0.5, 0.5)) == pytest.approx(1.0 / 500)
+    assert normalized_threshold(1.5, _geometry(K, K), (1, 1), (1, 1)) == pytest.approx(1.5 / 1000)
     # Different cameras and resize ratios: the mean of the resized focal lengths, as before.
     K1 = np.array([[600.0, 0, 300], [0, 640.0, 200], [0, 0, 1]])
-    assert normalized_threshold(1.0, K, K1, (0.5, 0.5), (1.0, 0.9)) == pytest.approx(
+    assert normalized_threshold(1.0, _geometry(K, K1), (0.5, 0.5), (1.0, 0.9)) == pytest.approx(
         1.0 / np.mean([500, 500, 600, 576])
     )
     rng = np.random.default_rng(0)
@@ -221,7 +225,7 @@ def test_normalized_threshold_is_the_pixel_threshold_over_the_resized_focal_leng
         K0, K1 = (np.diag([*rng.uniform(200, 3000, 2), 1.0]) for _ in range(2))
         scale0, scale1 = rng.uniform(0.1, 1.5, 2), rng.uniform(0.1, 1.5, 2)
         t = rng.uniform(0.2, 4)
-        assert normalized_threshold(t, K0, K1, scale0, scale1) == pytest.approx(
+        assert normalized_threshold(t, _geometry(K0, K1), scale0, scale1) == pytest.approx(
             _old_pixel_threshold(t, K0, K1, scale0, scale1), rel=1e-14
         )
 
@@ -511,7 +515,8 @@ def test_megadepth_sample_plain_and_guided_by_depth_boxes(shared_data, tmp_path)
     K0, K1 = info["intrinsics"][i], info["intrinsics"][j]
     T_0to1 = info["poses"][j] @ np.linalg.inv(info["poses"][i])
     depths = [h5py.File(root / info["depth_paths"][k], "r")["depth"][()] for k in (i, j)]  # image-sized
-    *_, box0, box1 = depth_overlap(depths[0], K0, depths[1], K1, T_0to1, rel_tol=0.02, stride=2)
+    cameras = (Camera(K, depth.shape[1], depth.shape[0]) for K, depth in zip((K0, K1), depths, strict=True))
+    *_, box0, box1 = depth_overlap(*depths, PairGeometry(*cameras, Pose(T_0to1)), rel_tol=0.02, stride=2)
     line = [info["image_paths"][i], info["image_paths"][j], *(_numbers(m) for m in (K0, K1, T_0to1, box0, box1))]
     (tmp_path / "pairs.txt").write_text(" ".join(line) + "\n")
     out = tmp_path / "megadepth"

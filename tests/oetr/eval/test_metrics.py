@@ -8,8 +8,17 @@ import math
 import numpy as np
 import pytest
 
-from oetr.eval.metrics import PairResult, aggregate, evaluate_pair, mean_average_accuracy, pose_auc, summarize
-from oetr.geometry.pinhole import project, transform
+from oetr.eval.metrics import (
+    RANSAC_THRESHOLD,
+    PairResult,
+    aggregate,
+    evaluate_pair,
+    mean_average_accuracy,
+    pose_auc,
+    summarize,
+)
+from oetr.geometry.cameras import Camera, PairGeometry, Pose
+from oetr.geometry.estimators import OpenCVEstimator
 
 
 def test_pose_auc_hand_computed():
@@ -38,21 +47,19 @@ def test_mean_average_accuracy_hand_computed():
 
 
 def _pair(rng, n: int):
-    K0 = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
-    K1 = np.array([[700.0, 0, 330], [0, 700.0, 250], [0, 0, 1]])
+    camera0 = Camera(np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]), 640, 480)
+    camera1 = Camera(np.array([[700.0, 0, 330], [0, 700.0, 250], [0, 0, 1]]), 640, 480)
     c, s = np.cos(0.15), np.sin(0.15)
-    T = np.eye(4)
-    T[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
-    T[:3, 3] = [-1.0, 0.05, 0.1]
+    T = Pose.from_rt([[c, 0, s], [0, 1, 0], [-s, 0, c]], [-1.0, 0.05, 0.1])
     X = np.c_[rng.uniform(-2, 2, (n, 2)), rng.uniform(5, 9, n)]
-    return project(X, K0)[0], project(transform(T, X), K1)[0], K0, K1, T
+    return camera0.project(X)[0], camera1.project(T.transform(X))[0], PairGeometry(camera0, camera1, T)
 
 
 def test_evaluate_pair_precision_matching_score_and_pose():
     rng = np.random.default_rng(0)
-    xy0, xy1, K0, K1, T = _pair(rng, 60)
+    xy0, xy1, geometry = _pair(rng, 60)
     xy1[:20] += [0.0, 40.0]  # 40 px off: far beyond sqrt(5e-4) * 700 = 16 px of epipolar distance
-    r = evaluate_pair(xy0, xy1, K0, K1, T, num_keypoints0=200, num_keypoints1=150, key="a", scale_ratio=2.5)
+    r = evaluate_pair(xy0, xy1, geometry, num_keypoints0=200, num_keypoints1=150, key="a", scale_ratio=2.5)
     assert (r.num_matches, r.num_correct) == (60, 40)
     assert r.precision == pytest.approx(40 / 60)
     assert r.matching_score == pytest.approx(40 / 200)
@@ -62,14 +69,31 @@ def test_evaluate_pair_precision_matching_score_and_pose():
 
 def test_evaluate_pair_failure_is_inf():
     rng = np.random.default_rng(1)
-    xy0, xy1, K0, K1, T = _pair(rng, 4)
-    r = evaluate_pair(xy0, xy1, K0, K1, T, num_keypoints0=10, num_keypoints1=10)
+    xy0, xy1, geometry = _pair(rng, 4)
+    r = evaluate_pair(xy0, xy1, geometry, num_keypoints0=10, num_keypoints1=10)
     assert math.isinf(r.error_pose) and math.isinf(r.error_R) and r.num_inliers == 0
     assert r.precision == 1.0 and r.matching_score == pytest.approx(0.4)
-    empty = evaluate_pair(np.zeros((0, 2)), np.zeros((0, 2)), K0, K1, T, num_keypoints0=0, num_keypoints1=0)
+    empty = evaluate_pair(np.zeros((0, 2)), np.zeros((0, 2)), geometry, num_keypoints0=0, num_keypoints1=0)
     assert math.isinf(empty.error_pose) and empty.precision == 0.0 and empty.matching_score == 0.0
     # Failures survive a JSON round trip.
     assert math.isinf(json.loads(json.dumps(r.to_dict()))["error_pose"])
+
+
+def test_evaluate_pair_thresholds_by_the_mean_focal_length():
+    """The default inlier threshold: 1 px over mean(600, 600, 700, 700) = 650 px, the estimate OpenCV's
+    RANSAC on the K-normalised matches at that threshold, to the last bit."""
+    seen = []
+
+    def estimator(x0, x1, threshold):
+        seen.append(threshold)
+        return OpenCVEstimator()(x0, x1, threshold)
+
+    xy0, xy1, geometry = _pair(np.random.default_rng(2), 60)
+    xy1 += np.random.default_rng(3).normal(0, 0.5, xy1.shape)
+    ours = evaluate_pair(xy0, xy1, geometry, 60, 60, estimator=estimator)
+    assert seen == [RANSAC_THRESHOLD / 650]
+    direct = evaluate_pair(xy0, xy1, geometry, 60, 60, threshold=1 / 650)
+    assert ours == direct and math.isfinite(ours.error_pose)
 
 
 def _result(error: float, scale_ratio=None, precision=0.5, path="plain") -> PairResult:
@@ -120,8 +144,11 @@ def _sift_results(pairs, long_side: int):
 
     sift = make_matcher("sift", max_keypoints=2048)
     for path0, path1, K0, K1, T in pairs:
-        m = match_pair(sift, read_image(path0), read_image(path1), long_side=long_side).matches
-        yield evaluate_pair(m.mkpts0, m.mkpts1, K0, K1, T, len(m.kpts0), len(m.kpts1), key=path0.name)
+        image0, image1 = read_image(path0), read_image(path1)
+        cameras = (Camera(K, image.shape[1], image.shape[0]) for K, image in ((K0, image0), (K1, image1)))
+        m = match_pair(sift, image0, image1, long_side=long_side).matches
+        geometry = PairGeometry(*cameras, Pose(T))
+        yield evaluate_pair(m.mkpts0, m.mkpts1, geometry, len(m.kpts0), len(m.kpts1), key=path0.name)
 
 
 @pytest.mark.slow

@@ -12,30 +12,28 @@ from datagen.synth.cameras import intrinsics, look_at
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import Primitive, World
-from oetr.geometry.cameras import Camera, Pose
+from oetr.geometry.cameras import Camera, PairGeometry, Pose
 from oetr.geometry.visibility import depth_overlap, sample_depth, samples_overlap
 
-K = np.array([[100.0, 0, 100], [0, 100.0, 50], [0, 0, 1]])  # 200 x 100 px
+CAMERA = Camera(np.array([[100.0, 0, 100], [0, 100.0, 50], [0, 0, 1]]), 200, 100)
 
 
-def shifted(tx: float) -> np.ndarray:
-    """Camera 0 -> camera 1 for a camera 1 at ``x = tx`` beside camera 0, same orientation."""
-    T = np.eye(4)
-    T[0, 3] = -tx
-    return T
+def shifted(tx: float) -> PairGeometry:
+    """Two of :data:`CAMERA`, camera 1 at ``x = tx`` beside camera 0, same orientation."""
+    return PairGeometry(CAMERA, CAMERA, Pose.from_rt(np.eye(3), [-tx, 0.0, 0.0]))
 
 
 def test_a_sideways_step_of_half_the_view_over_a_wall():
     """A fronto-parallel wall at depth 10: stepping 10 to the right moves it by f * 10 / 10 = 100 px,
     half the image. Image 0's right half is image 1's left half."""
     wall = np.full((100, 200), 10.0, np.float32)
-    overlap0, overlap1, box0, box1 = depth_overlap(wall, K, wall, K, shifted(10.0), rel_tol=0.02)
+    overlap0, overlap1, box0, box1 = depth_overlap(wall, wall, shifted(10.0), rel_tol=0.02)
     assert overlap0 == overlap1 == 0.5
     np.testing.assert_array_equal(box0, [100, 0, 200, 100])
     np.testing.assert_array_equal(box1, [0, 0, 100, 100])
     # A crop of image 1 (its left quarter): image 0 sees it in [100, 150); all of the crop is seen.
     crop = (0, 0, 50, 100)
-    overlap0, overlap1, box0, box1 = depth_overlap(wall, K, wall, K, shifted(10.0), 0.02, region1=crop)
+    overlap0, overlap1, box0, box1 = depth_overlap(wall, wall, shifted(10.0), 0.02, region1=crop)
     assert (overlap0, overlap1) == (0.25, 1.0)
     np.testing.assert_array_equal(box0, [100, 0, 150, 100])
     np.testing.assert_array_equal(box1, [0, 0, 50, 100])
@@ -47,10 +45,10 @@ def test_depth_inconsistency_and_invalid_depth():
     wall = np.full((100, 200), 10.0, np.float32)
     nearer = np.full((100, 200), 9.5, np.float32)
     nearer[50:] = 0
-    overlap0, overlap1, box0, box1 = depth_overlap(wall, K, nearer, K, shifted(10.0), 0.02)
+    overlap0, overlap1, box0, box1 = depth_overlap(wall, nearer, shifted(10.0), 0.02)
     assert overlap0 == overlap1 == 0.0 and box0 is None and box1 is None
     nothing = np.zeros_like(wall)
-    assert depth_overlap(nothing, K, wall, K, np.eye(4), 0.02)[:3] == (0.0, 0.0, None)
+    assert depth_overlap(nothing, wall, shifted(0.0), 0.02)[:3] == (0.0, 0.0, None)
 
 
 @pytest.mark.parametrize(("stride", "crops"), [(1, False), (3, False), (2, True)])
@@ -61,17 +59,17 @@ def test_datagen_and_oetr_give_the_same_overlap(stride, crops):
         [Primitive("plane", (60.0, 60.0, 0.0), (0.0, 0.0, 0.0)), Primitive("box", (3, 0.3, 3), (1.5, -2, 1.5))]
     )
     renderer = Renderer(world, TextureBank.procedural(1, np.random.default_rng(0), size=16))
-    K0, K1 = intrinsics(200, 150, 60.0), intrinsics(120, 160, 60.0)
+    camera0, camera1 = Camera(intrinsics(200, 150, 60.0), 200, 150), Camera(intrinsics(120, 160, 60.0), 120, 160)
     T0 = look_at(np.array([0.0, -0.5, 12.0]), np.array([0.0, 0.0, 0.0]), up=(0.0, 1.0, 0.0))
     T1 = look_at(np.array([2.0, -7.0, 2.0]), np.array([0.0, 0.0, 0.0]))
-    v0, v1 = View("a", None, Camera(K0, 200, 150), Pose(T0)), View("b", None, Camera(K1, 120, 160), Pose(T1))
+    v0, v1 = View("a", None, camera0, T0), View("b", None, camera1, T1)
     d0, d1 = renderer.depth(v0.camera, v0.cam_from_world), renderer.depth(v1.camera, v1.cam_from_world)
     region0, region1 = ((20, 10, 180, 140), (0, 30, 100, 160)) if crops else (None, None)
-    s0, s1 = sample_depth(d0, K0, stride, region0), sample_depth(d1, K1, stride, region1)
+    s0, s1 = sample_depth(d0, camera0, stride, region0), sample_depth(d1, camera1, stride, region1)
     ours = dense_overlap(v0, v1, s0, s1, d0, d1, 0.02, region0, region1)
-    T01 = (v1.cam_from_world @ v0.cam_from_world.inv()).matrix
-    theirs = depth_overlap(d0, K0, d1, K1, T01, 0.02, stride, region0, region1)
-    core = samples_overlap(s0, s1, d0, K0, d1, K1, T01, 0.02, region0, region1)
+    geometry = PairGeometry.from_views(camera0, T0, camera1, T1)
+    theirs = depth_overlap(d0, d1, geometry, 0.02, stride, region0, region1)
+    core = samples_overlap(s0, s1, d0, d1, geometry, 0.02, region0, region1)
     assert 0.05 < ours.overlap0 < 0.95 and ours.gt == "dense"
     for result in (theirs, core):
         assert (ours.overlap0, ours.overlap1) == result[:2]

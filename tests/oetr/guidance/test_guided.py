@@ -8,6 +8,7 @@ from matching_pairs import render_scale_pair, zoom_pair
 
 from oetr.eval.metrics import aggregate, evaluate_pair
 from oetr.geometry.boxes import scale_ratio
+from oetr.geometry.cameras import PairGeometry
 from oetr.guidance.matching import (
     FALLBACK_DEGENERATE,
     FALLBACK_FEW_MATCHES,
@@ -164,9 +165,7 @@ def test_guided_sift_beats_plain_sift_at_large_scale_ratios():
         assert ratio >= 3
         for path, boxes in ((PLAIN, ()), (GUIDED, (pair.box0, pair.box1))):
             m = match_pair(sift, pair.image0, pair.image1, *boxes).matches
-            result = evaluate_pair(
-                m.mkpts0, m.mkpts1, pair.K0, pair.K1, pair.T_0to1, len(m.kpts0), len(m.kpts1), scale_ratio=ratio
-            )
+            result = evaluate_pair(m.mkpts0, m.mkpts1, pair.geometry, len(m.kpts0), len(m.kpts1), scale_ratio=ratio)
             results[path].append(result)
     plain, guided = aggregate(results[PLAIN]), aggregate(results[GUIDED])
     assert guided["auc@10"] > plain["auc@10"] + 0.2
@@ -229,13 +228,12 @@ def test_megadepth_sample_guided_by_depth_boxes(shared_data):
     i, j = names.index("5122787062_7ef463a806_o.jpg"), names.index("8583256543_96562c14f2_o.jpg")
     overlap = PairScorer(scene.views).score(i, j)
     v0, v1 = scene.views[i], scene.views[j]
-    T = (v1.cam_from_world @ v0.cam_from_world.inv()).matrix
+    geometry = PairGeometry.from_views(v0.camera, v0.cam_from_world, v1.camera, v1.cam_from_world)
     sift = make_matcher("sift")
     results = []
     for boxes in ((), (overlap.box0, overlap.box1)):
         m = match_pair(sift, v0.load_image(), v1.load_image(), *boxes, long_side=640).matches
-        K0, K1 = v0.camera.K, v1.camera.K
-        results.append(evaluate_pair(m.mkpts0, m.mkpts1, K0, K1, T, len(m.kpts0), len(m.kpts1)))
+        results.append(evaluate_pair(m.mkpts0, m.mkpts1, geometry, len(m.kpts0), len(m.kpts1)))
     plain, guided = results
     # Observed plain -> guided (scale ratio 3.0): correct matches 191 -> 664, precision 0.88 -> 0.99,
     # matching score 0.10 -> 0.35, pose error 4.1 -> 0.4 degrees. (The pose error of a single pair

@@ -18,7 +18,7 @@ from datagen.synth.textures import TextureBank
 from datagen.synth.world import planar_world
 from oetr.cli.main import main
 from oetr.geometry.boxes import box_iou
-from oetr.geometry.cameras import Pose
+from oetr.geometry.cameras import PairGeometry, Pose
 from oetr.geometry.homography import from_centre_convention, homography_boxes, to_centre_convention
 from oetr.geometry.visibility import depth_overlap
 from oetr.guidance.first_pass import MatchesOverlap
@@ -126,8 +126,7 @@ def test_planar_world_views_are_related_by_the_plane_homography():
         _, depth1 = renderer.render(cam1, pose1, rng=rng)
         if (depth0 == 0).any() or (depth1 == 0).any():
             continue  # a view that sees past the plane: the homography would claim its sky too
-        T = (pose1 @ pose0.inv()).matrix
-        _, _, box0, box1 = depth_overlap(depth0, cam0.K, depth1, cam1.K, T, 0.02)
+        _, _, box0, box1 = depth_overlap(depth0, depth1, PairGeometry.from_views(cam0, pose0, cam1, pose1), 0.02)
         H = plane_homography(cam0.K, pose0.matrix, cam1.K, pose1.matrix)
         h0, h1 = homography_boxes(H, cam0.size, cam1.size)
         if box0 is None or h0 is None:

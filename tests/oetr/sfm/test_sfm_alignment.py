@@ -18,9 +18,7 @@ CAMERA = Camera(intrinsics(320, 240, 60.0), 320, 240)
 
 def _ground_truth(centers) -> dict[str, tuple[Camera, Pose]]:
     """Cameras at ``centers`` looking at a point below them (never along their own line)."""
-    return {
-        f"im{i}": (CAMERA, Pose(look_at(np.array(c, float), np.array([0.1, 0.2, -5.0])))) for i, c in enumerate(centers)
-    }
+    return {f"im{i}": (CAMERA, look_at(np.array(c, float), np.array([0.1, 0.2, -5.0]))) for i, c in enumerate(centers)}
 
 
 def _in_model_frame(ground_truth, sim: Similarity) -> dict[str, Pose]:
