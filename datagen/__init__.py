@@ -10,8 +10,8 @@ Conventions used throughout the package (and stated again where they matter):
 * Images are handed around as RGB ``uint8`` arrays of shape ``(H, W, 3)``.
 
 Layout: the top-level modules are the vocabulary the folders share (``errors``, ``io``, ``scene``,
-``colmap_model``, ``cache``, ``timing``, ``config``) and the command (``cli``); the folders, lowest first:
-:mod:`datagen.workers` (processes that die with their parent), :mod:`datagen.synth` (the renderer),
+``colmap_binary``, ``colmap_model``, ``cache``, ``timing``, ``config``) and the command (``cli``); the folders,
+lowest first: :mod:`datagen.workers` (processes that die with their parent), :mod:`datagen.synth` (the renderer),
 :mod:`datagen.sources` (one module per input layout), :mod:`datagen.pairs` (candidates, ground truth,
 selection, sampling, splits), :mod:`datagen.build` (a build into shards), :mod:`datagen.report` (previews,
 pictures, statistics). A folder imports only folders before it; ``datagen`` imports ``oetr`` (geometry, the

@@ -44,6 +44,7 @@ ORDERS = {
         "datagen.timing",
         "datagen.config",
         "datagen.scene",
+        "datagen.colmap_binary",
         "datagen.colmap_model",
         "datagen.workers",
         "datagen.synth",
