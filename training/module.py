@@ -27,9 +27,9 @@ import torch
 from torchmetrics import MeanMetric, SumMetric
 
 from oetr.eval.metrics import AUC_THRESHOLDS, evaluate_pair, pose_auc
-from oetr.eval.runner import EvaluationSettings
 from oetr.geometry.boxes import RECALL_THRESHOLDS, box_area, box_iou, intersection
 from oetr.guidance.matching import match_pair
+from oetr.guidance.settings import GuidanceSettings
 from oetr.matchers import make_matcher
 from oetr.model import OETR
 from oetr.model.checkpoint import SHIPPED_WEIGHTS
@@ -38,7 +38,7 @@ from oetr.model.losses import LossWeights, OETRLoss
 from oetr.utils.drawing import draw_box, fit_height
 
 logger = logging.getLogger("training")
-GUIDE_BOX_MARGIN = EvaluationSettings.box_margin  # predicted boxes are widened as `oetr evaluate` does
+GUIDE_BOX_MARGIN = GuidanceSettings.box_margin  # predicted boxes are widened as `oetr evaluate` does
 
 
 def _recall_key(threshold: float) -> str:

@@ -12,6 +12,7 @@ import torch
 from oetr.guidance.check import GuidanceCheck
 from oetr.guidance.first_pass import MatchesOverlap
 from oetr.guidance.modes import MATCHES, MODEL
+from oetr.guidance.settings import GuidanceSettings
 from oetr.matchers import MATCHERS, FeatureMatcher, make_matcher
 from oetr.model import OETR
 
@@ -56,7 +57,11 @@ def add_matching_options(
         help=f"{long_side_help}; 'native' keeps the images' size (default {default_long_side})",
     )
     p.add_argument(
-        "--min-matches", type=int, default=20, metavar="N", help="guided results with fewer fall back (default 20)"
+        "--min-matches",
+        type=int,
+        default=GuidanceSettings.min_matches,
+        metavar="N",
+        help=f"guided results with fewer fall back (default {GuidanceSettings.min_matches})",
     )
     p.add_argument("--device", help="torch device of the model and learned matchers (default: cuda if available)")
 
@@ -110,9 +115,10 @@ def add_overlap_options(p: argparse.ArgumentParser, default_box_margin: float) -
     p.add_argument(
         "--model-threads",
         type=int,
-        default=1,
+        default=GuidanceSettings.model_threads,
         metavar="N",
-        help="torch threads of --overlap model's predictions (default 1: fastest between matching calls)",
+        help=f"torch threads of --overlap model's predictions (default {GuidanceSettings.model_threads}: fastest "
+        "between matching calls)",
     )
 
 

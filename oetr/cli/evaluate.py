@@ -75,7 +75,7 @@ def add_evaluate(subparsers) -> None:
         help="none, gt, model, matches: repeat or comma-separate to compare them on the same pairs (default none)",
     )
     add_overlap_options(p, EvaluationSettings.box_margin)
-    add_matching_options(p, default_long_side=640)
+    add_matching_options(p, default_long_side=EvaluationSettings.long_side)
     p.add_argument(
         "--estimator",
         type=_names(ESTIMATORS, "pose estimators"),

@@ -4,7 +4,7 @@
 (boxes from a cheap first matching pass, the baseline users try first), :mod:`.modes` (the overlap modes
 ``none``, ``gt``, ``model``, ``matches`` and the boxes each guides with), :mod:`.check` (keep the guided result
 only where it is verifiably better), :mod:`.shared_keypoints` (keypoints detected once per image, so that
-matches chain into tracks).
+matches chain into tracks), :mod:`.settings` (what ``oetr evaluate`` and ``oetr match`` tell guided matching alike).
 
 May import: :mod:`oetr.geometry`, :mod:`oetr.matchers`, :mod:`oetr.utils`. Not the evaluation (``oetr match``
 guides without it): what a mode reads of a pair is a protocol of :mod:`.modes`.

@@ -33,9 +33,10 @@ import numpy as np
 from tqdm import tqdm
 
 from oetr.data.images import MAX_PIXELS, check_pixels, decode_image, header_size
-from oetr.guidance.check import CHECKED_PATHS, GuidanceCheck, checked_match
+from oetr.guidance.check import CHECKED_PATHS, checked_match
 from oetr.guidance.matching import FALLBACK_FEW_MATCHES, PLAIN, match_pair
 from oetr.guidance.modes import MATCHES, MODEL, NONE, OverlapSources, image_boxes
+from oetr.guidance.settings import GuidanceSettings
 from oetr.guidance.shared_keypoints import SharedKeypoints
 from oetr.hloc.io import PairIndices, write_features, write_matches
 from oetr.hloc.keypoint_pool import MERGE_RADIUS, FeaturePool
@@ -51,56 +52,40 @@ KEYPOINT_MODES = (PER_IMAGE, PER_PAIR)  # keypoints detected once per image, or 
 
 
 @dataclass(frozen=True)
-class MatchSettings:
-    """How every pair is matched.
+class MatchSettings(GuidanceSettings):
+    """How every pair is matched (:class:`~oetr.guidance.settings.GuidanceSettings`, with these differences).
 
     Attributes:
-        overlap: ``none`` (whole images), ``model`` or ``matches`` (:data:`MATCH_MODES`).
-        keypoints: ``per-image`` (detected once per image and level, shared by its pairs) or
-            ``per-pair`` (detected in each pair's crops); see the module docstring.
         long_side: a pair with an image longer than this is matched as :func:`oetr.guidance.matching.match_pair`
             does with it (plain matching resizes both images to this long side, guided crops are capped
             at it); a pair of smaller images at their native size, never enlarged (as hloc's
             ``resize_max``). ``None``: native size always.
-        min_matches, min_box_side: guided matching's fallback rules (:func:`oetr.guidance.matching.match_pair`).
-        box_margin: boxes are widened by this fraction of their size on every side before guiding.
+        overlap: ``none`` (whole images), ``model`` or ``matches`` (:data:`MATCH_MODES`).
+        keypoints: ``per-image`` (detected once per image and level, shared by its pairs) or
+            ``per-pair`` (detected in each pair's crops); see the module docstring.
         merge_radius: keypoints of one image within this many pixels are one (:mod:`oetr.hloc.keypoint_pool`).
-        model_threads: torch threads of the model's predictions.
         max_pixels: images of more pixels are refused (read from their header first).
-        check: with ``overlap="model"``, the per-pair decision between the guided and the plain result
-            (:func:`oetr.guidance.check.checked_match`); ``None``: always the crops, falling back only on
-            the rules of :func:`oetr.guidance.matching.match_pair` (as ``matches`` is matched).
     """
 
+    long_side: int | None = 1024
     overlap: str = NONE
     keypoints: str = PER_IMAGE
-    long_side: int | None = 1024
-    min_matches: int = 20
-    min_box_side: float = 8.0
-    box_margin: float = 0.1
     merge_radius: float = MERGE_RADIUS
-    model_threads: int | None = 1
     max_pixels: int = MAX_PIXELS
-    check: GuidanceCheck | None = GuidanceCheck()
 
     @property
     def checked(self) -> bool:
         """Whether pairs are matched with the guidance check."""
-        return self.overlap == MODEL and self.check is not None
+        return self.check_of(self.overlap) is not None
 
     def __post_init__(self):
         if self.overlap not in MATCH_MODES:
             raise ValueError(f"--overlap must be one of {', '.join(MATCH_MODES)}, got {self.overlap!r}")
         if self.keypoints not in KEYPOINT_MODES:
             raise ValueError(f"--keypoints must be one of {', '.join(KEYPOINT_MODES)}, got {self.keypoints!r}")
-        if self.long_side is not None and self.long_side < 8:
-            raise ValueError(f"the long side must be at least 8 px, got {self.long_side}")
-        if not 0 <= self.box_margin <= 1:
-            raise ValueError(f"the box margin must lie in [0, 1], got {self.box_margin}")
         if not self.merge_radius >= 0:
             raise ValueError(f"the merge radius must be at least 0 px, got {self.merge_radius}")
-        if self.min_matches < 0:
-            raise ValueError(f"--min-matches must not be negative, got {self.min_matches}")
+        super().__post_init__()
 
     def pair_long_side(self, shape0: tuple[int, ...], shape1: tuple[int, ...]) -> int | None:
         """The long side a pair of images of ``(H, W, ...)`` shapes is matched at (``None``: native)."""

@@ -1,0 +1,50 @@
+"""How every pair is matched with its boxes (:class:`GuidanceSettings`): what ``oetr evaluate``
+(:class:`oetr.eval.settings.EvaluationSettings`) and ``oetr match`` (:class:`oetr.hloc.match.MatchSettings`)
+share, with its checks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from oetr.guidance.check import GuidanceCheck
+from oetr.guidance.modes import MODEL
+
+
+@dataclass(frozen=True)
+class GuidanceSettings:
+    """The settings of guided matching, the same for every pair.
+
+    Attributes:
+        long_side: plain matching resizes each image to this long side, guided crops are capped at it
+            (``None``: native size); see :func:`oetr.guidance.matching.match_pair`.
+        min_matches, min_box_side: guided matching's fallback rules (see :func:`oetr.guidance.matching.match_pair`).
+        box_margin: estimated boxes (``model``, ``matches``) are widened by this fraction of their size
+            on every side before guiding (:func:`oetr.guidance.matching.widen_box`); ground-truth boxes are not.
+        model_threads: torch threads of the model's predictions (``None``: torch's setting). One by
+            default: between matching calls, with the cores busy, more threads wait for each other
+            (``bench/guided.py`` measures it).
+        check: the per-pair decision between the guided and the plain result of the ``model`` mode
+            (:func:`oetr.guidance.check.checked_match`); ``None``: always the crops, falling back only on
+            the rules of :func:`oetr.guidance.matching.match_pair` (as ``gt`` and ``matches`` are matched).
+    """
+
+    long_side: int | None = 640
+    min_matches: int = 20
+    min_box_side: float = 8.0
+    box_margin: float = 0.1
+    model_threads: int | None = 1
+    check: GuidanceCheck | None = GuidanceCheck()
+
+    def __post_init__(self):
+        if self.long_side is not None and self.long_side < 8:
+            raise ValueError(f"the long side must be at least 8 px, got {self.long_side}")
+        if not 0 <= self.box_margin <= 1:
+            raise ValueError(f"the box margin must lie in [0, 1], got {self.box_margin}")
+        if self.min_matches < 0:
+            raise ValueError(f"--min-matches must not be negative, got {self.min_matches}")
+        if self.model_threads is not None and self.model_threads < 1:
+            raise ValueError(f"the model needs at least one thread, got {self.model_threads}")
+
+    def check_of(self, mode: str) -> GuidanceCheck | None:
+        """The guidance check ``mode`` is matched with (``model`` only)."""
+        return self.check if mode == MODEL else None
