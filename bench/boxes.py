@@ -229,7 +229,8 @@ def shard_pairs(build: Path, count: int) -> list[dict]:
         return []
     import webdataset as wds
 
-    from oetr.data.shards import BadSampleError, decode_sample, resolve_shards
+    from oetr.data.shard_samples import BadSampleError, decode_sample
+    from oetr.data.shard_specs import resolve_shards
 
     urls = resolve_shards(str(build), "val").urls
     samples = list(wds.WebDataset(urls, shardshuffle=False, empty_check=False))

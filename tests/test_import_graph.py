@@ -65,7 +65,7 @@ ORDERS = {
 }
 # What ``oetr match`` may never reach, even lazily: the evaluation and the shard reader (webdataset).
 MATCH_COMMAND = "oetr.cli.match"
-NOT_FOR_MATCHING = ("oetr.eval", "oetr.data.shards")
+NOT_FOR_MATCHING = ("oetr.eval", "oetr.data.shard_specs", "oetr.data.shard_samples")
 
 
 def modules() -> dict[str, tuple[Path, bool]]:

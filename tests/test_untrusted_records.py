@@ -18,7 +18,7 @@ from datagen.report.stats import read_records
 from oetr.cli.main import main as oetr_main
 from oetr.data.record_checks import check_record
 from oetr.data.records import PairRecord
-from oetr.data.shards import ShardReadError, SkipLog, decoded_samples
+from oetr.data.shard_samples import ShardReadError, SkipLog, decoded_samples
 from oetr.eval.inputs import BAD_SAMPLE, InputError, Skipped, open_shards
 from oetr.eval.pairs_files import parse_pairs_file
 from oetr.utils.drawing import draw_box

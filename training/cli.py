@@ -14,7 +14,8 @@ import cv2  # noqa: F401  (imported before anything that may import pycolmap)
 import torch.distributed as dist
 from lightning.pytorch.cli import LightningCLI
 
-from oetr.data.shards import ShardReadError, ShardSpecError
+from oetr.data.shard_samples import ShardReadError
+from oetr.data.shard_specs import ShardSpecError
 from training.data import ShardDataModule
 from training.module import OETRModule
 

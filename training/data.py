@@ -1,7 +1,7 @@
 """The LightningDataModule over datagen's webdataset shards: loading, per rank and worker.
 
-Shards are named as :func:`oetr.data.shards.resolve_shards` reads them, samples decoded by
-:func:`oetr.data.shards.decode_sample` and made into tensors by
+Shards are named as :func:`oetr.data.shard_specs.resolve_shards` reads them, samples decoded by
+:func:`oetr.data.shard_samples.decode_sample` and made into tensors by
 :class:`training.processing.PairProcessor`. Under DDP every rank gets the same number of batches
 per epoch (resampled shards, a fixed epoch length), each (seed, epoch, rank, worker) draws its own
 reproducible stream, and a corrupt sample is skipped and counted (``batch["skipped"]``), never fatal.
@@ -19,15 +19,8 @@ import torch
 import webdataset as wds
 from torch.utils.data import IterableDataset
 
-from oetr.data.shards import (
-    UNREADABLE_SHARD,
-    BadSampleError,
-    BrokenShard,
-    SkipLog,
-    decode_sample,
-    raw_samples,
-    resolve_shards,
-)
+from oetr.data.shard_samples import BadSampleError, BrokenShard, SkipLog, decode_sample, raw_samples, readable_samples
+from oetr.data.shard_specs import resolve_shards
 from training.augment import Augmentation
 from training.processing import PairProcessor, collate
 
@@ -70,22 +63,14 @@ class ShardPairs(IterableDataset):
         if self.train:
             shards = (rng.choice(self.urls) for _ in itertools.count())
             buffer: list = []
-            for sample in raw_samples(shards):
-                if isinstance(sample, BrokenShard):
-                    skips.skip(UNREADABLE_SHARD, sample.message)
-                    continue
+            for sample in readable_samples(shards, skips):
                 buffer.append(sample)
                 if len(buffer) >= self.shuffle_buffer:
                     yield buffer.pop(rng.randrange(len(buffer)))
         else:
-            index = 0
-            for sample in raw_samples(self.urls):
-                if isinstance(sample, BrokenShard):
-                    skips.skip(UNREADABLE_SHARD, sample.message)
-                    continue
+            for index, sample in enumerate(readable_samples(self.urls, skips)):
                 if index % (self.world_size * workers) == self.rank * workers + worker:
                     yield sample
-                index += 1
 
     def __iter__(self):
         # No cv2.setNumThreads here: in a forked worker of a process whose OpenCV pool has run, it hangs.

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from oetr.data.records import PairRecord
-from oetr.data.shards import ShardSample
+from oetr.data.shard_samples import ShardSample
 from oetr.geometry.boxes import box_size
 from oetr.geometry.cameras import Camera, Pose
 from oetr.geometry.visibility import depth_overlap

@@ -9,18 +9,18 @@ import numpy as np
 
 from datagen.errors import BadInputError
 from datagen.io import write_image
-from oetr.data.shards import (
-    UNREADABLE_SHARD,
+from oetr.data.shard_samples import (
     BadSampleError,
-    BrokenShard,
     ShardReadError,
     ShardSample,
-    ShardSpecError,
     SkipLog,
     decode_sample,
+    readable_samples,
+)
+from oetr.data.shard_specs import (
+    ShardSpecError,
     is_build_folder,
     is_fsspec_url,
-    raw_samples,
     read_manifest,
     resolve_shards,
     split_shards,
@@ -32,7 +32,7 @@ ROW_HEIGHT = 280
 
 def build_shards(out: str | Path, split: str | None = None) -> list[str]:
     """The shards ``out`` names: a build folder's (local or a URL; every split, or ``split``), or shard
-    files, patterns or URLs (as :func:`oetr.data.shards.resolve_shards` reads them; no ``split`` then).
+    files, patterns or URLs (as :func:`oetr.data.shard_specs.resolve_shards` reads them; no ``split`` then).
 
     Raises ``BadInputError`` for a bad manifest, shards that are not there, or a store that refuses.
     """
@@ -64,10 +64,7 @@ def sample_pairs(out: str | Path, n: int, split: str | None = None, seed: int = 
     rng = np.random.default_rng(seed)
     skips = SkipLog(str(out))
     samples = []
-    for raw in raw_samples(str(url) for url in rng.permutation(shards)):
-        if isinstance(raw, BrokenShard):
-            skips.skip(UNREADABLE_SHARD, raw.message)
-            continue
+    for raw in readable_samples((str(url) for url in rng.permutation(shards)), skips):
         samples.append(raw)
         if len(samples) >= 4 * n:
             break

@@ -12,17 +12,8 @@ import numpy as np
 
 from datagen.errors import BadInputError, SkipCounter, logger
 from oetr.data.records import META_FIELD, PairRecord
-from oetr.data.shards import (
-    UNREADABLE_SHARD,
-    BrokenShard,
-    ShardReadError,
-    ShardSpecError,
-    SkipLog,
-    is_build_folder,
-    raw_samples,
-    read_build_file,
-    resolve_shards,
-)
+from oetr.data.shard_samples import ShardReadError, SkipLog, readable_samples
+from oetr.data.shard_specs import ShardSpecError, is_build_folder, read_build_file, resolve_shards
 from oetr.geometry.boxes import SCALE_STRATUM_NAMES, scale_stratum
 
 OVERLAP_BINS = np.linspace(0.0, 1.0, 11)
@@ -54,10 +45,7 @@ def read_records(out: str | Path) -> list[dict]:
 def _shard_records(urls: list[str]) -> Iterator[tuple[str, bytes | None]]:
     """``(url:key, its meta.json)`` of each sample of the shards; a broken shard is logged and skipped."""
     skips = SkipLog("shards")
-    for raw in raw_samples(urls):
-        if isinstance(raw, BrokenShard):
-            skips.skip(UNREADABLE_SHARD, raw.message)
-            continue
+    for raw in readable_samples(urls, skips):
         skips.good()
         yield f"{raw.get('__url__', '?')}:{raw.get('__key__', '?')}", raw.get(META_FIELD)
 

@@ -28,7 +28,7 @@ def add_box_report(subparsers) -> None:
 
 def run_box_report(args) -> int:
     """Write the report into ``--out`` and print its table; bad checkpoints and shards raise (one line)."""
-    from oetr.data.shards import resolve_shards
+    from oetr.data.shard_specs import resolve_shards
     from oetr.eval.box_report import ESTIMATORS, write_box_report
     from oetr.model import OETR
 

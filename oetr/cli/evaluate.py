@@ -125,7 +125,7 @@ def add_evaluate(subparsers) -> None:
 
 
 def _check_evaluate_args(args, modes: list[str]) -> None:
-    from oetr.data.shards import is_fsspec_url
+    from oetr.data.shard_specs import is_fsspec_url
 
     if args.pairs is not None and args.images is None:
         raise CommandError("--pairs needs --images DIR, the folder its image names are relative to")

@@ -21,14 +21,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from oetr.data.shards import (
-    BadSampleError,
-    BrokenShard,
-    SkipLog,
-    decode_sample,
-    decoded_samples,
-    raw_samples,
-)
+from oetr.data.shard_samples import BadSampleError, BrokenShard, SkipLog, decode_sample, decoded_samples, raw_samples
 from oetr.geometry.boxes import SCALE_STRATUM_NAMES, box_metrics, scale_stratum
 from oetr.guidance.first_pass import MatchesOverlap
 from oetr.model import OETR
@@ -166,7 +159,7 @@ def write_box_report(
     Returns the summary (with the ``skipped`` sample counts) and the markdown table.
 
     Raises:
-        oetr.data.shards.ShardReadError: shards that yield nothing usable.
+        oetr.data.shard_samples.ShardReadError: shards that yield nothing usable.
     """
     rows, skipped = predict_split(model, urls, long_side, max_pairs, reference)
     summary = summarize(rows)

@@ -3,7 +3,7 @@
 Every input becomes a :class:`~oetr.eval.pairs.PairInput`: a stream of :class:`~oetr.eval.pairs.Pair`
 (images decoded, ground truth for those images) or :class:`~oetr.eval.pairs.Skipped` (a pair that
 cannot be used: an undecodable image, a broken shard sample), with how many pairs to expect and
-whether they carry boxes. Shards (:func:`open_shards`) are read with :mod:`oetr.data.shards`;
+whether they carry boxes. Shards (:func:`open_shards`) are read with :mod:`oetr.data.shard_samples`;
 pairs files (:func:`~oetr.eval.pairs_files.open_pairs_file`) with :mod:`oetr.eval.pairs_files`.
 """
 
@@ -15,15 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from oetr.data.images import MAX_PIXELS
-from oetr.data.shards import (
-    BadSampleError,
-    BrokenShard,
-    ShardSpecError,
-    SkipLog,
-    decode_sample,
-    raw_samples,
-    resolve_shards,
-)
+from oetr.data.shard_samples import BadSampleError, BrokenShard, SkipLog, decode_sample, raw_samples
+from oetr.data.shard_specs import ShardSpecError, resolve_shards
 from oetr.eval.pairs import BAD_SAMPLE, UNREADABLE_IMAGE, UNREADABLE_SHARD, InputError, Pair, PairInput, Skipped
 from oetr.eval.pairs_files import open_pairs_file
 
@@ -53,7 +46,7 @@ def shard_pair(sample: dict, max_pixels: int = MAX_PIXELS) -> Pair | Skipped:
 
 
 def open_shards(spec: str | Path, split: str = "val", max_pixels: int = MAX_PIXELS) -> PairInput:
-    """The pairs of datagen shards (see :func:`oetr.data.shards.resolve_shards` for ``spec``), in
+    """The pairs of datagen shards (see :func:`oetr.data.shard_specs.resolve_shards` for ``spec``), in
     shard order; local files only.
 
     A shard that breaks while being read ends with a :class:`Skipped` (:data:`UNREADABLE_SHARD`,

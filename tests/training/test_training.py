@@ -20,7 +20,8 @@ from datagen.build.run import BuildConfig, run_build
 from datagen.pairs.overlap import dense_overlap
 from datagen.scene import View
 from datagen.sources import open_source
-from oetr.data.shards import decode_sample, resolve_shards
+from oetr.data.shard_samples import decode_sample
+from oetr.data.shard_specs import resolve_shards
 from oetr.geometry.visibility import sample_depth
 from oetr.model import OETR
 from training.augment import Augmentation

@@ -20,7 +20,8 @@ from datagen.cli import main as datagen_main  # noqa: E402
 from datagen.errors import BadInputError  # noqa: E402
 from datagen.report.stats import read_records  # noqa: E402
 from oetr.cli.main import main as oetr_main  # noqa: E402
-from oetr.data.shards import ShardSpecError, raw_samples, resolve_shards  # noqa: E402
+from oetr.data.shard_samples import raw_samples  # noqa: E402
+from oetr.data.shard_specs import ShardSpecError, resolve_shards  # noqa: E402
 from training.cli import main as train_main  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[3] / "training" / "configs" / "tiny-cpu.yaml"

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from datagen.build.run import BuildConfig, run_build
 from oetr.data.record_checks import check_record
 from oetr.data.records import PairRecord
-from oetr.data.shards import BadSampleError, BrokenShard, ShardSample, SkipLog, decode_sample, raw_samples
+from oetr.data.shard_samples import BadSampleError, BrokenShard, ShardSample, SkipLog, decode_sample, raw_samples
 from oetr.eval.inputs import Pair, Skipped, shard_pair
 
 # Derandomized: the same examples every run (CI must not fail by chance); widen max_examples to search more.

@@ -1,42 +1,24 @@
-"""Reading datagen's webdataset shards: which shards a spec names, and what a raw sample decodes to.
+"""Which of datagen's webdataset shards a spec names (:func:`resolve_shards`): a build folder, shard files,
+patterns, URLs.
 
-The one reader behind training, ``oetr evaluate``, the box report and ``datagen show``. The layout
-of a sample and of its record is :mod:`oetr.data.records`; a build folder's ``manifest.json`` lists each
-split's shards under ``splits.<split>.shards`` (paths relative to the folder) and their pair count
-under ``splits.<split>.pairs``.
-
-Over 300 lines because it holds two jobs, finding the shards a spec names and decoding a sample, which
-are still to be split into two modules; every reader needs both.
+A build folder's ``manifest.json`` lists each split's shards under ``splits.<split>.shards`` (paths relative to
+the folder) and their pair count under ``splits.<split>.pairs``. What the shards' samples decode to is
+:mod:`oetr.data.shard_samples`.
 """
 
 from __future__ import annotations
 
 import glob
-import io
 import json
-import logging
 import re
-from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from oetr.data.images import MAX_PIXELS, decode_image
 from oetr.data.object_store import missing_bucket, store_error
-from oetr.data.records import DEPTH_FIELDS, IMAGE_FIELDS, META_FIELD, PairRecord
-
-logger = logging.getLogger("oetr")
 
 MANIFEST = "manifest.json"
-UNREADABLE_SHARD = "unreadable-shard"
-# A reader that sees this many failures in a row, and not one good sample, stops: the shards are
-# broken (or absent), and a training stream would otherwise resample them forever.
-MAX_CONSECUTIVE_FAILURES = 256
-LOG_FIRST, LOG_EVERY = 20, 1000  # skips logged one by one, then one in LOG_EVERY
-DEPTH_DTYPES = (np.dtype(np.float16), np.dtype(np.float32))
 # Specs webdataset opens itself (commands and URLs): never globbed or checked on the local disk.
 REMOTE_PREFIXES = ("pipe:", "http:", "https:")
 # Any other "scheme://" is an fsspec URL: webdataset's own s3/gs openers need the aws/gsutil CLIs.
@@ -45,26 +27,6 @@ FSSPEC_URL = re.compile(r"^[a-z][a-z0-9+.-]*://", re.IGNORECASE)
 
 class ShardSpecError(ValueError):
     """A shard spec that names no usable shards; the message names the file or pattern."""
-
-
-class ShardReadError(ValueError):
-    """Shards that yield nothing usable: too many failures in a row and no good sample."""
-
-
-class BadSampleError(ValueError):
-    """A shard sample that cannot be used.
-
-    Attributes:
-        key: the sample's key; reason: a short key for skip counts (``bad-record``, ``bad-image``,
-            ``bad-depth``); the message says what is wrong.
-    """
-
-    def __init__(self, key: str, reason: str, detail: str):
-        super().__init__(f"sample {key}: {detail}")
-        self.key, self.reason = key, reason
-
-    def __reduce__(self):  # pickled across loader workers with its fields
-        return type(self), (self.key, self.reason, str(self).removeprefix(f"sample {self.key}: "))
 
 
 @dataclass(frozen=True)
@@ -259,149 +221,3 @@ def resolve_shards(spec: str | Path | Sequence[str | Path], split: str = "val") 
         raise ShardSpecError(f"{', '.join(map(str, specs)) or 'no spec'}: the {split!r} split has no shards")
     counts = [part.pairs for part in parts]
     return ShardSet(urls, None if None in counts else sum(counts))
-
-
-@dataclass
-class ShardSample:
-    """A decoded shard sample.
-
-    Attributes:
-        record: its :class:`~oetr.data.records.PairRecord` (validated).
-        images: both ``(H_k, W_k, 3)`` uint8 RGB images, of the record's sizes.
-        depths: both ``(Hd_k, Wd_k)`` float32 z-depths in scene units (0 = invalid), or ``None`` when
-            the record is sparse or depth was not asked for.
-    """
-
-    record: PairRecord
-    images: tuple[np.ndarray, np.ndarray]
-    depths: tuple[np.ndarray, np.ndarray] | None
-
-
-def decode_sample(sample: dict, depth: bool = True, max_pixels: int = MAX_PIXELS) -> ShardSample:
-    """Raw tar entries (field name -> bytes, ``__key__``) -> :class:`ShardSample`; an image of more than
-    ``max_pixels`` pixels (read from its header) counts as undecodable.
-
-    Raises:
-        BadSampleError: a missing or invalid record, a missing, undecodable or wrongly sized image or
-            (with ``depth``) depth map.
-    """
-    key = str(sample.get("__key__", "?"))
-    try:
-        record = PairRecord.from_json(sample[META_FIELD])
-    except (KeyError, ValueError, TypeError) as e:
-        raise BadSampleError(key, "bad-record", f"bad {META_FIELD} ({type(e).__name__}: {e})") from e
-    images = []
-    for field, size in zip(IMAGE_FIELDS, (record.size0, record.size1), strict=True):
-        image = decode_image(sample.get(field) or None, max_pixels=max_pixels)
-        if image is None or [image.shape[1], image.shape[0]] != list(size):
-            raise BadSampleError(key, "bad-image", f"{field} is missing, undecodable or not {size[0]}x{size[1]}")
-        images.append(image)
-    depths = None
-    if depth and record.gt == "dense" and all(f in sample for f in DEPTH_FIELDS):
-        depths = tuple(_depth(key, sample, k, record) for k in (0, 1))
-    return ShardSample(record, (images[0], images[1]), depths)
-
-
-def _depth(key: str, sample: dict, k: int, record: PairRecord) -> np.ndarray:
-    field = DEPTH_FIELDS[k]
-    size, unit = (record.depth_size0, record.depth_unit0) if k == 0 else (record.depth_size1, record.depth_unit1)
-    data = sample[field]
-    try:
-        buffer = io.BytesIO(data)
-        # The header first: a hostile one may claim any shape, and loading would allocate it.
-        version = np.lib.format.read_magic(buffer)
-        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        shape, _, dtype = read_header(buffer)
-        if shape != (size[1], size[0]) or dtype not in DEPTH_DTYPES:
-            raise ValueError(f"holds {dtype} {shape}, not float16/float32 of the record's depth size {size}")
-        depth = np.load(io.BytesIO(data), allow_pickle=False)
-    except (ValueError, EOFError, OSError, TypeError) as e:
-        raise BadSampleError(key, "bad-depth", f"{field} is not a readable depth map ({e})") from e
-    with np.errstate(over="ignore", invalid="ignore"):
-        depth = depth.astype(np.float32) * unit
-    depth[~(depth > 0) | ~np.isfinite(depth)] = 0  # NaN, inf and negative values are invalid depth
-    return depth
-
-
-@dataclass(frozen=True)
-class BrokenShard:
-    """A shard that broke while being read (after the samples read before the break)."""
-
-    url: str
-    message: str
-
-
-def raw_samples(urls: Iterable[str]) -> Iterator[dict | BrokenShard]:
-    """The raw samples (field name -> bytes, ``__key__``) of each shard in turn, and a
-    :class:`BrokenShard` for each shard that fails (a truncated tar, an I/O error, a failing ``pipe:``)."""
-    import webdataset as wds
-
-    for url in urls:
-        try:
-            if is_fsspec_url(url):
-                yield from _fsspec_samples(url)
-            else:
-                yield from wds.tarfile_to_samples()([{"url": url}])
-        except Exception as e:  # tar, gzip, I/O and subprocess errors alike mean "this shard is broken here"
-            yield BrokenShard(url, f"{url}: unreadable shard ({type(e).__name__}: {e})")
-
-
-def _fsspec_samples(url: str) -> Iterator[dict]:
-    """The raw samples of one shard opened through fsspec, streamed by webdataset's tar reader."""
-    from webdataset.tariterators import group_by_keys, tar_file_expander
-
-    fs, path = url_filesystem(url)
-    with fs.open(path, "rb") as stream:
-        yield from group_by_keys(tar_file_expander([{"url": url, "stream": stream}]))
-
-
-class SkipLog:
-    """What a reader skipped, counted by reason and logged (the first :data:`LOG_FIRST` one by one, then
-    one in :data:`LOG_EVERY`, so that a broken stream cannot flood the log).
-
-    :meth:`skip` raises :class:`ShardReadError` after ``max_consecutive`` failures in a row when no
-    good sample has been read (:meth:`good`): a reader over broken shards stops with one clear error
-    instead of spinning.
-    """
-
-    def __init__(self, what: str = "shards", max_consecutive: int = MAX_CONSECUTIVE_FAILURES):
-        self.what, self.max_consecutive = what, max_consecutive
-        self.counts: Counter[str] = Counter()
-        self.read = 0
-        self._in_a_row = 0
-
-    @property
-    def total(self) -> int:
-        return sum(self.counts.values())
-
-    def good(self) -> None:
-        self.read += 1
-        self._in_a_row = 0
-
-    def skip(self, reason: str, message: str) -> None:
-        self.counts[reason] += 1
-        self._in_a_row += 1
-        total = self.total
-        if total <= LOG_FIRST or total % LOG_EVERY == 0:
-            suffix = "" if total < LOG_FIRST else f" ({total} skipped so far; logging one in {LOG_EVERY})"
-            logger.warning("skipped %s%s", message, suffix)
-        if self._in_a_row >= self.max_consecutive and not self.read:
-            raise ShardReadError(
-                f"{self.what}: {self._in_a_row} failures in a row and not one usable sample "
-                f"(skipped: {dict(self.counts)}; last: {message})"
-            )
-
-
-def decoded_samples(urls: Iterable[str], skips: SkipLog, depth: bool = True) -> Iterator[ShardSample]:
-    """The usable samples of the shards, in order; bad samples and broken shards go to ``skips``."""
-    for raw in raw_samples(urls):
-        if isinstance(raw, BrokenShard):
-            skips.skip(UNREADABLE_SHARD, raw.message)
-            continue
-        try:
-            sample = decode_sample(raw, depth)
-        except BadSampleError as e:
-            skips.skip(e.reason, str(e))
-            continue
-        skips.good()
-        yield sample
