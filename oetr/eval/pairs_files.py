@@ -30,6 +30,7 @@ from oetr.data.images import MAX_PIXELS, decode_image
 from oetr.data.record_checks import check_camera_matrix, check_rigid, file_stem
 from oetr.eval.pairs import UNREADABLE_IMAGE, InputError, Pair, PairInput, Skipped
 from oetr.geometry.cameras import Camera, PairGeometry, Pose
+from oetr.utils.pairs_text import pairs_file_fields
 
 SUPERGLUE = "superglue"
 OETR_ASSETS = "oetr-assets"
@@ -73,15 +74,8 @@ def parse_pairs_file(path: str | Path) -> tuple[str, list[PairLine]]:
         InputError: an unreadable or empty file, or a malformed line (``"FILE:LINE: ..."``).
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: cannot read the pairs file ({getattr(e, 'strerror', None) or e})") from e
     fmt, lines = None, []
-    for number, raw in enumerate(text.splitlines(), 1):
-        fields = raw.split()
-        if not fields or fields[0].startswith("#"):
-            continue
+    for number, fields in pairs_file_fields(path, InputError):
         if fmt is None:
             fmt = FIELD_COUNTS.get(len(fields))
             if fmt is None:

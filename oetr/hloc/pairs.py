@@ -20,6 +20,8 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
+from oetr.utils.pairs_text import pairs_file_fields
+
 # What hloc's extract_features globs for, and a few more formats OpenCV decodes (compared lower-case).
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -62,15 +64,8 @@ def read_pairs(path: str | Path) -> PairsFile:
             name, an image paired with itself, or no pair at all.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: cannot read the pairs file ({getattr(e, 'strerror', None) or e})") from e
     pairs, duplicates, seen = [], [], set()
-    for number, raw in enumerate(text.splitlines(), start=1):
-        fields = raw.split()
-        if not fields or fields[0].startswith("#"):
-            continue
+    for number, fields in pairs_file_fields(path):
         if len(fields) != 2:
             raise ValueError(f"{path}:{number}: expected 'name0 name1', got {len(fields)} fields")
         for name in fields:
