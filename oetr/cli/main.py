@@ -38,7 +38,7 @@ from oetr.cli.match import add_match
 from oetr.cli.pairs import add_pairs
 from oetr.cli.predict import add_predict
 from oetr.cli.reconstruct import add_reconstruct
-from oetr.model.inference import CheckpointError
+from oetr.model.checkpoint import CheckpointError
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,6 +1,7 @@
 """The OETR network: ``OETR("paper")`` or ``OETR("small")``, ``OETR.from_checkpoint(path)``.
 
-Also the network's inputs and checkpoint files (:mod:`.inference`), and its training loss (:mod:`.losses`).
+Also the network's inputs (:mod:`.inference`), its checkpoint files (:mod:`.checkpoint`) and its training loss
+(:mod:`.losses`).
 
 May import: :mod:`oetr.utils`, :mod:`oetr.geometry`.
 """

@@ -1,4 +1,4 @@
-"""Inference plumbing: turning numpy images into network inputs, and the checkpoint file format.
+"""Inference plumbing: turning numpy images into network inputs.
 
 Images: ``predict`` takes ``uint8`` arrays, ``(H, W, 3)`` RGB or BGR as its ``color`` says. Grey
 ``(H, W)`` or ``(H, W, 1)`` images are replicated to three channels; a fourth (alpha) channel is
@@ -7,22 +7,14 @@ kept; each side rounded to whole pixels, so the two axes may scale by slightly d
 normalised with the ImageNet mean and standard deviation on RGB, and zero-padded at the bottom and
 right to a multiple of the network stride. Pixel coordinates follow COLMAP: ``(0, 0)`` is the
 top-left corner of the top-left pixel, so resizing maps a coordinate ``x`` to ``x * scale``.
-
-Checkpoints are ``torch.save``'d dicts ``{"oetr_config": dict, "state_dict": dict, ...}``:
-``oetr_config`` is :meth:`OETRConfig.to_dict` (JSON-able), ``state_dict`` the network's tensors,
-whose keys may carry a ``"model."`` prefix (a Lightning module holding the network as ``model``).
-``torch.save`` writes them as zip archives of uncompressed entries; anything else is refused before
-``torch.load`` runs, so that what it allocates is bounded by the file's size (a compressed entry, or a
-pre-1.6 file, could declare storages of any size).
+The checkpoint files the network is loaded from are :mod:`oetr.model.checkpoint`.
 """
 
 from __future__ import annotations
 
-import zipfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -30,16 +22,6 @@ import torch
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-CHECKPOINT_FORMAT = "oetr-checkpoint/1"
-LIGHTNING_PREFIX = "model."
-
-
-class CheckpointError(ValueError):
-    """A file that is missing or is not an OETR checkpoint; the message names the file."""
-
-    def __init__(self, path: str | Path, problem: str):
-        super().__init__(f"{path}: {problem}")
-        self.path = Path(path)
 
 
 @dataclass
@@ -172,52 +154,3 @@ def prepare_image(
         return PreparedImage(normalize_image(rgb), None, scale, (w, h))
     tensor, mask = pad_batch([normalize_image(rgb)], multiple)
     return PreparedImage(tensor[0], None if mask is None else mask[0], scale, (w, h))
-
-
-def write_checkpoint(path: str | Path, config: dict, state_dict: dict[str, torch.Tensor]) -> None:
-    """Write the checkpoint format of the module docstring."""
-    torch.save({"format": CHECKPOINT_FORMAT, "oetr_config": config, "state_dict": state_dict}, Path(path))
-
-
-def read_checkpoint(path: str | Path, map_location="cpu") -> tuple[dict, dict[str, torch.Tensor]]:
-    """Read ``(config, state_dict)`` from a checkpoint, with the ``"model."`` prefix stripped.
-
-    Loads with ``weights_only=True``: no pickled code runs. When any key carries the prefix, keys
-    without it (other parts of a Lightning module) are dropped.
-
-    Raises:
-        CheckpointError: missing file, not loadable, or not in the checkpoint format.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(path, "no such checkpoint file")
-    _check_archive(path)
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # pickle, zip and EOF errors alike mean "not a checkpoint"
-        problem = "not a PyTorch checkpoint, or one holding more than tensors and plain data"
-        raise CheckpointError(path, f"{problem} (torch.load with weights_only=True: {type(e).__name__})") from e
-    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("oetr_config"), dict):
-        found = sorted(map(str, ckpt)) if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise CheckpointError(path, f"not an OETR checkpoint (no 'oetr_config' dict; found {found})")
-    state = ckpt.get("state_dict")
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise CheckpointError(path, "not an OETR checkpoint (no 'state_dict' of tensors)")
-    if any(k.startswith(LIGHTNING_PREFIX) for k in state):
-        state = {k[len(LIGHTNING_PREFIX) :]: v for k, v in state.items() if k.startswith(LIGHTNING_PREFIX)}
-    return ckpt["oetr_config"], state
-
-
-def _check_archive(path: Path) -> None:
-    """Refuse a file that is not a zip archive of uncompressed entries fitting in the file (what
-    ``torch.save`` writes): ``torch.load`` allocates what the entries declare."""
-    problem = "not a PyTorch checkpoint"
-    try:
-        with zipfile.ZipFile(path) as archive:
-            entries = archive.infolist()
-    except (zipfile.BadZipFile, OSError) as e:
-        raise CheckpointError(path, f"{problem} (not a zip archive, as torch.save writes: {e})") from e
-    if any(e.compress_type != zipfile.ZIP_STORED for e in entries):
-        raise CheckpointError(path, f"{problem} (compressed entries: torch.save stores them uncompressed)")
-    if sum(e.file_size for e in entries) > path.stat().st_size:
-        raise CheckpointError(path, f"{problem} (its entries declare more bytes than the file holds)")

@@ -11,7 +11,7 @@ Backbones: the paper's ResNet-50 to layer3 (stride 16, so the transformer works 
 frozen pretrained stride-8 trunk (:mod:`oetr.model.trunks`: XFeat, EfficientNet-Lite0; transformer at
 stride 16, or 32 with ``downsample`` as in ``lite``). With ``evidence`` the stride-8 features also carry
 the verified correspondences of :mod:`oetr.model.evidence` (the ``lite`` preset). Configs and presets
-are in :mod:`oetr.model.config`, the checks on checkpoint contents in :mod:`oetr.model.checkpoint`.
+are in :mod:`oetr.model.config`, checkpoint files and the checks on their contents in :mod:`oetr.model.checkpoint`.
 
 Example:
 
@@ -35,7 +35,15 @@ from oetr.model import inference
 
 from .attention import CorrelationEncoder, sine_positional_encoding
 from .backbone import ResNetTrunk, load_imagenet_weights
-from .checkpoint import SHIPPED_WEIGHTS, check_weights, checkpoint_config, load_weights
+from .checkpoint import (
+    SHIPPED_WEIGHTS,
+    CheckpointError,
+    check_weights,
+    checkpoint_config,
+    load_weights,
+    read_checkpoint,
+    write_checkpoint,
+)
 from .config import PRESETS, RESNET, OETRConfig
 from .evidence import CELL, EVIDENCE_CHANNELS, MatchEvidence, evidence_thread
 from .heads import BoxHead, CenterHead, QueryDecoder, clip_to_image, sides_to_xyxy
@@ -262,15 +270,15 @@ class OETR(nn.Module):
             self.to(memory_format=torch.channels_last)
 
     def save_checkpoint(self, path: str | Path) -> None:
-        """Write ``{"oetr_config", "state_dict"}`` (see :mod:`oetr.model.inference`) to ``path``."""
-        inference.write_checkpoint(path, self.conf.to_dict(), self.state_dict())
+        """Write ``{"oetr_config", "state_dict"}`` (see :mod:`oetr.model.checkpoint`) to ``path``."""
+        write_checkpoint(path, self.conf.to_dict(), self.state_dict())
 
     @classmethod
     def pretrained(cls, map_location: str | torch.device = "cpu") -> OETR:
         """The ``lite`` model shipped inside the package (``oetr/weights/``, see its model card), in eval mode.
 
         Raises:
-            oetr.model.inference.CheckpointError: the package was installed without its weights.
+            oetr.model.checkpoint.CheckpointError: the package was installed without its weights.
         """
         return cls.from_checkpoint(SHIPPED_WEIGHTS, map_location)
 
@@ -282,16 +290,16 @@ class OETR(nn.Module):
         the config and the weights are checked (:mod:`oetr.model.checkpoint`).
 
         Raises:
-            oetr.model.inference.CheckpointError: a missing file, or one that is not an OETR checkpoint: a
+            oetr.model.checkpoint.CheckpointError: a missing file, or one that is not an OETR checkpoint: a
                 config out of bounds, weights that do not fit it or are not finite.
         """
-        config, state = inference.read_checkpoint(path, map_location)
+        config, state = read_checkpoint(path, map_location)
         conf = checkpoint_config(path, config)
         try:
             with torch.device("meta"):  # shapes without storage
                 skeleton = cls(conf)
         except (ValueError, RuntimeError) as e:  # a relation between fields that the config's checks miss
-            raise inference.CheckpointError(path, f"bad 'oetr_config': {e}") from e
+            raise CheckpointError(path, f"bad 'oetr_config': {e}") from e
         check_weights(skeleton, state, path)
         model = cls(conf)
         load_weights(model, state, path)

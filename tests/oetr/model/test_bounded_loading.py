@@ -17,7 +17,7 @@ from oetr.cli.main import main
 from oetr.data.images import MAX_PIXELS, decode_image, header_size
 from oetr.eval.inputs import Skipped, open_pairs_file
 from oetr.model import OETR, PRESETS, OETRConfig
-from oetr.model.inference import CheckpointError
+from oetr.model.checkpoint import CheckpointError
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ from overlap_pairs import overlap_pair, texture
 
 from oetr.cli.main import main
 from oetr.model import OETR, inference
-from oetr.model.inference import CheckpointError
+from oetr.model.checkpoint import CheckpointError
 
 
 @pytest.fixture
