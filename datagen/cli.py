@@ -3,8 +3,10 @@
 Every command prints one clear line and exits with status 2 on bad input or a refused file operation
 (disk full, read-only folder, permissions), and 130 when interrupted; details are logged.
 
-Over 300 lines, most of it ``build_parser``: every subcommand's options in one place, so that ``--help``
-and the option checks read alike. Splitting the parser by subcommand is still to be done.
+Each subcommand is a ``cmd_<name>(args) -> int`` (its run) and an ``add_<name>(subparsers)`` (its options), as
+:mod:`oetr.cli` spells them; the commands that read scenes share :func:`add_source_arguments`. Over 300 lines:
+the five subcommands, runs and options, are still one module; one module per subcommand, as in :mod:`oetr.cli`,
+is the split left to do.
 """
 
 from __future__ import annotations
@@ -211,14 +213,9 @@ def cmd_stats(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="datagen", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log every skipped item")
-    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars, warnings only")
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    p = sub.add_parser(
+def add_synth(subparsers) -> None:
+    """``datagen synth``; settings not given stay ``None``, for a ``--pipeline`` entry to fill."""
+    p = subparsers.add_parser(
         "synth",
         help="render synthetic scenes (MegaDepth layout)",
         description="Render synthetic scenes with open3d on the CPU and write them in the MegaDepth "
@@ -269,7 +266,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="processes rendering scenes in parallel (default 1)")
     p.set_defaults(func=cmd_synth)
 
-    p = sub.add_parser(
+
+def add_inspect(subparsers) -> None:
+    """``datagen inspect``: the scene source, and what is checked."""
+    p = subparsers.add_parser(
         "inspect",
         help="read scenes from a source and report what was found",
         description="Read scenes from a source, optionally check every image and depth file, and "
@@ -287,7 +287,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preview-scenes", type=int, default=3, help="scenes in the contact sheet (default 3)")
     p.set_defaults(func=cmd_inspect)
 
-    p = sub.add_parser(
+
+def add_build(subparsers) -> None:
+    """``datagen build``: the scene source, the build settings (:func:`datagen.config.add_build_arguments`), and
+    how scenes are run."""
+    p = subparsers.add_parser(
         "build",
         help="compute ground-truth overlap boxes and write webdataset shards",
         description="Turn scenes into image pairs with ground-truth overlap boxes (dense depth "
@@ -330,7 +334,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace a build made with another configuration")
     p.set_defaults(func=cmd_build)
 
-    p = sub.add_parser(
+
+def add_show(subparsers) -> None:
+    """``datagen show``: which pairs are drawn, and where."""
+    p = subparsers.add_parser(
         "show",
         help="draw pairs of a build with their boxes",
         description="Draw random pairs from a build's shards with their ground-truth boxes to a PNG.",
@@ -342,7 +349,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--png", type=Path, help="output PNG (default OUT/show.png, or ./show.png for a URL or shards)")
     p.set_defaults(func=cmd_show)
 
-    p = sub.add_parser(
+
+def add_stats(subparsers) -> None:
+    """``datagen stats``: the build, and where its histograms are plotted."""
+    p = subparsers.add_parser(
         "stats",
         help="overlap and scale-ratio histograms of a build",
         description="Print and plot the overlap and scale-ratio distributions of a build, per split.",
@@ -351,6 +361,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--png", type=Path, help="output PNG (default OUT/stats.png, or ./stats.png for a URL or shards)")
     p.add_argument("--no-plot", action="store_true", help="print only")
     p.set_defaults(func=cmd_stats)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="datagen", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log every skipped item")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars, warnings only")
+    subparsers = parser.add_subparsers(dest="command", required=True)
+    add_synth(subparsers)
+    add_inspect(subparsers)
+    add_build(subparsers)
+    add_show(subparsers)
+    add_stats(subparsers)
     return parser
 
 
