@@ -30,7 +30,7 @@ import numpy as np
 from datagen.build.run import BuildConfig, run_build
 from datagen.pairs.overlap import PairScorer, dense_overlap
 from datagen.sources import open_source
-from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthConfig, write_synthetic
 from oetr.geometry.boxes import box_iou
 from oetr.geometry.visibility import sample_depth
 

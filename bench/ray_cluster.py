@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from datagen.build.run import BuildConfig, run_build
-from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthConfig, write_synthetic
 
 
 class NodeLog(logging.Handler):

@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap: the other order breaks cv2's PNG writing)
 
 from datagen.sources import open_source
-from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthConfig, write_synthetic
 from oetr.cli.main import main as oetr
 from oetr.eval.strecha import SCENES, read_camera
 from oetr.sfm import Run, pose_accuracy, write_report

@@ -22,7 +22,7 @@ import torch
 import yaml
 
 from datagen.build.run import BuildConfig, run_build
-from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthConfig, write_synthetic
 from training.augment import Augmentation
 from training.data import ShardDataModule
 from training.module import OETRModule

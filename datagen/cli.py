@@ -24,7 +24,7 @@ from datagen.errors import BadInputError, ClusterError, SkipCounter
 from datagen.report.tables import print_build_summary, print_scene_table
 from datagen.scene import select_scenes
 from datagen.sources import load_scenes, open_source
-from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthConfig, write_synthetic
 
 # What `show` and `stats` read; a string, not a Path, which would turn s3://bucket into s3:/bucket.
 SHARDS_HELP = "a build folder, local or a URL (s3://bucket/prefix), or shard files, a glob or a URL of them"

@@ -16,7 +16,7 @@ PAIRS = 8  # pairs per scene of the small builds
 
 def small_scenes(root: Path, seed: int) -> Path:
     """Four synthetic scenes of six views at 160 px: small enough to build many times in a test."""
-    from datagen.sources.synthetic import SynthConfig, write_synthetic
+    from datagen.synth.generate import SynthConfig, write_synthetic
 
     write_synthetic(root, SynthConfig(scenes=4, views=6, seed=seed, long_side=160, points_per_view=200), progress=False)
     return root

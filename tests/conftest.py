@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthConfig, write_synthetic
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 

@@ -4,8 +4,8 @@ Every source has ``name``, ``root``, ``scene_ids()`` and ``load_scene(scene_id) 
 :func:`open_source` builds one by name; :func:`load_scenes` (with the protocol, in :mod:`datagen.sources.base`)
 reads several, counting bad scenes instead of stopping at the first.
 
-May import: the top-level modules of ``datagen``, :mod:`datagen.synth`, :mod:`datagen.workers`;
-:mod:`oetr.geometry`.
+May import: the top-level modules of ``datagen``, :mod:`datagen.synth` (``synthetic`` reads what
+:mod:`datagen.synth.generate` writes), :mod:`datagen.workers`; :mod:`oetr.geometry`.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ import numpy as np
 from datagen.cli import main
 from datagen.io import read_image
 from datagen.sources import open_source
-from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthConfig, write_synthetic
 
 
 def test_synth_then_inspect(tmp_path, capsys):

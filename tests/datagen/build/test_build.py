@@ -26,8 +26,8 @@ from datagen.io import write_depth_h5
 from datagen.pairs.overlap import dense_overlap
 from datagen.scene import View
 from datagen.sources import open_source
-from datagen.sources.synthetic import SynthConfig, write_synthetic
 from datagen.synth.cameras import intrinsics, look_at
+from datagen.synth.generate import SynthConfig, write_synthetic
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import Primitive, World

@@ -17,7 +17,7 @@ import time
 import pytest
 from build_processes import output_differences, snapshot, start_build, wait_until_gone
 
-from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthConfig, write_synthetic
 
 KILLS = int(os.environ.get("OETR_LOAD_KILLS", "3"))
 CONCURRENT = max(1, KILLS // 4)

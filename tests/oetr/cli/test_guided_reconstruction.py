@@ -10,7 +10,7 @@ import json
 import pytest
 
 from datagen.sources import open_source
-from datagen.sources.synthetic import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthConfig, write_synthetic
 from oetr.cli.main import main
 from oetr.sfm import pose_accuracy
 from oetr.sfm.stats import registered_poses

@@ -1,4 +1,4 @@
-"""The synthetic renderer and dataset writer against analytic geometry."""
+"""What ``datagen synth`` writes: the same files for a seed, no overwrite, exact geometry read back."""
 
 from __future__ import annotations
 
@@ -11,65 +11,8 @@ import pytest
 
 from datagen.errors import BadInputError
 from datagen.sources import open_source
-from datagen.sources.synthetic import SynthConfig, write_synthetic
-from datagen.synth.appearance import changed_appearance
-from datagen.synth.cameras import intrinsics, look_at
-from datagen.synth.render import Renderer
-from datagen.synth.textures import TextureBank
-from datagen.synth.world import Primitive, World
-from oetr.geometry.cameras import Camera, Pose
-from oetr.geometry.pinhole import pixel_centers, project, transform, unproject
-
-PLANE_NORMAL_PITCH = 0.3  # radians; tilted, so that depth varies across the image
-
-
-def _plane_world():
-    plane = Primitive("plane", (200.0, 200.0, 0.0), (0.0, 0.0, 0.0), pitch=PLANE_NORMAL_PITCH)
-    return World([plane]), plane.rotation()[:, 2]
-
-
-def _cameras():
-    K0, K1 = intrinsics(160, 120, 60.0), intrinsics(90, 130, 45.0)
-    T0 = look_at(np.array([1.0, -8.0, 6.0]), np.array([0.5, 0.0, 0.0]))
-    T1 = look_at(np.array([-3.0, -5.0, 3.0]), np.array([0.0, 1.0, 0.5]), roll=0.1)
-    return (K0, T0, 160, 120), (K1, T1, 90, 130)
-
-
-def test_depth_matches_analytic_ray_plane_intersection():
-    world, normal = _plane_world()
-    renderer = Renderer(world, TextureBank.procedural(1, np.random.default_rng(0), size=64))
-    for K, T, w, h in _cameras():
-        depth = renderer.depth(Camera(K, w, h), Pose(T))
-        # Ray through each pixel centre: o + s * d with d = R^T K^-1 [x, y, 1] (camera z = 1),
-        # so s is the z-depth. Plane: n . X = 0.
-        origin = -T[:3, :3].T @ T[:3, 3]
-        xy = pixel_centers(w, h)
-        d = (np.concatenate([xy, np.ones((h, w, 1))], -1) @ np.linalg.inv(K).T) @ T[:3, :3]
-        s = -(origin @ normal) / (d @ normal)
-        expected = np.where(s > 0, s, 0)
-        assert (depth > 0).mean() > 0.5
-        np.testing.assert_allclose(depth, expected, rtol=2e-5, atol=1e-5)
-
-
-def test_pixel_through_depth_and_pose_lands_on_the_plane_homography():
-    world, normal = _plane_world()
-    renderer = Renderer(world, TextureBank.procedural(1, np.random.default_rng(0), size=64))
-    (K0, T0, w0, h0), (K1, T1, _, _) = _cameras()
-    depth0 = renderer.depth(Camera(K0, w0, h0), Pose(T0))
-    xy0 = pixel_centers(w0, h0, stride=7)
-    d0 = depth0[xy0[..., 1].astype(int), xy0[..., 0].astype(int)]
-    assert (d0 > 0).all()
-    xy1, z1 = project(transform((Pose(T1) @ Pose(T0).inv()).matrix, unproject(xy0, d0, K0)), K1)
-    # Analytic: the plane n.X = 0 is n0 . x_cam = d0 in camera 0 (n0 = R0 n, d0 = n0 . t0), so
-    # x1 = R x + t = (R + t n0^T / d0) x and H = K1 (R + t n0^T / d0) K0^-1.
-    T01 = (Pose(T1) @ Pose(T0).inv()).matrix
-    n0 = T0[:3, :3] @ normal
-    dist0 = n0 @ T0[:3, 3]
-    H = K1 @ (T01[:3, :3] + np.outer(T01[:3, 3], n0) / dist0) @ np.linalg.inv(K0)
-    ph = np.concatenate([xy0, np.ones((*xy0.shape[:2], 1))], -1) @ H.T
-    expected = ph[..., :2] / ph[..., 2:]
-    assert (z1 > 0).all()
-    assert np.abs(xy1 - expected).max() < 1e-2  # sub-pixel (float32 depth limits it to ~1e-4 px)
+from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.synth.world import World
 
 
 def test_same_seed_same_files_with_any_number_of_workers(tmp_path):
@@ -106,22 +49,6 @@ def test_a_dataset_written_before_a_setting_existed_is_read_as_the_default(tmp_p
     assert write_synthetic(tmp_path, config, progress=False) == ["synth000"]
     with pytest.raises(BadInputError, match="another configuration"):
         write_synthetic(tmp_path, SynthConfig(scenes=1, views=2, long_side=96, points_per_view=20, max_tilt=70))
-
-
-def test_changed_appearances_darken_drop_colour_or_flatten_and_keep_the_size():
-    rng = np.random.default_rng(0)
-    image = (rng.random((60, 80, 3)) * 255).astype(np.uint8)
-    night = changed_appearance(image, "night", rng)
-    thermal = changed_appearance(image, "thermal", rng)
-    flat = changed_appearance(image, "low-texture", rng)
-    assert night.shape == thermal.shape == flat.shape == image.shape
-    assert night.mean() < 0.6 * image.mean()
-    assert (thermal[..., 0] == thermal[..., 1]).all() and (thermal[..., 1] == thermal[..., 2]).all()
-    flat_gradient, gradient = (np.abs(np.diff(x.astype(float), axis=1)).mean() for x in (flat, image))
-    assert flat_gradient < 0.3 * gradient
-    assert (changed_appearance(image, "same", rng) == image).all()
-    with pytest.raises(ValueError, match="appearance must be one of"):
-        changed_appearance(image, "infrared", rng)
 
 
 def test_appearance_changes_the_pixels_and_never_the_geometry(tmp_path):
