@@ -35,10 +35,17 @@ def test_read_image_is_rgb(tmp_path):
 
 
 def test_grey_and_rgba_images_become_rgb(tmp_path):
-    cv2.imwrite(str(tmp_path / "grey.png"), np.full((5, 6), 77, np.uint8))
-    cv2.imwrite(str(tmp_path / "rgba.png"), np.full((5, 6, 4), 99, np.uint8))
-    assert read_image(tmp_path / "grey.png").shape == (5, 6, 3)
-    assert read_image(tmp_path / "rgba.png").shape == (5, 6, 3)
+    """A grey pixel is replicated to three channels; an alpha channel is dropped, the colour kept as stored
+    (not blended with any background, whatever the alpha)."""
+    grey = np.arange(30, dtype=np.uint8).reshape(5, 6) * 8
+    cv2.imwrite(str(tmp_path / "grey.png"), grey)
+    np.testing.assert_array_equal(read_image(tmp_path / "grey.png"), np.repeat(grey[..., None], 3, axis=2))
+    bgra = np.zeros((5, 6, 4), np.uint8)
+    bgra[..., :3] = (10, 20, 30)  # OpenCV's order: blue, green, red
+    bgra[..., 3] = np.arange(6, dtype=np.uint8) * 51  # alpha 0 (transparent) to 255 (opaque) along each row
+    cv2.imwrite(str(tmp_path / "rgba.png"), bgra)
+    rgb = read_image(tmp_path / "rgba.png")
+    assert rgb.shape == (5, 6, 3) and (rgb == np.array([30, 20, 10], np.uint8)).all()
 
 
 @pytest.mark.parametrize(
@@ -119,10 +126,16 @@ def test_depth_file_that_is_not_hdf5(tmp_path):
         read_depth_h5(tmp_path / "x.h5")
 
 
-def test_real_depth_with_few_integer_values_is_not_taken_for_a_mask():
-    # Fractional values: metric depth even if it only has a few distinct values.
-    depth = np.where(_depth() > 5, 2.25, 7.5).astype(np.float32)
-    assert check_depth(depth, "d.h5", None) is not None
+def test_depth_with_few_fractional_values_is_not_taken_for_a_mask():
+    """Two distinct values, as in a foreground/background mask: fractional ones are metric depth and come back
+    unchanged (as ``(H, W)`` float32, a trailing channel dropped); the same map in whole numbers is a mask."""
+    near = _depth() > 5
+    depth = np.where(near, 2.25, 7.5).astype(np.float32)
+    out = check_depth(depth[..., None].astype(np.float64), "d.h5", (30, 40))
+    assert out.dtype == np.float32 and np.array_equal(out, depth)
+    with pytest.raises(BadInputError, match="ordinal") as err:
+        check_depth(np.where(near, 2.0, 7.0).astype(np.float32), "d.h5", (30, 40))
+    assert err.value.reason == "ordinal-depth"
 
 
 def test_colmap_depth_matches_pycolmap(tmp_path):
