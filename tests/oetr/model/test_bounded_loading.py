@@ -17,6 +17,8 @@ from oetr.cli.main import main
 from oetr.data.images import MAX_PIXELS, decode_image, header_size
 from oetr.eval.inputs import Skipped, open_pairs_file
 from oetr.model import OETR, PRESETS, OETRConfig
+from oetr.model.checkpoint import MAX_PARAMETERS
+from oetr.model.config import INT_LIMITS, TUPLE_FIELDS
 from oetr.model.inference import CheckpointError
 
 
@@ -85,9 +87,31 @@ def test_config_out_of_bounds_is_refused_before_building(tmp_path, small, change
     assert message in str(error.value)
 
 
+@pytest.mark.parametrize("field", sorted(INT_LIMITS))
+def test_bounds_are_inclusive_and_refuse_one_past_either_end(field):
+    """Each bounded field read from a checkpoint's dict: both ends load, one past either end is refused by name."""
+    low, high = INT_LIMITS[field]
+    base = OETRConfig(heads=1, head_groups=1)  # 1 divides every dim in bounds
+
+    def config(value):
+        return base.to_dict() | {field: [value] * len(getattr(base, field)) if field in TUPLE_FIELDS else value}
+
+    for value in (low, high):
+        assert OETRConfig.from_dict(config(value)).to_dict() == config(value)
+    for value in (low - 1, high + 1):
+        with pytest.raises(
+            ValueError, match=rf"^{field} must be an? (integer|list of integers) in {low}\.\.{high}, got"
+        ):
+            OETRConfig.from_dict(config(value))
+
+
 def test_presets_are_within_the_bounds():
+    """Every preset counts fewer parameters than a checkpoint may hold (their fields, checked when a config is
+    made, are within :data:`INT_LIMITS` or this module would not import)."""
     for name, conf in PRESETS.items():
-        assert OETRConfig.from_dict(conf.to_dict()) == conf, name
+        with torch.device("meta"):  # shapes without storage
+            count = sum(t.numel() for t in OETR(conf).state_dict().values())
+        assert count <= MAX_PARAMETERS, (name, count)
     assert OETRConfig.from_dict({"dim": 128.0}).dim == 128 and isinstance(OETRConfig.from_dict({"dim": 128.0}).dim, int)
 
 
