@@ -289,12 +289,19 @@ def test_torchvision_resnet_is_used_when_it_imports(monkeypatch):
     assert len(made) == 1
 
 
+def weight_shapes(model: nn.Module) -> dict[str, torch.Size]:
+    return {k: v.shape for k, v in model.state_dict().items()}
+
+
 def test_config_presets_and_round_trip():
-    for name, conf in PRESETS.items():
-        assert OETRConfig.from_dict(conf.to_dict()) == conf, name
-        assert OETR(name).conf == conf
-    assert OETR(PRESETS["small"].to_dict()).conf == PRESETS["small"]
-    assert OETR().conf == PRESETS["paper"]
+    """A preset by name, as its config or as its dict (a checkpoint's) builds the same network; the presets differ."""
+    networks = {}
+    with torch.device("meta"):  # shapes without storage
+        for name, conf in PRESETS.items():
+            assert OETRConfig.from_dict(conf.to_dict()) == conf, name
+            networks[name] = weight_shapes(OETR(name))
+            assert weight_shapes(OETR(conf)) == weight_shapes(OETR(conf.to_dict())) == networks[name], name
+    assert all(networks[a] != networks[b] for a in networks for b in networks if a < b)
     assert OETRConfig.from_dict({"dim": 128}) == dataclasses.replace(PRESETS["paper"], dim=128)
     with pytest.raises(ValueError, match="unknown OETR config fields"):
         OETRConfig.from_dict({"dimension": 128})
@@ -306,7 +313,9 @@ def test_paper_preset_is_the_papers_network():
     """The hyper-parameters the paper states (shared/paper/oetr-aaai22.tex) and, where it does not, the
     official code's (width 256, 8 heads, 2 decoder layers)."""
     paper = PRESETS["paper"]
-    model = OETR("paper")
+    model = OETR()  # the default: the paper's preset
+    with torch.device("meta"):
+        assert weight_shapes(model) == weight_shapes(OETR("paper"))
     # "three kernel operators in parallel on layer3 from ResNet50, with stride of 2 ... 4x4, 8x8, 16x16"
     assert (paper.backbone, paper.backbone_width, paper.backbone_blocks) == ("resnet50", 64, (3, 4, 6))
     assert model.backbone.out_channels == 1024 and paper.msf_kernels == (4, 8, 16)
@@ -324,9 +333,10 @@ def test_checkpoint_config_without_a_field_takes_the_paper_value(tmp_path):
     del config["mlp_ratio"], config["downsample"]  # the paper's values (2, False) are small's too
     torch.save({"oetr_config": config, "state_dict": small.state_dict()}, tmp_path / "old.ckpt")
     assert OETR.from_checkpoint(tmp_path / "old.ckpt").conf == PRESETS["small"]
-    del config["long_side"]  # small's is 320: the paper's 1200 takes its place
+    del config["long_side"]  # small's is 320: the paper's takes its place, every other field stays small's
     torch.save({"oetr_config": config, "state_dict": small.state_dict()}, tmp_path / "older.ckpt")
-    assert OETR.from_checkpoint(tmp_path / "older.ckpt").conf.long_side == PRESETS["paper"].long_side == 1200
+    older = OETR.from_checkpoint(tmp_path / "older.ckpt").conf
+    assert older == dataclasses.replace(PRESETS["small"], long_side=PRESETS["paper"].long_side) != PRESETS["small"]
 
 
 def test_frozen_batchnorm_stays_in_eval_mode():
