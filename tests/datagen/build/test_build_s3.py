@@ -6,6 +6,7 @@ Skipped when s3fs or moto is absent (the optional extra ``oetr[s3]`` and the dev
 from __future__ import annotations
 
 import json
+import os
 import socket
 from dataclasses import replace
 from pathlib import Path
@@ -200,10 +201,28 @@ def test_datagen_build_takes_a_url_for_out(s3, synthetic_root, local_build, tmp_
 def test_training_reads_the_bucket_in_loader_workers(uploaded, tmp_path):
     """A few steps of `oetr-train fit` with two loader worker processes, over two epochs: each worker
     opens the bucket itself (fsspec's filesystems are not fork-safe; a worker makes its own)."""
+    import s3fs
+
+    log, real_call = tmp_path / "s3-calls.log", s3fs.S3FileSystem._call_s3
+
+    async def logged(self, method, *args, **kwargs):
+        # One line per request, appended by whichever process makes it (the loader workers are forked with
+        # this patch): the caller, the process that made the filesystem, the request and its key.
+        with log.open("a") as f:
+            f.write(f"{os.getpid()} {self._pid} {method} {kwargs.get('Key', '')}\n")
+        return await real_call(self, method, *args, **kwargs)
+
     # Two epochs: the loaders' workers are forked again for the second.
     epochs = ["--trainer.max_epochs=2", "--trainer.limit_val_batches=2"]
     fit = _fit_args(uploaded, tmp_path, "--data.num_workers=2", *epochs)
-    assert train_main(fit) == 0
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(s3fs.S3FileSystem, "_call_s3", logged)
+        assert train_main(fit) == 0
+    calls = [line.split(" ") for line in log.read_text().splitlines()]
+    assert all(caller == maker for caller, maker, _, _ in calls), "a process used a filesystem made by another"
+    readers = {int(caller) for caller, _, method, key in calls if method == "get_object" and key.endswith(".tar")}
+    # Shards are read in workers only: two per training epoch, one for each validation (the sanity check too).
+    assert os.getpid() not in readers and len(readers) == 2 * 2 + 3, sorted(readers)
 
 
 def test_loader_workers_read_their_own_streams_from_the_bucket(uploaded, local_build):
