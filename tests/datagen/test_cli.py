@@ -115,11 +115,20 @@ def test_bad_input_is_one_line_and_status_2(tmp_path):
     ]
 
 
-def test_console_script_help():
+def test_console_script_writes_what_write_synthetic_writes(tmp_path):
+    """The installed ``datagen`` script runs the CLI: its flags reach the writer, which writes the files
+    :func:`write_synthetic` writes for the same settings."""
     datagen = Path(sys.executable).parent / "datagen"  # installed beside the interpreter running the tests
     assert datagen.is_file(), "the datagen console script is not installed"
-    result = subprocess.run([str(datagen), "synth", "--help"], capture_output=True, text=True)
-    assert result.returncode == 0 and "--textures" in result.stdout
+    flags = ["--scenes", "1", "--views", "2", "--seed", "5", "--long-side", "64", "--supersample", "1"]
+    result = subprocess.run([str(datagen), "-q", "synth", "--out", str(tmp_path / "cli"), *flags], capture_output=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.decode().startswith(f"1 synthetic scenes in {tmp_path / 'cli'} (MegaDepth layout)")
+    config = SynthConfig(scenes=1, views=2, seed=5, long_side=64, supersample=1)
+    write_synthetic(tmp_path / "api", config, progress=False)
+    images = {run: sorted((tmp_path / run).rglob("*.jpg")) for run in ("cli", "api")}
+    assert len(images["cli"]) == 2 and all(max(read_image(path).shape[:2]) == 64 for path in images["cli"])
+    assert [path.read_bytes() for path in images["cli"]] == [path.read_bytes() for path in images["api"]]
 
 
 def test_pipeline_settings(tmp_path, monkeypatch, capsys):
