@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from exact_overlap import exact_overlap
 
 from datagen.pairs.overlap import dense_overlap
 from datagen.scene import View
@@ -12,6 +13,7 @@ from datagen.synth.cameras import intrinsics, look_at
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import Primitive, World
+from oetr.geometry.boxes import box_iou
 from oetr.geometry.cameras import Camera, Pose
 from oetr.geometry.visibility import depth_overlap, sample_depth, samples_overlap
 
@@ -56,7 +58,7 @@ def test_depth_inconsistency_and_invalid_depth():
 @pytest.mark.parametrize(("stride", "crops"), [(1, False), (3, False), (2, True)])
 def test_datagen_and_oetr_give_the_same_overlap(stride, crops):
     """A rendered pair (a ground plane and a box, two cameras): datagen's dense_overlap, oetr's
-    depth_overlap and the core itself, bit for bit."""
+    depth_overlap and the core itself, bit for bit, and what they give against ray casting's exact truth."""
     world = World(
         [Primitive("plane", (60.0, 60.0, 0.0), (0.0, 0.0, 0.0)), Primitive("box", (3, 0.3, 3), (1.5, -2, 1.5))]
     )
@@ -66,7 +68,7 @@ def test_datagen_and_oetr_give_the_same_overlap(stride, crops):
     T1 = look_at(np.array([2.0, -7.0, 2.0]), np.array([0.0, 0.0, 0.0]))
     v0, v1 = View("a", None, Camera(K0, 200, 150), Pose(T0)), View("b", None, Camera(K1, 120, 160), Pose(T1))
     d0, d1 = renderer.depth(v0.camera, v0.cam_from_world), renderer.depth(v1.camera, v1.cam_from_world)
-    region0, region1 = ((20, 10, 180, 140), (0, 30, 100, 160)) if crops else (None, None)
+    region0, region1 = ((21, 11, 179, 139), (0, 31, 101, 160)) if crops else (None, None)  # odd: cells are clipped
     s0, s1 = sample_depth(d0, K0, stride, region0), sample_depth(d1, K1, stride, region1)
     ours = dense_overlap(v0, v1, s0, s1, d0, d1, 0.02, region0, region1)
     T01 = (v1.cam_from_world @ v0.cam_from_world.inv()).matrix
@@ -77,3 +79,13 @@ def test_datagen_and_oetr_give_the_same_overlap(stride, crops):
         assert (ours.overlap0, ours.overlap1) == result[:2]
         np.testing.assert_array_equal(ours.box0, result[2])
         np.testing.assert_array_equal(ours.box1, result[3])
+    views = ((v0, v1, ours.overlap0, ours.box0, region0), (v1, v0, ours.overlap1, ours.box1, region1))
+    for view, other, overlap, box, region in views:
+        truth = exact_overlap(renderer, view, other)
+        # Inside the crop, and inside the exact box give or take a cell (a sample stands for its cell).
+        crop = region or (0, 0, view.camera.width, view.camera.height)
+        assert np.all(box[:2] >= np.maximum(crop[:2], truth.box[:2] - stride)), (box, crop, truth.box)
+        assert np.all(box[2:] <= np.minimum(crop[2:], truth.box[2:] + stride)), (box, crop, truth.box)
+        if region is None:  # whole views: the exact share, and at stride 1 the exact box (coarser grids miss slivers)
+            assert truth.strict - 0.02 < overlap < truth.loose + 0.02, (overlap, truth)
+            assert stride > 1 or float(box_iou(box, truth.box)) > 0.97, (box, truth.box)
