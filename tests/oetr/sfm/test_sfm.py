@@ -5,6 +5,7 @@ input named in one error, a failed mapping reported as 0 registered, and the rep
 from __future__ import annotations
 
 import json
+import time
 
 import cv2  # noqa: F401  (before pycolmap)
 import numpy as np
@@ -25,16 +26,25 @@ def scene(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def guessed(scene, tmp_path_factory):
-    """The scene reconstructed with the image reader's cameras (no EXIF: focal length guessed, then refined)."""
-    return reconstruct(scene.images_dir, scene.keypoints, scene.matches, tmp_path_factory.mktemp("out"), ONE_THREAD)
+def timed_guess(scene, tmp_path_factory):
+    """The scene reconstructed with the image reader's cameras (no EXIF: focal length guessed, then refined),
+    and the wall-clock seconds the call took."""
+    start = time.perf_counter()
+    result = reconstruct(scene.images_dir, scene.keypoints, scene.matches, tmp_path_factory.mktemp("out"), ONE_THREAD)
+    return result, time.perf_counter() - start
+
+
+@pytest.fixture(scope="module")
+def guessed(timed_guess):
+    return timed_guess[0]
 
 
 def known_cameras(scene):
     return {name: camera for name, (camera, _) in scene.ground_truth.items()}
 
 
-def test_every_image_registered_and_poses_recovered(scene, guessed):
+def test_every_image_registered_and_poses_recovered(scene, timed_guess):
+    guessed, seconds = timed_guess
     stats = guessed.stats
     assert (stats.num_images, stats.num_registered) == (8, 8)
     assert stats.num_points3D >= 0.95 * len(scene.points)
@@ -43,8 +53,8 @@ def test_every_image_registered_and_poses_recovered(scene, guessed):
     assert set(stats.observations) == set(scene.keypoints)
     assert min(stats.observations.values()) > 500
     assert guessed.num_models == 1 and guessed.num_verified_pairs == guessed.num_pairs == 28
-    assert set(guessed.timings) == {"import", "verification", "mapping"}
-    assert all(t >= 0 for t in guessed.timings.values())
+    # Stages of real work, one after another inside the call: each took time, together no more than the call.
+    assert min(guessed.timings.values()) > 0 and sum(guessed.timings.values()) <= seconds, (guessed.timings, seconds)
     model = pycolmap.Reconstruction(guessed.model_dir)
     assert guessed.model_dir == guessed.out_dir / "sparse" / "0" and model.num_reg_images() == 8
     with pycolmap.Database.open(guessed.database) as db:  # no EXIF, no prior focal length: fundamental matrices
