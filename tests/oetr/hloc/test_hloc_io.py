@@ -108,9 +108,17 @@ def test_round_trip(written):
 
 
 def test_uint8_descriptors_stay_uint8(tmp_path):
-    write_features(tmp_path / "f.h5", {"a": _features(np.random.default_rng(1), 4, dim=32, dtype=np.uint8)})
+    """Stored as they are, one column per keypoint as hloc has them, and read back the same."""
+    feats = _features(np.random.default_rng(1), 4, dim=32, dtype=np.uint8)
+    feats.descriptors[0, :2] = (0, 255)  # the ends of the range, which a signed cast or a rescale would move
+    write_features(tmp_path / "f.h5", {"a": feats})
     with h5py.File(tmp_path / "f.h5", "r") as f:
-        assert f["a/descriptors"].dtype == np.uint8 and f["a/descriptors"].shape == (32, 4)
+        stored = f["a/descriptors"][()]
+    assert stored.dtype == np.uint8
+    np.testing.assert_array_equal(stored, feats.descriptors.T)
+    back = read_features(tmp_path / "f.h5", "a").descriptors
+    assert back.dtype == np.uint8
+    np.testing.assert_array_equal(back, feats.descriptors)
 
 
 def test_reader_falls_back_to_legacy_names_and_refuses_bad_files(tmp_path):
