@@ -1,4 +1,4 @@
-"""``datagen``: render synthetic scenes, read and check scene sources (and, later, build shards).
+"""``datagen``: render synthetic scenes, read and check scene sources, build shards, show and count them.
 
 Every command prints one clear line and exits with status 2 on bad input or a refused file operation
 (disk full, read-only folder, permissions), and 130 when interrupted; details are logged.
