@@ -75,7 +75,7 @@ def add_evaluate(subparsers) -> None:
         help="none, gt, model, matches: repeat or comma-separate to compare them on the same pairs (default none)",
     )
     add_overlap_options(p, EvaluationSettings.box_margin)
-    add_matching_options(p, default_long_side=640)
+    add_matching_options(p, default_long_side=EvaluationSettings.long_side)
     p.add_argument(
         "--estimator",
         type=_names(ESTIMATORS, "pose estimators"),
@@ -125,7 +125,7 @@ def add_evaluate(subparsers) -> None:
 
 
 def _check_evaluate_args(args, modes: list[str]) -> None:
-    from oetr.data.shards import is_fsspec_url
+    from oetr.data.shard_specs import is_fsspec_url
 
     if args.pairs is not None and args.images is None:
         raise CommandError("--pairs needs --images DIR, the folder its image names are relative to")

@@ -20,7 +20,8 @@ from datagen.build.run import BuildConfig, run_build
 from datagen.pairs.overlap import dense_overlap
 from datagen.scene import View
 from datagen.sources import open_source
-from oetr.data.shards import decode_sample, resolve_shards
+from oetr.data.shard_samples import decode_sample
+from oetr.data.shard_specs import resolve_shards
 from oetr.geometry.visibility import sample_depth
 from oetr.model import OETR
 from training.augment import Augmentation
@@ -141,7 +142,7 @@ def test_boxes_recomputed_after_a_crop_match_datagen_on_the_cropped_images(shard
             depths.append(view.load_depth()[y0:y1, x0:x1])
         truth = dense_overlap(
             *cropped,
-            *(sample_depth(d, v.camera.K, 1) for d, v in zip(depths, cropped, strict=True)),
+            *(sample_depth(d, v.camera, 1) for d, v in zip(depths, cropped, strict=True)),
             *depths,
             record.depth_tolerance,
         )
