@@ -81,10 +81,7 @@ def rendered(long_side: int, out: Path) -> tuple[Path, dict, Path]:
     images = scene.views[0].image_path.parent
     truth = {v.image_path.relative_to(images).as_posix(): (v.camera, v.cam_from_world) for v in scene.views}
     cameras = out / "cameras.txt"
-    lines = [
-        f"{n} PINHOLE {c.width} {c.height} {c.K[0, 0]} {c.K[1, 1]} {c.K[0, 2]} {c.K[1, 2]}"
-        for n, (c, _) in truth.items()
-    ]
+    lines = [f"{n} PINHOLE {c.width} {c.height} {' '.join(map(str, c.pinhole_params))}" for n, (c, _) in truth.items()]
     cameras.write_text("\n".join(lines) + "\n")
     return images, truth, cameras
 

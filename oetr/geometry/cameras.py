@@ -165,10 +165,8 @@ class Camera:
         A = np.array([*A, [0, 0, 1]], np.float64)
         Q = np.eye(3)
         Q[:2, :2] = A[:2, :2]
-        turn = np.eye(4)
-        turn[:3, :3] = Q
         size = (h, w) if turns % 2 else (w, h)
-        return Camera(A @ self.K @ Q.T, *size), Pose(turn)
+        return Camera(A @ self.K @ Q.T, *size), Pose.from_rt(Q, np.zeros(3))
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(..., 3)`` camera-frame points -> ``(..., 2)`` pixels (meaningless where not in front) and

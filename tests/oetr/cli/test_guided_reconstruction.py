@@ -39,8 +39,7 @@ def rendered(tmp_path_factory):
     cameras = root / "cameras.txt"
     cameras.write_text(
         "".join(
-            f"{n} PINHOLE {c.width} {c.height} {c.K[0, 0]} {c.K[1, 1]} {c.K[0, 2]} {c.K[1, 2]}\n"
-            for n, (c, _) in truth.items()
+            f"{n} PINHOLE {c.width} {c.height} {' '.join(map(str, c.pinhole_params))}\n" for n, (c, _) in truth.items()
         )
     )
     return images, truth, cameras

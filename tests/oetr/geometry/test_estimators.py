@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from oetr.geometry.estimators import ESTIMATORS, OpenCVEstimator, make_estimator
+from oetr.geometry.cameras import Camera, PairGeometry, Pose
+from oetr.geometry.estimators import ESTIMATORS, OpenCVEstimator, make_estimator, normalized_threshold
 from oetr.geometry.pinhole import pose_error, project, rotation_error, to_normalized, transform
 
 
@@ -119,3 +120,34 @@ def test_degenerate_matches_give_no_pose_instead_of_an_opencv_error(monkeypatch,
 def test_unknown_estimator_is_named():
     with pytest.raises(ValueError, match="unknown pose estimator 'lmeds'; choose one of ransac, magsac, poselib"):
         make_estimator("lmeds")
+
+
+def _old_pixel_threshold(threshold, K0, K1, scale0, scale1) -> float:
+    """What the code before normalised thresholds passed to RANSAC: the threshold converted to original
+    pixels (times the mean focal length, over the resized mean focal length), then over the mean focal."""
+    focal = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
+    resized = np.mean([scale0[0] * K0[0, 0], scale0[1] * K0[1, 1], scale1[0] * K1[0, 0], scale1[1] * K1[1, 1]])
+    return float(threshold * focal / resized) / focal
+
+
+def _geometry(K0, K1) -> PairGeometry:
+    return PairGeometry(Camera(K0, 1280, 960), Camera(K1, 1280, 960), Pose.identity())
+
+
+def test_normalized_threshold_is_the_pixel_threshold_over_the_resized_focal_length():
+    K = np.array([[1000.0, 0, 640], [0, 1000.0, 480], [0, 0, 1]])
+    assert normalized_threshold(1.0, _geometry(K, K), (0.5, 0.5), (0.5, 0.5)) == pytest.approx(1.0 / 500)
+    assert normalized_threshold(1.5, _geometry(K, K), (1, 1), (1, 1)) == pytest.approx(1.5 / 1000)
+    # Different cameras and resize ratios: the mean of the resized focal lengths, as before.
+    K1 = np.array([[600.0, 0, 300], [0, 640.0, 200], [0, 0, 1]])
+    assert normalized_threshold(1.0, _geometry(K, K1), (0.5, 0.5), (1.0, 0.9)) == pytest.approx(
+        1.0 / np.mean([500, 500, 600, 576])
+    )
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        K0, K1 = (np.diag([*rng.uniform(200, 3000, 2), 1.0]) for _ in range(2))
+        scale0, scale1 = rng.uniform(0.1, 1.5, 2), rng.uniform(0.1, 1.5, 2)
+        t = rng.uniform(0.2, 4)
+        assert normalized_threshold(t, _geometry(K0, K1), scale0, scale1) == pytest.approx(
+            _old_pixel_threshold(t, K0, K1, scale0, scale1), rel=1e-14
+        )
