@@ -1,7 +1,8 @@
 """``datagen``: render synthetic scenes, read and check scene sources, build shards, show and count them.
 
 Every command prints one clear line and exits with status 2 on bad input or a refused file operation
-(disk full, read-only folder, permissions), and 130 when interrupted; details are logged.
+(disk full, read-only folder, permissions), and 130 when interrupted (143 for SIGTERM, which is handled as
+Ctrl-C); details are logged.
 
 Each subcommand is a ``cmd_<name>(args) -> int`` (its run) and an ``add_<name>(subparsers)`` (its options), as
 :mod:`oetr.cli` spells them; the commands that read scenes share :func:`add_source_arguments`. Over 300 lines:
@@ -27,6 +28,7 @@ from datagen.report.tables import print_build_summary, print_scene_table
 from datagen.scene import select_scenes
 from datagen.sources import load_scenes, open_source
 from datagen.synth.generate import SynthConfig, write_synthetic
+from oetr.utils.signals import exit_status, sigterm_as_interrupt
 
 # What `show` and `stats` read; a string, not a Path, which would turn s3://bucket into s3:/bucket.
 SHARDS_HELP = "a build folder, local or a URL (s3://bucket/prefix), or shard files, a glob or a URL of them"
@@ -382,7 +384,8 @@ def main(argv: list[str] | None = None) -> int:
     level = logging.DEBUG if args.verbose else logging.WARNING
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
-        return args.func(args)
+        with sigterm_as_interrupt():
+            return args.func(args)
     except BadInputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -392,9 +395,9 @@ def main(argv: list[str] | None = None) -> int:
     except ClusterError as e:
         print(f"error: {e}; finished scenes are kept, run the same command again to resume", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM
         print("error: interrupted; finished scenes are kept, run the same command again to resume", file=sys.stderr)
-        return 130
+        return exit_status(e)
 
 
 def os_error_line(error: OSError) -> str:

@@ -32,6 +32,7 @@ from datagen.errors import BadInputError, ClusterError, logger
 from datagen.pairs.overlap import PairScorer
 from datagen.pairs.selection import PairPlan, ScoredChunk, choose_pairs, plan_pairs, score_chunk
 from datagen.timing import StageTimer
+from oetr.utils.signals import keeping_sigterm_handler
 
 MISSING = '--executor ray needs Ray: pip install "oetr[ray]"'
 MAX_RETRIES = 3
@@ -154,10 +155,11 @@ def _connect(address: str | None, workers: int) -> bool:
     if ray.is_initialized():
         return False
     try:
-        if address:
-            ray.init(address=address, logging_level=logging.WARNING)
-        else:
-            ray.init(num_cpus=max(1, workers), include_dashboard=False, logging_level=logging.WARNING)
+        with keeping_sigterm_handler():  # ray.init's own ends the driver in sys.exit(15)
+            if address:
+                ray.init(address=address, logging_level=logging.WARNING)
+            else:
+                ray.init(num_cpus=max(1, workers), include_dashboard=False, logging_level=logging.WARNING)
     except ConnectionError as e:
         raise ClusterError(f"cannot connect to the Ray cluster at {address or 'a new local instance'}: {e}") from e
     return True
@@ -240,7 +242,8 @@ def run_scenes(
                 ray.cancel(ref, force=True)
     finally:
         if started:
-            ray.shutdown()
+            with keeping_sigterm_handler():  # ray.shutdown leaves the default one
+                ray.shutdown()
 
 
 def _first_line(error: Exception) -> str:

@@ -52,8 +52,11 @@ def serve(connection: Connection, task) -> None:
 def main(argv: list[str]) -> None:
     parent, fd, target, level = argv
     die_with_parent(int(parent))
-    # Ctrl-C reaches the whole process group: the parent decides, and stops its workers itself.
+    # Ctrl-C, and a SIGTERM sent to the process group, reach every worker: the parent decides, and
+    # stops its workers itself. SIGTERM is blocked, not ignored: pycolmap's glog, imported later,
+    # installs a handler over an ignored one (a native stack dump), never over a blocked signal.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
     logging.basicConfig(level=int(level), format="%(levelname)s %(name)s: %(message)s")
     module, name = target.split(":")
     serve(Connection(int(fd)), getattr(importlib.import_module(module), name))

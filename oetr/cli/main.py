@@ -20,7 +20,8 @@
 Each subcommand is a module of this folder (:mod:`oetr.cli.predict`, :mod:`oetr.cli.pairs`, :mod:`oetr.cli.match`,
 :mod:`oetr.cli.reconstruct`, :mod:`oetr.cli.evaluate`, :mod:`oetr.cli.box_report`) whose ``add_<name>(subparsers)``
 registers its arguments and its ``run(args) -> int``. A problem with the inputs ends in one line
-``error: ...`` on stderr and exit status 2.
+``error: ...`` on stderr and exit status 2; Ctrl-C in ``error: interrupted`` and status 130, SIGTERM alike
+(status 143).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from oetr.cli.pairs import add_pairs
 from oetr.cli.predict import add_predict
 from oetr.cli.reconstruct import add_reconstruct
 from oetr.model.checkpoint import CheckpointError
+from oetr.utils.signals import exit_status, sigterm_as_interrupt
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,10 +58,14 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.run(args)
+        with sigterm_as_interrupt():
+            return args.run(args)
     except (CommandError, CheckpointError, ValueError) as e:  # ValueError: inputs a command cannot use
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM
+        print("error: interrupted", file=sys.stderr)
+        return exit_status(e)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Leaf helpers that the folders above share: the torch device chosen from a user's text (:mod:`.device`),
 pretrained weights found inside registry wheels without importing them (:mod:`.wheels`), the drawing
-helpers of every picture the toolkit writes (:mod:`.drawing`), and the numbered lines of a pairs file of any
-format (:mod:`.pairs_text`).
+helpers of every picture the toolkit writes (:mod:`.drawing`), the numbered lines of a pairs file of any
+format (:mod:`.pairs_text`), and SIGTERM handled as Ctrl-C by the command lines (:mod:`.signals`).
 
 May import: nothing of ``oetr`` (the lowest folder).
 """

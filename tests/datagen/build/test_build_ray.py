@@ -1,6 +1,6 @@
 """``datagen build --executor ray`` on a real local Ray instance: the same bytes as a local build, a lost
-worker retried, a killed driver resumed, a scene with bad data counted while the others are built, a
-second driver joining the running instance with ``--ray-address``."""
+worker retried, a killed driver resumed, SIGTERM to a driver handled as Ctrl-C, a scene with bad data
+counted while the others are built, a second driver joining the running instance with ``--ray-address``."""
 
 from __future__ import annotations
 
@@ -151,6 +151,27 @@ def test_a_killed_driver_resumes_to_the_same_output(dataset, reference, cluster,
     for pid in wait_until_gone(mark, seconds=5):
         os.kill(pid, signal.SIGKILL)
     assert wait_until_gone(mark) == [] and not processes_with(mark)
+    run_build(small_config(dataset), out, progress=False, executor="ray")
+    _assert_same_build(out, reference)
+
+
+def test_sigterm_to_the_driver_is_one_line_and_the_build_resumes(dataset, reference, cluster, tmp_path):
+    """Ray's handler (``sys.exit``) and native ones do not replace the build's: SIGTERM ends the driver as
+    Ctrl-C does, its tasks cancelled, its finished scenes kept."""
+    out = tmp_path / "out"
+    address = ray.get_runtime_context().gcs_address
+    flags = ("--pairs-per-scene", str(PAIRS), "--executor", "ray", "--ray-address", address)
+    driver, _ = start_build(dataset, out, *flags)
+    while not list(out.glob("scenes/*.json")) and driver.poll() is None:
+        time.sleep(0.02)
+    driver.terminate()
+    _, err = driver.communicate(timeout=120)
+    if driver.returncode == 0:
+        pytest.skip("the build finished before SIGTERM reached it")
+    assert driver.returncode == 143, err
+    assert err.strip().splitlines() == [
+        "error: interrupted; finished scenes are kept, run the same command again to resume"
+    ]
     run_build(small_config(dataset), out, progress=False, executor="ray")
     _assert_same_build(out, reference)
 

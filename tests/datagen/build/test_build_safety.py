@@ -78,18 +78,23 @@ def test_sigkill_while_workers_start_up_leaves_no_process_and_no_writes(dataset,
     assert snapshot(out) == at_kill, "files were written after the build was killed"
 
 
-def test_interrupt_is_one_line_keeps_finished_scenes_and_stops_every_process(dataset, reference, tmp_path):
+@pytest.mark.parametrize(("signum", "status"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["INT", "TERM"])
+def test_interrupt_is_one_line_keeps_finished_scenes_and_stops_every_process(
+    dataset, reference, tmp_path, signum, status
+):
+    """Ctrl-C, and SIGTERM alike (``kill``, a scheduler, a container stop): no worker's traceback, no
+    native stack dump of pycolmap's signal handlers."""
     out = tmp_path / "out"
-    # Its own session, so that the interrupt goes to the whole group, as Ctrl-C in a terminal does.
+    # Its own session, so that the signal goes to the whole group, as Ctrl-C in a terminal does.
     build, mark = start_build(dataset, out, "--workers", "2", "--pairs-per-scene", str(PAIRS), start_new_session=True)
     while not list((out / "scenes").glob("*.json")) and build.poll() is None:
         time.sleep(0.005)
     finished = {p.name for p in (out / "scenes").glob("*.json")}
-    os.killpg(build.pid, signal.SIGINT)
+    os.killpg(build.pid, signum)
     _, err = build.communicate()
     if build.returncode == 0:
         pytest.skip("the build finished before the interrupt reached it")
-    assert build.returncode == 130
+    assert build.returncode == status, err
     assert err.strip().splitlines() == [
         "error: interrupted; finished scenes are kept, run the same command again to resume"
     ]

@@ -1,0 +1,58 @@
+"""SIGTERM handled as Ctrl-C: a command stopped by ``kill`` (a job scheduler, ``timeout``, a container
+stop) goes through the clean-up and the one line of an interrupted one, and exits with status 143.
+
+Native libraries install their own SIGTERM handlers: pycolmap (glog's failure handlers, which print a
+native stack dump) when it is imported, and ``ray.init`` (``sys.exit``), whose ``ray.shutdown`` then leaves
+the default (a silent death). :func:`sigterm_as_interrupt` imports pycolmap before installing ours, so
+that a later import cannot replace it; :func:`keeping_sigterm_handler` puts it back around Ray's calls.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread where Ctrl-C raises ``KeyboardInterrupt``."""
+
+    exit_status = 128 + signal.SIGTERM
+
+
+def _raise_terminated(signum: int, frame) -> None:
+    raise Terminated
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Within the block, SIGTERM raises :class:`Terminated` in the main thread (a CLI's ``main`` runs its
+    command in it); the handler before it is put back after."""
+    import cv2  # noqa: F401  (before pycolmap: the other order aborts in cv2.imwrite(".png"))
+    import pycolmap  # noqa: F401  (installs glog's handlers when imported: now, so that ours replaces them)
+
+    with keeping_sigterm_handler():
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, _raise_terminated)
+        yield
+
+
+def exit_status(interrupt: KeyboardInterrupt) -> int:
+    """The exit status of a command ended by ``interrupt``: 143 for SIGTERM, 130 for Ctrl-C."""
+    return getattr(interrupt, "exit_status", 128 + signal.SIGINT)
+
+
+@contextmanager
+def keeping_sigterm_handler() -> Iterator[None]:
+    """Run the block, then put back the SIGTERM handler it may have replaced (``ray.init``, ``ray.shutdown``).
+
+    Outside the main thread (where no handler can be set) the block just runs.
+    """
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        yield
+    finally:
+        # None: a handler installed natively, which Python cannot put back.
+        if previous is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, previous)

@@ -1,0 +1,29 @@
+"""SIGTERM as Ctrl-C within a command, the handlers before it put back after."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+
+from oetr.utils.signals import Terminated, exit_status, keeping_sigterm_handler, sigterm_as_interrupt
+
+
+def test_sigterm_raises_an_interrupt_within_the_block_only():
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt) as interrupt, sigterm_as_interrupt():
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler interrupts it
+    assert isinstance(interrupt.value, Terminated) and exit_status(interrupt.value) == 143
+    assert signal.getsignal(signal.SIGTERM) is before
+    assert exit_status(KeyboardInterrupt()) == 130
+
+
+def test_a_handler_replaced_within_the_block_is_put_back():
+    with sigterm_as_interrupt():
+        ours = signal.getsignal(signal.SIGTERM)
+        with keeping_sigterm_handler():
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)  # as ray.init and ray.shutdown do
+        assert signal.getsignal(signal.SIGTERM) is ours
