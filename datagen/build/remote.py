@@ -173,7 +173,7 @@ def fetch_config(remote: RemoteOutput, stage: Path, owned: tuple[str, ...]) -> N
 def _config(build_json: bytes) -> object:
     try:
         return json.loads(build_json).get("config")
-    except (ValueError, AttributeError):
+    except (ValueError, AttributeError, RecursionError):
         return None  # unreadable: not the same configuration as any
 
 

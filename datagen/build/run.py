@@ -77,6 +77,28 @@ def _check_keys_are_unique(scene_ids: list[str], root: Path) -> None:
 OWNED = ("train", "val", SCENES_DIR, WORK_DIR, "pairs.jsonl", "manifest.json", "build.json")
 
 
+def _read_build_file(build_file: Path, where: str | None, overwrite: bool) -> dict:
+    """The ``{"config": {...}, "version": ...}`` of an earlier build. A file that is not one (garbage, cut
+    short) is refused, naming it, unless ``overwrite`` (then it reads as another configuration's)."""
+    try:
+        previous = json.loads(build_file.read_bytes())
+    except ValueError as e:  # not JSON, or not UTF-8
+        problem = f"not JSON: {e}"
+    except RecursionError:  # hostile nesting
+        problem = "nested too deeply"
+    else:
+        if isinstance(previous, dict) and isinstance(previous.get("config"), dict):
+            return previous
+        problem = "no 'config' object"
+    if overwrite:
+        return {}
+    raise BadInputError(
+        where or build_file,
+        f"not a build's configuration file ({problem}); pass --overwrite to replace the build, or another --out",
+        "bad-build-file",
+    )
+
+
 def _prepare_out(out: Path, fingerprint: dict, overwrite: bool, where: str | None = None) -> bool:
     """Refuse a different configuration in ``out`` unless ``overwrite`` (then clear ours, and say so),
     and warn when the same configuration is resumed by another package version. ``where`` names the
@@ -84,7 +106,7 @@ def _prepare_out(out: Path, fingerprint: dict, overwrite: bool, where: str | Non
     cleared = False
     build_file = out / "build.json"
     if build_file.is_file():
-        previous = json.loads(build_file.read_text())
+        previous = _read_build_file(build_file, where, overwrite)
         if previous.get("config") != fingerprint["config"]:
             if not overwrite:
                 changed = sorted(

@@ -323,6 +323,15 @@ def test_overwrite_replaces_the_build_at_the_url(s3, synthetic_root, tmp_path, c
     _same_build(_objects(s3, prefix), _local_files(tmp_path / "fresh"))
 
 
+def test_a_garbage_build_file_at_the_url_is_one_line_naming_it(s3, synthetic_root, tmp_path, capsys):
+    url = f"s3://{BUCKET}/garbage"
+    s3.pipe_file(f"{BUCKET}/garbage/build.json", b"\x00garbage")
+    source = ["--source", "synthetic", "--root", str(synthetic_root), "--pairs-per-scene", "6"]
+    assert datagen_main(["-q", "build", *source, "--out", url, "--stage", str(tmp_path / "stage")]) == 2
+    assert _error_line(capsys).startswith(f"error: {url}/build.json: not a build's configuration file (not JSON")
+    assert _objects(s3, f"{BUCKET}/garbage") == {"build.json": b"\x00garbage"}
+
+
 def _error_line(capsys) -> str:
     """The one ``error:`` line a command printed, and no traceback."""
     err = capsys.readouterr().err

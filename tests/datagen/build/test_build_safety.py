@@ -1,6 +1,6 @@
 """A build is process-safe: killed at any moment it leaves no process behind; one build per folder;
-damaged shards are rebuilt on resume; a refused file operation or Ctrl-C is one line; one bad image
-in a scene_info file costs its view, not the scene."""
+damaged shards are rebuilt on resume; a refused file operation, Ctrl-C, SIGTERM or a garbage build.json is
+one line; one bad image in a scene_info file costs its view, not the scene."""
 
 from __future__ import annotations
 
@@ -114,6 +114,36 @@ def test_a_second_build_into_a_folder_being_built_is_one_line_naming_the_holder(
         assert "(since " in line
         assert not (out / "scenes").exists()
     assert main(_cli_args(dataset, out, "--pairs-per-scene", str(PAIRS))) == 0
+
+
+@pytest.mark.parametrize(
+    ("content", "problem"),
+    [
+        (b"", "not JSON"),
+        (b'{"config": {"seed": 0', "not JSON"),  # cut short
+        (b"\xff\xfe\x00garbage", "not JSON"),
+        (b"[" * 100_000, "nested too deeply"),
+        (b'{"config": [1, 2]}', "no 'config' object"),
+        (b"42", "no 'config' object"),
+    ],
+)
+def test_a_garbage_build_file_is_one_line_naming_it(dataset, tmp_path, capsys, content, problem):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "build.json").write_bytes(content)
+    assert main(_cli_args(dataset, out)) == 2
+    line = _one_line(capsys)
+    assert line.startswith(f"error: {out / 'build.json'}: not a build's configuration file ({problem}")
+    assert line.endswith("pass --overwrite to replace the build, or another --out")
+    assert (out / "build.json").read_bytes() == content and not (out / "scenes").exists()
+
+
+def test_overwrite_replaces_a_garbage_build_file(dataset, reference, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "build.json").write_bytes(b"garbage")
+    run_build(small_config(dataset), out, progress=False, overwrite=True)
+    assert output_differences(out, reference) == []
 
 
 def test_resume_rebuilds_missing_truncated_and_changed_shards(dataset, reference, tmp_path, caplog):
