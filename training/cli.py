@@ -3,12 +3,16 @@
 oetr-train fit -c training/configs/tiny-cpu.yaml --data.shards demo/shards
 oetr-train validate -c training/configs/tiny-cpu.yaml --ckpt_path runs/tiny/checkpoints/last.ckpt
 oetr-train fit --print_config
+
+Shards that yield nothing usable, and a ``--ckpt_path`` that is not a checkpoint, end in one line ``error: ...``
+and exit status 2.
 """
 
 from __future__ import annotations
 
 import sys
 from datetime import timedelta
+from pathlib import Path
 
 import cv2  # noqa: F401  (imported before anything that may import pycolmap)
 import torch.distributed as dist
@@ -16,8 +20,12 @@ from lightning.pytorch.cli import LightningCLI
 
 from oetr.data.shard_samples import ShardReadError
 from oetr.data.shard_specs import ShardSpecError
+from oetr.model.checkpoint import CheckpointError, read_checkpoint
 from training.data import ShardDataModule
 from training.module import OETRModule
+
+# --ckpt_path values Lightning resolves itself to a checkpoint of the run (and "registry:NAME", of its registry)
+LIGHTNING_CKPT_NAMES = ("last", "best", "hpc")
 
 
 class OETRTrainCLI(LightningCLI):
@@ -25,6 +33,31 @@ class OETRTrainCLI(LightningCLI):
         # The training stream is re-seeded every epoch (seed, epoch, rank, worker), which needs a
         # fresh loader per epoch; the epoch length is fixed, so every rank runs the same batches.
         parser.set_defaults({"trainer.reload_dataloaders_every_n_epochs": 1})
+
+    def parse_arguments(self, parser, args) -> None:
+        super().parse_arguments(parser, args)
+        # Before LightningCLI reads the checkpoint's hyperparameters with a torch.load that raises what it meets.
+        if self.config.get("subcommand"):
+            check_ckpt_path(self.config[self.config.subcommand].get("ckpt_path"))
+
+
+def check_ckpt_path(ckpt_path: str | Path | None) -> None:
+    """Refuse a ``--ckpt_path`` file that is not an OETR checkpoint (missing, empty, cut short, garbage, or
+    holding more than tensors and plain data: no pickled code runs) before anything is built.
+
+    Checked with :func:`oetr.model.checkpoint.read_checkpoint` (the whole file is read, and read again by
+    Lightning); the names Lightning resolves itself (:data:`LIGHTNING_CKPT_NAMES`, ``registry:...``) and
+    URLs are left to it.
+
+    Raises:
+        oetr.model.checkpoint.CheckpointError: what is wrong, naming the file.
+    """
+    if not ckpt_path:
+        return
+    text = str(ckpt_path)
+    if text in LIGHTNING_CKPT_NAMES or text.lower().partition(":")[0] == "registry" or "://" in text:
+        return
+    read_checkpoint(ckpt_path)
 
 
 def close_distributed() -> None:
@@ -46,8 +79,8 @@ def close_distributed() -> None:
 
 
 def _one_line(error: Exception) -> str:
-    """The message of a shard error, also when a loader worker re-raised it (the worker's traceback
-    text then precedes it)."""
+    """The message of a shard or checkpoint error, also when a loader worker re-raised it (the worker's
+    traceback text then precedes it)."""
     text = str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
     return text.split(f"{type(error).__name__}: ", 1)[-1]
 
@@ -57,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         OETRTrainCLI(
             OETRModule, ShardDataModule, seed_everything_default=0, args=argv, save_config_kwargs={"overwrite": True}
         )
-    except (ShardSpecError, ShardReadError) as e:  # shards that name nothing usable, or yield nothing usable
+    except (ShardSpecError, ShardReadError, CheckpointError) as e:  # shards naming or yielding nothing usable
         print(f"error: {_one_line(e)}", file=sys.stderr)
         return 2
     close_distributed()

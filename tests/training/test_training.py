@@ -1,9 +1,11 @@
-"""Lightning training on shards made in the test: loader, labels under crops, DDP, resume, bad samples."""
+"""Lightning training on shards made in the test: loader, labels under crops, DDP, resume, bad samples, bad
+checkpoints to resume from."""
 
 from __future__ import annotations
 
 import io
 import json
+import pickle
 import random
 import subprocess
 import sys
@@ -323,6 +325,37 @@ def test_fine_tuning_starts_from_the_given_weights_and_refuses_another_network(s
     assert not torch.equal(tuned.state_dict()["center_head.conv.weight"], start.state_dict()["center_head.conv.weight"])
     with pytest.raises(ValueError, match=r"start\.pt: init_weights hold another network"):
         OETRModule(model={**OETR("small").conf.to_dict(), "dim": 32}, init_weights=str(tmp_path / "start.pt"))
+
+
+class _Payload:
+    """A pickle that, unpickled, would write a file: never to be run."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.write_text, (self.marker, "ran"))
+
+
+@pytest.mark.parametrize("kind", ["missing", "empty", "garbage", "truncated", "pickle", "other-zip"])
+def test_a_ckpt_path_that_is_not_a_checkpoint_is_one_line_naming_it(tmp_path, capsys, kind):
+    ckpt = tmp_path / "bad.ckpt"
+    if kind == "empty":
+        ckpt.write_bytes(b"")
+    elif kind == "garbage":
+        ckpt.write_bytes(b"garbage" * 100)
+    elif kind == "truncated":
+        OETR("small").save_checkpoint(ckpt)
+        ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])
+    elif kind == "pickle":
+        ckpt.write_bytes(pickle.dumps(_Payload(tmp_path / "marker")))
+    elif kind == "other-zip":
+        torch.save({"epoch": 3}, ckpt)
+    args = ["fit", "-c", str(CONFIG), "--data.shards=unused", f"--trainer.default_root_dir={tmp_path / 'run'}"]
+    assert train_main([*args, f"--ckpt_path={ckpt}"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {ckpt}: ") and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "marker").exists() and not (tmp_path / "run").exists()
 
 
 def test_two_process_ddp_on_cpu_runs_equal_steps(shards, tmp_path):
