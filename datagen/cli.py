@@ -200,7 +200,8 @@ def cmd_build(args: argparse.Namespace) -> int:
 def cmd_show(args: argparse.Namespace) -> int:
     from datagen.report.show import show
 
-    print(f"{args.n} pairs drawn to {show(args.out, args.n, args.split, args.seed, args.png)}")
+    path, drawn = show(args.out, args.n, args.split, args.seed, args.png)
+    print(f"{drawn} pairs drawn to {path}")
     return 0
 
 

@@ -210,7 +210,7 @@ def test_show_and_stats_on_bad_input_end_in_one_error_or_a_counted_skip(build, s
     broken.write_bytes(shard.read_bytes()[:1500])
     manifest = {"splits": {"val": {"shards": ["val.tar", "broken.tar"], "pairs": len(samples) + 1}}}
     (folder / "manifest.json").write_text(json.dumps(manifest))
-    assert show(folder, n=3).is_file()
+    assert show(folder, n=3)[0].is_file()
     # show: garbage manifests are one error.
     bad_manifests = [{"splits": {"val": {"shards": "val.tar"}}}, {"splits": {"val": {"shards": ["/etc/passwd"]}}}]
     for text in ("{", *map(json.dumps, bad_manifests)):

@@ -102,9 +102,12 @@ def draw_pair(sample: ShardSample, height: int = ROW_HEIGHT) -> np.ndarray:
     return row
 
 
-def show(out: str | Path, n: int = 8, split: str | None = None, seed: int = 0, path: str | Path | None = None) -> Path:
+def show(
+    out: str | Path, n: int = 8, split: str | None = None, seed: int = 0, path: str | Path | None = None
+) -> tuple[Path, int]:
     """Draw ``n`` pairs of ``out`` (a build folder, local or a URL, or shards: :func:`build_shards`) into one
-    PNG (default ``out/show.png`` for a local build folder, else ``show.png`` here); returns its path."""
+    PNG (default ``out/show.png`` for a local build folder, else ``show.png`` here); returns its path and
+    the number of pairs drawn (fewer than ``n`` when the shards hold fewer, or some are skipped)."""
     if n < 1:
         raise BadInputError(out, f"--n must be at least 1, got {n}", "bad-config")
     try:
@@ -117,4 +120,4 @@ def show(out: str | Path, n: int = 8, split: str | None = None, seed: int = 0, p
     sheet = np.concatenate([np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
     path = Path(path) if path else default_output(out, "show.png")
     write_image(path, sheet)
-    return path
+    return path, len(rows)

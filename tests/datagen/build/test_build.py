@@ -320,6 +320,10 @@ def test_cli_build_show_stats(dataset, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "pairs per scale-ratio stratum" in printed and "synth001" in printed
     assert main(["show", str(out), "--n", "3"]) == 0 and (out / "show.png").stat().st_size > 1000
+    assert capsys.readouterr().out.strip() == f"3 pairs drawn to {out / 'show.png'}"
+    pairs = json.loads((out / "manifest.json").read_text())["pairs"]
+    assert main(["show", str(out), "--n", str(pairs + 10)]) == 0  # what there is, and says so
+    assert capsys.readouterr().out.strip() == f"{pairs} pairs drawn to {out / 'show.png'}"
     assert main(["show", str(out), "--n", "0"]) == 2 and "--n must be at least 1" in capsys.readouterr().err
     assert main(["stats", str(out)]) == 0 and (out / "stats.png").is_file()
     assert "overlap scale ratio" in capsys.readouterr().out
