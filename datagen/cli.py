@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import errno
 import json
 import logging
 import sys
@@ -28,6 +27,7 @@ from datagen.report.tables import print_build_summary, print_scene_table
 from datagen.scene import select_scenes
 from datagen.sources import load_scenes, open_source
 from datagen.synth.generate import SynthConfig, write_synthetic
+from oetr.utils.files import os_error_line
 from oetr.utils.signals import exit_status, sigterm_as_interrupt
 
 # What `show` and `stats` read; a string, not a Path, which would turn s3://bucket into s3:/bucket.
@@ -399,14 +399,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM
         print("error: interrupted; finished scenes are kept, run the same command again to resume", file=sys.stderr)
         return exit_status(e)
-
-
-def os_error_line(error: OSError) -> str:
-    """``"<path>: <what the system said> (<errno name>)"``, e.g. ``"out/x.tar: No space left on device (ENOSPC)"``."""
-    name = errno.errorcode.get(error.errno)
-    text = f"{error.strerror or error}{f' ({name})' if name else ''}"
-    paths = [p for p in (error.filename, error.filename2) if p is not None]
-    return f"{' -> '.join(map(str, paths))}: {text}" if paths else text
 
 
 if __name__ == "__main__":
