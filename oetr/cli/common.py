@@ -9,6 +9,7 @@ from pathlib import Path
 
 import torch
 
+from oetr.data.images import MAX_PIXELS
 from oetr.guidance.check import GuidanceCheck
 from oetr.guidance.first_pass import MatchesOverlap
 from oetr.guidance.modes import MATCHES, MODEL
@@ -23,6 +24,22 @@ GUIDANCE = (CHECKED, ALWAYS)  # --guidance: the per-pair decision, or the crops 
 
 class CommandError(Exception):
     """A user-facing problem, printed as one ``error:`` line."""
+
+
+def add_max_pixels(p: argparse.ArgumentParser) -> None:
+    """``--max-pixels``: images above it are refused from their headers, before any decoding."""
+    p.add_argument(
+        "--max-pixels",
+        type=int,
+        default=MAX_PIXELS,
+        metavar="N",
+        help=f"refuse images of more pixels, read from their header first (default {MAX_PIXELS:,})",
+    )
+
+
+def check_max_pixels(args: argparse.Namespace) -> None:
+    if args.max_pixels < 1:
+        raise CommandError("--max-pixels must be at least 1")
 
 
 def load_model(checkpoint: Path | None, device: torch.device) -> OETR:

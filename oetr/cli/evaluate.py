@@ -11,6 +11,7 @@ from oetr.cli.common import (
     add_overlap_options,
     build_matcher,
     build_overlap_sources,
+    check_max_pixels,
     check_options,
     guidance_check,
 )
@@ -162,8 +163,7 @@ def run_evaluate(args) -> int:
         model_threads=args.model_threads,
         check=guidance_check(args),
     )
-    if args.max_pixels < 1:
-        raise CommandError("--max-pixels must be at least 1")
+    check_max_pixels(args)
     if args.shards is not None:
         pair_input = open_shards(args.shards, args.split or "val", max_pixels=args.max_pixels)
     else:

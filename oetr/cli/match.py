@@ -8,13 +8,14 @@ from pathlib import Path
 from oetr.cli.common import (
     CommandError,
     add_matching_options,
+    add_max_pixels,
     add_overlap_options,
     build_matcher,
     build_overlap_sources,
+    check_max_pixels,
     check_options,
     guidance_check,
 )
-from oetr.data.images import MAX_PIXELS
 from oetr.guidance.modes import MODEL, OverlapSources
 from oetr.hloc.keypoint_pool import MERGE_RADIUS
 from oetr.hloc.match import KEYPOINT_MODES, MATCH_MODES, MatchSettings, match_pairs, summary_text
@@ -72,13 +73,7 @@ def add_match(subparsers) -> None:
         help="what the matcher detects on (an image, a resolution level, a crop) is detected in overlapping tiles "
         f"of at most this long side when larger, one at a time (memory of one tile; default {TILE_SIZE}; 0: never)",
     )
-    p.add_argument(
-        "--max-pixels",
-        type=int,
-        default=MAX_PIXELS,
-        metavar="N",
-        help=f"refuse images of more pixels, read from their header first (default {MAX_PIXELS:,})",
-    )
+    add_max_pixels(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run_match)
 
@@ -86,8 +81,7 @@ def add_match(subparsers) -> None:
 def run_match(args) -> int:
     """Match, write the files into ``--out`` and print the summary."""
     check_options(args, [args.overlap])
-    if args.max_pixels < 1:
-        raise CommandError("--max-pixels must be at least 1")
+    check_max_pixels(args)
     if args.tile_size and args.tile_size < MIN_TILE_SIZE:
         raise CommandError(f"--tile-size must be 0 (never) or at least {MIN_TILE_SIZE} px, got {args.tile_size}")
     settings = MatchSettings(

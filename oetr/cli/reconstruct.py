@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from oetr.cli.common import CommandError
+from oetr.cli.common import CommandError, add_max_pixels, check_max_pixels
 from oetr.data.images import MAX_PIXELS, check_pixels, header_size
 from oetr.hloc.io import list_images, list_pairs, read_colmap_keypoints, read_matches
 from oetr.hloc.match import FEATURES, MATCHES_FILE
@@ -55,13 +55,7 @@ def add_reconstruct(subparsers) -> None:
     p.add_argument(
         "--min-model-size", type=int, metavar="N", help="keep models of at least N images (default: COLMAP's)"
     )
-    p.add_argument(
-        "--max-pixels",
-        type=int,
-        default=MAX_PIXELS,
-        metavar="N",
-        help=f"refuse images of more pixels, read from their header first (default {MAX_PIXELS:,})",
-    )
+    add_max_pixels(p)
     p.add_argument("--threads", type=int, default=-1, help="CPU threads of verification and mapping (default: all)")
     p.add_argument("--seed", type=int, default=0, help="random seed of RANSAC and mapping (default 0)")
     p.add_argument("-v", "--verbose", action="store_true", help="pycolmap's own log")
@@ -133,8 +127,7 @@ def image_sizes(folder: Path, names, max_pixels: int = MAX_PIXELS) -> dict[str, 
 
 def run_reconstruct(args) -> int:
     check_camera_model(args.camera_model)
-    if args.max_pixels < 1:
-        raise CommandError("--max-pixels must be at least 1")
+    check_max_pixels(args)
     keypoints, matches = read_match_files(args.matches, args.pairs)
     mapping = {} if args.min_model_size is None else {"min_model_size": args.min_model_size}
     options = ReconstructionOptions(
