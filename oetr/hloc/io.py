@@ -43,6 +43,8 @@ Over 300 lines because the writers and the readers of both files share what they
 
 from __future__ import annotations
 
+import contextlib
+import errno
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -123,10 +125,27 @@ def _replace_atomically(path: Path, write) -> None:
     """
 
     def write_hdf5(file) -> None:
-        with h5py.File(file, "w", libver="latest") as f:
+        f = h5py.File(file, "w", libver="latest")
+        try:
             write(f)
+        except BaseException:
+            with contextlib.suppress(Exception):  # closing fails again after a failed write (EFBIG, ENOSPC)
+                f.close()
+            raise
+        try:
+            f.close()  # the last flush
+        except Exception as e:  # h5py wraps the file's OSError (e.g. in a SystemError): report the OSError
+            raise _os_error_in(e) from e
 
     replace_atomically(path, write_hdf5)
+
+
+def _os_error_in(error: BaseException) -> OSError:
+    """The ``OSError`` among ``error``'s causes and contexts, or one of ``EIO`` saying what ``error`` was."""
+    seen = error
+    while seen is not None and not isinstance(seen, OSError):
+        seen = seen.__cause__ or seen.__context__
+    return seen if seen is not None else OSError(errno.EIO, f"{type(error).__name__}: {error}")
 
 
 def write_features(path: str | Path, features: Mapping[str, ImageFeatures]) -> None:

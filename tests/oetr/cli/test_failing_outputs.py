@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -147,4 +148,17 @@ def test_match_on_a_real_full_disk(images, matched, tmpfs):
     done = subprocess.run([*command, "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 2, done.stderr
     assert done.stderr.strip() == f"error: {out}/features.h5: No space left on device (ENOSPC)"
+    assert sorted(p.name for p in out.iterdir()) == []
+
+
+def test_match_under_a_file_size_limit(images, matched, tmp_path):
+    """``ulimit -f``: writes fail with EFBIG and h5py's file driver then fails its closing flush too (a
+    ``SystemError`` wrapping the ``OSError``); one line naming the file all the same. Python ignores SIGXFSZ."""
+    pairs, _ = matched
+    out = tmp_path / "match"
+    command = [sys.executable, "-m", "oetr.cli.main", "match", "-q", "--images", str(images), "--pairs", str(pairs)]
+    limit = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, resource.RLIM_INFINITY))  # noqa: E731
+    done = subprocess.run([*command, "--out", str(out)], capture_output=True, text=True, timeout=300, preexec_fn=limit)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip() == f"error: {out}/features.h5: File too large (EFBIG)"
     assert sorted(p.name for p in out.iterdir()) == []
