@@ -43,8 +43,7 @@ Over 300 lines because the writers and the readers of both files share what they
 
 from __future__ import annotations
 
-import contextlib
-import errno
+import io
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -116,36 +115,24 @@ def to_colmap(xy: np.ndarray) -> np.ndarray:
 
 
 def _replace_atomically(path: Path, write) -> None:
-    """Run ``write(h5py.File)`` on a file beside ``path`` that replaces it once complete (an interrupted or failed
-    write leaves the previous file, or none). HDF5 writes through a Python file object: its own driver, on a
-    full disk, raises from the library's destructors and ends the process with a segmentation fault.
+    """Run ``write(h5py.File)`` on a file that replaces ``path`` once complete (an interrupted or failed write
+    leaves the previous file, or none).
+
+    HDF5 builds the file in memory (as many bytes as the file) and Python writes those to disk. HDF5 must never
+    see a write fail: after one it can close neither the file nor its objects, and the process segfaults at
+    exit (h5py 3.8 in our tests; h5py issues 914, 2160), its own driver and Python file objects alike.
 
     Raises:
-        OSError: naming ``path`` (full disk, read-only folder).
+        OSError: naming ``path`` (full disk, read-only folder, file size limit).
     """
-
-    def write_hdf5(file) -> None:
-        f = h5py.File(file, "w", libver="latest")
-        try:
-            write(f)
-        except BaseException:
-            with contextlib.suppress(Exception):  # closing fails again after a failed write (EFBIG, ENOSPC)
-                f.close()
-            raise
-        try:
-            f.close()  # the last flush
-        except Exception as e:  # h5py wraps the file's OSError (e.g. in a SystemError): report the OSError
-            raise _os_error_in(e) from e
-
-    replace_atomically(path, write_hdf5)
-
-
-def _os_error_in(error: BaseException) -> OSError:
-    """The ``OSError`` among ``error``'s causes and contexts, or one of ``EIO`` saying what ``error`` was."""
-    seen = error
-    while seen is not None and not isinstance(seen, OSError):
-        seen = seen.__cause__ or seen.__context__
-    return seen if seen is not None else OSError(errno.EIO, f"{type(error).__name__}: {error}")
+    image = io.BytesIO()
+    with h5py.File(image, "w", libver="latest") as f:
+        write(f)
+    view = image.getbuffer()
+    try:
+        replace_atomically(path, lambda file: file.write(view))
+    finally:
+        view.release()
 
 
 def write_features(path: str | Path, features: Mapping[str, ImageFeatures]) -> None:

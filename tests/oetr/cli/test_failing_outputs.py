@@ -152,8 +152,8 @@ def test_match_on_a_real_full_disk(images, matched, tmpfs):
 
 
 def test_match_under_a_file_size_limit(images, matched, tmp_path):
-    """``ulimit -f``: writes fail with EFBIG and h5py's file driver then fails its closing flush too (a
-    ``SystemError`` wrapping the ``OSError``); one line naming the file all the same. Python ignores SIGXFSZ."""
+    """``ulimit -f``: writes fail with EFBIG (Python ignores SIGXFSZ); one line naming the file. In a subprocess:
+    HDF5 that saw a write fail crashed the process at exit."""
     pairs, _ = matched
     out = tmp_path / "match"
     command = [sys.executable, "-m", "oetr.cli.main", "match", "-q", "--images", str(images), "--pairs", str(pairs)]
