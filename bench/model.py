@@ -6,11 +6,9 @@
 
 Cases are ``NETWORK@WxH`` for one image pair of that size:
 
-* ``official``: the paper network run the way the official code runs it: each image through the
-  ResNet-50 trunk in its own call, contiguous tensors, no padding masks (its inference resizes every
-  image to a size the network takes), ``torch.no_grad``. Same modules and parameter count as ours, so
-  the difference to ``paper`` is how it is run: ``predict`` uses channels-last weights on a CPU and
-  ``torch.inference_mode``, and includes the normalisation of the uint8 images.
+* ``official``: the official network as its code builds and runs it (:mod:`official_oetr`: 44.45 M
+  parameters, NHWC float images in ``[0, 1]`` normalised inside the call, no masks, ``torch.no_grad``);
+  every ratio is against it.
 * ``paper``, ``small``: :meth:`oetr.model.OETR.predict` on uint8 images of that size, at that size, as
   a user calls it (normalisation included);
 * ``lite``, ``shipped`` (the shipped ``lite`` model, the default case): the same, at the network's own
@@ -74,12 +72,6 @@ class PeakMemory:
             self.value = (_status_kib("VmHWM") * 1024 - self.start) / 2**20
 
 
-def official_forward(model, x0: torch.Tensor, x1: torch.Tensor) -> dict:
-    """The official data flow: each image alone through the trunk, no masks (both unpadded), the two
-    boxes only (no swapped centres, which only the loss uses)."""
-    return model(x0, x1, swapped=False)
-
-
 def _images(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(0)
     # Smooth random images with structure, so that the lite network's SIFT pass has work to do.
@@ -91,6 +83,8 @@ def _images(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
 
 def run_case(case: str, dtype: str, repeats: int, train: bool, queue) -> None:
     """Measure one case in this (fresh) process and put ``(params, ms, mib)`` on ``queue``."""
+    from official_oetr import OfficialOETR
+
     from oetr.model import OETR
     from oetr.model.inference import normalize_image
     from oetr.model.losses import OETRLoss
@@ -102,8 +96,10 @@ def run_case(case: str, dtype: str, repeats: int, train: bool, queue) -> None:
     torch.manual_seed(0)
     if network == "shipped":
         model = OETR.pretrained(map_location=device)
+    elif network == "official":
+        model = OfficialOETR().to(device)
     else:
-        model = OETR("paper" if network == "official" else network).to(device)
+        model = OETR(network).to(device)
     params = sum(p.numel() for p in model.parameters()) / 1e6
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == "bf16")
     image0, image1 = _images(width, height)
@@ -119,12 +115,12 @@ def run_case(case: str, dtype: str, repeats: int, train: bool, queue) -> None:
                 loss = loss_fn(model(x0, x1), gt, gt)["total"]
             loss.backward()
     elif network == "official":
-        x0, x1 = (normalize_image(im)[None].to(device) for im in (image0, image1))
+        x0, x1 = (torch.from_numpy(im)[None].to(device) / 255 for im in (image0, image1))  # as its loader gives them
         model.eval()
 
         def call():
             with torch.no_grad(), autocast:
-                official_forward(model, x0, x1)
+                model(x0, x1)
     else:
         model.eval()
 
@@ -156,6 +152,8 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--train", action="store_true", help="time a training step (batch 2) instead")
     args = parser.parse_args(argv)
+    if args.train and any(case.startswith("official@") for case in args.cases):
+        parser.error("--train times our networks only (the official case is its inference code)")
 
     cuda = torch.cuda.is_available()
     device = f"CUDA {torch.cuda.get_device_name()}" if cuda else f"CPU, {torch.get_num_threads()} threads"
