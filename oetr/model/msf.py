@@ -29,7 +29,26 @@ class MultiScaleFeatures(nn.Module):
 
     def forward(self, x: torch.Tensor, extent: torch.Tensor | None = None):
         """``x``: ``[B, C_in, h, w]``; ``extent``: ``[B, 2]`` valid cells or ``None``. Returns ``(y, extent')``."""
-        x = self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
-        x = zero_outside(x, extent)
-        x = self.fuse(torch.cat([branch(x) for branch in self.branches], dim=1))
-        return x, strided_extent(extent, self.branches[0])
+        x = zero_outside(self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2), extent)  # channels-last strides
+        # Each branch gets its input in the layout it runs in: a mixed pair makes the convolution convert
+        # (twice as slow), so give it the weights' layout, which is a no-op for channels-last weights.
+        channels_last = x.device.type == "cpu" and (x.dtype != torch.float32 or torch.is_autocast_enabled("cpu"))
+        ys = [branch(x.contiguous(memory_format=_layout(branch, channels_last))) for branch in self.branches]
+        return self.fuse(torch.cat(ys, dim=1)), strided_extent(extent, self.branches[0])
+
+    def use_cpu_layouts(self) -> None:
+        """Store the branch weights in the layout their float32 CPU convolutions are fastest in: channels-last,
+        except kernels of 16 and more, which oneDNN runs faster in the default one (measured, 1 and 2 threads:
+        the paper's 16x16 branch over 256 channels 1.5-1.7x, at 640x480 and 1216x912; lite's 8x8 over 128 is
+        1.3-1.8x faster channels-last, the smaller kernels within 10% either way)."""
+        for branch in self.branches:
+            large = branch.kernel_size[0] >= 16
+            branch.to(memory_format=torch.contiguous_format if large else torch.channels_last)
+
+
+def _layout(conv: nn.Conv2d, reduced_precision_cpu: bool) -> torch.memory_format:
+    """The memory format for ``conv``'s input: its weights', or channels-last for a CPU convolution in reduced
+    precision (oneDNN has no fast default-layout bfloat16 path: 9x slower for the paper's branches)."""
+    if reduced_precision_cpu or conv.weight.is_contiguous(memory_format=torch.channels_last):
+        return torch.channels_last
+    return torch.contiguous_format

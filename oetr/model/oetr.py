@@ -237,7 +237,7 @@ class OETR(nn.Module):
             ``{"box0": (4,), "box1": (4,)}`` float64 xyxy boxes inside the original images.
 
         On a CPU, the network's weights are switched to channels-last memory format at the first call
-        (same values; faster convolutions).
+        (same values; faster convolutions; MSF kernels of 16 excepted, which are faster in the default one).
         Raises:
             TypeError / ValueError: an input that is not a usable image (message says why).
         """
@@ -265,9 +265,11 @@ class OETR(nn.Module):
 
     def _to_channels_last(self) -> None:
         """Store the convolution weights channels-last (values unchanged), once: on a CPU the backbones
-        run faster so than in the default layout, which the official code uses (``bench/model.py``)."""
+        run faster so than in the default layout, which the official code uses (``bench/model.py``); the MSF
+        branches each in the layout they run fastest in (:meth:`MultiScaleFeatures.use_cpu_layouts`)."""
         if not _layout_probe(self.backbone).is_contiguous(memory_format=torch.channels_last):
             self.to(memory_format=torch.channels_last)
+            self.msf.use_cpu_layouts()
 
     def save_checkpoint(self, path: str | Path) -> None:
         """Write ``{"oetr_config", "state_dict"}`` (see :mod:`oetr.model.checkpoint`) to ``path``."""
