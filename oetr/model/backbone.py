@@ -47,14 +47,15 @@ class Bottleneck(nn.Module):
 def bottleneck_forward(block: nn.Module, x: torch.Tensor, extent: torch.Tensor | None):
     """Masked forward of a (ours or torchvision's) bottleneck block: ``(x, extent) -> (y, extent')``.
 
-    Only the 3x3 convolution mixes neighbouring cells, so only its input needs the padding zeroed.
+    Only the 3x3 convolution mixes neighbouring cells, so only its input needs the padding zeroed. The
+    shortcut comes last and is added in place, as in torchvision: one full-size map fewer alive at the peak.
     """
-    identity = x if block.downsample is None else block.downsample(x)
     out = block.relu(block.bn1(block.conv1(x)))
     out = block.conv2(zero_outside(out, extent))
     out = block.relu(block.bn2(out))
     out = block.bn3(block.conv3(out))
-    return block.relu(out + identity), strided_extent(extent, block.conv2)
+    out += x if block.downsample is None else block.downsample(x)
+    return block.relu(out), strided_extent(extent, block.conv2)
 
 
 def _torchvision_resnet50() -> nn.Module | None:
