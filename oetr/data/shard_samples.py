@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oetr.data.images import MAX_PIXELS, decode_image
+from oetr.data.images import MAX_PIXELS, decode_image, header_size
 from oetr.data.records import DEPTH_FIELDS, IMAGE_FIELDS, META_FIELD, PairRecord
 from oetr.data.shard_specs import is_fsspec_url, url_filesystem
 
@@ -74,21 +74,67 @@ def decode_sample(sample: dict, depth: bool = True, max_pixels: int = MAX_PIXELS
         BadSampleError: a missing or invalid record, a missing, undecodable or wrongly sized image or
             (with ``depth``) depth map.
     """
-    key = str(sample.get("__key__", "?"))
-    try:
-        record = PairRecord.from_json(sample[META_FIELD])
-    except (KeyError, ValueError, TypeError) as e:
-        raise BadSampleError(key, "bad-record", f"bad {META_FIELD} ({type(e).__name__}: {e})") from e
-    images = []
-    for field, size in zip(IMAGE_FIELDS, (record.size0, record.size1), strict=True):
-        image = decode_image(sample.get(field) or None, max_pixels=max_pixels)
-        if image is None or [image.shape[1], image.shape[0]] != list(size):
-            raise BadSampleError(key, "bad-image", f"{field} is missing, undecodable or not {size[0]}x{size[1]}")
-        images.append(image)
+    key, record = sample_key(sample), sample_record(sample)
+    images = decode_images(key, record, encoded_images(sample, record, max_pixels), max_pixels)
     depths = None
     if depth and record.gt == "dense" and all(f in sample for f in DEPTH_FIELDS):
         depths = tuple(_depth(key, sample, k, record) for k in (0, 1))
-    return ShardSample(record, (images[0], images[1]), depths)
+    return ShardSample(record, images, depths)
+
+
+def sample_key(sample: dict) -> str:
+    """The key of a raw sample (its tar entries' common name), ``"?"`` when it has none."""
+    return str(sample.get("__key__", "?"))
+
+
+def sample_record(sample: dict) -> PairRecord:
+    """The validated record of a raw sample.
+
+    Raises:
+        BadSampleError: a missing or invalid record (``bad-record``).
+    """
+    try:
+        return PairRecord.from_json(sample[META_FIELD])
+    except (KeyError, ValueError, TypeError) as e:
+        raise BadSampleError(sample_key(sample), "bad-record", f"bad {META_FIELD} ({type(e).__name__}: {e})") from e
+
+
+def encoded_images(sample: dict, record: PairRecord, max_pixels: int = MAX_PIXELS) -> tuple[bytes, bytes]:
+    """Both images of a raw sample, still encoded, checked from their headers only (nothing decoded):
+    present, of the record's sizes and of at most ``max_pixels`` pixels.
+
+    Raises:
+        BadSampleError: an image that fails a check (``bad-image``).
+    """
+    encoded = []
+    for field, size in zip(IMAGE_FIELDS, (record.size0, record.size1), strict=True):
+        data = sample.get(field) or None
+        header = header_size(data) if data is not None else None
+        if header is None or header[0] * header[1] > max_pixels or list(header) != list(size):
+            raise _bad_image(sample_key(sample), field, size)
+        encoded.append(data)
+    return encoded[0], encoded[1]
+
+
+def decode_images(
+    key: str, record: PairRecord, encoded: tuple[bytes, bytes], max_pixels: int = MAX_PIXELS
+) -> tuple[np.ndarray, np.ndarray]:
+    """The :func:`encoded_images` of sample ``key`` (of ``record``) decoded: ``(H_k, W_k, 3)`` uint8 RGB.
+
+    Raises:
+        BadSampleError: an image that does not decode to the record's size after all (``bad-image``).
+    """
+    images = []
+    for field, size, data in zip(IMAGE_FIELDS, (record.size0, record.size1), encoded, strict=True):
+        image = decode_image(data, max_pixels=max_pixels)
+        if image is None or [image.shape[1], image.shape[0]] != list(size):
+            raise _bad_image(key, field, size)
+        images.append(image)
+    return images[0], images[1]
+
+
+def _bad_image(key: str, field: str, size) -> BadSampleError:
+    return BadSampleError(key, "bad-image", f"{field} is missing, undecodable or not {size[0]}x{size[1]}")
 
 
 def _depth(key: str, sample: dict, k: int, record: PairRecord) -> np.ndarray:

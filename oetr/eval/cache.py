@@ -7,11 +7,22 @@ keypoints, matches and scores (original pixels), the matching path (with its rea
 check verified), the two windows the matcher saw,
 the guiding boxes and the seconds the boxes and matching took. ``digest`` is the SHA-256 of the entry's
 *identity*, a JSON object of everything the matches depend on (:func:`entry_identity`): the pair (its
-key and a digest of both images' pixels), the mode, the matcher's settings
+key and a digest of both images: :attr:`oetr.eval.pairs.Pair.digest`), the mode, the matcher's settings
 (:attr:`oetr.matchers.FeatureMatcher.settings`), the matching settings, and the overlap source: the
 ground-truth boxes for ``gt``, a digest of the network's weights and configuration for ``model``, the
 first pass's settings for ``matches``. The identity is stored in the entry too and compared on
 loading, so an entry is used only for exactly the inputs it was made from.
+
+The images are identified before decoding them (:func:`encoded_digest`): the SHA-256 of the encoded
+bytes the input holds (the image file's, the shard sample's) and of the quarter turns applied after
+decoding (a SuperGlue rotation). Decoding is deterministic, so equal bytes and turns give the pixels
+the matcher saw; a changed or other file, a damaged sample, another rotation change the key. Hashing
+the bytes costs about a fiftieth of decoding and hashing the pixels, and a pair whose every entry is
+a hit is never decoded. A file's size and time alone would not do: shard samples have neither, and a
+rewritten file may keep both. The pixel limit (``--max-pixels``) refuses images from their headers
+before any lookup, and the resize to the matching resolution is part of the matching settings, so
+neither is in the image digest. Pairs given decoded (tests, benchmarks) are keyed on their pixels
+(:func:`image_digest`).
 
 Entries are untrusted on reading (:func:`check_entry`): a file that is truncated, empty, not a zip,
 from another layout, or whose arrays have the wrong shapes, dtypes, non-finite values or match indices
@@ -52,11 +63,23 @@ class CachedMatches:
 
 
 def image_digest(*images: np.ndarray) -> str:
-    """A short digest of the pixels (and shapes) of ``images``."""
+    """A short digest of the pixels (and shapes) of decoded ``images``."""
     h = hashlib.sha256()
     for image in images:
         h.update(str(image.shape).encode())
         h.update(np.ascontiguousarray(image).data)
+    return h.hexdigest()[:24]
+
+
+def encoded_digest(*images: tuple[bytes | np.ndarray, int]) -> str:
+    """A short digest of encoded images, each ``(bytes, quarter turns applied after decoding)``: what
+    decides the pixels of an input's image (module docstring). Lengths are hashed too, so that the
+    byte strings cannot run into each other."""
+    h = hashlib.sha256(b"encoded")  # never the digest of decoded pixels
+    for data, turns in images:
+        view = memoryview(data).cast("B")
+        h.update(f"{len(view)} {turns % 4};".encode())
+        h.update(view)
     return h.hexdigest()[:24]
 
 
@@ -71,8 +94,8 @@ def model_digest(model) -> str:
 
 
 def entry_identity(pair_key: str, images: str, mode: str, matcher: dict, matching: dict, overlap) -> dict:
-    """The JSON-able identity of a cache entry (see the module docstring); ``images`` is
-    :func:`image_digest` of the pair's images, ``overlap`` the mode's overlap source."""
+    """The JSON-able identity of a cache entry (see the module docstring); ``images`` is the pair's
+    :attr:`~oetr.eval.pairs.Pair.digest`, ``overlap`` the mode's overlap source."""
     return {
         "pair": pair_key,
         "images": images,

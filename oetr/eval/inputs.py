@@ -1,8 +1,9 @@
 """The image pairs ``oetr evaluate`` reads: datagen shards, SuperGlue pairs files, OETR-assets pairs files.
 
 Every input becomes a :class:`~oetr.eval.pairs.PairInput`: a stream of :class:`~oetr.eval.pairs.Pair`
-(images decoded, ground truth for those images) or :class:`~oetr.eval.pairs.Skipped` (a pair that
-cannot be used: an undecodable image, a broken shard sample), with how many pairs to expect and
+(ground truth, images checked from their headers and decoded when first read: a pair whose matches
+are all cached is never decoded) or :class:`~oetr.eval.pairs.Skipped` (a pair that cannot be used: an
+unreadable or oversized image, a broken shard sample), with how many pairs to expect and
 whether they carry boxes. Shards (:func:`open_shards`) are read with :mod:`oetr.data.shard_samples`;
 pairs files (:func:`~oetr.eval.pairs_files.open_pairs_file`) with :mod:`oetr.eval.pairs_files`.
 """
@@ -10,14 +11,35 @@ pairs files (:func:`~oetr.eval.pairs_files.open_pairs_file`) with :mod:`oetr.eva
 from __future__ import annotations
 
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from oetr.data.images import MAX_PIXELS
-from oetr.data.shard_samples import BadSampleError, BrokenShard, SkipLog, decode_sample, raw_samples
+from oetr.data.shard_samples import (
+    BadSampleError,
+    BrokenShard,
+    SkipLog,
+    decode_images,
+    encoded_images,
+    raw_samples,
+    sample_key,
+    sample_record,
+)
 from oetr.data.shard_specs import ShardSpecError, resolve_shards
-from oetr.eval.pairs import BAD_SAMPLE, UNREADABLE_IMAGE, UNREADABLE_SHARD, InputError, Pair, PairInput, Skipped
+from oetr.eval.cache import encoded_digest
+from oetr.eval.pairs import (
+    BAD_SAMPLE,
+    UNREADABLE_IMAGE,
+    UNREADABLE_SHARD,
+    EncodedImages,
+    InputError,
+    Pair,
+    PairInput,
+    Skipped,
+    UndecodableError,
+)
 from oetr.eval.pairs_files import open_pairs_file
 
 __all__ = [
@@ -35,14 +57,25 @@ __all__ = [
 
 
 def shard_pair(sample: dict, max_pixels: int = MAX_PIXELS) -> Pair | Skipped:
-    """A raw webdataset sample (field name -> bytes) -> :class:`Pair`, or :class:`Skipped` (:data:`BAD_SAMPLE`)."""
+    """A raw webdataset sample (field name -> bytes) -> :class:`Pair`, its images decoded when first read
+    (checked from their headers here), or :class:`Skipped` (:data:`BAD_SAMPLE`)."""
+    key = sample_key(sample)
     try:
-        decoded = decode_sample(sample, depth=False, max_pixels=max_pixels)
+        r = sample_record(sample)
+        encoded = encoded_images(sample, r, max_pixels)
     except BadSampleError as e:
         return Skipped(e.key, BAD_SAMPLE, str(e))
-    r = decoded.record
     boxes = np.array(r.box0, np.float64), np.array(r.box1, np.float64)
-    return Pair(r.key, r.image0, r.image1, *decoded.images, r.geometry, *boxes)
+    digest = encoded_digest((encoded[0], 0), (encoded[1], 0))
+    images = EncodedImages((tuple(r.size0), tuple(r.size1)), digest, partial(_decode, key, r, encoded, max_pixels))
+    return Pair.encoded(r.key, r.image0, r.image1, images, r.geometry, *boxes)
+
+
+def _decode(key: str, record, encoded: tuple[bytes, bytes], max_pixels: int) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        return decode_images(key, record, encoded, max_pixels)
+    except BadSampleError as e:
+        raise UndecodableError(Skipped(e.key, BAD_SAMPLE, str(e))) from e
 
 
 def open_shards(spec: str | Path, split: str = "val", max_pixels: int = MAX_PIXELS) -> PairInput:

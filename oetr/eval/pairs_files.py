@@ -6,7 +6,7 @@ format is told by the number of fields:
 * SuperGlue (38): ``name0 name1 rot0 rot1 K0(9) K1(9) T_0to1(16)``, matrices row-major. ``rot`` is
   a number of quarter turns, 0 to 3, applied as SuperGlue does: the image is turned
   counter-clockwise (``np.rot90``) before matching and its intrinsics and pose turn with it, so
-  that the ground truth describes the turned images (:func:`turned_view`). No boxes.
+  that the ground truth describes the turned images (:func:`turned_camera`). No boxes.
 * OETR assets (44): ``name0 name1 K0(9) K1(9) T_0to1(16) box0(4) box1(4)``, boxes xyxy in image
   pixels (this package's convention, ``(0, 0)`` the top-left corner of the top-left pixel; the
   files of the official OETR code hold the index of the last pixel as ``x1``/``y1``, one pixel
@@ -22,13 +22,15 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from oetr.data.images import MAX_PIXELS, decode_image
+from oetr.data.images import MAX_PIXELS, decode_image, header_size
 from oetr.data.record_checks import check_camera_matrix, check_rigid, file_stem
-from oetr.eval.pairs import UNREADABLE_IMAGE, InputError, Pair, PairInput, Skipped
+from oetr.eval.cache import encoded_digest
+from oetr.eval.pairs import UNREADABLE_IMAGE, EncodedImages, InputError, Pair, PairInput, Skipped, UndecodableError
 from oetr.geometry.cameras import Camera, PairGeometry, Pose
 from oetr.utils.pairs_text import pairs_file_fields
 
@@ -136,11 +138,16 @@ def pair_key(name0: str, name1: str) -> str:
     return file_stem(f"{Path(name0).stem}_{Path(name1).stem}")
 
 
-def turned_view(image: np.ndarray, K: np.ndarray, turns: int) -> tuple[np.ndarray, Camera, Pose]:
-    """``image`` turned ``turns`` quarter turns counter-clockwise (``np.rot90``), its camera and the turn
-    of the camera frame (see :meth:`oetr.geometry.cameras.Camera.rot90`)."""
-    camera, turn = Camera(K, image.shape[1], image.shape[0]).rot90(turns)
-    return np.ascontiguousarray(np.rot90(image, turns % 4)), camera, turn
+def turned_camera(K: np.ndarray, size: tuple[int, int], turns: int) -> tuple[Camera, Pose]:
+    """The camera of a ``(W, H)`` image with intrinsics ``K`` once turned ``turns`` quarter turns
+    counter-clockwise (``np.rot90``), and the turn of the camera frame (see
+    :meth:`oetr.geometry.cameras.Camera.rot90`)."""
+    return Camera(K, *size).rot90(turns)
+
+
+def turned_image(image: np.ndarray, turns: int) -> np.ndarray:
+    """``image`` turned ``turns`` quarter turns counter-clockwise, as :func:`turned_camera` turns its camera."""
+    return np.ascontiguousarray(np.rot90(image, turns % 4))
 
 
 def _unique_keys(lines: list[PairLine]) -> list[str]:
@@ -178,24 +185,48 @@ def open_pairs_file(pairs: str | Path, images: str | Path, max_pixels: int = MAX
 
     def read() -> Iterator[Pair | Skipped]:
         for key, line in zip(_unique_keys(lines), lines, strict=True):
-            loaded = []
-            for name in (line.name0, line.name1):
-                try:
-                    image = decode_image(np.fromfile(images / name, np.uint8), max_pixels=max_pixels)
-                except OSError:
-                    image = None
-                loaded.append(image)
-            bad = [n for n, im in zip((line.name0, line.name1), loaded, strict=True) if im is None]
+            names, turns = (line.name0, line.name1), (line.rotation0, line.rotation1)
+            encoded = [_encoded_image(images / name, max_pixels) for name in names]
+            bad = [n for n, e in zip(names, encoded, strict=True) if e is None]
             if bad:
-                yield Skipped(key, UNREADABLE_IMAGE, f"{images / bad[0]}: not a decodable image")
+                yield Skipped(key, UNREADABLE_IMAGE, _undecodable(images / bad[0]))
                 continue
-            (image0, camera0, turn0), (image1, camera1, turn1) = (
-                turned_view(loaded[0], line.K0, line.rotation0),
-                turned_view(loaded[1], line.K1, line.rotation1),
+            (camera0, turn0), (camera1, turn1) = (
+                turned_camera(K, size, t) for K, (_, size), t in zip((line.K0, line.K1), encoded, turns, strict=True)
             )
             geometry = PairGeometry(camera0, camera1, turn1 @ Pose(line.T_0to1) @ turn0.inv())
-            yield Pair(key, line.name0, line.name1, image0, image1, geometry, line.box0, line.box1)
+            digest = encoded_digest(*((data, t) for (data, _), t in zip(encoded, turns, strict=True)))
+            decode = partial(_decode, key, [images / n for n in names], encoded, turns, max_pixels)
+            pair_images = EncodedImages((camera0.size, camera1.size), digest, decode)
+            yield Pair.encoded(key, line.name0, line.name1, pair_images, geometry, line.box0, line.box1)
 
     count = f"{len(lines)} pair" + ("s" if len(lines) != 1 else "")
     description = f"{pairs} ({fmt} format, {count}, images in {images})"
     return PairInput(description, read(), len(lines), has_boxes=fmt == OETR_ASSETS)
+
+
+def _encoded_image(path: Path, max_pixels: int) -> tuple[np.ndarray, tuple[int, int]] | None:
+    """The bytes of an image file and its ``(W, H)`` from the header, ``None`` when the file cannot be
+    read, is not an image whose size Pillow reads, or has more than ``max_pixels`` pixels."""
+    try:
+        data = np.fromfile(path, np.uint8)
+    except OSError:
+        return None
+    size = header_size(data) if data.size else None
+    return None if size is None or size[0] * size[1] > max_pixels else (data, size)
+
+
+def _decode(key: str, paths: list[Path], encoded: list, turns: tuple[int, int], max_pixels: int):
+    """Both images of a pair decoded and turned; :class:`UndecodableError` for one that does not decode
+    (to the size of its header)."""
+    decoded = []
+    for path, (data, size), t in zip(paths, encoded, turns, strict=True):
+        image = decode_image(data, max_pixels=max_pixels)
+        if image is None or (image.shape[1], image.shape[0]) != size:
+            raise UndecodableError(Skipped(key, UNREADABLE_IMAGE, _undecodable(path)))
+        decoded.append(turned_image(image, t))
+    return decoded[0], decoded[1]
+
+
+def _undecodable(path: Path) -> str:
+    return f"{path}: not a decodable image"

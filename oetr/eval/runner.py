@@ -38,10 +38,10 @@ from tqdm import tqdm
 
 from oetr import __version__
 from oetr.data.record_checks import file_stem
-from oetr.eval.cache import CachedMatches, MatchCache, entry_identity, image_digest, matcher_settings, model_digest
+from oetr.eval.cache import CachedMatches, MatchCache, entry_identity, matcher_settings, model_digest
 from oetr.eval.inputs import Pair, PairInput, Skipped
 from oetr.eval.metrics import PairResult, pair_result, pose_errors
-from oetr.eval.pairs import ModeOutcome, PairOutcome
+from oetr.eval.pairs import ModeOutcome, PairOutcome, UndecodableError
 from oetr.eval.report import (
     markdown_report,
     match_picture,
@@ -108,13 +108,16 @@ def evaluate_pair_modes(
     cache: MatchCache | None = None,
 ) -> PairOutcome:
     """Match (or load from ``cache``) and measure one pair in every mode (see the module docstring);
-    ``sources`` has what the estimated modes need."""
+    ``sources`` has what the estimated modes need. The images are decoded only for a mode to match.
+
+    Raises:
+        UndecodableError: the images had to be decoded and do not decode (the pair is a skip).
+    """
     sources = sources or OverlapSources()
-    plain0 = Window.whole(pair.image0.shape[1], pair.image0.shape[0], settings.long_side)
-    plain1 = Window.whole(pair.image1.shape[1], pair.image1.shape[0], settings.long_side)
+    plain0, plain1 = (Window.whole(*size, settings.long_side) for size in pair.sizes)
     thresholds = {t: normalized_threshold(t, pair.geometry, plain0.scale, plain1.scale) for t in settings.thresholds}
     estimators = {name: make_estimator(name) for name in settings.estimators}
-    images = image_digest(pair.image0, pair.image1) if cache is not None else None
+    images = pair.digest if cache is not None else None
     outcomes, plain_entry = {}, None  # the none mode's entry, where a checked mode starts from
     for mode in modes:
         entry, identity = None, None
@@ -164,15 +167,27 @@ def evaluate_pairs(
     cache: MatchCache | None = None,
 ) -> Iterator[PairOutcome | Skipped]:
     """:func:`evaluate_pair_modes` over a stream of pairs; skips pass through, and a pair whose images
-    the model cannot take becomes one (:data:`oetr.guidance.modes.MODEL_INPUT`)."""
+    do not decode or the model cannot take becomes one (its input's reason, :data:`oetr.guidance.modes.MODEL_INPUT`)."""
     for pair in pairs:
         if isinstance(pair, Skipped):
             yield pair
             continue
         try:
             yield evaluate_pair_modes(pair, matcher, modes, settings, sources, cache)
+        except UndecodableError as e:
+            yield e.skipped
         except ModelInputError as e:
             yield Skipped(pair.key, MODEL_INPUT, str(e))
+
+
+def _drawable(outcome: PairOutcome) -> PairOutcome | Skipped:
+    """``outcome`` with its images decoded, to be drawn (all its matches may come from the cache), or the
+    pair's skip when they do not decode."""
+    try:
+        outcome.pair.images()
+    except UndecodableError as e:
+        return e.skipped
+    return outcome
 
 
 def run_evaluation(
@@ -227,6 +242,8 @@ def run_evaluation(
     bar = tqdm(outcomes, total=total, unit="pair", disable=not progress)
     with open(out / "pairs.jsonl", "w") as lines:
         for item in bar:
+            if not isinstance(item, Skipped) and len(results[modes[0]]) < match_pictures:
+                item = _drawable(item)
             if isinstance(item, Skipped):
                 skipped.append(item)
                 bar.set_postfix(skipped=len(skipped))
