@@ -18,6 +18,7 @@ from oetr.data.record_checks import check_record
 from oetr.data.records import PairRecord
 from oetr.data.shard_samples import BadSampleError, BrokenShard, ShardSample, SkipLog, decode_sample, raw_samples
 from oetr.eval.inputs import Pair, Skipped, shard_pair
+from oetr.eval.pairs import UndecodableError
 
 # Derandomized: the same examples every run (CI must not fail by chance); widen max_examples to search more.
 FUZZ = settings(
@@ -86,6 +87,17 @@ def test_random_json_is_never_a_record_by_accident(data):
             check_record(data)
 
 
+def _evaluated(sample: dict) -> Pair | Skipped:
+    """What evaluation makes of a sample: :func:`shard_pair`, its images decoded (a skip if they do not)."""
+    pair = shard_pair(sample)
+    if isinstance(pair, Pair):
+        try:
+            pair.images()
+        except UndecodableError as e:
+            return e.skipped
+    return pair
+
+
 @FUZZ
 @given(fields=st.dictionaries(st.sampled_from(["meta.json", "image0.jpg", "image1.jpg", "depth0.npy", "depth1.npy"]),
                               st.binary(max_size=64), max_size=5),
@@ -100,9 +112,9 @@ def test_random_sample_fields_decode_or_are_bad_samples(samples, fields, keep, s
     except BadSampleError as e:
         assert e.reason in ("bad-record", "bad-image", "bad-depth")
         # Evaluation does not read depth: only a bad record or image skips its pair there.
-        assert isinstance(shard_pair(sample), Skipped) == (e.reason != "bad-depth")
+        assert isinstance(_evaluated(sample), Skipped) == (e.reason != "bad-depth")
         return
-    assert isinstance(decoded, ShardSample) and isinstance(shard_pair(sample), Pair)
+    assert isinstance(decoded, ShardSample) and isinstance(_evaluated(sample), Pair)
     assert [decoded.images[0].shape[1], decoded.images[0].shape[0]] == decoded.record.size0
 
 
