@@ -16,10 +16,11 @@ loading, so an entry is used only for exactly the inputs it was made from.
 The images are identified before decoding them (:func:`encoded_digest`): the SHA-256 of the encoded
 bytes the input holds (the image file's, the shard sample's) and of the quarter turns applied after
 decoding (a SuperGlue rotation). Decoding is deterministic, so equal bytes and turns give the pixels
-the matcher saw; a changed or other file, a damaged sample, another rotation change the key. Hashing
-the bytes costs about a fiftieth of decoding and hashing the pixels, and a pair whose every entry is
-a hit is never decoded. A file's size and time alone would not do: shard samples have neither, and a
-rewritten file may keep both. The pixel limit (``--max-pixels``) refuses images from their headers
+the matcher saw (a copy of a file shares its digest); changed bytes, a damaged sample, another rotation
+change the key. Hashing the bytes costs about a fiftieth of decoding and hashing the pixels, and a pair
+whose every entry is a hit is never decoded. A file's size and time alone would not do: shard samples
+have neither, and a rewritten file may keep both. Entries of versions that keyed on the decoded pixels
+are missed once (their files stay, unused). The pixel limit (``--max-pixels``) refuses images from their headers
 before any lookup, and the resize to the matching resolution is part of the matching settings, so
 neither is in the image digest. Pairs given decoded (tests, benchmarks) are keyed on their pixels
 (:func:`image_digest`).
