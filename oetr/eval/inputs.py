@@ -56,9 +56,10 @@ __all__ = [
 ]
 
 
-def shard_pair(sample: dict, max_pixels: int = MAX_PIXELS) -> Pair | Skipped:
+def shard_pair(sample: dict, max_pixels: int = MAX_PIXELS, skips: SkipLog | None = None) -> Pair | Skipped:
     """A raw webdataset sample (field name -> bytes) -> :class:`Pair`, its images decoded when first read
-    (checked from their headers here), or :class:`Skipped` (:data:`BAD_SAMPLE`)."""
+    (checked from their headers here), or :class:`Skipped` (:data:`BAD_SAMPLE`). Images that do not decode
+    then go to ``skips`` too, as those refused here go through the reader's."""
     key = sample_key(sample)
     try:
         r = sample_record(sample)
@@ -67,14 +68,18 @@ def shard_pair(sample: dict, max_pixels: int = MAX_PIXELS) -> Pair | Skipped:
         return Skipped(e.key, BAD_SAMPLE, str(e))
     boxes = np.array(r.box0, np.float64), np.array(r.box1, np.float64)
     digest = encoded_digest((encoded[0], 0), (encoded[1], 0))
-    images = EncodedImages((tuple(r.size0), tuple(r.size1)), digest, partial(_decode, key, r, encoded, max_pixels))
+    images = EncodedImages(
+        (tuple(r.size0), tuple(r.size1)), digest, partial(_decode, key, r, encoded, max_pixels, skips)
+    )
     return Pair.encoded(r.key, r.image0, r.image1, images, r.geometry, *boxes)
 
 
-def _decode(key: str, record, encoded: tuple[bytes, bytes], max_pixels: int) -> tuple[np.ndarray, np.ndarray]:
+def _decode(key: str, record, encoded: tuple[bytes, bytes], max_pixels: int, skips: SkipLog | None):
     try:
         return decode_images(key, record, encoded, max_pixels)
     except BadSampleError as e:
+        if skips is not None:
+            skips.skip(BAD_SAMPLE, str(e))
         raise UndecodableError(Skipped(e.key, BAD_SAMPLE, str(e))) from e
 
 
@@ -99,7 +104,7 @@ def open_shards(spec: str | Path, split: str = "val", max_pixels: int = MAX_PIXE
             if isinstance(sample, BrokenShard):
                 item = Skipped(Path(sample.url).name, UNREADABLE_SHARD, sample.message)
             else:
-                item = shard_pair(sample, max_pixels)
+                item = shard_pair(sample, max_pixels, skips)
             if isinstance(item, Skipped):
                 skips.skip(item.reason, item.message)
             else:

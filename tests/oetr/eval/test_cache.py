@@ -12,6 +12,7 @@ import pytest
 
 import oetr.eval.pairs_files
 from oetr.data.records import IMAGE_FIELDS, META_FIELD
+from oetr.data.shard_samples import SkipLog
 from oetr.eval.cache import MatchCache
 from oetr.eval.inputs import BAD_SAMPLE, UNREADABLE_IMAGE, Pair, Skipped, open_pairs_file, shard_pair
 from oetr.eval.pairs import UndecodableError
@@ -137,8 +138,10 @@ def test_images_whose_header_passes_but_that_do_not_decode_are_skips(tmp_path, m
     monkeypatch.setattr("oetr.data.shard_samples.decode_image", lambda data, **settings: None)
     image = (tmp_path / "a.png").read_bytes()
     sample = _sample(image, image, (160, 120))
-    (skipped,) = evaluate_pairs([shard_pair(sample)], make_matcher("sift"), ["none"], EvaluationSettings())
+    skips = SkipLog("test shard")
+    (skipped,) = evaluate_pairs([shard_pair(sample, skips=skips)], make_matcher("sift"), ["none"], EvaluationSettings())
     assert (
         skipped.reason == BAD_SAMPLE
         and skipped.message == "sample s: image0.jpg is missing, undecodable or not 160x120"
     )
+    assert skips.counts == {BAD_SAMPLE: 1}  # logged as the reader logs the samples it refuses
