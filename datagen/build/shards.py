@@ -34,21 +34,16 @@ import webdataset as wds
 
 from datagen.errors import naming
 from oetr.data.records import META_FIELD, PairRecord
+from oetr.utils.files import replace_atomically
 
 WORK_DIR = ".work"
 SCENES_DIR = "scenes"
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:
-    """Write through a temporary file and rename, so a reader never sees half a file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with naming(tmp):
-            tmp.write_bytes(data.encode() if isinstance(data, str) else data)
-        os.replace(tmp, path)
-    except BaseException:  # a full disk or Ctrl-C: leave the old file, not a stray temporary one
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write ``data`` (text as UTF-8) so that a reader never sees half a file and a full disk or Ctrl-C leaves the
+    old file (:func:`oetr.utils.files.replace_atomically`; its errors name ``path``)."""
+    replace_atomically(path, lambda f: f.write(data.encode() if isinstance(data, str) else data))
 
 
 def remove_entries(folder: Path, names) -> None:

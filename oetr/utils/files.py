@@ -1,6 +1,6 @@
 """Writing output files so that a full disk, a read-only folder or an interrupt never leaves half a file.
 
-:func:`replace_atomically` writes into ``<name>.<pid>.partial`` beside the final file and moves it into place
+:func:`replace_atomically` writes into ``.<name>.<pid>.partial`` beside the final file and moves it into place
 only once complete, removing it on any failure; its errors name the final file. :func:`os_error_line` turns an
 ``OSError`` into the one line a command prints.
 """
@@ -25,7 +25,7 @@ def replace_atomically(path: str | Path, write: Callable[[BinaryIO], None]) -> N
             ``filename`` when the system gave none (a ``write()`` on a full disk names no file).
     """
     path = Path(path)
-    partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
+    partial = path.with_name(f".{path.name}.{os.getpid()}.partial")  # hidden: a killed writer's is no output
     try:
         with open(partial, "wb") as f:
             write(f)
