@@ -43,6 +43,9 @@ OpenCV RANSAC at 1 px, the field's protocol) per set and mode with the mean over
 IoU (both images of every pair, :func:`oetr.geometry.boxes.box_metrics`) of the whole image, the ``matches`` first
 pass and the network, per set with ground-truth boxes. ``OUT/report.json`` and ``OUT/report.md`` hold the
 tables of every matcher and long side run so far. Skipped when ../shared/data is absent.
+
+Over 300 lines because it is one script, as every ``bench/`` script: each real set is a small reader of its own
+layout, and all of them run and print side by side in one process.
 """
 
 from __future__ import annotations
