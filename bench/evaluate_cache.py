@@ -5,8 +5,8 @@ with one more overlap mode.
 
 Pairs: ``--shards`` (a datagen build folder or shard pattern), else Strecha's consecutive views from
 ../shared/data (a SuperGlue pairs file). Run 1 matches ``none`` and ``model`` (the shipped network)
-into an empty cache; run 2 repeats it, every match read from the cache, only the poses and metrics
-recomputed; run 3 adds ``matches``, the first-pass baseline, and matches that mode only. Printed: each
+into an empty cache; run 2 repeats it, every match and pose estimate read from the cache, only the errors
+and metrics recomputed; run 3 adds ``matches``, the first-pass baseline, and matches that mode only. Printed: each
 run's seconds, runs 2 and 3 as a fraction of run 1, the cache hits and misses, and whether run 2's
 figures equal run 1's (timings aside).
 """
@@ -77,7 +77,8 @@ def main() -> None:
     print(f"{name}: {first['pairs']} pairs, {args.matcher}, long side {settings.long_side}")
     for label, seconds, cache in (("none,model", t1, c1), ("none,model again", t2, c2), ("+ matches", t3, c3)):
         share = f"= {seconds / t1:.3f} of run 1" if cache is not c1 else " " * 17
-        print(f"{label:18s} {seconds:7.2f} s  {share}   cache {cache.hits} hits / {cache.misses} misses")
+        poses = f"poses {cache.poses.hits} hits / {cache.poses.misses} misses"
+        print(f"{label:18s} {seconds:7.2f} s  {share}   matches {cache.hits} hits / {cache.misses} misses, {poses}")
     print(f"run 2's figures equal run 1's (timings aside): {figures(first) == figures(second)}")
 
 

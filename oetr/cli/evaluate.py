@@ -117,10 +117,12 @@ def add_evaluate(subparsers) -> None:
         "--cache",
         type=Path,
         metavar="DIR",
-        help="where matches are cached per pair, mode and matcher settings (default OUT/cache; share one "
-        "between output folders to reuse matches across reports)",
+        help="where matches are cached per pair, mode and matcher settings, and pose estimates per set of matches "
+        "(in DIR/poses) (default OUT/cache; share one between output folders to reuse them across reports)",
     )
-    p.add_argument("--overwrite", action="store_true", help="match again and overwrite the cached matches")
+    p.add_argument(
+        "--overwrite", action="store_true", help="match and estimate again, overwriting the cached matches and poses"
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run_evaluate)
 

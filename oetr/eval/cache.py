@@ -30,26 +30,23 @@ from another layout, or whose arrays have the wrong shapes, dtypes, non-finite v
 out of range is an *invalid* entry: logged with its file, counted (:attr:`MatchCache.invalid`, also a
 miss), matched again and rewritten atomically. Not part of it: the torch
 threads of the model's predictions (which may move its boxes in the last bits) and the pose estimator
-and thresholds (which do not touch the matches).
+and thresholds (which do not touch the matches: the estimates are cached on their own, in :attr:`MatchCache.poses`,
+:mod:`oetr.eval.pose_cache`). The files, their checks and counts are :mod:`oetr.eval.entries`'.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import logging
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from oetr.data.record_checks import file_stem
+from oetr.eval.entries import EntryFolder, InvalidEntryError
+from oetr.eval.pose_cache import PoseCache
 from oetr.guidance.matching import PairMatches, Window
 from oetr.matchers import Matcher, Matches
-from oetr.utils.files import os_error_line, replace_atomically
-
-log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -123,52 +120,28 @@ def _boxes(box: np.ndarray | None) -> np.ndarray:
     return np.zeros(0) if box is None else np.asarray(box, np.float64)
 
 
-class MatchCache:
-    """Cache entries in ``folder``; with ``overwrite``, every entry asked for is recomputed and rewritten.
-
-    :attr:`hits` and :attr:`misses` count the lookups of this object; :attr:`invalid` the misses
-    that found an unusable entry (module docstring); :attr:`unwritten` the entries a full or read-only
-    folder did not take.
-    """
+class MatchCache(EntryFolder):
+    """Match entries in ``folder`` (:class:`~oetr.eval.entries.EntryFolder`: counted hits, misses, unusable
+    and unwritten entries, ``overwrite``), and the pose estimates made from them in :attr:`poses`
+    (``<folder>/poses``, :class:`~oetr.eval.pose_cache.PoseCache`)."""
 
     def __init__(self, folder: str | Path, overwrite: bool = False):
-        self.folder = Path(folder)
-        self.overwrite = overwrite
-        self.hits = 0
-        self.misses = 0
-        self.invalid = 0
-        self.unwritten = 0
+        super().__init__(folder, overwrite)
+        self.poses = PoseCache(self.folder / "poses", overwrite, self.warned)
 
     def path(self, identity: dict) -> Path:
         """Where the entry of ``identity`` lives."""
-        text = json.dumps(identity, sort_keys=True)
-        digest = hashlib.sha256(text.encode()).hexdigest()[:20]
-        return self.folder / file_stem(identity["mode"]) / f"{file_stem(identity['pair'])}-{digest}.npz"
+        return self.entry_path(identity["pair"], identity, subfolder=identity["mode"])
 
     def load(self, identity: dict) -> CachedMatches | None:
         """The entry of ``identity``; ``None`` when absent, invalid (logged and counted), or when overwriting."""
-        path = self.path(identity)
-        entry = None
-        if not self.overwrite and path.is_file():
-            try:
-                entry = _read(path, json.dumps(identity, sort_keys=True))
-            except InvalidEntryError as e:
-                self.invalid += 1
-                log.warning("%s: unusable cache entry (%s); matching again", path, e)
-        if entry is None:
-            self.misses += 1
-        else:
-            self.hits += 1
-        return entry
+        return self.load_entry(self.path(identity), identity, _parse)
 
     def store(self, identity: dict, entry: CachedMatches) -> None:
-        """Write the entry of ``identity`` (atomically: a half-written file is never read). A folder that cannot
-        be written (read-only, full) is logged once and counted (:attr:`unwritten`), not an error."""
-        path = self.path(identity)
+        """Write the entry of ``identity`` (:meth:`~oetr.eval.entries.EntryFolder.store_entry`)."""
         m = entry.matched.matches
         windows = [[w.x0, w.y0, w.width, w.height, w.out_width, w.out_height] for w in entry.matched.windows]
         arrays = {
-            "identity": np.array(json.dumps(identity, sort_keys=True)),
             "kpts0": m.kpts0,
             "kpts1": m.kpts1,
             "matches": m.matches,
@@ -181,17 +154,7 @@ class MatchCache:
             "box1": _boxes(entry.box1),
             "seconds": np.array(entry.seconds),
         }
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            replace_atomically(path, lambda f: np.savez(f, **arrays))
-        except OSError as e:  # the matches are right; only the next run pays for the missing entry
-            self.unwritten += 1
-            if self.unwritten == 1:
-                log.warning("%s; cache entries are not written (counted in report.json)", os_error_line(e))
-
-
-class InvalidEntryError(ValueError):
-    """A cache entry that cannot be used (the message says why)."""
+        self.store_entry(self.path(identity), identity, arrays)
 
 
 def check_entry(data: dict[str, np.ndarray]) -> None:
@@ -222,16 +185,8 @@ def check_entry(data: dict[str, np.ndarray]) -> None:
         raise InvalidEntryError("seconds: not a finite number >= 0")
 
 
-def _read(path: Path, identity: str) -> CachedMatches:
-    """The entry at ``path``, checked, and made from ``identity`` (its file name holds the identity's
-    digest, so another identity there is a damaged or forged file)."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            if str(data["identity"]) != identity:
-                raise InvalidEntryError("made from other inputs than its name says")
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as e:  # truncated, empty, not a zip
-        raise InvalidEntryError(f"unreadable: {type(e).__name__}: {e}") from e
+def _parse(arrays: dict[str, np.ndarray]) -> CachedMatches:
+    """The match entry of checked ``arrays`` (:func:`check_entry`)."""
     try:
         check_entry(arrays)
         text = {k: str(arrays[k]) for k in ("path", "reason", "verified") if k in arrays}

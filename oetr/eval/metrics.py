@@ -27,7 +27,7 @@ import numpy as np
 
 from oetr.geometry.boxes import SCALE_STRATUM_NAMES, scale_stratum
 from oetr.geometry.cameras import PairGeometry
-from oetr.geometry.estimators import OpenCVEstimator, PoseEstimator
+from oetr.geometry.estimators import OpenCVEstimator, PoseEstimate, PoseEstimator
 from oetr.geometry.pinhole import essential_from_pose, pose_error, symmetric_epipolar_distance, to_normalized
 
 AUC_THRESHOLDS = (5.0, 10.0, 20.0)  # degrees
@@ -68,7 +68,7 @@ def mean_average_accuracy(errors: Sequence[float], max_threshold: int = 10) -> f
     return float(np.mean(errors[None, :] < thresholds[:, None]))
 
 
-def _normalized(mkpts0: np.ndarray, mkpts1: np.ndarray, geometry: PairGeometry) -> tuple[np.ndarray, np.ndarray]:
+def normalized_points(mkpts0: np.ndarray, mkpts1: np.ndarray, geometry: PairGeometry) -> tuple[np.ndarray, np.ndarray]:
     """Matched pixels ``(N, 2)`` of the pair's two images -> ``(N, 2)`` normalised coordinates of each."""
     x0 = to_normalized(np.asarray(mkpts0, np.float64), geometry.camera0.K)
     x1 = to_normalized(np.asarray(mkpts1, np.float64), geometry.camera1.K)
@@ -79,7 +79,7 @@ def epipolar_errors(kpts0: np.ndarray, kpts1: np.ndarray, geometry: PairGeometry
     """``(N,)`` squared symmetric epipolar distances of matched pixels ``(N, 2)`` under the true pose."""
     if len(kpts0) == 0:
         return np.zeros(0)
-    x0, x1 = _normalized(kpts0, kpts1, geometry)
+    x0, x1 = normalized_points(kpts0, kpts1, geometry)
     return symmetric_epipolar_distance(x0, x1, essential_from_pose(geometry.T_0to1.matrix))
 
 
@@ -136,9 +136,19 @@ def pose_errors(
 ) -> PoseErrors:
     """Estimate the pose of matched pixels ``(K, 2)`` with ``estimator`` at the *normalised* inlier
     ``threshold`` (:func:`oetr.geometry.estimators.normalized_threshold`) and measure it against the true pose."""
-    estimate = estimator(*_normalized(mkpts0, mkpts1, geometry), threshold)
-    R, t, inliers = estimate if estimate is not None else (None, None, np.zeros(0, bool))
-    return PoseErrors(*pose_error(geometry.T_0to1.matrix, R, t), int(inliers.sum()))
+    return estimate_errors(counted(estimator(*normalized_points(mkpts0, mkpts1, geometry), threshold)), geometry)
+
+
+def counted(estimate: PoseEstimate | None) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """An estimator's ``(R, t, inliers)`` with the ``(N,)`` inlier mask as its count (``None`` stays)."""
+    return None if estimate is None else (estimate[0], estimate[1], int(estimate[2].sum()))
+
+
+def estimate_errors(estimate: tuple[np.ndarray, np.ndarray, int] | None, geometry: PairGeometry) -> PoseErrors:
+    """The errors of an estimate ``(R (3, 3), unit t (3,), inlier count)`` (``None``: none found) against the
+    pair's true pose."""
+    R, t, inliers = estimate if estimate is not None else (None, None, 0)
+    return PoseErrors(*pose_error(geometry.T_0to1.matrix, R, t), inliers)
 
 
 def pair_result(

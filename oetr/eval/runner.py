@@ -40,8 +40,9 @@ from oetr import __version__
 from oetr.data.record_checks import file_stem
 from oetr.eval.cache import CachedMatches, MatchCache, entry_identity, matcher_settings, model_digest
 from oetr.eval.inputs import Pair, PairInput, Skipped
-from oetr.eval.metrics import PairResult, pair_result, pose_errors
+from oetr.eval.metrics import PairResult, pair_result
 from oetr.eval.pairs import ModeOutcome, PairOutcome, UndecodableError
+from oetr.eval.pose_cache import pose_errors
 from oetr.eval.report import (
     markdown_report,
     match_picture,
@@ -135,13 +136,7 @@ def evaluate_pair_modes(
         if mode == NONE:
             plain_entry = entry
         m = entry.matched.matches
-        poses = {
-            name: {
-                t: pose_errors(m.mkpts0, m.mkpts1, pair.geometry, estimator, normalized)
-                for t, normalized in thresholds.items()
-            }
-            for name, estimator in estimators.items()
-        }
+        poses = pose_errors(pair.key, pair.geometry, m, estimators, thresholds, cache and cache.poses)
         main = poses[settings.estimators[0]][settings.ransac_threshold]
         result = pair_result(
             m.mkpts0,
@@ -276,13 +271,7 @@ def run_evaluation(
         "poses": {mode: sweep_summary(errors[mode]) for mode in modes},
     }
     if cache is not None:
-        report["cache"] = {
-            "folder": str(cache.folder),
-            "hits": cache.hits,
-            "misses": cache.misses,
-            "invalid": cache.invalid,
-            "unwritten": cache.unwritten,
-        }
+        report["cache"] = {"folder": str(cache.folder), **cache.counts(), "poses": cache.poses.counts()}
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "report.md").write_text(markdown_report(report))
     plot_pose_errors({mode: [r.error_pose for r in results[mode]] for mode in modes}, out / "pose_error.png")

@@ -8,10 +8,13 @@ load from torchvision's own ``resnet50-*.pth`` file. Nothing is ever downloaded.
 
 from __future__ import annotations
 
+import copy
+import itertools
 from pathlib import Path
 
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from .padding import strided_extent, zero_outside
 
@@ -81,6 +84,7 @@ class ResNetTrunk(nn.Module):
     def __init__(self, width: int = RESNET50_WIDTH, blocks=RESNET50_BLOCKS, frozen_bn: bool = False):
         super().__init__()
         self.frozen_bn = frozen_bn
+        self._folded: tuple[tuple, ResNetTrunk] | None = None  # (weights key, folded copy): not a submodule
         self.out_channels = width * 4 * Bottleneck.expansion
         self.is_resnet50 = (width, tuple(blocks)) == (RESNET50_WIDTH, RESNET50_BLOCKS)
         tv = _torchvision_resnet50() if self.is_resnet50 else None
@@ -125,7 +129,16 @@ class ResNetTrunk(nn.Module):
             extent: ``[B, 2]`` valid ``(h, w)`` in pixels, or ``None`` when nothing is padded.
         Returns:
             ``[B, C, H', W']`` layer3 features (stride 16) and their extent (``None`` if unpadded).
+
+        Under ``torch.inference_mode`` with every BatchNorm in eval mode, it runs :meth:`folded` instead: the
+        same function with fewer passes over the feature maps (``bench/model.py``: ``paper`` at 1216x912
+        about 25 % faster, with a third less peak memory), equal to float rounding.
         """
+        trunk = self.folded() if self._foldable() else self
+        return trunk.run(x, extent)
+
+    def run(self, x: torch.Tensor, extent: torch.Tensor | None = None):
+        """:meth:`forward` with these modules as they are."""
         x = self.conv1(zero_outside(x, extent))
         extent = strided_extent(extent, self.conv1)
         # After the ReLU every value is >= 0, so zeros in the padding leave each max unchanged.
@@ -135,6 +148,48 @@ class ResNetTrunk(nn.Module):
             for block in layer:
                 x, extent = bottleneck_forward(block, x, extent)
         return x, extent
+
+    def folded(self) -> ResNetTrunk:
+        """A copy of this trunk with every (eval-mode) BatchNorm folded into the convolution before it, made
+        once and again whenever a weight or running statistic changes (optimiser steps, ``load_state_dict``,
+        ``.to``): an affine map after a convolution is a convolution with scaled weights and a bias. It holds
+        a second copy of the convolution weights (34 MiB for ResNet-50 to layer3)."""
+        key = self._weights_key()
+        if self._folded is None or self._folded[0] != key:
+            self._folded = None  # the old copy goes before the new one is made
+            with torch.inference_mode(False), torch.no_grad():  # plain tensors, whatever mode calls this
+                self._folded = (key, _fold_batchnorms(self))
+        return self._folded[1]
+
+    def _foldable(self) -> bool:
+        if not torch.is_inference_mode_enabled():
+            return False
+        if any(m.training for m in self.modules() if isinstance(m, nn.BatchNorm2d)):
+            return False
+        try:
+            self._weights_key()
+        except RuntimeError:  # weights made under inference mode keep no version counter: run them as they are
+            return False
+        return True
+
+    def _weights_key(self) -> tuple:
+        """What identifies the current weights: each tensor's storage and in-place version counter."""
+        return tuple((t.data_ptr(), t._version) for t in itertools.chain(self.parameters(), self.buffers()))
+
+
+def _fold_batchnorms(trunk: ResNetTrunk) -> ResNetTrunk:
+    """A deep copy of ``trunk`` whose convolutions absorb the BatchNorm after them (then ``nn.Identity``)."""
+    folded = copy.deepcopy(trunk).eval()  # a frozen-BatchNorm trunk may be in train mode
+    folded._folded = None
+    pairs = [(folded, "conv1", "bn1")]
+    for block in (*folded.layer1, *folded.layer2, *folded.layer3):
+        pairs += [(block, f"conv{i}", f"bn{i}") for i in (1, 2, 3)]
+        if block.downsample is not None:
+            pairs.append((block.downsample, "0", "1"))
+    for parent, conv, bn in pairs:
+        setattr(parent, conv, fuse_conv_bn_eval(getattr(parent, conv), getattr(parent, bn)))
+        setattr(parent, bn, nn.Identity())
+    return folded
 
 
 def cached_resnet50_weights() -> Path | None:

@@ -219,13 +219,18 @@ def _pair(width=1296, height=968) -> Pair:
 
 def test_every_mode_gets_the_threshold_of_the_plain_resolution(monkeypatch):
     seen = []
-    from oetr.eval.metrics import pose_errors as real
+    from oetr.eval.runner import make_estimator as real
 
-    def pose_errors(*args):
-        seen.append(args[-1])
-        return real(*args)
+    def make_estimator(name):
+        estimator = real(name)
 
-    monkeypatch.setattr("oetr.eval.runner.pose_errors", pose_errors)
+        def recording(x0, x1, threshold):
+            seen.append(threshold)
+            return estimator(x0, x1, threshold)
+
+        return recording
+
+    monkeypatch.setattr("oetr.eval.runner.make_estimator", make_estimator)
     settings = EvaluationSettings(long_side=640, ransac_threshold=1.0, min_matches=0)
     outcome = evaluate_pair_modes(_pair(), _GridMatcher(), ["none", "gt"], settings)
     scale = Window.whole(1296, 968, 640).scale  # (640 / 1296, 478 / 968)
@@ -284,7 +289,10 @@ def test_a_second_run_and_another_estimator_match_nothing_again(build, tmp_path)
 
     matcher.calls = 0
     second, second_lines = _run(build, tmp_path / "b", matcher, ["none", "gt"], MatchCache(tmp_path / "cache"))
-    assert matcher.calls == 0 and second["cache"] == {**first["cache"], "hits": 2 * pairs, "misses": 0}
+    # Every pose read back too (in the first run, a pair whose modes gave the same matches shared its entry).
+    poses = {**first["cache"]["poses"], "hits": 2 * pairs, "misses": 0}
+    assert first["cache"]["poses"]["hits"] + first["cache"]["poses"]["misses"] == 2 * pairs
+    assert matcher.calls == 0 and second["cache"] == {**first["cache"], "hits": 2 * pairs, "misses": 0, "poses": poses}
     assert second["modes"] == first["modes"] and _figures(second_lines) == _figures(first_lines)
     assert all(line["cached"] for line in second_lines)
 
@@ -298,7 +306,12 @@ def test_a_second_run_and_another_estimator_match_nothing_again(build, tmp_path)
         estimators=("poselib", "ransac"),
         threshold_sweep=(0.5, 2.0),
     )
-    assert matcher.calls == 0 and third["cache"]["hits"] == 2 * pairs
+    # Poses made again (a pair's modes with the same matches share theirs within the run, as in the first).
+    assert (
+        matcher.calls == 0
+        and third["cache"]["hits"] == 2 * pairs
+        and third["cache"]["poses"] == first["cache"]["poses"]
+    )
     assert third["poses"]["gt"]["ransac"]["thresholds"]["1"] == first["poses"]["gt"]["ransac"]["thresholds"]["1"]
     assert list(third["poses"]["gt"]) == ["poselib", "ransac"]
     assert list(third["poses"]["gt"]["poselib"]["thresholds"]) == ["0.5", "1", "2"]
@@ -406,6 +419,7 @@ def test_a_cache_that_cannot_be_written_is_logged_once_and_counted(build, tmp_pa
         full_disk(monkeypatch, limit=100)
     report, lines = _run(build, tmp_path / "a", _CountingSIFT(), ["none"], MatchCache(cache))
     assert report["cache"]["unwritten"] == report["cache"]["misses"] == 4
+    assert report["cache"]["poses"]["unwritten"] == report["cache"]["poses"]["misses"] > 0
     assert report["poses"] == plain["poses"]
     untimed = [{k: v for k, v in line.items() if k != "seconds"} for line in _figures(lines)]
     assert untimed == [{k: v for k, v in line.items() if k != "seconds"} for line in _figures(plain_lines)]

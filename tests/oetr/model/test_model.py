@@ -45,8 +45,9 @@ def test_output_shapes_and_ranges():
     assert all(v.dtype == torch.float32 for v in out.values())
 
 
+@pytest.mark.parametrize("mode", [torch.no_grad, torch.inference_mode])  # inference mode: BatchNorm folded
 @pytest.mark.parametrize("preset", ["small", "paper"])
-def test_padded_images_give_the_unpadded_boxes(preset):
+def test_padded_images_give_the_unpadded_boxes(preset, mode):
     """Two images of other sizes padded into one batch (garbage in the padding) = each image alone."""
     torch.manual_seed(0)
     model = OETR(preset).eval()
@@ -56,7 +57,7 @@ def test_padded_images_give_the_unpadded_boxes(preset):
     batch0, mask0 = pad_batch(images0)
     batch1, mask1 = pad_batch(images1)
     batch0[~mask0[:, None].expand_as(batch0)] = 7.0  # padding content must not matter
-    with torch.no_grad():
+    with mode():
         padded = model(batch0, batch1, mask0, mask1)
         for b in range(2):
             alone = model(images0[b][None], images1[b][None])

@@ -1,0 +1,102 @@
+"""The ResNet trunk's inference copy with BatchNorm folded into its convolutions (``ResNetTrunk.folded``)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from oetr.model import OETR
+from oetr.model.backbone import ResNetTrunk
+
+
+def trunk_with_statistics(seed: int = 0, **kwargs) -> ResNetTrunk:
+    """A small trunk whose BatchNorms are not the identity (random statistics and affine parameters)."""
+    torch.manual_seed(seed)
+    trunk = ResNetTrunk(width=16, blocks=(2, 1, 1), **kwargs)
+    for m in trunk.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.running_mean.uniform_(-1, 1)
+            m.running_var.uniform_(0.25, 4)
+            nn.init.uniform_(m.weight, 0.5, 1.5)
+            nn.init.uniform_(m.bias, -0.5, 0.5)
+    return trunk.eval()
+
+
+def test_the_folded_trunk_computes_the_same_features():
+    trunk = trunk_with_statistics()
+    x, extent = torch.randn(2, 3, 96, 128), torch.tensor([[96, 128], [70, 90]])
+    with torch.no_grad():
+        plain, plain_extent = trunk(x, extent)
+    assert trunk._folded is None  # outside inference mode the trunk runs its own modules
+    with torch.inference_mode():
+        folded, folded_extent = trunk(x, extent)
+    assert trunk._folded is not None
+    assert torch.equal(folded_extent, plain_extent)
+    torch.testing.assert_close(folded, plain, rtol=1e-5, atol=1e-5 * plain.abs().max().item())
+    copy = trunk.folded()
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in copy.modules())
+    assert all(m.bias is not None for m in copy.modules() if isinstance(m, nn.Conv2d))
+
+
+def test_the_folded_copy_is_kept_until_the_weights_change():
+    trunk = trunk_with_statistics()
+    first = trunk.folded()
+    assert trunk.folded() is first
+    trunk.load_state_dict(trunk_with_statistics(seed=1).state_dict())
+    second = trunk.folded()
+    assert second is not first
+    torch.testing.assert_close(second.conv1.weight, trunk_with_statistics(seed=1).folded().conv1.weight)
+    with torch.no_grad():
+        trunk.layer2[0].bn3.running_var.mul_(2)  # a statistic alone changes
+    assert trunk.folded() is not second
+    trunk.to(memory_format=torch.channels_last)  # new storage
+    third = trunk.folded()
+    assert third.layer1[0].conv2.weight.is_contiguous(memory_format=torch.channels_last)
+    optimiser = torch.optim.SGD(trunk.parameters(), lr=0.1)
+    trunk.train()
+    trunk(torch.randn(2, 3, 64, 64))[0].sum().backward()
+    optimiser.step()
+    assert trunk.eval().folded() is not third
+
+
+def test_no_folding_while_batchnorm_trains():
+    trunk = trunk_with_statistics().train()  # batch statistics: there is nothing fixed to fold
+    x = torch.randn(2, 3, 64, 64)
+    with torch.inference_mode():
+        trunk(x)
+    assert trunk._folded is None
+    frozen = trunk_with_statistics(frozen_bn=True).train()  # running statistics even in train mode
+    with torch.inference_mode():
+        frozen(x)
+    assert frozen._folded is not None
+
+
+def test_the_folded_copy_is_not_part_of_the_model():
+    model = OETR("small").eval()
+    keys, count = set(model.state_dict()), sum(p.numel() for p in model.parameters())
+    with torch.inference_mode():
+        model(torch.randn(1, 3, 64, 96), torch.randn(1, 3, 64, 96))
+    assert model.backbone._folded is not None
+    assert set(model.state_dict()) == keys and sum(p.numel() for p in model.parameters()) == count
+
+
+def test_weights_made_under_inference_mode_run_unfolded():
+    with torch.inference_mode():
+        trunk = trunk_with_statistics()  # inference tensors keep no version counter
+        out, _ = trunk(torch.randn(1, 3, 64, 64))
+    assert trunk._folded is None and out.shape == (1, 256, 4, 4)
+
+
+@pytest.mark.parametrize("preset", ["small", "paper"])
+def test_predict_gives_the_boxes_of_the_unfolded_network(preset):
+    torch.manual_seed(0)
+    model = OETR(preset).eval()
+    rng = torch.Generator().manual_seed(0)
+    images = [torch.randint(0, 256, (96, 128, 3), generator=rng, dtype=torch.uint8).numpy() for _ in range(2)]
+    folded = model.predict(*images)
+    assert model.backbone._folded is not None
+    model.backbone._foldable = lambda: False  # the trunk's own modules, as in training
+    plain = model.predict(*images)
+    for k in ("box0", "box1"):
+        assert abs(folded[k] - plain[k]).max() < 1e-3
