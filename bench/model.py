@@ -1,7 +1,7 @@
 """Inference time and peak memory of the OETR presets, beside the official network as its code runs it.
 
     python bench/model.py                                   # the default cases below, fp32
-    python bench/model.py --cases paper@1216x912 official@1216x912 --repeats 3
+    python bench/model.py --cases official@1216x912 paper@1216x912 --rounds 3   # ratios: min-max of 3 rounds
     python bench/model.py --train --cases small@320x320 paper@640x480 --dtypes fp32 bf16
 
 Cases are ``NETWORK@WxH`` for one image pair of that size:
@@ -10,7 +10,8 @@ Cases are ``NETWORK@WxH`` for one image pair of that size:
   parameters, NHWC float images in ``[0, 1]`` normalised inside the call, no masks, ``torch.no_grad``);
   every ratio is against it.
 * ``paper``, ``small``: :meth:`oetr.model.OETR.predict` on uint8 images of that size, at that size, as
-  a user calls it (normalisation included);
+  a user calls it (normalisation included; its ResNet trunk with BatchNorm folded into the convolutions,
+  :meth:`oetr.model.backbone.ResNetTrunk.folded`, made in the warm-up call);
 * ``lite``, ``shipped`` (the shipped ``lite`` model, the default case): the same, at the network's own
   long side (320 px for ``lite``: it resizes the pair), correspondence evidence included.
 
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import statistics
 import time
 from pathlib import Path
@@ -150,6 +152,9 @@ def main(argv=None) -> None:
     parser.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), help="NETWORK@WxH ...")
     parser.add_argument("--dtypes", nargs="+", default=["fp32"], choices=["fp32", "bf16"])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="run every case this many times, alternating, and sum up the ratios"
+    )
     parser.add_argument("--train", action="store_true", help="time a training step (batch 2) instead")
     args = parser.parse_args(argv)
     if args.train and any(case.startswith("official@") for case in args.cases):
@@ -162,29 +167,51 @@ def main(argv=None) -> None:
     print(f"# torch {torch.__version__} on {device}; {what}; median of {args.repeats}; peak memory: {memory}")
     print(f"{'case':<20} {'params':>7} {'dtype':<5} {'ms':>9} {'MiB':>7}  vs official")
     context = mp.get_context("spawn")  # a fresh process per case: no allocator state carried over
-    official: dict[tuple[str, str], tuple[float, float]] = {}
-    for case in args.cases:
-        for dtype in args.dtypes:
-            queue = context.Queue()
-            process = context.Process(target=run_case, args=(case, dtype, args.repeats, args.train, queue))
-            process.start()
-            process.join(CASE_TIMEOUT_S)
-            if queue.empty():
-                process.kill()
-                process.join()
-                print(f"{case:<20} failed (exit code {process.exitcode}); see its traceback above", flush=True)
-                continue
-            params, ms, mib = queue.get()
-            queue.close()
-            size = case.split("@")[1]
-            if case.startswith("official@"):
-                official[(size, dtype)] = (ms, mib)
-            ratio = ""
-            if (size, dtype) in official and not case.startswith("official@"):
-                base_ms, base_mib = official[(size, dtype)]
-                ratio = f"time {ms / base_ms:.2f}x, memory {mib / base_mib:.2f}x" if mib and base_mib else ""
-            mib_text = f"{mib:7.0f}" if mib is not None else f"{'n/a':>7}"
-            print(f"{case:<20} {params:6.2f}M {dtype:<5} {ms:9.1f} {mib_text}  {ratio}", flush=True)
+    ratios: dict[tuple[str, str], list[tuple[float, float | None]]] = {}
+    for round_ in range(args.rounds):
+        if args.rounds > 1:
+            print(f"# round {round_ + 1} of {args.rounds}; load average {os.getloadavg()[0]:.2f}", flush=True)
+        official: dict[tuple[str, str], tuple[float, float]] = {}
+        for case in args.cases:
+            for dtype in args.dtypes:
+                measured = measure(context, case, dtype, args)
+                if measured is None:
+                    continue
+                params, ms, mib = measured
+                size = case.split("@")[1]
+                if case.startswith("official@"):
+                    official[(size, dtype)] = (ms, mib)
+                ratio = ""
+                if (size, dtype) in official and not case.startswith("official@"):
+                    base_ms, base_mib = official[(size, dtype)]
+                    memory = mib / base_mib if mib and base_mib else None
+                    ratios.setdefault((case, dtype), []).append((ms / base_ms, memory))
+                    ratio = f"time {ms / base_ms:.2f}x" + (f", memory {memory:.2f}x" if memory is not None else "")
+                mib_text = f"{mib:7.0f}" if mib is not None else f"{'n/a':>7}"
+                print(f"{case:<20} {params:6.2f}M {dtype:<5} {ms:9.1f} {mib_text}  {ratio}", flush=True)
+    if args.rounds > 1 and ratios:
+        print(f"# against the official case of the same round, over {args.rounds} rounds (min-max):")
+        for (case, dtype), values in ratios.items():
+            times = [t for t, _ in values]
+            memories = [m for _, m in values if m is not None]
+            memory = f", memory {min(memories):.2f}-{max(memories):.2f}x" if memories else ""
+            print(f"{case:<20} {dtype:<5} time {min(times):.2f}-{max(times):.2f}x{memory}")
+
+
+def measure(context, case: str, dtype: str, args) -> tuple[float, float, float | None] | None:
+    """``(params M, ms, MiB)`` of one case in a fresh process; ``None`` (and a line) if it failed."""
+    queue = context.Queue()
+    process = context.Process(target=run_case, args=(case, dtype, args.repeats, args.train, queue))
+    process.start()
+    process.join(CASE_TIMEOUT_S)
+    if queue.empty():
+        process.kill()
+        process.join()
+        print(f"{case:<20} failed (exit code {process.exitcode}); see its traceback above", flush=True)
+        return None
+    measured = queue.get()
+    queue.close()
+    return measured
 
 
 if __name__ == "__main__":
