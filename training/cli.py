@@ -3,6 +3,7 @@
 oetr-train fit -c training/configs/tiny-cpu.yaml --data.shards demo/shards
 oetr-train validate -c training/configs/tiny-cpu.yaml --ckpt_path runs/tiny/checkpoints/last.ckpt
 oetr-train fit --print_config
+oetr-train fit -c training/configs/tiny-cpu.yaml --threads 2    # torch threads of the training process
 
 Shards that yield nothing usable, and a ``--ckpt_path`` that is not a checkpoint, end in one line ``error: ...``
 and exit status 2.
@@ -10,12 +11,15 @@ and exit status 2.
 
 from __future__ import annotations
 
+import os
 import sys
 from datetime import timedelta
 from pathlib import Path
 
 import cv2  # noqa: F401  (imported before anything that may import pycolmap)
+import torch
 import torch.distributed as dist
+from jsonargparse.typing import PositiveInt
 from lightning.pytorch.cli import LightningCLI
 
 from oetr.data.shard_samples import ShardReadError
@@ -33,12 +37,37 @@ class OETRTrainCLI(LightningCLI):
         # The training stream is re-seeded every epoch (seed, epoch, rank, worker), which needs a
         # fresh loader per epoch; the epoch length is fixed, so every rank runs the same batches.
         parser.set_defaults({"trainer.reload_dataloaders_every_n_epochs": 1})
+        parser.add_argument(
+            "--threads",
+            type=PositiveInt | None,
+            default=None,
+            help="torch intra-op threads of each training process (default: torch's, one per core; under DDP "
+            "Lightning's, cores / processes); loader workers run one each",
+        )
 
     def parse_arguments(self, parser, args) -> None:
         super().parse_arguments(parser, args)
         # Before LightningCLI reads the checkpoint's hyperparameters with a torch.load that raises what it meets.
         if self.config.get("subcommand"):
             check_ckpt_path(self.config[self.config.subcommand].get("ckpt_path"))
+
+    def before_instantiate_classes(self) -> None:
+        config = self.config[self.subcommand] if self.subcommand else self.config
+        use_threads(config.get("threads"))
+
+
+def use_threads(threads: int | None) -> None:
+    """Run this process's torch ops on ``threads`` intra-op threads (``None``: leave torch's setting).
+
+    On a CPU whose cores other processes also use, more threads than free cores wait for each other at
+    every op: the demo's training ran 20x slower so (``bench/train.py`` measures it). ``OMP_NUM_THREADS``
+    is set too, so that Lightning's DDP launchers, which set their own count only where it is unset,
+    keep this one in every rank. Loader workers are not affected: PyTorch runs each on one thread.
+    """
+    if threads is None:
+        return
+    torch.set_num_threads(threads)
+    os.environ["OMP_NUM_THREADS"] = str(threads)
 
 
 def check_ckpt_path(ckpt_path: str | Path | None) -> None:

@@ -1,10 +1,11 @@
 """Lightning training on shards made in the test: loader, labels under crops, DDP, resume, bad samples, bad
-checkpoints to resume from."""
+checkpoints to resume from, torch threads."""
 
 from __future__ import annotations
 
 import io
 import json
+import os
 import pickle
 import random
 import subprocess
@@ -30,7 +31,7 @@ from training.augment import Augmentation
 from training.cli import main as train_main
 from training.data import ShardDataModule, ShardPairs
 from training.module import OETRModule
-from training.processing import PairProcessor, crop_labels
+from training.processing import PairProcessor, collate, crop_labels
 
 CONFIG = Path(__file__).resolve().parents[2] / "training" / "configs" / "tiny-cpu.yaml"
 
@@ -376,6 +377,34 @@ def test_two_process_ddp_on_cpu_runs_equal_steps(shards, tmp_path):
     assert summaries[0]["train_batches"] == summaries[1]["train_batches"] == 3
 
 
+@pytest.mark.parametrize(("extra", "threads"), [((), 1), (("--threads=2",), 2)])
+def test_threads_reach_torch_in_the_training_process_and_loader_workers_run_one(
+    shards, tmp_path, monkeypatch, extra, threads
+):
+    """The config's ``threads`` (tiny-cpu.yaml: 1) or ``--threads`` is torch's count in the process that
+    trains, whatever it was before; each loader worker runs one thread (PyTorch's worker loop sets it)."""
+    seen, training_step = [], OETRModule.training_step
+
+    def noting_collate(samples, skipped):  # runs in the loader worker
+        return {
+            **collate(samples, skipped),
+            "threads": (torch.utils.data.get_worker_info().id, torch.get_num_threads()),
+        }
+
+    def noting_step(self, batch, batch_idx):
+        seen.append((torch.get_num_threads(), tuple(batch.pop("threads"))))
+        return training_step(self, batch, batch_idx)
+
+    monkeypatch.setattr("training.data.collate", noting_collate)
+    monkeypatch.setattr(OETRModule, "training_step", noting_step)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # restored after the test; use_threads sets it
+    torch.set_num_threads(3 - threads)  # the autouse one_torch_thread fixture restores it
+    args = _fit_args(shards, tmp_path, "--data.num_workers=1", "--trainer.limit_val_batches=0", *extra)
+    assert train_main(args) == 0
+    assert seen and all(s == (threads, (0, 1)) for s in seen), seen
+    assert os.environ["OMP_NUM_THREADS"] == str(threads)  # what Lightning's DDP launchers keep in every rank
+
+
 def test_print_config():
     result = subprocess.run(
         [sys.executable, "-m", "training.cli", "fit", "-c", str(CONFIG), "--print_config"],
@@ -385,6 +414,7 @@ def test_print_config():
     )
     assert result.returncode == 0, result.stderr[-2000:]
     assert "reload_dataloaders_every_n_epochs: 1" in result.stdout and "model: small" in result.stdout
+    assert "\nthreads: 1\n" in result.stdout
 
 
 def test_depth_in_shards_is_float16_with_unit(shards):

@@ -1,12 +1,13 @@
 # The shipped `lite` model, trained on 2 CPU cores in about two hours: frozen pretrained XFeat descriptors
 # with SIFT correspondence evidence (computed by the two loader workers beside the training step, which
-# runs on one torch thread: OMP_NUM_THREADS=1 keeps the three processes from waiting for each other);
+# runs on one torch thread, `threads: 1`: so the three processes do not wait for each other);
 # only the backbone is frozen. Data: photo-textured synthetic worlds (pipelines.yaml `photos`; the
 # held-out photos make `photos-heldout`, for evaluation only):
 #   datagen synth --pipeline photos --workers 2 && datagen build --pipeline photos --workers 2
-#   OMP_NUM_THREADS=1 oetr-train fit -c training/configs/lite-cpu.yaml
+#   oetr-train fit -c training/configs/lite-cpu.yaml
 # Export for shipping: OETR.from_checkpoint("runs/lite-cpu/checkpoints/last.ckpt").save_checkpoint(PATH)
 seed_everything: 0
+threads: 1                     # torch threads of the training step (loader workers: one each)
 trainer:
   accelerator: cpu
   devices: 1

@@ -3,9 +3,10 @@
 # hard cases of pipelines.yaml `photos-hard` (one view inside the other at zoom 3-10, tilts up to 75 degrees,
 # night, thermal-like and low-texture views), at a fifth of the first stage's learning rate:
 #   datagen synth --pipeline photos-hard --workers 2 && datagen build --pipeline photos-hard --workers 2
-#   OMP_NUM_THREADS=1 oetr-train fit -c training/configs/lite-hard-cpu.yaml
+#   oetr-train fit -c training/configs/lite-hard-cpu.yaml
 # --model.init_weights=shipped starts from the first stage as it ships (oetr/weights/oetr-lite.pt).
 seed_everything: 0
+threads: 1                     # torch threads of the training step (loader workers: one each)
 trainer:
   accelerator: cpu
   devices: 1
