@@ -60,7 +60,8 @@ def use_threads(threads: int | None) -> None:
     """Run this process's torch ops on ``threads`` intra-op threads (``None``: leave torch's setting).
 
     On a CPU whose cores other processes also use, more threads than free cores wait for each other at
-    every op: the demo's training ran 20x slower so (``bench/train.py`` measures it). ``OMP_NUM_THREADS``
+    every op: beside two busy processes the demo's training ran 4x slower on two threads than on one
+    (``bench/train.py`` measures it). ``OMP_NUM_THREADS``
     is set too, so that Lightning's DDP launchers, which set their own count only where it is unset,
     keep this one in every rank. Loader workers are not affected: PyTorch runs each on one thread.
     """

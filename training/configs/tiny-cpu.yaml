@@ -1,10 +1,10 @@
 # Minutes on 2 CPU cores: the small network, 256 px inputs, ~800 steps. `make demo` runs it.
 #   oetr-train fit -c training/configs/tiny-cpu.yaml --data.shards demo/shards
 seed_everything: 0
-# One torch thread for the step, one loader worker beside it: torch's default (a thread per core) lets the
-# threads wait for each other whenever the worker or other work is busy. On a shared 2-core machine: 1.10 vs
-# 0.40 steps/s (median) as it was, 0.38 vs 0.12 with two spinning processes beside it (README, "Training";
-# bench/train.py). --threads N sets another count; null: torch's default.
+# One torch thread for the step, one loader worker beside it. torch's default (a thread per core) is faster
+# on an idle machine, but its threads wait for each other whenever anything else runs: on 2 cores 1.57 vs
+# 2.06 steps/s quiet, 0.93 vs 0.23 with two processes spinning beside it (README, "Training"; bench/train.py).
+# --threads N sets another count; null: torch's default.
 threads: 1
 trainer:
   accelerator: cpu
