@@ -5,14 +5,16 @@ reproject every valid pixel at full resolution, in both directions. Both sides h
 visibility test, so the box IoU between them measures what the sampling grid costs in accuracy.
 Then a full scene build, with the time per stage (reading depth, scoring, images, writing).
 
-With ``--executors``: the same build of several scenes of MegaDepth's image size (1600 px, 1600 x 1067
-depth maps, 800 candidates scored and 200 pairs kept per scene, as the defaults do) run as users run it,
-by the local process pool (``--workers``) and by ``--executor ray`` on a local Ray instance with as many
-CPUs, side by side, alternating, with the ratio Ray / local. Ray once with its start-up (what one
+With ``--executors``: the same build of several scenes of MegaDepth's size (1600 px, 1600 x 1067 depth
+maps; 48 views, so that 800 candidates are scored and 200 pairs kept per scene, as the defaults do) run as
+users run it, by the local process pool (``--workers``) and by ``--executor ray`` on a local Ray instance with
+as many CPUs, side by side, alternating, with the ratio Ray / local. Ray once with its start-up (what one
 ``datagen build --executor ray`` costs on a laptop) and once on an instance already running (a cluster).
+``--scenes 1`` or ``2`` is the few-huge-scenes case, where only chunked scoring keeps every worker busy.
+With ``--data``, the first ``--scenes`` scenes of that dataset are built.
 
     python bench/build_speed.py [--long-side 960] [--views 10] [--pairs 30]
-    python bench/build_speed.py --executors [--scenes 4] [--views 16] [--long-side 1600] [--workers 2] [--rounds 2]
+    python bench/build_speed.py --executors [--scenes 4] [--views 48] [--long-side 1600] [--workers 2] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import argparse
 import filecmp
 import json
+import os
 import shutil
 import tempfile
 import time
@@ -64,7 +67,8 @@ def compare_executors(args) -> None:
             # One colour ray per pixel: the images' quality does not matter here, and rendering is the slow part.
             synth = SynthConfig(scenes=args.scenes, views=args.views, long_side=args.long_side, seed=11, supersample=1)
             write_synthetic(root, synth, progress=False, workers=args.workers)
-        config = BuildConfig("synthetic", str(root), val_scenes=[])
+        scenes = sorted(open_source("synthetic", root).scene_ids())[: args.scenes]
+        config = BuildConfig("synthetic", str(root), scenes=scenes, val_scenes=[])
         times: dict[str, list[float]] = {"local": [], "ray, with start-up": [], "ray, running instance": []}
         for _ in range(args.rounds):
             times["local"].append(timed_build(config, tmp / "local", workers=args.workers))
@@ -81,20 +85,22 @@ def compare_executors(args) -> None:
         )
         manifest = json.loads((tmp / "local" / "manifest.json").read_text())
         scored = sum(s["scored"] for s in manifest["scenes"].values())
+        views = "/".join(sorted({str(s["views"]) for s in manifest["scenes"].values()}))
     local = min(times["local"])
-    print(f"\n{args.scenes} scenes x {args.views} views, long side {args.long_side}: {scored} pairs scored, "
-          f"{manifest['pairs']} written; {args.workers} CPUs each; best of {args.rounds}")  # fmt: skip
+    print(f"\n{len(scenes)} scenes x {views} views, long side {args.long_side}: {scored} pairs scored, "
+          f"{manifest['pairs']} written; {args.workers} CPUs each; best of {args.rounds} (range)")  # fmt: skip
     for name, seconds in times.items():
         best = min(seconds)
-        print(f"  {name:22s} {best:7.1f} s  ({scored / best:5.1f} pairs scored/s)  ratio to local {best / local:.2f}")
-    print(f"  output byte-identical: {same}")
+        print(f"  {name:22s} {best:7.1f} s ({best:.1f}-{max(seconds):.1f})  ({scored / best:5.1f} pairs scored/s)  "
+              f"ratio to local {best / local:.2f}")  # fmt: skip
+    print(f"  output byte-identical: {same}; load average (1, 5, 15 min) at the end: {os.getloadavg()}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--executors", action="store_true", help="compare the local pool with Ray (see above)")
     parser.add_argument("--long-side", type=int, help="image long side (default 960; 1600 with --executors)")
-    parser.add_argument("--views", type=int, help="views per scene (default 10; 16 with --executors)")
+    parser.add_argument("--views", type=int, help="views per scene (default 10; 48 with --executors)")
     parser.add_argument("--pairs", type=int, default=30, help="pairs scored by both methods")
     parser.add_argument("--scenes", type=int, default=4, help="with --executors: scenes built")
     parser.add_argument("--workers", type=int, default=2, help="with --executors: CPUs of each executor")
@@ -102,7 +108,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, help="an existing synthetic dataset to use instead of rendering one")
     args = parser.parse_args()
     if args.executors:
-        args.long_side, args.views = args.long_side or 1600, args.views or 16
+        args.long_side, args.views = args.long_side or 1600, args.views or 48
         compare_executors(args)
         return
     args.long_side, args.views = args.long_side or 960, args.views or 10

@@ -173,9 +173,8 @@ def cmd_build(args: argparse.Namespace) -> int:
         if not ray_available():
             print(f"error: {MISSING}", file=sys.stderr)
             return 2
-    elif args.ray_address or args.score_chunk:
-        flag = "--ray-address" if args.ray_address else "--score-chunk"
-        print(f"error: {flag} needs --executor ray", file=sys.stderr)
+    elif args.ray_address:
+        print("error: --ray-address needs --executor ray", file=sys.stderr)
         return 2
     if args.score_chunk is not None and args.score_chunk < 1:
         print("error: --score-chunk must be at least 1", file=sys.stderr)
@@ -314,7 +313,12 @@ def add_build(subparsers) -> None:
         "(default: one per URL in ~/.cache/oetr/stage)",
     )
     add_build_arguments(p)
-    p.add_argument("--workers", type=int, default=1, help="scenes built in parallel (default 1)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes building scenes, a huge scene's scoring spread over them (default 1)",
+    )
     # Not build settings: how the scenes are run never changes the output (nor build.json).
     p.add_argument(
         "--executor",
@@ -331,8 +335,8 @@ def add_build(subparsers) -> None:
         "--score-chunk",
         type=int,
         metavar="N",
-        help="with --executor ray: a scene with more candidate pairs than N has them scored by several "
-        "tasks of N (default 500), so that one huge scene spreads over the cluster",
+        help="a scene with more candidate pairs than N has them scored by several tasks of at most N "
+        "(default 500), so that one huge scene spreads over the workers or the cluster",
     )
     p.add_argument("--overwrite", action="store_true", help="replace a build made with another configuration")
     p.set_defaults(func=cmd_build)

@@ -3,6 +3,7 @@ started (by a mark in their environment, which every descendant inherits), compa
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -99,3 +100,18 @@ def output_differences(out: Path, reference: Path) -> list[str]:
             if not shard.is_file() or shard.read_bytes() != (reference / split / name).read_bytes():
                 problems.append(f"{split}/{name}")
     return problems
+
+
+def manifest_without_timings(out: Path) -> dict:
+    """``out/manifest.json`` less each scene's seconds: what two builds of the same configuration share."""
+    manifest = json.loads((out / "manifest.json").read_text())
+    for stats in manifest["scenes"].values():
+        stats.pop("seconds")
+    return manifest
+
+
+def assert_same_build(out: Path, reference: Path) -> None:
+    """``out`` holds the build of ``reference``: the same bytes, the same manifest but for timings, no work left."""
+    assert output_differences(out, reference) == []
+    assert manifest_without_timings(out) == manifest_without_timings(reference)
+    assert not (out / ".work").exists() or not any((out / ".work").iterdir())

@@ -9,12 +9,13 @@ Each scene is a small graph of tasks, so that one huge scene does not hold up a 
   writes the scene's shards and done file into the shared output folder, exactly as a local worker does.
 
 The chosen pairs do not depend on how the plan is cut (:func:`datagen.pairs.selection.choose_pairs` takes the
-chunks in order), so the output is byte-identical to a local build. Each task declares one CPU and
-the memory it is estimated to need from the scene's image and depth sizes. A scene that fails for its
-data comes back as a ``SceneFailure`` result, not an exception, so Ray does not retry it; a worker lost
-to the cluster (killed, out of memory, node gone) is retried by Ray (``MAX_RETRIES``), and a retried
-write task builds the scene's shards from scratch (``SceneShardWriter`` clears the work folder of the
-attempt that died). Ray is an optional extra: it is imported here, inside functions only.
+chunks in order), so the output is byte-identical to a local build (whose workers run the same three steps,
+:mod:`datagen.build.local`). Each task declares one CPU and the memory it is estimated to need from the
+scene's image and depth sizes. A scene that fails for its data comes back as a ``SceneFailure`` result, not
+an exception, so Ray does not retry it; a worker lost to the cluster (killed, out of memory, node gone) is
+retried by Ray (``MAX_RETRIES``), and a retried write task builds the scene's shards from scratch
+(``SceneShardWriter`` clears the work folder of the attempt that died). Ray is an optional extra: it is
+imported here, inside functions only.
 """
 
 from __future__ import annotations
@@ -26,11 +27,11 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from datagen.build.scene import SceneFailure, load_scene, write_scene
+from datagen.build.scene import SCORE_CHUNK, SceneFailure, load_scene, write_chosen
 from datagen.config import BuildConfig
 from datagen.errors import BadInputError, ClusterError, logger
 from datagen.pairs.overlap import PairScorer
-from datagen.pairs.selection import PairPlan, ScoredChunk, choose_pairs, plan_pairs, score_chunk
+from datagen.pairs.selection import PairPlan, plan_pairs, score_chunk
 from datagen.timing import StageTimer
 from oetr.utils.signals import keeping_sigterm_handler
 
@@ -40,8 +41,6 @@ MAX_RETRIES = 3
 # one takes it and kills its own worker process, as a cluster losing the worker would
 # (tests/datagen/build/test_build_ray.py).
 KILL_TICKETS = "OETR_RAY_KILL_TICKETS"
-
-SCORE_CHUNK = 500  # candidate pairs per chunk task (about 10 to 30 s of scoring at MegaDepth's sizes)
 
 # Memory a task declares: the worker's own (interpreter, numpy, open3d, cv2), plus the caches of the
 # views it reads (depth maps up to the scorer's 1 GiB, JPEGs up to 512 MiB) and a pair in flight.
@@ -61,11 +60,6 @@ class ScenePlan:
 
     plan: PairPlan
     pixels: list[int]
-
-    def chunks(self, size: int) -> list[tuple[int, int]]:
-        """``[start, stop)`` slices of at most ``size`` candidates; none when one task can score them all."""
-        n = len(self.plan)
-        return [] if n <= size else [(start, min(start + size, n)) for start in range(0, n, size)]
 
     def write_memory(self) -> int:
         """Bytes the write task needs: every view's depth and JPEG (to the caches' bounds), a pair."""
@@ -138,11 +132,9 @@ def write_task(config: BuildConfig, scene_id: str, split: str, out: Path, plan: 
     try:
         scene = load_scene(config, scene_id, timer)
         scorer = PairScorer(scene.views, config.stride, config.depth_tolerance, timer=timer)
-        scored: list[ScoredChunk] = [chunk for chunk, _ in chunks] or [
-            score_chunk(scene, plan.plan, scorer, 0, len(plan.plan), _ignore_progress)
-        ]
-        selection = choose_pairs(scene_id, config, plan.plan, scored)
-        return (scene_id, write_scene(config, scene, split, out, selection, scorer, timer, _ignore_progress)), node
+        scored = [chunk for chunk, _ in chunks]
+        stats = write_chosen(config, scene, split, out, plan.plan, scored, scorer, timer, _ignore_progress)
+        return (scene_id, stats), node
     except BadInputError as e:
         return (scene_id, SceneFailure(e.reason, str(e))), node
 
@@ -217,7 +209,7 @@ def run_scenes(
                     if isinstance(value, SceneFailure):
                         yield scene_id, value
                         continue
-                    chunks = value.chunks(score_chunk_pairs)
+                    chunks = value.plan.chunks(score_chunk_pairs)
                     chunk_refs = [
                         chunk_remote.options(memory=min(value.chunk_memory(a, b), ceiling)).remote(
                             config, scene_id, ref, a, b

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from contextlib import closing
 from dataclasses import replace
 from pathlib import Path
 
 from datagen import __version__
+from datagen.build.local import run_local
 from datagen.build.lock import BuildLock
 from datagen.build.progress import ProgressBoard
 from datagen.build.remote import (
@@ -33,7 +35,7 @@ from datagen.build.remote import (
     remote_damage,
 )
 from datagen.build.samples import key_prefix
-from datagen.build.scene import SceneFailure, build_scene, scene_task
+from datagen.build.scene import SCORE_CHUNK, SceneFailure, build_scene
 from datagen.build.shards import (
     SCENES_DIR,
     WORK_DIR,
@@ -49,7 +51,6 @@ from datagen.pairs.sampling import overlap_edges
 from datagen.pairs.splits import assign_splits, default_exclusion, default_val_scenes
 from datagen.scene import select_scenes
 from datagen.sources import open_source
-from datagen.workers.pool import WorkerPool
 from oetr.data.records import record_line
 from oetr.geometry.boxes import SCALE_STRATUM_NAMES
 
@@ -148,9 +149,9 @@ def run_build(
 ) -> dict:
     """Build (or resume) ``out``; returns the manifest (also written to ``out/manifest.json``).
 
-    ``executor`` is ``"local"`` (``workers`` processes here) or ``"ray"`` (a task per scene on the Ray
-    cluster at ``ray_address``, or on a local Ray instance with ``workers`` CPUs, a scene's candidates
-    scored in tasks of ``score_chunk`` pairs); the output is the same.
+    ``executor`` is ``"local"`` (``workers`` processes here) or ``"ray"`` (tasks on the Ray cluster at
+    ``ray_address``, or on a local Ray instance with ``workers`` CPUs); either scores a scene's candidates
+    in tasks of ``score_chunk`` pairs (one local worker: a scene at a time, unchunked). The output is the same.
     ``out`` may be a URL fsspec reaches: the build is made in ``stage`` (default: one folder per URL in
     the user's cache) and published there scene by scene, the manifest last.
     """
@@ -203,21 +204,16 @@ def run_build(
             board.scene_done(scene_id)
 
         try:
+            jobs, chunk = [(s, splits[s]) for s in todo], score_chunk or SCORE_CHUNK
             if executor == "ray":
-                from datagen.build.ray import SCORE_CHUNK, run_scenes
+                from datagen.build.ray import run_scenes
 
-                jobs = [(s, splits[s]) for s in todo]
-                chunk = score_chunk or SCORE_CHUNK
-                for scene_id, result in run_scenes(config, jobs, out, workers, ray_address, chunk, board.update):
-                    finished(scene_id, result)
-            elif workers <= 1:
-                for scene_id in todo:
-                    finished(*scene_task(config, scene_id, splits[scene_id], out, board.update))
+                scenes = run_scenes(config, jobs, out, workers, ray_address, chunk, board.update)
             else:
-                # Spawned interpreters, not forks: fork is unsafe with open3d/BLAS threads.
-                with WorkerPool(min(workers, len(todo)), "datagen.build.scene:scene_task", (lock.fileno(),)) as pool:
-                    for _, (scene_id, result) in pool.run([(config, s, splits[s], out) for s in todo], board.update):
-                        finished(scene_id, result)
+                scenes = run_local(config, jobs, out, workers, chunk, board.update, (lock.fileno(),))
+            with closing(scenes):  # stopped now, not when collected, if ``finished`` raises
+                for scene_id, result in scenes:
+                    finished(scene_id, result)
         finally:
             board.close()
         manifest = _finish(out, config, scene_ids, splits, results, failed, rebuilt)

@@ -1,8 +1,8 @@
 """One scene of a build: load it, choose and score its pairs, write them to its shards and done file.
 
-The half of a build that the local worker pool (:mod:`datagen.build.run`) and the Ray executor
-(:mod:`datagen.build.ray`) share: :func:`scene_task` is the pool's task (``"datagen.build.scene:scene_task"``);
-Ray runs :func:`load_scene`, the scoring chunks and :func:`write_scene` as tasks of their own.
+The half of a build that the local workers (:mod:`datagen.build.local`) and the Ray executor
+(:mod:`datagen.build.ray`) share: :func:`scene_task` builds a scene in this process; both executors run
+:func:`load_scene`, the scoring chunks and :func:`write_chosen` as tasks of their own.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from datagen.build.shards import SceneShardWriter, write_scene_done
 from datagen.config import BuildConfig
 from datagen.errors import BadInputError, logger
 from datagen.pairs.overlap import PairScorer
-from datagen.pairs.selection import Selection, select_pairs
+from datagen.pairs.selection import PairPlan, ScoredChunk, Selection, choose_pairs, score_chunk, select_pairs
 from datagen.scene import Scene
 from datagen.sources import open_source
 from datagen.timing import StageTimer
@@ -26,6 +26,8 @@ from oetr.data.records import PairRecord
 from oetr.geometry.boxes import scale_stratum
 
 Report = Callable[[str, str, int, int], None]  # (scene, stage, done, total)
+
+SCORE_CHUNK = 500  # candidate pairs per chunk task (about 10 to 30 s of scoring at MegaDepth's sizes)
 
 
 def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, report: Report) -> dict:
@@ -100,6 +102,25 @@ def write_scene(
     }
     write_scene_done(out, scene.id, stats, records, writer.digests)
     return stats
+
+
+def write_chosen(
+    config: BuildConfig,
+    scene: Scene,
+    split: str,
+    out: Path,
+    plan: PairPlan,
+    chunks: list[ScoredChunk],
+    scorer: PairScorer,
+    timer: StageTimer,
+    report: Report,
+) -> dict:
+    """Choose the scene's pairs from the scored ``chunks`` of ``plan`` (none: score the whole plan here) and
+    write them (:func:`write_scene`); returns the scene's statistics."""
+    if not chunks:
+        chunks = [score_chunk(scene, plan, scorer, 0, len(plan), lambda *step: report(scene.id, *step))]
+    selection = choose_pairs(scene.id, config, plan, chunks)
+    return write_scene(config, scene, split, out, selection, scorer, timer, report)
 
 
 @dataclass(frozen=True)

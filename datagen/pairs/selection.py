@@ -3,9 +3,10 @@
 A function of the scene and the configuration alone (seeded by the configuration's seed and the
 scene id), apart from writing anything: :func:`select_pairs` returns the chosen pairs with their
 ground truth and the counts that describe how they were chosen. It is three steps, so that a huge
-scene's scoring can be spread over a cluster (:mod:`datagen.build.ray`): :func:`plan_pairs` (the
-candidates to score), :func:`score_chunk` (any slice of them, anywhere) and :func:`choose_pairs` (from
-the chunks, in order). The chosen pairs do not depend on how the plan was cut into chunks.
+scene's scoring can be spread over workers or a cluster (:mod:`datagen.build.local`,
+:mod:`datagen.build.ray`): :func:`plan_pairs` (the candidates to score, cut by :meth:`PairPlan.chunks`),
+:func:`score_chunk` (any slice of them, anywhere) and :func:`choose_pairs` (from the chunks, in order).
+The chosen pairs do not depend on how the plan was cut into chunks.
 """
 
 from __future__ import annotations
@@ -83,6 +84,15 @@ class PairPlan:
 
     def __len__(self) -> int:
         return len(self.pairs)
+
+    def chunks(self, size: int) -> list[tuple[int, int]]:
+        """``[start, stop)`` slices of at most ``size`` pairs, in order, as few as can be and of sizes that differ
+        by one at most (so that the tasks scoring them end together); none when one task scores them all."""
+        n = len(self)
+        if n <= size:
+            return []
+        k = -(-n // size)
+        return [(n * c // k, n * (c + 1) // k) for c in range(k)]
 
 
 @dataclass

@@ -25,6 +25,16 @@ BOOT = (
 )
 
 
+# (waiting jobs, idle workers' numbers) -> (index of the job to start, the worker to start it on, what is sent
+# for it: the job, or the job with what that worker lacks), or None to leave the idle workers waiting
+Pick = Callable[[list[tuple], list[int]], tuple[int, int, tuple] | None]
+
+
+def first_job(waiting: list[tuple], idle: list[int]) -> tuple[int, int, tuple]:
+    """The oldest waiting job, on the worker that became idle last."""
+    return 0, idle[-1], waiting[0]
+
+
 class WorkerTraceback(Exception):  # noqa: N818 (not an error of its own: the cause of one)
     """The traceback of an exception raised in a worker, attached as its ``__cause__``."""
 
@@ -34,7 +44,7 @@ class WorkerTraceback(Exception):  # noqa: N818 (not an error of its own: the ca
 
 class WorkerPool:
     """``workers`` processes running ``target`` (``"module:function"``, called as
-    ``function(*job, report=callback)``), one job at a time each.
+    ``function(*job, report=callback)``), one job at a time each; worker ``n`` is always the same process.
 
     ``keep_fds`` are file descriptors the workers inherit (the build's lock: the output folder stays
     locked until the last worker is gone). Use as a context manager: leaving it normally lets the
@@ -43,7 +53,8 @@ class WorkerPool:
 
     def __init__(self, workers: int, target: str, keep_fds: tuple[int, ...] = ()):
         self.processes: list[subprocess.Popen] = []
-        self.connections: list[Connection] = []
+        self.connections: list[Connection] = []  # worker n's is connections[n]
+        self.waiting: list[tuple] = []
         level = str(logging.getLogger().getEffectiveLevel())
         path = json.dumps(sys.path)
         try:
@@ -60,20 +71,30 @@ class WorkerPool:
             self.kill()
             raise
 
-    def run(self, jobs: Iterable[tuple], on_progress: Callable[..., None]) -> Iterator[tuple[tuple, object]]:
-        """Yield ``(job, result)`` as jobs finish, calling ``on_progress(*args)`` for each progress message.
+    def submit(self, job: tuple) -> None:
+        """Add a job while :meth:`run` is iterating (one that follows from a result)."""
+        self.waiting.append(job)
+
+    def run(
+        self, jobs: Iterable[tuple], on_progress: Callable[..., None], pick: Pick = first_job
+    ) -> Iterator[tuple[tuple, object]]:
+        """Yield ``(job, result)`` as jobs finish (the job as sent), calling ``on_progress(*args)`` for each
+        progress message. Jobs given to :meth:`submit` meanwhile are run too; ``pick`` decides which waiting
+        job which idle worker takes (it must start one when every worker is idle).
 
         An exception raised by a job is raised here (with the worker's traceback as its cause); a worker
         that dies is a ``RuntimeError``.
         """
-        waiting = list(jobs)
-        idle = list(self.connections)
+        self.waiting.extend(jobs)
+        idle = list(range(len(self.connections)))
         busy: dict[Connection, tuple] = {}
-        while waiting or busy:
-            while waiting and idle:
-                connection = idle.pop()
-                busy[connection] = waiting.pop(0)
-                connection.send(busy[connection])
+        while self.waiting or busy:
+            while self.waiting and idle and (choice := pick(self.waiting, idle)) is not None:
+                index, worker, job = choice
+                del self.waiting[index]
+                idle.remove(worker)
+                busy[self.connections[worker]] = job
+                self.connections[worker].send(job)
             for connection in wait(list(busy)):
                 try:
                     message = connection.recv()
@@ -84,7 +105,7 @@ class WorkerPool:
                     on_progress(*message[1])
                 elif message[0] == "result":
                     yield busy.pop(connection), message[1]
-                    idle.append(connection)
+                    idle.append(self.connections.index(connection))
                 else:
                     _, error, detail = message
                     raise error from WorkerTraceback(detail)

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from build_processes import (
     PAIRS,
-    output_differences,
+    assert_same_build,
     processes_with,
     small_config,
     small_scenes,
@@ -68,22 +68,9 @@ def cluster():
     shutil.rmtree(temp, ignore_errors=True)
 
 
-def _manifest_without_timings(out) -> dict:
-    manifest = json.loads((out / "manifest.json").read_text())
-    for stats in manifest["scenes"].values():
-        stats.pop("seconds")
-    return manifest
-
-
-def _assert_same_build(out, reference) -> None:
-    assert output_differences(out, reference) == []
-    assert _manifest_without_timings(out) == _manifest_without_timings(reference)
-    assert not (out / ".work").exists() or not any((out / ".work").iterdir())
-
-
 def test_ray_build_is_byte_identical_to_local(dataset, reference, cluster, tmp_path):
     run_build(small_config(dataset), tmp_path / "out", progress=False, executor="ray")
-    _assert_same_build(tmp_path / "out", reference)
+    assert_same_build(tmp_path / "out", reference)
 
 
 def test_a_lost_worker_is_retried_and_the_output_is_the_same(dataset, reference, cluster, tmp_path):
@@ -91,7 +78,7 @@ def test_a_lost_worker_is_retried_and_the_output_is_the_same(dataset, reference,
     ticket.touch()  # the first attempt of synth001's task kills its worker
     run_build(small_config(dataset), tmp_path / "out", progress=False, executor="ray")
     assert not ticket.exists(), "no worker was killed"
-    _assert_same_build(tmp_path / "out", reference)
+    assert_same_build(tmp_path / "out", reference)
 
 
 def test_scenes_scored_in_chunks_give_the_same_bytes(dataset, reference, cluster, tmp_path, monkeypatch):
@@ -106,7 +93,7 @@ def test_scenes_scored_in_chunks_give_the_same_bytes(dataset, reference, cluster
     monkeypatch.setattr(datagen.build.run, "ProgressBoard", Board)
     run_build(small_config(dataset), tmp_path / "out", progress=False, executor="ray", score_chunk=4)
     assert scored == {f"synth00{k}": (4, 4) for k in range(4)}  # 13 to 15 candidates each: 4 chunks done
-    _assert_same_build(tmp_path / "out", reference)
+    assert_same_build(tmp_path / "out", reference)
 
 
 def test_workers_lost_beyond_the_retries_end_the_build_in_one_line(dataset, cluster, tmp_path, capsys):
@@ -155,7 +142,7 @@ def test_a_killed_driver_resumes_to_the_same_output(dataset, reference, cluster,
         os.kill(pid, signal.SIGKILL)
     assert wait_until_gone(mark) == [] and not processes_with(mark)
     run_build(small_config(dataset), out, progress=False, executor="ray")
-    _assert_same_build(out, reference)
+    assert_same_build(out, reference)
 
 
 def test_sigterm_to_the_driver_is_one_line_and_the_build_resumes(dataset, reference, cluster, tmp_path):
@@ -178,15 +165,13 @@ def test_sigterm_to_the_driver_is_one_line_and_the_build_resumes(dataset, refere
         "error: interrupted; finished scenes are kept, run the same command again to resume"
     ]
     run_build(small_config(dataset), out, progress=False, executor="ray")
-    _assert_same_build(out, reference)
+    assert_same_build(out, reference)
 
 
 def test_executor_flags_are_checked(dataset, tmp_path, capsys, monkeypatch):
     args = ["build", "--source", "synthetic", "--root", str(dataset), "--out", str(tmp_path / "out")]
     assert main([*args, "--ray-address", "127.0.0.1:6379"]) == 2
     assert capsys.readouterr().err.strip() == "error: --ray-address needs --executor ray"
-    assert main([*args, "--score-chunk", "10"]) == 2
-    assert capsys.readouterr().err.strip() == "error: --score-chunk needs --executor ray"
     assert main([*args, "--executor", "ray", "--score-chunk", "0"]) == 2
     assert capsys.readouterr().err.strip() == "error: --score-chunk must be at least 1"
     monkeypatch.setattr("datagen.build.ray.ray_available", lambda: False)
@@ -201,4 +186,4 @@ def test_a_driver_joins_a_running_cluster_with_ray_address(dataset, reference, c
     driver, _ = start_build(dataset, tmp_path / "out", *flags)
     _, err = driver.communicate(timeout=300)
     assert driver.returncode == 0, err
-    _assert_same_build(tmp_path / "out", reference)
+    assert_same_build(tmp_path / "out", reference)

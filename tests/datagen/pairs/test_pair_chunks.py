@@ -65,12 +65,16 @@ def test_chunks_that_do_not_cover_the_plan_are_refused(scene_and_config):
         choose_pairs(scene.id, config, plan, [last, first])
 
 
-def test_scene_plan_cuts_and_memory(scene_and_config):
+def test_plan_cuts_into_even_chunks_and_scene_plan_memory(scene_and_config):
     scene, config = scene_and_config
     planned = ScenePlan(plan_pairs(scene, config), [v.camera.width * v.camera.height for v in scene.views])
     n = len(planned.plan)
-    assert planned.chunks(n) == []  # one task scores them all
-    assert planned.chunks(4) == [(start, min(start + 4, n)) for start in range(0, n, 4)]
+    assert planned.plan.chunks(n) == []  # one task scores them all
+    for size in range(1, n):
+        cut = planned.plan.chunks(size)
+        assert [a for a, _ in cut] == [0, *[b for _, b in cut[:-1]]] and cut[-1][1] == n
+        lengths = [b - a for a, b in cut]
+        assert len(cut) == -(-n // size) and max(lengths) <= size and max(lengths) - min(lengths) <= 1
     # A chunk reads only its pairs' views: never more than the write task, which reads them all.
     assert planned.chunk_memory(0, 1) < planned.chunk_memory(0, n) < planned.write_memory()
 
