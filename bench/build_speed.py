@@ -10,7 +10,7 @@ maps; 48 views, so that 800 candidates are scored and 200 pairs kept per scene, 
 users run it, by the local process pool (``--workers``) and by ``--executor ray`` on a local Ray instance with
 as many CPUs, side by side, alternating, with the ratio Ray / local. Ray once with its start-up (what one
 ``datagen build --executor ray`` costs on a laptop) and once on an instance already running (a cluster).
-``--scenes 1`` or ``2`` is the few-huge-scenes case, where only chunked scoring keeps every worker busy.
+With fewer scenes than ``--workers`` (``--scenes 1``), only chunked scoring keeps every worker busy.
 With ``--data``, the first ``--scenes`` scenes of that dataset are built.
 
     python bench/build_speed.py [--long-side 960] [--views 10] [--pairs 30]
