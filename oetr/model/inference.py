@@ -3,10 +3,12 @@
 Images: ``predict`` takes ``uint8`` arrays, ``(H, W, 3)`` RGB or BGR as its ``color`` says. Grey
 ``(H, W)`` or ``(H, W, 1)`` images are replicated to three channels; a fourth (alpha) channel is
 dropped, not composited. Images are resized so that their long side is ``long_side`` (aspect ratio
-kept; each side rounded to whole pixels, so the two axes may scale by slightly different factors),
-normalised with the ImageNet mean and standard deviation on RGB, and zero-padded at the bottom and
-right to a multiple of the network stride. Pixel coordinates follow COLMAP: ``(0, 0)`` is the
-top-left corner of the top-left pixel, so resizing maps a coordinate ``x`` to ``x * scale``.
+kept; each side rounded to whole pixels, so the two axes may scale by slightly different factors; area
+averaging when shrinking, large factors by halvings first, see :func:`resize_long_side`), in their own
+channels and converted after, normalised with the ImageNet mean and standard deviation on RGB, and
+zero-padded at the bottom and right to a multiple of the network stride. Pixel coordinates follow COLMAP:
+``(0, 0)`` is the top-left corner of the top-left pixel, so resizing maps a coordinate ``x`` to
+``x * scale`` (per axis; of the pixels kept, where a halving drops an odd last row or column).
 The checkpoint files the network is loaded from are :mod:`oetr.model.checkpoint`.
 """
 
@@ -74,6 +76,23 @@ def to_rgb(image: np.ndarray, color: str = "rgb") -> np.ndarray:
         TypeError: not a numpy array, or not ``uint8``.
         ValueError: an unknown ``color``, or a shape that is not an image.
     """
+    return _as_rgb(_checked(image, color), color)
+
+
+def resized_rgb(image: np.ndarray, long_side: int, color: str = "rgb") -> tuple[np.ndarray, tuple[float, float]]:
+    """:func:`to_rgb` of the image resized by :func:`resize_long_side`, and its scale. The image is resized in
+    its own channels and only the resized one converted: from a 12-megapixel BGR photo, a copy of a small
+    image instead of one of the photo (the two orders give the same pixels).
+
+    Raises:
+        TypeError, ValueError: as :func:`to_rgb`.
+    """
+    small, scale = resize_long_side(_checked(image, color), long_side)
+    return _as_rgb(small.reshape(*small.shape[:2], -1), color), scale  # OpenCV drops a single channel
+
+
+def _checked(image: np.ndarray, color: str) -> np.ndarray:
+    """The image as ``(H, W, C)``, ``C`` 1, 3 or 4, once checked (errors of :func:`to_rgb`)."""
     if color not in ("rgb", "bgr"):
         raise ValueError(f"color must be 'rgb' or 'bgr', got {color!r}")
     if not isinstance(image, np.ndarray):
@@ -84,6 +103,11 @@ def to_rgb(image: np.ndarray, color: str = "rgb") -> np.ndarray:
         image = image[..., None]
     if image.ndim != 3 or image.shape[2] not in (1, 3, 4):
         raise ValueError(f"an image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got shape {image.shape}")
+    return image
+
+
+def _as_rgb(image: np.ndarray, color: str) -> np.ndarray:
+    """A checked ``(H, W, C)`` image as contiguous ``(H, W, 3)`` RGB: grey replicated, alpha dropped."""
     if image.shape[2] == 1:
         return np.repeat(image, 3, axis=2)
     image = image[..., :3]
@@ -93,14 +117,32 @@ def to_rgb(image: np.ndarray, color: str = "rgb") -> np.ndarray:
 def resize_long_side(rgb: np.ndarray, long_side: int) -> tuple[np.ndarray, tuple[float, float]]:
     """Resize so that the long side is ``long_side`` px, keeping the aspect ratio.
 
-    Returns the image and ``(sx, sy)`` = new / old size per axis. Area averaging when shrinking
-    (no aliasing), bilinear when enlarging.
+    Returns the image and ``(sx, sy)``, resized / original pixels per axis. Area averaging when shrinking
+    (no aliasing), bilinear when enlarging. OpenCV's area resize is exact and fast for whole factors only:
+    its general path takes 40 ms on a 12-megapixel photo, its 2x one 8 ms for all the halvings. So other
+    factors of two or more first halve the image (means of 2x2 pixels) while it stays at least twice the
+    size asked and its sides are even: a slightly wider averaging window, as free of aliasing. An odd side
+    of the full image first loses its last pixel; the scale is then that of the pixels kept, so that a
+    coordinate ``x`` maps to ``x * scale`` in every case.
     """
     h, w = rgb.shape[:2]
     s = long_side / max(h, w)
     new_w, new_h = max(1, round(w * s)), max(1, round(h * s))
-    if (new_w, new_h) != (w, h):
-        rgb = cv2.resize(rgb, (new_w, new_h), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+    if (new_w, new_h) == (w, h):
+        return rgb, (1.0, 1.0)
+    if s > 1:
+        return cv2.resize(rgb, (new_w, new_h), interpolation=cv2.INTER_LINEAR), (new_w / w, new_h / h)
+    if (w % new_w or h % new_h) and w >= 2 * new_w and h >= 2 * new_h:  # not a whole factor on both axes
+        rgb = rgb[: h // 2 * 2, : w // 2 * 2]
+        h, w = rgb.shape[:2]
+        half_h, half_w = h // 2, w // 2
+        while half_w >= new_w and half_h >= new_h:
+            rgb = cv2.resize(rgb, (half_w, half_h), interpolation=cv2.INTER_AREA)
+            if half_h % 2 or half_w % 2:
+                break
+            half_h, half_w = half_h // 2, half_w // 2
+    if rgb.shape[:2] != (new_h, new_w):
+        rgb = cv2.resize(rgb, (new_w, new_h), interpolation=cv2.INTER_AREA)
     return rgb, (new_w / w, new_h / h)
 
 
@@ -140,11 +182,10 @@ def prepare_image(
         TypeError, ValueError: see :func:`to_rgb`; ValueError also for an image whose short side is
         under ``multiple`` px, before or after resizing (too small or too elongated to see).
     """
-    rgb = to_rgb(image, color)
-    h, w = rgb.shape[:2]
+    h, w = _checked(image, color).shape[:2]
     if min(h, w) < multiple:
         raise ValueError(f"image is {w}x{h}: both sides must be at least the network stride ({multiple} px)")
-    rgb, scale = resize_long_side(rgb, long_side)
+    rgb, scale = resized_rgb(image, long_side, color)
     if min(rgb.shape[:2]) < multiple:
         raise ValueError(
             f"image is {w}x{h}: resized to a long side of {long_side} px its short side falls under "
