@@ -44,10 +44,21 @@ class MatchEvidence:
         ratio: Lowe's ratio test threshold.
         threshold: RANSAC inlier threshold in pixels of the images given.
         min_inliers: fewer inliers than this count as no evidence at all.
+        concurrent: detect the second image's keypoints in :func:`keypoint_thread` while this thread
+            detects the first's (OpenCV releases the GIL): for a single call beside other work, as in
+            :meth:`oetr.model.OETR.predict`; data-loader workers, already one per core, leave it off.
     """
 
-    def __init__(self, max_keypoints: int = 1024, ratio: float = 0.8, threshold: float = 2.0, min_inliers: int = 8):
+    def __init__(
+        self,
+        max_keypoints: int = 1024,
+        ratio: float = 0.8,
+        threshold: float = 2.0,
+        min_inliers: int = 8,
+        concurrent: bool = False,
+    ):
         self.max_keypoints, self.ratio, self.threshold, self.min_inliers = max_keypoints, ratio, threshold, min_inliers
+        self.concurrent = concurrent
         self._sift = None  # made on first use: OpenCV objects cannot be pickled (loader workers, deep copies)
 
     def __getstate__(self) -> dict:
@@ -71,9 +82,14 @@ class MatchEvidence:
         row k of the other; ``None`` when there are fewer than ``min_inliers``."""
         if self._sift is None:
             # Without precise upscaling (oetr.matchers): its quarter-pixel bias is nothing at 8-px cells.
-            self._sift = cv2.SIFT_create(nfeatures=self.max_keypoints)
-        features = [self._sift.detectAndCompute(g, None) for g in (image0, image1)]
-        (k0, d0), (k1, d1) = features
+            # One detector per image, as the two may run at once.
+            self._sift = [cv2.SIFT_create(nfeatures=self.max_keypoints) for _ in range(2)]
+        sift0, sift1 = self._sift
+        if self.concurrent:
+            pending = keypoint_thread().submit(sift1.detectAndCompute, image1, None)
+            (k0, d0), (k1, d1) = sift0.detectAndCompute(image0, None), pending.result()
+        else:
+            (k0, d0), (k1, d1) = sift0.detectAndCompute(image0, None), sift1.detectAndCompute(image1, None)
         if d0 is None or d1 is None or min(len(k0), len(k1)) < max(2, self.min_inliers):
             return None
         pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
@@ -128,5 +144,13 @@ def evidence_thread() -> ThreadPoolExecutor:
     return ThreadPoolExecutor(max_workers=1, thread_name_prefix="oetr-evidence")
 
 
-# A forked child (a data-loader worker) does not inherit the thread: it makes its own.
+@functools.cache
+def keypoint_thread() -> ThreadPoolExecutor:
+    """The one worker thread in which a ``concurrent`` :class:`MatchEvidence` detects its second image's keypoints
+    (a pool of its own: a job of :func:`evidence_thread` waits for it)."""
+    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="oetr-keypoints")
+
+
+# A forked child (a data-loader worker) does not inherit the threads: it makes its own.
 os.register_at_fork(after_in_child=evidence_thread.cache_clear)
+os.register_at_fork(after_in_child=keypoint_thread.cache_clear)

@@ -78,7 +78,7 @@ class OETR(nn.Module):
             backbone_stride = self.backbone.stride
         # Input pixels per cell of the correlated feature maps (MSF halves the resolution, so may the projection).
         self.stride = backbone_stride * (4 if conf.downsample else 2)
-        self.evidence = MatchEvidence() if conf.evidence else None
+        self.evidence = MatchEvidence(concurrent=True) if conf.evidence else None
         channels = self.backbone.out_channels + (EVIDENCE_CHANNELS if conf.evidence else 0)
         if conf.downsample:
             self.input_proj = nn.Sequential(nn.Conv2d(channels, conf.dim, 3, stride=2, padding=1), nn.ReLU())
@@ -242,9 +242,6 @@ class OETR(nn.Module):
             TypeError / ValueError: an input that is not a usable image (message says why).
         """
         long_side = long_side or self.conf.long_side
-        # Unpadded: a padded image gives exactly the same boxes, and the masks would only cost time.
-        p0 = inference.prepare_image(image0, long_side, self.stride, color, pad=False)
-        p1 = inference.prepare_image(image1, long_side, self.stride, color, pad=False)
         device = next(self.parameters()).device
         if device.type == "cpu":
             with torch.inference_mode(False):  # weights made here must stay usable for training
@@ -254,7 +251,10 @@ class OETR(nn.Module):
         was_training = self.training
         self.eval()
         try:
-            with inference.torch_threads(threads):
+            with inference.torch_threads(threads):  # the normalisation too: a 1 ms op can take 30 in the trap
+                # Unpadded: a padded image gives exactly the same boxes, and the masks would only cost time.
+                p0 = inference.prepare_image(image0, long_side, self.stride, color, pad=False)
+                p1 = inference.prepare_image(image1, long_side, self.stride, color, pad=False)
                 out = self(p0.tensor[None].to(device), p1.tensor[None].to(device), swapped=False)
         finally:
             self.train(was_training)
