@@ -22,9 +22,13 @@ network sees them, so the result depends on the image content only, never on pad
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import os
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -80,6 +84,10 @@ class MatchEvidence:
         """Verified matches of two ``(H, W)`` uint8 grey images: ``(K, 4)`` inlier keypoints ``(x, y, size,
         angle)`` of each (x, y in OpenCV's pixel-centre coordinates, angle in degrees), row k of one matching
         row k of the other; ``None`` when there are fewer than ``min_inliers``."""
+        with opencv_blas_on_one_thread():
+            return self._inliers(image0, image1)
+
+    def _inliers(self, image0: np.ndarray, image1: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         if self._sift is None:
             # Without precise upscaling (oetr.matchers): its quarter-pixel bias is nothing at 8-px cells.
             # One detector per image, as the two may run at once.
@@ -92,14 +100,36 @@ class MatchEvidence:
             (k0, d0), (k1, d1) = sift0.detectAndCompute(image0, None), sift1.detectAndCompute(image1, None)
         if d0 is None or d1 is None or min(len(k0), len(k1)) < max(2, self.min_inliers):
             return None
-        pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
-        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < self.ratio * p[1].distance]
+        nearest, distance, second = two_nearest(d0, d1)
+        good = np.flatnonzero(distance.astype(np.float64) < self.ratio * second.astype(np.float64))
         if len(good) < self.min_inliers:
             return None
-        kp0 = np.array([(*k0[m.queryIdx].pt, k0[m.queryIdx].size, k0[m.queryIdx].angle) for m in good], np.float64)
-        kp1 = np.array([(*k1[m.trainIdx].pt, k1[m.trainIdx].size, k1[m.trainIdx].angle) for m in good], np.float64)
+        kp0, kp1 = _keypoint_array(k0)[good], _keypoint_array(k1)[nearest[good]]
         keep = verified_inliers(kp0[:, :2], kp1[:, :2], self.threshold, self.min_inliers)
         return None if keep is None else (kp0[keep], kp1[keep])
+
+
+def two_nearest(d0: np.ndarray, d1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each row of ``(N, 128)`` SIFT descriptors ``d0``: the index of its nearest row of ``d1`` ``(M, 128)``
+    (``M >= 2``; ties: the lower index), its distance and the second-nearest's, ``(N,)`` each: what
+    ``cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)`` finds, to the bit, in a fifth of its time.
+
+    Exact because OpenCV's SIFT descriptors are whole numbers with squared norms near 512^2: every
+    ``|a|^2 + |b|^2 - 2 a.b`` here is a whole number under 2^24, so float32 holds it and its sum exactly,
+    and its square root is the float32 that BFMatcher computes."""
+    dist2 = cv2.gemm(d0, d1, -2.0, None, 0.0, flags=cv2.GEMM_2_T)  # OpenCV's, on this thread: no BLAS threads
+    dist2 += (d0 * d0).sum(1)[:, None]
+    dist2 += (d1 * d1).sum(1)[None]
+    rows = np.arange(len(d0))
+    nearest = dist2.argmin(1)
+    distance = dist2[rows, nearest]
+    dist2[rows, nearest] = np.inf
+    return nearest, np.sqrt(distance), np.sqrt(dist2.min(1))
+
+
+def _keypoint_array(keypoints) -> np.ndarray:
+    """``(K, 4)`` float64 ``(x, y, size, angle)`` of OpenCV keypoints."""
+    return np.array([(*k.pt, k.size, k.angle) for k in keypoints], np.float64).reshape(-1, 4)
 
 
 def pair_evidence(
@@ -136,6 +166,37 @@ def _splat(target: np.ndarray, mine: np.ndarray, other: np.ndarray, other_size: 
     for c in range(EVIDENCE_CHANNELS):
         sums = np.bincount(flat, weights=values[c], minlength=h * w)
         target[c] = (sums / np.maximum(count, 1)).reshape(h, w)
+
+
+@contextmanager
+def opencv_blas_on_one_thread() -> Iterator[None]:
+    """Run the block with OpenCV's own OpenBLAS on one thread (opencv-python ships one for its LAPACK and
+    ``cv2.gemm``: MAGSAC's fits and :func:`two_nearest` call it). Its worker threads spin after every call:
+    on 2 cores one of them took 60 ms of CPU per ``predict``, stolen from the evidence and the backbone.
+    The calls here are small, one thread is what they need; nothing changes where OpenCV has no OpenBLAS."""
+    blas = _opencv_openblas()
+    if blas is None:
+        yield
+        return
+    before = blas.openblas_get_num_threads()
+    blas.openblas_set_num_threads(1)
+    try:
+        yield
+    finally:
+        blas.openblas_set_num_threads(before)
+
+
+@functools.cache
+def _opencv_openblas() -> ctypes.CDLL | None:
+    """The OpenBLAS that OpenCV loaded from its wheel's libraries folder (the loaded one: same path), or ``None``."""
+    for path in sorted(Path(cv2.__file__).resolve().parents[1].glob("opencv*.libs/libopenblas*.so*")):
+        try:
+            blas = ctypes.CDLL(str(path))
+            blas.openblas_get_num_threads.restype = ctypes.c_int
+            return blas
+        except (OSError, AttributeError):
+            continue
+    return None
 
 
 @functools.cache

@@ -1,16 +1,19 @@
-"""Correspondence evidence computed with the two images' keypoints detected at once: the same maps as one
-after the other."""
+"""Correspondence evidence: the two images' keypoints detected at once give the maps of one after the other,
+and the descriptor matching is OpenCV's brute-force k-nearest matching to the bit."""
 
 from __future__ import annotations
 
 import pickle
 from concurrent.futures import ThreadPoolExecutor
 
+import cv2
+import numpy as np
+import pytest
 import torch
 from matching_pairs import zoom_pair
 
 from oetr.model import OETR
-from oetr.model.evidence import MatchEvidence
+from oetr.model.evidence import MatchEvidence, two_nearest
 
 
 def test_concurrent_detection_gives_the_sequential_maps():
@@ -39,3 +42,23 @@ def test_concurrent_evidence_from_several_threads_and_after_pickling():
 
 def test_the_network_detects_keypoints_concurrently():
     assert OETR("lite").evidence.concurrent
+
+
+def _knn_match(d0, d1):
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
+    return (np.array([p[0].trainIdx for p in pairs]), np.float32([p[0].distance for p in pairs]),
+            np.float32([p[1].distance for p in pairs]))  # fmt: skip
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_two_nearest_is_bfmatchers_knn_match_to_the_bit(seed):
+    """SIFT descriptors of two related images (many near ties), with duplicated rows (exact ties)."""
+    image0, image1, _ = zoom_pair(factor=2)
+    rng = np.random.default_rng(seed)
+    sift = cv2.SIFT_create(nfeatures=1024)
+    (_, d0), (_, d1) = (sift.detectAndCompute(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), None) for im in (image0, image1))
+    d1 = np.concatenate([d1, d1[rng.integers(0, len(d1), 50)], d0[rng.integers(0, len(d0), 50)]])
+    d1 = d1[rng.permutation(len(d1))]
+    assert len(d0) > 300
+    for got, expected in zip(two_nearest(d0, d1), _knn_match(d0, d1), strict=True):
+        np.testing.assert_array_equal(got, expected)
