@@ -12,8 +12,11 @@ Cases are ``NETWORK@WxH`` for one image pair of that size:
 * ``paper``, ``small``: :meth:`oetr.model.OETR.predict` on uint8 images of that size, at that size, as
   a user calls it (normalisation included; its ResNet trunk with BatchNorm folded into the convolutions,
   :meth:`oetr.model.backbone.ResNetTrunk.folded`, made in the warm-up call);
-* ``lite``, ``shipped`` (the shipped ``lite`` model, the default case): the same, at the network's own
-  long side (320 px for ``lite``: it resizes the pair), correspondence evidence included.
+* ``lite``, ``shipped`` (the shipped ``lite`` model): the same, at the network's own long side (384 px:
+  ``WxH`` is the size of the photos given, which ``predict`` resizes), correspondence evidence included.
+  ``shipped@4000x3000`` is a pair of 12-megapixel photos, already decoded: the resizing, the evidence and
+  the network, all of what a user's call costs once the JPEGs are read (at the network's size SIFT finds
+  419 and 643 keypoints in it, a real Strecha pair 330 and 413; the 640x480 pair is busier: 1024, the cap).
 
 Every case runs in a fresh process with the default allocator and torch's default threads, as a
 user's process would (no allocator tuning: glibc's defaults are what users get). Time is the median
@@ -37,7 +40,7 @@ import torch
 
 CASE_TIMEOUT_S = 900
 DEFAULT_CASES = ("official@640x480", "paper@640x480", "official@1216x912", "paper@1216x912", "small@320x240",
-                 "shipped@640x480")  # fmt: skip
+                 "shipped@640x480", "shipped@4000x3000")  # fmt: skip
 
 
 def _status_kib(field: str) -> int:

@@ -13,7 +13,7 @@ import torch
 from matching_pairs import zoom_pair
 
 from oetr.model import OETR
-from oetr.model.evidence import MatchEvidence, two_nearest
+from oetr.model.evidence import MatchEvidence, _opencv_openblas, opencv_blas_on_one_thread, two_nearest
 
 
 def test_concurrent_detection_gives_the_sequential_maps():
@@ -62,3 +62,13 @@ def test_two_nearest_is_bfmatchers_knn_match_to_the_bit(seed):
     assert len(d0) > 300
     for got, expected in zip(two_nearest(d0, d1), _knn_match(d0, d1), strict=True):
         np.testing.assert_array_equal(got, expected)
+
+
+def test_opencvs_blas_runs_on_one_thread_inside_the_block_only():
+    blas = _opencv_openblas()
+    if blas is None:
+        pytest.skip("this OpenCV has no OpenBLAS of its own")
+    before = blas.openblas_get_num_threads()
+    with opencv_blas_on_one_thread():
+        assert blas.openblas_get_num_threads() == 1
+    assert blas.openblas_get_num_threads() == before
