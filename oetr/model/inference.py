@@ -172,11 +172,25 @@ def pad_batch(images: list[torch.Tensor], multiple: int = 32) -> tuple[torch.Ten
 def prepare_image(
     image: np.ndarray, long_side: int, multiple: int, color: str = "rgb", pad: bool = True
 ) -> PreparedImage:
-    """Check, convert, resize, normalise and pad one image for the network.
+    """Check, convert, resize, normalise and pad one image for the network: :func:`network_rgb`, then
+    :func:`prepare_rgb`.
 
     ``pad=False`` leaves the image at its resized size (``mask`` None): the network takes any size of at
     least ``multiple`` pixels a side, and a padded image gives exactly the boxes of the unpadded one, so
     padding only matters for batching images of other sizes.
+
+    Raises:
+        TypeError, ValueError: see :func:`network_rgb`.
+    """
+    return prepare_rgb(*network_rgb(image, long_side, multiple, color), multiple, pad)
+
+
+def network_rgb(
+    image: np.ndarray, long_side: int, multiple: int, color: str = "rgb"
+) -> tuple[np.ndarray, tuple[float, float], tuple[int, int]]:
+    """Check, convert and resize one image for the network: its ``(h, w, 3)`` uint8 RGB at the network's
+    size, the scale ``(sx, sy)`` and the original size ``(W, H)``. Numpy and OpenCV only (no torch), so it
+    may run in another thread.
 
     Raises:
         TypeError, ValueError: see :func:`to_rgb`; ValueError also for an image whose short side is
@@ -191,7 +205,14 @@ def prepare_image(
             f"image is {w}x{h}: resized to a long side of {long_side} px its short side falls under "
             f"{multiple} px; use a larger long side"
         )
+    return rgb, scale, (w, h)
+
+
+def prepare_rgb(
+    rgb: np.ndarray, scale: tuple[float, float], size: tuple[int, int], multiple: int, pad: bool = True
+) -> PreparedImage:
+    """Normalise (and with ``pad``, pad) what :func:`network_rgb` returns into a :class:`PreparedImage`."""
     if not pad:
-        return PreparedImage(normalize_image(rgb), None, scale, (w, h))
+        return PreparedImage(normalize_image(rgb), None, scale, size)
     tensor, mask = pad_batch([normalize_image(rgb)], multiple)
-    return PreparedImage(tensor[0], None if mask is None else mask[0], scale, (w, h))
+    return PreparedImage(tensor[0], None if mask is None else mask[0], scale, size)

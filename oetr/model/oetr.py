@@ -251,10 +251,13 @@ class OETR(nn.Module):
         was_training = self.training
         self.eval()
         try:
+            # The second image is resized in the evidence thread while this one resizes the first (OpenCV
+            # releases the GIL): 8 ms each for 12-megapixel photos. Unpadded: a padded image gives exactly the
+            # same boxes, and the masks would only cost time.
+            second = evidence_thread().submit(inference.network_rgb, image1, long_side, self.stride, color)
+            first = inference.network_rgb(image0, long_side, self.stride, color)
             with inference.torch_threads(threads):  # the normalisation too: a 1 ms op can take 30 in the trap
-                # Unpadded: a padded image gives exactly the same boxes, and the masks would only cost time.
-                p0 = inference.prepare_image(image0, long_side, self.stride, color, pad=False)
-                p1 = inference.prepare_image(image1, long_side, self.stride, color, pad=False)
+                p0, p1 = (inference.prepare_rgb(*x, self.stride, pad=False) for x in (first, second.result()))
                 out = self(p0.tensor[None].to(device), p1.tensor[None].to(device), swapped=False)
         finally:
             self.train(was_training)
