@@ -7,14 +7,14 @@ find its candidates: :func:`datagen.pairs.selection.plan_pairs`); for more than 
 the pairs from the chunks (or, for a smaller scene, scores them itself) and writes the scene
 (:func:`datagen.build.scene.write_chosen`). The output depends on neither the cut nor which worker ran what.
 
-A worker keeps the last scene it loaded, with its depth maps (:class:`HeldScene`): reading and sampling a
-view's depth map costs as much as scoring tens of pairs (at 1600 px, about 170 ms against 8 ms a pair), and
-a chunk's pairs use most of a scene's views. An idle worker takes, in this order, the next job of the scene
-it holds; a new scene; a chunk of a scene none of whose pairs is scored yet (its holder is still reading
-the depth maps, which the two then read side by side); else it waits. A build of many scenes thus runs each
-scene in one worker, reading it once as a whole-scene job would, and a build of fewer huge scenes than
-workers spreads them over all. A chunk of a scene well under way is not taken by another worker: reading its
-views would cost that worker more than the holder needs to score it.
+A worker keeps the last scene it loaded, with its depth maps (:class:`datagen.build.scene.HeldScene`): reading and
+sampling a view's depth map costs as much as scoring tens of pairs (at 1600 px, about 170 ms against 8 ms a pair),
+and a chunk's pairs use most of a scene's views. An idle worker takes, in this order, the next job of the scene it
+holds; a new scene; a chunk of a scene none of whose pairs is scored yet (its holder is still reading the depth
+maps, which the two then read side by side); else it waits. A build of many scenes thus runs each scene in one
+worker, reading it once as a whole-scene job would, and a build of fewer huge scenes than workers spreads them over
+all. A chunk of a scene well under way is not taken by another worker: reading its views would cost that worker
+more than the holder needs to score it.
 """
 
 from __future__ import annotations
@@ -24,10 +24,9 @@ from dataclasses import dataclass, field, replace
 from itertools import chain
 from pathlib import Path
 
-from datagen.build.scene import Report, SceneFailure, load_scene, scene_task, write_chosen
+from datagen.build.scene import HELD, Report, SceneFailure, scene_task, write_chosen
 from datagen.config import BuildConfig
 from datagen.errors import BadInputError
-from datagen.pairs.overlap import PairScorer
 from datagen.pairs.selection import PairPlan, ScoredChunk, plan_pairs, score_chunk
 from datagen.scene import Scene
 from datagen.timing import StageTimer
@@ -55,31 +54,6 @@ class SceneJob:
     def __repr__(self) -> str:  # in messages: not the plan's arrays
         pairs = f" (pairs {self.start}:{self.stop})" if self.kind == "chunk" else ""
         return f"{self.kind} job of scene {self.scene}{pairs}"
-
-
-class HeldScene:
-    """A worker's last scene and its scorer (with the depth maps read so far), for its next job of that scene."""
-
-    def __init__(self) -> None:
-        self.key: tuple[BuildConfig, str] | None = None
-        self.scene: Scene | None = None
-        self.scorer: PairScorer | None = None
-
-    def get(
-        self, config: BuildConfig, scene_id: str, timer: StageTimer, loaded: Scene | None = None
-    ) -> tuple[Scene, PairScorer]:
-        """The scene: held, else ``loaded``, else loaded here; its scorer adds its seconds to ``timer``.
-        Raises ``BadInputError``."""
-        if self.key != (config, scene_id):
-            self.key = self.scene = self.scorer = None  # the last scene's depth maps go before these are read
-            self.scene = loaded or load_scene(config, scene_id, timer)
-            self.scorer = PairScorer(self.scene.views, config.stride, config.depth_tolerance)
-            self.key = (config, scene_id)
-        self.scorer.timer = timer
-        return self.scene, self.scorer
-
-
-HELD = HeldScene()  # a worker process's, one scene at a time
 
 
 def local_task(config: BuildConfig, out: Path, job: SceneJob, report: Report):

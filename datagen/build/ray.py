@@ -3,8 +3,9 @@
 Each scene is a small graph of tasks, so that one huge scene does not hold up a cluster:
 
 * a *plan* task loads the scene and finds the candidate pairs to score (:func:`datagen.pairs.selection.plan_pairs`);
-* a scene with more than ``score_chunk`` candidates has them scored by several *chunk* tasks, each a
-  slice of the plan (:func:`datagen.pairs.selection.score_chunk`), in parallel wherever the cluster has room;
+* a scene with more than ``score_chunk`` candidates, and more than a CPU's share of those left to score
+  (:class:`ChunkPolicy`), has them scored by several *chunk* tasks, each a slice of the plan
+  (:func:`datagen.pairs.selection.score_chunk`), in parallel wherever the cluster has room;
 * a *write* task chooses the pairs from the chunks (or, for a smaller scene, scores them itself) and
   writes the scene's shards and done file into the shared output folder, exactly as a local worker does.
 
@@ -14,8 +15,10 @@ chunks in order), so the output is byte-identical to a local build (whose worker
 scene's image and depth sizes. A scene that fails for its data comes back as a ``SceneFailure`` result, not
 an exception, so Ray does not retry it; a worker lost to the cluster (killed, out of memory, node gone) is
 retried by Ray (``MAX_RETRIES``), and a retried write task builds the scene's shards from scratch
-(``SceneShardWriter`` clears the work folder of the attempt that died). Ray is an optional extra: it is
-imported here, inside functions only.
+(``SceneShardWriter`` clears the work folder of the attempt that died). A worker keeps the last scene it
+loaded and the depth maps it read (:data:`datagen.build.scene.HELD`), as a local worker does, and a worker
+new to a scene takes it as the plan task loaded it: reading a view's depth map costs as much as scoring
+tens of pairs. Ray is an optional extra: it is imported here, inside functions only.
 """
 
 from __future__ import annotations
@@ -27,11 +30,11 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from datagen.build.scene import SCORE_CHUNK, SceneFailure, load_scene, write_chosen
+from datagen.build.scene import HELD, SCORE_CHUNK, SceneFailure, write_chosen
 from datagen.config import BuildConfig
 from datagen.errors import BadInputError, ClusterError, logger
-from datagen.pairs.overlap import PairScorer
 from datagen.pairs.selection import PairPlan, plan_pairs, score_chunk
+from datagen.scene import Scene
 from datagen.timing import StageTimer
 from oetr.utils.signals import keeping_sigterm_handler
 
@@ -55,11 +58,13 @@ def ray_available() -> bool:
 
 @dataclass(frozen=True)
 class ScenePlan:
-    """A planned scene: its candidates to score, and ``pixels`` of each view (width x height), from
-    which its tasks' memory is estimated."""
+    """A planned scene: its candidates to score, ``pixels`` of each view (width x height), from which its
+    tasks' memory is estimated, and the scene as loaded, for workers that do not hold it: it pickles in
+    milliseconds where loading it takes seconds (its SfM model read point by point)."""
 
     plan: PairPlan
     pixels: list[int]
+    scene: Scene
 
     def write_memory(self) -> int:
         """Bytes the write task needs: every view's depth and JPEG (to the caches' bounds), a pair."""
@@ -99,21 +104,22 @@ def _ignore_progress(*_) -> None:
 def plan_task(config: BuildConfig, scene_id: str) -> ScenePlan | SceneFailure:
     """The body of a scene's plan task."""
     try:
-        scene = load_scene(config, scene_id, StageTimer())
-        return ScenePlan(plan_pairs(scene, config), [v.camera.width * v.camera.height for v in scene.views])
+        scene, _ = HELD.get(config, scene_id, StageTimer())
+        pixels = [v.camera.width * v.camera.height for v in scene.views]
+        return ScenePlan(plan_pairs(scene, config), pixels, scene)
     except BadInputError as e:
         return SceneFailure(e.reason, str(e))
 
 
 def chunk_task(config: BuildConfig, scene_id: str, plan: ScenePlan, start: int, stop: int):
-    """The body of a chunk task: ``(ScoredChunk, seconds per stage)``, or a ``SceneFailure``."""
+    """The body of a chunk task: ``(ScoredChunk, seconds per stage)``, or a ``SceneFailure``. The worker keeps
+    the scene and the depth maps it reads (:data:`datagen.build.scene.HELD`) for the scene's next task."""
     timer = StageTimer()
     try:
-        scene = load_scene(config, scene_id, timer)
-    except BadInputError as e:  # it loaded for the plan: changed since
+        scene, scorer = HELD.get(config, scene_id, timer, plan.scene)
+        return score_chunk(scene, plan.plan, scorer, start, stop, _ignore_progress), dict(timer.seconds)
+    except BadInputError as e:  # a depth map changed or damaged since the plan
         return SceneFailure(e.reason, str(e))
-    scorer = PairScorer(scene.views, config.stride, config.depth_tolerance, timer=timer)
-    return score_chunk(scene, plan.plan, scorer, start, stop, _ignore_progress), dict(timer.seconds)
 
 
 def write_task(config: BuildConfig, scene_id: str, split: str, out: Path, plan: ScenePlan, *chunks):
@@ -130,8 +136,7 @@ def write_task(config: BuildConfig, scene_id: str, split: str, out: Path, plan: 
     for _, seconds in chunks:
         timer.add(seconds)
     try:
-        scene = load_scene(config, scene_id, timer)
-        scorer = PairScorer(scene.views, config.stride, config.depth_tolerance, timer=timer)
+        scene, scorer = HELD.get(config, scene_id, timer, plan.scene)
         scored = [chunk for chunk, _ in chunks]
         stats = write_chosen(config, scene, split, out, plan.plan, scored, scorer, timer, _ignore_progress)
         return (scene_id, stats), node
@@ -164,6 +169,42 @@ def _largest_node_memory() -> int:
     return int(max(node["Resources"].get("memory", 0) for node in ray.nodes() if node["Alive"]))
 
 
+def _cluster_cpus() -> int:
+    """The CPUs of the cluster's live nodes."""
+    import ray
+
+    return max(1, int(ray.cluster_resources().get("CPU", 1)))
+
+
+class ChunkPolicy:
+    """Which planned scenes have their scoring cut into chunk tasks: those with more than ``score_chunk``
+    candidates and more than a CPU's share of the candidates left to score (the planned scenes not yet
+    written, and the scenes still to plan counted at the planned scenes' mean).
+
+    A chunk that lands on a worker that does not hold its scene reads that scene's depth maps again (Ray
+    does not say which worker runs a task), as much as scoring tens of pairs a view: so a scene is cut
+    only where the cut keeps CPUs busy that would otherwise wait, a huge scene among small ones or fewer
+    scenes than CPUs, and not where every CPU has whole scenes to build. Cut or not, the output is the same.
+    """
+
+    def __init__(self, scenes: int, cpus: int, score_chunk: int):
+        self.unplanned, self.cpus, self.score_chunk = scenes, cpus, score_chunk
+        self.left: dict[str, int] = {}  # planned scenes not yet written -> candidates
+
+    def planned(self, scene_id: str, candidates: int | None) -> bool:
+        """Note a returned plan (``None``: the scene failed); whether to cut it."""
+        self.unplanned -= 1
+        if candidates is None:
+            return False
+        self.left[scene_id] = candidates
+        mean = sum(self.left.values()) / len(self.left)
+        share = (sum(self.left.values()) + self.unplanned * mean) / self.cpus
+        return candidates > self.score_chunk and candidates > share
+
+    def written(self, scene_id: str) -> None:
+        self.left.pop(scene_id, None)
+
+
 Report = Callable[[str, str, int, int], None]  # (scene, stage, done, total)
 
 
@@ -191,6 +232,7 @@ def run_scenes(
     try:
         ceiling = _largest_node_memory()
         splits = dict(jobs)
+        policy = ChunkPolicy(len(jobs), _cluster_cpus(), score_chunk_pairs)
         plan_options = {"memory": min(WORKER_BYTES, ceiling)}
         # ref -> (kind, scene): what each pending task is
         pending = {plan_remote.options(**plan_options).remote(config, s): ("plan", s) for s, _ in jobs}
@@ -207,9 +249,11 @@ def run_scenes(
                     raise ClusterError(f"scene {scene_id}: {kind} task failed on the cluster: {_first_line(e)}") from e
                 if kind == "plan":
                     if isinstance(value, SceneFailure):
+                        policy.planned(scene_id, None)
                         yield scene_id, value
                         continue
-                    chunks = value.plan.chunks(score_chunk_pairs)
+                    cut = policy.planned(scene_id, len(value.plan))
+                    chunks = value.plan.chunks(score_chunk_pairs) if cut else []
                     chunk_refs = [
                         chunk_remote.options(memory=min(value.chunk_memory(a, b), ceiling)).remote(
                             config, scene_id, ref, a, b
@@ -226,6 +270,7 @@ def run_scenes(
                     scored[scene_id][0] += 1
                     report(scene_id, "score", *scored[scene_id])
                 else:
+                    policy.written(scene_id)
                     result, node = value
                     logger.info("scene %s ran on node %s", scene_id, node)
                     yield result

@@ -123,6 +123,31 @@ def write_chosen(
     return write_scene(config, scene, split, out, selection, scorer, timer, report)
 
 
+class HeldScene:
+    """A worker's last scene and its scorer (with the depth maps read so far), for its next job of that scene."""
+
+    def __init__(self) -> None:
+        self.key: tuple[BuildConfig, str] | None = None
+        self.scene: Scene | None = None
+        self.scorer: PairScorer | None = None
+
+    def get(
+        self, config: BuildConfig, scene_id: str, timer: StageTimer, loaded: Scene | None = None
+    ) -> tuple[Scene, PairScorer]:
+        """The scene: held, else ``loaded``, else loaded here; its scorer adds its seconds to ``timer``.
+        Raises ``BadInputError``."""
+        if self.key != (config, scene_id):
+            self.key = self.scene = self.scorer = None  # the last scene's depth maps go before these are read
+            self.scene = loaded or load_scene(config, scene_id, timer)
+            self.scorer = PairScorer(self.scene.views, config.stride, config.depth_tolerance)
+            self.key = (config, scene_id)
+        self.scorer.timer = timer
+        return self.scene, self.scorer
+
+
+HELD = HeldScene()  # a worker process's, one scene at a time (local pool and Ray tasks alike)
+
+
 @dataclass(frozen=True)
 class SceneFailure:
     """A scene that could not be built: ``reason`` a short key for the manifest, ``message`` says why."""

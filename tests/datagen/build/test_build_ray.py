@@ -91,6 +91,7 @@ def test_scenes_scored_in_chunks_give_the_same_bytes(dataset, reference, cluster
             scored[scene] = (done, total)
 
     monkeypatch.setattr(datagen.build.run, "ProgressBoard", Board)
+    monkeypatch.setattr("datagen.build.ray._cluster_cpus", lambda: 64)  # more CPUs than scenes: every one is cut
     run_build(small_config(dataset), tmp_path / "out", progress=False, executor="ray", score_chunk=4)
     assert scored == {f"synth00{k}": (4, 4) for k in range(4)}  # 13 to 15 candidates each: 4 chunks done
     assert_same_build(tmp_path / "out", reference)
