@@ -3,6 +3,8 @@ cluster) chooses exactly the pairs of one uncut pass, whatever the cut."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from build_processes import small_config, small_scenes
 
@@ -67,7 +69,7 @@ def test_chunks_that_do_not_cover_the_plan_are_refused(scene_and_config):
 
 def test_plan_cuts_into_even_chunks_and_scene_plan_memory(scene_and_config):
     scene, config = scene_and_config
-    planned = ScenePlan(plan_pairs(scene, config), [v.camera.width * v.camera.height for v in scene.views])
+    planned = ScenePlan(plan_pairs(scene, config), [v.camera.width * v.camera.height for v in scene.views], scene)
     n = len(planned.plan)
     assert planned.plan.chunks(n) == []  # one task scores them all
     for size in range(1, n):
@@ -79,8 +81,14 @@ def test_plan_cuts_into_even_chunks_and_scene_plan_memory(scene_and_config):
     assert planned.chunk_memory(0, 1) < planned.chunk_memory(0, n) < planned.write_memory()
 
 
-def test_a_chunk_of_a_scene_gone_since_its_plan_is_a_scene_failure(scene_and_config, tmp_path):
-    scene, config = scene_and_config
-    planned = ScenePlan(plan_pairs(scene, config), [1] * len(scene.views))
-    failure = chunk_task(config, "synth999", planned, 0, 4)
-    assert failure.reason and "synth999" in failure.message
+def test_a_chunk_whose_depth_maps_are_gone_since_the_plan_counts_them_as_skips(tmp_path):
+    """A chunk task takes the scene as its plan loaded it (no reload); depth maps deleted since are counted and
+    named, as in a local worker, not raised."""
+    config = small_config(small_scenes(tmp_path, seed=3))  # a scene of its own: its depth maps go
+    scene = load_scene(config, "synth001", StageTimer())
+    planned = ScenePlan(plan_pairs(scene, config), [1] * len(scene.views), scene)
+    for view in scene.views:
+        Path(view.depth_path).unlink()
+    chunk, _ = chunk_task(config, "synth001", planned, 0, 4)
+    assert chunk.scored == [] and chunk.skips.as_dict() == {"missing-depth": 4}
+    assert chunk.bad_views and set(chunk.bad_views.values()) == {"missing-depth"}
