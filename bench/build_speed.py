@@ -8,7 +8,8 @@ Then a full scene build, with the time per stage (reading depth, scoring, images
 With ``--executors``: the same build of several scenes of MegaDepth's size (1600 px, 1600 x 1067 depth
 maps; 48 views, so that 800 candidates are scored and 200 pairs kept per scene, as the defaults do) run as
 users run it, by the local process pool (``--workers``) and by ``--executor ray`` on a local Ray instance with
-as many CPUs, side by side, alternating, with the ratio Ray / local. Ray once with its start-up (what one
+as many CPUs, side by side, alternating, with the ratio Ray / local: of the best builds, and per round (each
+Ray build against the same round's local one). Ray once with its start-up (what one
 ``datagen build --executor ray`` costs on a laptop) and once on an instance already running (a cluster).
 With fewer scenes than ``--workers`` (``--scenes 1``), only chunked scoring keeps every worker busy.
 With ``--data``, the first ``--scenes`` scenes of that dataset are built.
@@ -24,6 +25,7 @@ import filecmp
 import json
 import os
 import shutil
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -93,6 +95,10 @@ def compare_executors(args) -> None:
         best = min(seconds)
         print(f"  {name:22s} {best:7.1f} s ({best:.1f}-{max(seconds):.1f})  ({scored / best:5.1f} pairs scored/s)  "
               f"ratio to local {best / local:.2f}")  # fmt: skip
+    for name in ("ray, with start-up", "ray, running instance"):  # side by side: the same round's local build
+        ratios = [a / b for a, b in zip(times[name], times["local"], strict=True)]
+        print(f"  {name + ' / local, per round':41s} {min(ratios):.2f}-{max(ratios):.2f} (median "
+              f"{statistics.median(ratios):.2f})")  # fmt: skip
     print(f"  output byte-identical: {same}; load average (1, 5, 15 min) at the end: {os.getloadavg()}")
 
 
