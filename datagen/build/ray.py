@@ -58,13 +58,17 @@ def ray_available() -> bool:
 
 @dataclass(frozen=True)
 class ScenePlan:
-    """A planned scene: its candidates to score, ``pixels`` of each view (width x height), from which its
-    tasks' memory is estimated, and the scene as loaded, for workers that do not hold it: it pickles in
-    milliseconds where loading it takes seconds (its SfM model read point by point)."""
+    """A planned scene: its candidates to score, and the scene as loaded, for workers that do not hold it (it
+    pickles in milliseconds where loading it takes seconds: its SfM model read point by point). The tasks'
+    memory is estimated from its views' sizes."""
 
     plan: PairPlan
-    pixels: list[int]
     scene: Scene
+
+    @property
+    def pixels(self) -> list[int]:
+        """Width x height of each view."""
+        return [v.camera.width * v.camera.height for v in self.scene.views]
 
     def write_memory(self) -> int:
         """Bytes the write task needs: every view's depth and JPEG (to the caches' bounds), a pair."""
@@ -105,8 +109,7 @@ def plan_task(config: BuildConfig, scene_id: str) -> ScenePlan | SceneFailure:
     """The body of a scene's plan task."""
     try:
         scene, _ = HELD.get(config, scene_id, StageTimer())
-        pixels = [v.camera.width * v.camera.height for v in scene.views]
-        return ScenePlan(plan_pairs(scene, config), pixels, scene)
+        return ScenePlan(plan_pairs(scene, config), scene)
     except BadInputError as e:
         return SceneFailure(e.reason, str(e))
 

@@ -134,8 +134,8 @@ class ResNetTrunk(nn.Module):
         same function with fewer passes over the feature maps (``bench/model.py``: ``paper`` at 1216x912
         about 25 % faster, with a third less peak memory), equal to float rounding.
         """
-        trunk = self.folded() if self._foldable() else self
-        return trunk.run(x, extent)
+        key = self._foldable_key()
+        return (self if key is None else self.folded(key)).run(x, extent)
 
     def run(self, x: torch.Tensor, extent: torch.Tensor | None = None):
         """:meth:`forward` with these modules as they are."""
@@ -149,28 +149,29 @@ class ResNetTrunk(nn.Module):
                 x, extent = bottleneck_forward(block, x, extent)
         return x, extent
 
-    def folded(self) -> ResNetTrunk:
+    def folded(self, key: tuple | None = None) -> ResNetTrunk:
         """A copy of this trunk with every (eval-mode) BatchNorm folded into the convolution before it, made
         once and again whenever a weight or running statistic changes (optimiser steps, ``load_state_dict``,
         ``.to``): an affine map after a convolution is a convolution with scaled weights and a bias. It holds
-        a second copy of the convolution weights (34 MiB for ResNet-50 to layer3)."""
-        key = self._weights_key()
+        a second copy of the convolution weights (34 MiB for ResNet-50 to layer3). ``key``: the weights' key
+        if the caller has it (:meth:`_weights_key`)."""
+        key = key or self._weights_key()
         if self._folded is None or self._folded[0] != key:
             self._folded = None  # the old copy goes before the new one is made
             with torch.inference_mode(False), torch.no_grad():  # plain tensors, whatever mode calls this
                 self._folded = (key, _fold_batchnorms(self))
         return self._folded[1]
 
-    def _foldable(self) -> bool:
+    def _foldable_key(self) -> tuple | None:
+        """The weights' key where :meth:`forward` runs the folded copy, else ``None``."""
         if not torch.is_inference_mode_enabled():
-            return False
+            return None
         if any(m.training for m in self.modules() if isinstance(m, nn.BatchNorm2d)):
-            return False
+            return None
         try:
-            self._weights_key()
+            return self._weights_key()
         except RuntimeError:  # weights made under inference mode keep no version counter: run them as they are
-            return False
-        return True
+            return None
 
     def _weights_key(self) -> tuple:
         """What identifies the current weights: each tensor's storage and in-place version counter."""

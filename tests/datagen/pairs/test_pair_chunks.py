@@ -69,7 +69,7 @@ def test_chunks_that_do_not_cover_the_plan_are_refused(scene_and_config):
 
 def test_plan_cuts_into_even_chunks_and_scene_plan_memory(scene_and_config):
     scene, config = scene_and_config
-    planned = ScenePlan(plan_pairs(scene, config), [v.camera.width * v.camera.height for v in scene.views], scene)
+    planned = ScenePlan(plan_pairs(scene, config), scene)
     n = len(planned.plan)
     assert planned.plan.chunks(n) == []  # one task scores them all
     for size in range(1, n):
@@ -86,7 +86,7 @@ def test_a_chunk_whose_depth_maps_are_gone_since_the_plan_counts_them_as_skips(t
     named, as in a local worker, not raised."""
     config = small_config(small_scenes(tmp_path, seed=3))  # a scene of its own: its depth maps go
     scene = load_scene(config, "synth001", StageTimer())
-    planned = ScenePlan(plan_pairs(scene, config), [1] * len(scene.views), scene)
+    planned = ScenePlan(plan_pairs(scene, config), scene)
     for view in scene.views:
         Path(view.depth_path).unlink()
     chunk, _ = chunk_task(config, "synth001", planned, 0, 4)

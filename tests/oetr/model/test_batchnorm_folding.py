@@ -96,7 +96,7 @@ def test_predict_gives_the_boxes_of_the_unfolded_network(preset):
     images = [torch.randint(0, 256, (96, 128, 3), generator=rng, dtype=torch.uint8).numpy() for _ in range(2)]
     folded = model.predict(*images)
     assert model.backbone._folded is not None
-    model.backbone._foldable = lambda: False  # the trunk's own modules, as in training
+    model.backbone._foldable_key = lambda: None  # the trunk's own modules, as in training
     plain = model.predict(*images)
     for k in ("box0", "box1"):
         assert abs(folded[k] - plain[k]).max() < 1e-3
