@@ -21,21 +21,30 @@ class Terminated(KeyboardInterrupt):
     exit_status = 128 + signal.SIGTERM
 
 
-def _raise_terminated(signum: int, frame) -> None:
-    raise Terminated
-
-
 @contextmanager
 def sigterm_as_interrupt() -> Iterator[None]:
     """Within the block, SIGTERM raises :class:`Terminated` in the main thread (a CLI's ``main`` runs its
-    command in it); the handler before it is put back after."""
+    command in it); the handler before it is put back after. A native library's blocking call that checks for
+    signals (Ray's ``ray.wait``) may catch the :class:`Terminated` raised inside it and raise a plain
+    ``KeyboardInterrupt`` of its own: after a SIGTERM, that leaves the block as :class:`Terminated` too."""
     import cv2  # noqa: F401  (before pycolmap: the other order aborts in cv2.imwrite(".png"))
     import pycolmap  # noqa: F401  (installs glog's handlers when imported: now, so that ours replaces them)
 
+    received = threading.Event()
+
+    def raise_terminated(signum: int, frame) -> None:
+        received.set()
+        raise Terminated
+
     with keeping_sigterm_handler():
         if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, _raise_terminated)
-        yield
+            signal.signal(signal.SIGTERM, raise_terminated)
+        try:
+            yield
+        except KeyboardInterrupt as e:
+            if received.is_set() and not isinstance(e, Terminated):
+                raise Terminated from e
+            raise
 
 
 def exit_status(interrupt: KeyboardInterrupt) -> int:

@@ -21,6 +21,22 @@ def test_sigterm_raises_an_interrupt_within_the_block_only():
     assert exit_status(KeyboardInterrupt()) == 130
 
 
+def test_sigterm_turned_into_a_plain_interrupt_by_a_library_still_leaves_as_terminated():
+    def blocking_call():  # as Ray's ray.wait: the signal checked inside, a KeyboardInterrupt of its own raised
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler interrupts it
+        except KeyboardInterrupt:
+            raise KeyboardInterrupt from None
+
+    with pytest.raises(KeyboardInterrupt) as interrupt, sigterm_as_interrupt():
+        blocking_call()
+    assert isinstance(interrupt.value, Terminated) and exit_status(interrupt.value) == 143
+    with pytest.raises(KeyboardInterrupt) as interrupt, sigterm_as_interrupt():
+        raise KeyboardInterrupt  # Ctrl-C, no SIGTERM
+    assert not isinstance(interrupt.value, Terminated) and exit_status(interrupt.value) == 130
+
+
 def test_a_handler_replaced_within_the_block_is_put_back():
     with sigterm_as_interrupt():
         ours = signal.getsignal(signal.SIGTERM)
