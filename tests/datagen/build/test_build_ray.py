@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -33,6 +34,14 @@ ray = pytest.importorskip("ray")
 
 # What Ray prints when its core worker aborts on a failed internal check (e.g. task_manager.cc CompletePendingTask)
 RAY_CHECK_FAILURE = "You have likely discovered a bug in Ray"
+# The prefix of a line Ray forwards from its own processes to the driver's stderr ("(raylet) ...", "(pid=12) ...",
+# "(score_chunk pid=12, ip=...) ..."), often in colour: the raylet's disk warning, for one, on a nearly full disk
+RAY_FORWARDED = re.compile(r"^(\x1b\[[0-9;]*m)*\((raylet|[\w.]*\s?pid=\d+)")
+
+
+def build_lines(err: str) -> list[str]:
+    """The lines of a driver's stderr that are the build's own, without those Ray forwards from its processes."""
+    return [line for line in err.strip().splitlines() if not RAY_FORWARDED.match(line)]
 
 
 @pytest.fixture(scope="module")
@@ -103,8 +112,8 @@ def test_workers_lost_beyond_the_retries_end_the_build_in_one_line(dataset, clus
     out = tmp_path / "out"
     flags = ["--pairs-per-scene", str(PAIRS), "--executor", "ray"]
     assert main(["-q", "build", "--source", "synthetic", "--root", str(dataset), "--out", str(out), *flags]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: scene synth002: write task failed on the cluster: ") and "\n" not in err
+    (err,) = build_lines(capsys.readouterr().err)
+    assert err.startswith("error: scene synth002: write task failed on the cluster: ")
     assert err.endswith("finished scenes are kept, run the same command again to resume")
     assert not list((cluster / "tickets").iterdir())
     assert not (out / "manifest.json").exists()
@@ -162,9 +171,7 @@ def test_sigterm_to_the_driver_is_one_line_and_the_build_resumes(dataset, refere
     if RAY_CHECK_FAILURE in err:  # a reply racing the cancellation aborts Ray's core worker (C++ CHECK)
         pytest.xfail("Ray's own CHECK failed while its tasks were cancelled (a Ray bug, not the build's)")
     assert driver.returncode == 143, err
-    assert err.strip().splitlines() == [
-        "error: interrupted; finished scenes are kept, run the same command again to resume"
-    ]
+    assert build_lines(err) == ["error: interrupted; finished scenes are kept, run the same command again to resume"]
     run_build(small_config(dataset), out, progress=False, executor="ray")
     assert_same_build(out, reference)
 
