@@ -8,14 +8,12 @@ load from torchvision's own ``resnet50-*.pth`` file. Nothing is ever downloaded.
 
 from __future__ import annotations
 
-import copy
-import itertools
 from pathlib import Path
 
 import torch
 from torch import nn
-from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from .folding import FoldsBatchNorms
 from .padding import strided_extent, zero_outside
 
 RESNET50_BLOCKS = (3, 4, 6)
@@ -69,7 +67,7 @@ def _torchvision_resnet50() -> nn.Module | None:
     return resnet50(weights=None)
 
 
-class ResNetTrunk(nn.Module):
+class ResNetTrunk(FoldsBatchNorms):
     """ResNet stem + layer1..3: ``[B, 3, H, W]`` normalised RGB -> ``[B, 16 * width, ~H/16, ~W/16]``.
 
     Args:
@@ -84,7 +82,6 @@ class ResNetTrunk(nn.Module):
     def __init__(self, width: int = RESNET50_WIDTH, blocks=RESNET50_BLOCKS, frozen_bn: bool = False):
         super().__init__()
         self.frozen_bn = frozen_bn
-        self._folded: tuple[tuple, ResNetTrunk] | None = None  # (weights key, folded copy): not a submodule
         self.out_channels = width * 4 * Bottleneck.expansion
         self.is_resnet50 = (width, tuple(blocks)) == (RESNET50_WIDTH, RESNET50_BLOCKS)
         tv = _torchvision_resnet50() if self.is_resnet50 else None
@@ -134,8 +131,7 @@ class ResNetTrunk(nn.Module):
         same function with fewer passes over the feature maps (``bench/model.py``: ``paper`` at 1216x912
         about 25 % faster, with a third less peak memory), equal to float rounding.
         """
-        key = self._foldable_key()
-        return (self if key is None else self.folded(key)).run(x, extent)
+        return self.runner().run(x, extent)
 
     def run(self, x: torch.Tensor, extent: torch.Tensor | None = None):
         """:meth:`forward` with these modules as they are."""
@@ -149,48 +145,13 @@ class ResNetTrunk(nn.Module):
                 x, extent = bottleneck_forward(block, x, extent)
         return x, extent
 
-    def folded(self, key: tuple | None = None) -> ResNetTrunk:
-        """A copy of this trunk with every (eval-mode) BatchNorm folded into the convolution before it, made
-        once and again whenever a weight or running statistic changes (optimiser steps, ``load_state_dict``,
-        ``.to``): an affine map after a convolution is a convolution with scaled weights and a bias. It holds
-        a second copy of the convolution weights (34 MiB for ResNet-50 to layer3). ``key``: the weights' key
-        if the caller has it (:meth:`_weights_key`)."""
-        key = key or self._weights_key()
-        if self._folded is None or self._folded[0] != key:
-            self._folded = None  # the old copy goes before the new one is made
-            with torch.inference_mode(False), torch.no_grad():  # plain tensors, whatever mode calls this
-                self._folded = (key, _fold_batchnorms(self))
-        return self._folded[1]
-
-    def _foldable_key(self) -> tuple | None:
-        """The weights' key where :meth:`forward` runs the folded copy, else ``None``."""
-        if not torch.is_inference_mode_enabled():
-            return None
-        if any(m.training for m in self.modules() if isinstance(m, nn.BatchNorm2d)):
-            return None
-        try:
-            return self._weights_key()
-        except RuntimeError:  # weights made under inference mode keep no version counter: run them as they are
-            return None
-
-    def _weights_key(self) -> tuple:
-        """What identifies the current weights: each tensor's storage and in-place version counter."""
-        return tuple((t.data_ptr(), t._version) for t in itertools.chain(self.parameters(), self.buffers()))
-
-
-def _fold_batchnorms(trunk: ResNetTrunk) -> ResNetTrunk:
-    """A deep copy of ``trunk`` whose convolutions absorb the BatchNorm after them (then ``nn.Identity``)."""
-    folded = copy.deepcopy(trunk).eval()  # a frozen-BatchNorm trunk may be in train mode
-    folded._folded = None
-    pairs = [(folded, "conv1", "bn1")]
-    for block in (*folded.layer1, *folded.layer2, *folded.layer3):
-        pairs += [(block, f"conv{i}", f"bn{i}") for i in (1, 2, 3)]
-        if block.downsample is not None:
-            pairs.append((block.downsample, "0", "1"))
-    for parent, conv, bn in pairs:
-        setattr(parent, conv, fuse_conv_bn_eval(getattr(parent, conv), getattr(parent, bn)))
-        setattr(parent, bn, nn.Identity())
-    return folded
+    def conv_batchnorm_pairs(self) -> list[tuple[nn.Module, str, str]]:
+        pairs = [(self, "conv1", "bn1")]
+        for block in (*self.layer1, *self.layer2, *self.layer3):
+            pairs += [(block, f"conv{i}", f"bn{i}") for i in (1, 2, 3)]
+            if block.downsample is not None:
+                pairs.append((block.downsample, "0", "1"))
+        return pairs
 
 
 def cached_resnet50_weights() -> Path | None:

@@ -25,6 +25,7 @@ the loaders, which read best together.
 
 from __future__ import annotations
 
+from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -128,11 +129,15 @@ class OETR(nn.Module):
             ``heatmap{i}``: ``[B, h, w]`` centre probabilities on the grid of the correlated features
             (stride :attr:`stride`: 32 for the presets), 0 on padding.
         """
+        evidence = None if evidence0 is None or evidence1 is None else (evidence0, evidence1)
+        return self._estimate(image0, image1, mask0, mask1, evidence, swapped)
+
+    def _estimate(self, image0, image1, mask0, mask1, evidence, swapped: bool) -> dict[str, torch.Tensor]:
+        """:meth:`forward`, with ``evidence`` the pair's maps, ``None``, or (from :meth:`predict`) a ``Future`` of
+        :meth:`_evidence_arrays` already running in the evidence thread."""
         b = image0.shape[0]
         size0, extent0 = check_image(image0, mask0, b, self.stride, "0")
         size1, extent1 = check_image(image1, mask1, b, self.stride, "1")
-
-        evidence = None if evidence0 is None or evidence1 is None else (evidence0, evidence1)
         (f0, e0), (f1, e1) = self._features(image0, extent0, image1, extent1, evidence)  # [B, C, h, w], [B, 2]
         (h0, w0), (h1, w1) = f0.shape[-2:], f1.shape[-2:]
         pos0 = sine_positional_encoding(h0, w0, self.conf.dim, f0.device)  # [1, N0, C]
@@ -166,7 +171,7 @@ class OETR(nn.Module):
     def _features(self, image0, extent0, image1, extent1, evidence=None):
         """Backbone (each image in its own call: as fast as a batch of both on a CPU, with half the peak
         memory), evidence maps, projection and MSF: ``((f0, e0), (f1, e1))``, ``[B, C, h, w]`` and ``[B, 2]``."""
-        pending = None
+        pending = evidence if isinstance(evidence, Future) else None
         if self.evidence is not None and evidence is None:
             # OpenCV computes the evidence in a thread of its own while torch runs the backbone; the
             # thread gets numpy images only (torch's inference and autograd modes are per thread).
@@ -201,6 +206,13 @@ class OETR(nn.Module):
         """``[B, EVIDENCE_CHANNELS, h, w]`` evidence of each pair of the batch, from its valid pixels only."""
         maps = self._evidence_arrays(rgb_uint8(image0, extent0), rgb_uint8(image1, extent1), shape0, shape1)
         return torch.from_numpy(maps[0]).to(image0), torch.from_numpy(maps[1]).to(image1)
+
+    def _rgb_evidence(self, first: tuple, second: Future) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_evidence_arrays` of the unpadded images of :func:`oetr.model.inference.network_rgb` (the first
+        one's result and a ``Future`` of the second one's, done where this runs after it in the same thread)."""
+        rgb0, rgb1 = first[0], second.result()[0]
+        cells0, cells1 = ((-(-x.shape[0] // CELL), -(-x.shape[1] // CELL)) for x in (rgb0, rgb1))
+        return self._evidence_arrays([rgb0], [rgb1], cells0, cells1)
 
     def _evidence_arrays(self, rgb0, rgb1, shape0, shape1) -> tuple[np.ndarray, np.ndarray]:
         """The evidence of lists of ``(h, w, 3)`` uint8 images as ``float32 [B, EVIDENCE_CHANNELS, *shape]``
@@ -256,9 +268,12 @@ class OETR(nn.Module):
             # same boxes, and the masks would only cost time.
             second = evidence_thread().submit(inference.network_rgb, image1, long_side, self.stride, color)
             first = inference.network_rgb(image0, long_side, self.stride, color)
+            # The evidence starts from these pixels as soon as the second image is resized, in the same thread.
+            evidence = None if self.evidence is None else evidence_thread().submit(self._rgb_evidence, first, second)
             with inference.torch_threads(threads):  # the normalisation too: a 1 ms op can take 30 in the trap
                 p0, p1 = (inference.prepare_rgb(*x, self.stride, pad=False) for x in (first, second.result()))
-                out = self(p0.tensor[None].to(device), p1.tensor[None].to(device), swapped=False)
+                x0, x1 = p0.tensor[None].to(device), p1.tensor[None].to(device)
+                out = self._estimate(x0, x1, None, None, evidence, swapped=False)
         finally:
             self.train(was_training)
         return {

@@ -34,6 +34,13 @@ def unnormalize(x: torch.Tensor) -> torch.Tensor:
     return x * std + mean
 
 
+def unnormalized_grey(x: torch.Tensor) -> torch.Tensor:
+    """ImageNet-normalised ``[B, 3, H, W]`` -> ``[B, 1, H, W]`` mean of R, G and B in ``[0, 1]``: the mean of
+    :func:`unnormalize`, as one 1x1 convolution (one pass, fast in either memory layout)."""
+    std = x.new_tensor(IMAGENET_STD).reshape(1, 3, 1, 1)
+    return F.conv2d(x, std / 3, x.new_tensor(IMAGENET_MEAN).sum(0, keepdim=True) / 3)
+
+
 class FrozenTrunk(nn.Module):
     """Base: per-image, gradient-free feature extraction (see the module docstring).
 
@@ -43,8 +50,8 @@ class FrozenTrunk(nn.Module):
     stride = STRIDE
     out_channels: int
 
-    def image_features(self, rgb: torch.Tensor) -> torch.Tensor:
-        """``[1, 3, h, w]`` RGB in ``[0, 1]`` -> ``[1, C, ceil(h/8), ceil(w/8)]``."""
+    def image_features(self, x: torch.Tensor) -> torch.Tensor:
+        """``[1, 3, h, w]`` float32 ImageNet-normalised RGB -> ``[1, C, ceil(h/8), ceil(w/8)]``."""
         raise NotImplementedError
 
     def train(self, mode: bool = True):
@@ -62,9 +69,9 @@ class FrozenTrunk(nn.Module):
         sizes = [(height, width)] * b if extent is None else [tuple(int(v) for v in e) for e in extent]
         out = x.new_zeros(b, self.out_channels, -(-height // STRIDE), -(-width // STRIDE))
         with torch.no_grad():
-            rgb = unnormalize(x.float())
+            x = x.float()
             for i, (h, w) in enumerate(sizes):
-                f = self.image_features(rgb[i : i + 1, :, :h, :w])
+                f = self.image_features(x[i : i + 1, :, :h, :w])
                 out[i, :, : f.shape[-2], : f.shape[-1]] = f[0].to(out.dtype)
         if extent is None:
             return out, None
@@ -81,8 +88,8 @@ class XFeatTrunk(FrozenTrunk):
         self.net = XFeatBackbone()
         self.net.requires_grad_(False)
 
-    def image_features(self, rgb: torch.Tensor) -> torch.Tensor:
-        return F.normalize(self.net(rgb), dim=1)
+    def image_features(self, x: torch.Tensor) -> torch.Tensor:
+        return F.normalize(self.net.from_grey(unnormalized_grey(x)), dim=1)
 
     def load_pretrained(self, path: str | Path | None = None) -> Path:
         return load_xfeat_weights(self.net, path)
@@ -98,9 +105,9 @@ class EfficientNetTrunk(FrozenTrunk):
         self.net = EfficientNetLite0(last_stage=5)
         self.net.requires_grad_(False)
 
-    def image_features(self, rgb: torch.Tensor) -> torch.Tensor:
-        h, w = rgb.shape[-2:]
-        x = F.pad(EfficientNetLite0.normalize(rgb * 255), (0, -w % 16, 0, -h % 16))  # strides 8 and 16 align
+    def image_features(self, x: torch.Tensor) -> torch.Tensor:
+        h, w = x.shape[-2:]
+        x = F.pad(EfficientNetLite0.normalize(unnormalize(x) * 255), (0, -w % 16, 0, -h % 16))  # strides 8, 16 align
         f8, f16 = self.net.features(x, (3, 5))
         f = torch.cat([f8, F.interpolate(f16, f8.shape[-2:], mode="bilinear")], dim=1)
         return f[..., : -(-h // STRIDE), : -(-w // STRIDE)]

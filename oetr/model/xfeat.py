@@ -14,7 +14,8 @@ heads, which overlap estimation does not use:
     block5: 3x3 64->128 (s2), 2 x 3x3 128->128, 1x1 128->64       stride 32
     fusion: block3 + bilinear(block4) + bilinear(block5) -> 2 x 3x3 64->64 -> 1x1 64->64 (+ bias)
 
-Every "3x3 conv" is conv (no bias) -> BatchNorm without affine parameters -> ReLU.
+Every "3x3 conv" is conv (no bias) -> BatchNorm without affine parameters -> ReLU; under
+``torch.inference_mode`` each conv runs with its BatchNorm folded into it (:mod:`oetr.model.folding`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ import torch.nn.functional as F  # noqa: N812 (the usual name)
 from torch import nn
 
 from oetr.utils.wheels import load_strictly
+
+from .folding import FoldsBatchNorms
 
 HEADS = ("heatmap_head.", "keypoint_head.", "fine_matcher.")  # weights in the file that are not used here
 
@@ -45,9 +48,10 @@ class BasicLayer(nn.Module):
         return self.layer(x)
 
 
-class XFeatBackbone(nn.Module):
+class XFeatBackbone(FoldsBatchNorms):
     """``[B, 3, H, W]`` RGB (any positive scale: the input is instance-normalised) -> the stride-8
     descriptors ``[B, 64, ceil(H/8), ceil(W/8)]`` (not yet L2-normalised; XFeat matches them normalised).
+    :meth:`from_grey` starts from the grey image instead.
 
     Other sizes than multiples of 32 are padded to one (XFeat resizes to one instead) and the maps
     cropped back, so every cell describes the same pixels whatever the image size.
@@ -69,8 +73,16 @@ class XFeatBackbone(nn.Module):
         self.block_fusion = nn.Sequential(BasicLayer(64, 64), BasicLayer(64, 64), nn.Conv2d(64, 64, 1))
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        h, w = rgb.shape[-2:]
-        x = self.norm(rgb.mean(dim=1, keepdim=True))
+        return self.from_grey(rgb.mean(dim=1, keepdim=True))
+
+    def from_grey(self, grey: torch.Tensor) -> torch.Tensor:
+        """``[B, 1, H, W]`` grey image (the mean of R, G and B, at any positive scale) -> the descriptors."""
+        return self.runner().run(grey)
+
+    def run(self, grey: torch.Tensor) -> torch.Tensor:
+        """:meth:`from_grey` with these modules as they are."""
+        h, w = grey.shape[-2:]
+        x = self.norm(grey)
         # Pad to a multiple of 32 so that every stride lands on one grid; zeros are the image's mean
         # after the normalisation. The outputs are cropped back to the cells of the image.
         x = F.pad(x, (0, -w % 32, 0, -h % 32))
@@ -80,6 +92,9 @@ class XFeatBackbone(nn.Module):
         size = x3.shape[-2:]
         fused = x3 + F.interpolate(x4, size, mode="bilinear") + F.interpolate(x5, size, mode="bilinear")
         return self.block_fusion(fused)[..., : -(-h // 8), : -(-w // 8)]
+
+    def conv_batchnorm_pairs(self) -> list[tuple[nn.Module, str, str]]:
+        return [(m.layer, "0", "1") for m in self.modules() if isinstance(m, BasicLayer)]
 
 
 def load_xfeat_weights(model: XFeatBackbone, path: str | Path | None = None) -> Path:

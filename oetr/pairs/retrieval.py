@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from oetr.model.inference import resized_rgb
+from oetr.model.inference import normalize_image, resized_rgb
 from oetr.model.trunks import FrozenTrunk
 
 VOCABULARY = 32  # VLAD centres
@@ -65,8 +65,7 @@ def image_cells(trunk: FrozenTrunk, image: np.ndarray, long_side: int = LONG_SID
     """``(h*w, 64)`` float16 L2-normalised XFeat descriptors of ``image`` (``uint8`` ``(H, W, 3)``) resized to
     ``long_side`` px, one per 8x8 px cell."""
     rgb, _ = resized_rgb(image, long_side, color)
-    x = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float()[None] / 255
-    cells = trunk.image_features(x)[0]  # [64, h, w]
+    cells = trunk.image_features(normalize_image(rgb)[None])[0]  # [64, h, w]
     return cells.flatten(1).T.numpy().astype(np.float16)
 
 

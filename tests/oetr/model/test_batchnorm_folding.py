@@ -1,26 +1,35 @@
-"""The ResNet trunk's inference copy with BatchNorm folded into its convolutions (``ResNetTrunk.folded``)."""
+"""The inference copies of the ResNet trunk and XFeat with BatchNorm folded into their convolutions
+(:mod:`oetr.model.folding`)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from oetr.model import OETR
 from oetr.model.backbone import ResNetTrunk
+from oetr.model.folding import FoldsBatchNorms
+from oetr.model.trunks import XFeatTrunk, unnormalize, unnormalized_grey
 
 
 def trunk_with_statistics(seed: int = 0, **kwargs) -> ResNetTrunk:
     """A small trunk whose BatchNorms are not the identity (random statistics and affine parameters)."""
     torch.manual_seed(seed)
-    trunk = ResNetTrunk(width=16, blocks=(2, 1, 1), **kwargs)
-    for m in trunk.modules():
+    return with_random_statistics(ResNetTrunk(width=16, blocks=(2, 1, 1), **kwargs))
+
+
+def with_random_statistics(module: nn.Module) -> nn.Module:
+    """``module`` with BatchNorms that are not the identity (random statistics and affine parameters, if any)."""
+    for m in module.modules():
         if isinstance(m, nn.BatchNorm2d):
             m.running_mean.uniform_(-1, 1)
             m.running_var.uniform_(0.25, 4)
-            nn.init.uniform_(m.weight, 0.5, 1.5)
-            nn.init.uniform_(m.bias, -0.5, 0.5)
-    return trunk.eval()
+            if m.affine:
+                nn.init.uniform_(m.weight, 0.5, 1.5)
+                nn.init.uniform_(m.bias, -0.5, 0.5)
+    return module.eval()
 
 
 def test_the_folded_trunk_computes_the_same_features():
@@ -88,15 +97,56 @@ def test_weights_made_under_inference_mode_run_unfolded():
     assert trunk._folded is None and out.shape == (1, 256, 4, 4)
 
 
-@pytest.mark.parametrize("preset", ["small", "paper"])
+def test_folded_xfeat_computes_the_same_descriptors():
+    torch.manual_seed(0)
+    trunk = with_random_statistics(XFeatTrunk())
+    x, extent = torch.randn(2, 3, 96, 128), torch.tensor([[96, 128], [70, 90]])
+    with torch.no_grad():
+        plain, plain_extent = trunk(x, extent)
+    assert trunk.net._folded is None
+    with torch.inference_mode():
+        folded, folded_extent = trunk(x, extent)
+    assert trunk.net._folded is not None
+    assert torch.equal(folded_extent, plain_extent)
+    torch.testing.assert_close(folded, plain, rtol=1e-5, atol=1e-5)
+    copy = trunk.net.folded()
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in copy.modules())
+    assert len(trunk.net.conv_batchnorm_pairs()) == 18  # XFeat's every 3x3 (and 1x1 BasicLayer) conv
+
+
+def test_a_module_whose_batchnorms_were_fused_already_runs_as_it_is():
+    torch.manual_seed(0)
+    trunk = with_random_statistics(XFeatTrunk())
+    x = torch.randn(1, 3, 64, 96)
+    with torch.inference_mode():
+        expected, _ = trunk(x)
+    for parent, conv, bn in trunk.net.conv_batchnorm_pairs()[:3]:  # as torch.ao.quantization.fuse_modules does
+        setattr(parent, conv, fuse_conv_bn_eval(getattr(parent, conv), getattr(parent, bn)))
+        setattr(parent, bn, nn.Identity())
+    with torch.inference_mode():
+        torch.testing.assert_close(trunk(x)[0], expected, rtol=1e-5, atol=1e-5)
+
+
+def test_grey_from_normalised_rgb_is_the_mean_of_the_unnormalised_channels():
+    x = torch.randn(2, 3, 5, 7)
+    torch.testing.assert_close(unnormalized_grey(x), unnormalize(x).mean(dim=1, keepdim=True))
+    x = torch.tensor([0.485 / 0.229, 0.456 / 0.224, 0.406 / 0.225]).reshape(1, 3, 1, 1) * -1  # black: 0
+    torch.testing.assert_close(unnormalized_grey(x), torch.zeros(1, 1, 1, 1), atol=1e-6, rtol=0)
+    fast = unnormalized_grey(torch.randn(1, 3, 8, 8).contiguous(memory_format=torch.channels_last))
+    assert fast.shape == (1, 1, 8, 8)
+
+
+@pytest.mark.parametrize("preset", ["small", "paper", "lite"])
 def test_predict_gives_the_boxes_of_the_unfolded_network(preset):
     torch.manual_seed(0)
     model = OETR(preset).eval()
+    folding = model.backbone if isinstance(model.backbone, FoldsBatchNorms) else model.backbone.net
+    with_random_statistics(folding)
     rng = torch.Generator().manual_seed(0)
     images = [torch.randint(0, 256, (96, 128, 3), generator=rng, dtype=torch.uint8).numpy() for _ in range(2)]
     folded = model.predict(*images)
-    assert model.backbone._folded is not None
-    model.backbone._foldable_key = lambda: None  # the trunk's own modules, as in training
+    assert folding._folded is not None
+    folding._foldable_key = lambda: None  # the trunk's own modules, as in training
     plain = model.predict(*images)
     for k in ("box0", "box1"):
         assert abs(folded[k] - plain[k]).max() < 1e-3

@@ -24,7 +24,7 @@ from oetr.geometry.visibility import depth_overlap
 from oetr.guidance.first_pass import MatchesOverlap
 from oetr.model import OETR, PRESETS
 from oetr.model.evidence import CELL, MatchEvidence
-from oetr.model.inference import normalize_image, pad_batch
+from oetr.model.inference import normalize_image, pad_batch, prepare_image
 
 
 def iou(a, b) -> float:
@@ -89,6 +89,20 @@ def test_lite_uses_evidence_given_by_the_loader(lite):
         with pytest.raises(ValueError, match="evidence0 must be"):
             lite(x0, x1, evidence0=ev0[..., :-1], evidence1=ev1)
     torch.testing.assert_close(given["box0"], computed["box0"])
+
+
+def test_predict_takes_the_evidence_of_the_pixels_it_gives_the_network(lite):
+    """``predict`` computes the evidence from its resized uint8 pixels, beside the normalisation; ``forward``
+    recovers them from the normalised tensors: the same pixels, so the same boxes."""
+    pair = render_scale_pair(seed=4, distance_ratio=2.0, size=(480, 360))
+    boxes = lite.predict(pair.image0, pair.image1, long_side=256)
+    p0, p1 = (prepare_image(im, 256, lite.stride, pad=False) for im in (pair.image0, pair.image1))
+    with torch.inference_mode():
+        out = lite(p0.tensor[None], p1.tensor[None], swapped=False)
+        evidence = lite._evidence_maps(p0.tensor[None], None, p1.tensor[None], None, (24, 32), (24, 32))
+    assert evidence[0][0, 0].sum() >= 8  # cells holding inliers: the evidence is not empty
+    np.testing.assert_allclose(boxes["box0"], p0.to_original(out["box0"][0].numpy()), atol=1e-3)
+    np.testing.assert_allclose(boxes["box1"], p1.to_original(out["box1"][0].numpy()), atol=1e-3)
 
 
 def test_photo_split_is_stable_and_about_a_fifth(tmp_path):

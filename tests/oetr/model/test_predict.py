@@ -48,14 +48,14 @@ def test_predict_maps_network_boxes_to_original_pixels(model, monkeypatch, size,
     whole pixels, so sx != sy), and clip what lies outside the image to its border."""
     fractions = {"box0": [0.125, 0.25, 0.75, 0.875], "box1": [-0.5, 0.1, 0.6, 1.5]}
 
-    def forward(image0, image1, mask0=None, mask1=None, swapped=True):
+    def estimate(image0, image1, mask0, mask1, evidence, swapped):
         out = {}
         for key, image in (("box0", image0), ("box1", image1)):
             h, w = image.shape[-2:]
             out[key] = torch.tensor([fractions[key]], dtype=torch.float64) * torch.tensor([w, h, w, h])
         return out
 
-    monkeypatch.setattr(model, "forward", forward)
+    monkeypatch.setattr(model, "_estimate", estimate)
     w, h = size
     image = np.zeros((h, w, 3), np.uint8)
     boxes = model.predict(image, image, long_side=long_side)
@@ -81,11 +81,11 @@ def test_predict_resizes_and_maps_boxes_back(model, monkeypatch):
     padding, and a padded one gives the same boxes (test_model)."""
     seen = {}
 
-    def forward(image0, image1, mask0=None, mask1=None, swapped=True):
+    def estimate(image0, image1, mask0, mask1, evidence, swapped):
         seen.update(image0=image0, image1=image1, mask0=mask0, mask1=mask1, swapped=swapped)
         return {"box0": torch.tensor([[32.0, 16.0, 160.0, 106.5]]), "box1": torch.tensor([[0.0, 0.0, 185.0, 320.0]])}
 
-    monkeypatch.setattr(model, "forward", forward)
+    monkeypatch.setattr(model, "_estimate", estimate)
     image0, image1 = np.zeros((200, 300, 3), np.uint8), np.zeros((260, 150, 3), np.uint8)
     boxes = model.predict(image0, image1, long_side=320)
     assert seen["image0"].shape == (1, 3, 213, 320) and seen["image1"].shape == (1, 3, 320, 185)
