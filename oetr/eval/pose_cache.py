@@ -65,7 +65,8 @@ def pose_identity(
         "pair": pair_key,
         "points": points_digest(mkpts0, mkpts1),
         "cameras": [geometry.camera0.K.tolist(), geometry.camera1.K.tolist()],
-        "estimators": {name: f"{estimator!r} ({_library(type(estimator))})" for name, estimator in estimators.items()},
+        # A list of pairs, not a dict: the entry's rows follow this order, and the digest's sorted keys would lose it.
+        "estimators": [[name, f"{e!r} ({_library(type(e))})"] for name, e in estimators.items()],
         "thresholds": [float(t) for t in thresholds],
     }
 
@@ -78,7 +79,7 @@ class PoseCache(EntryFolder):
     def load(self, identity: dict, num_matches: int) -> dict[tuple[str, int], CountedEstimate] | None:
         """The estimates of ``identity`` (made from ``num_matches`` matches); ``None`` when absent, unusable
         (logged and counted) or when overwriting."""
-        names, count = list(identity["estimators"]), len(identity["thresholds"])
+        names, count = _estimator_names(identity), len(identity["thresholds"])
 
         def parse(arrays: dict[str, np.ndarray]) -> dict[tuple[str, int], CountedEstimate]:
             check_estimates(arrays, len(names), count, num_matches)
@@ -94,7 +95,7 @@ class PoseCache(EntryFolder):
 
     def store(self, identity: dict, estimates: Mapping[tuple[str, int], CountedEstimate]) -> None:
         """Write the estimates of ``identity`` (:meth:`~oetr.eval.entries.EntryFolder.store_entry`)."""
-        names, count = list(identity["estimators"]), len(identity["thresholds"])
+        names, count = _estimator_names(identity), len(identity["thresholds"])
         shape = (len(names), count)
         arrays = {"R": np.zeros((*shape, 3, 3)), "t": np.zeros((*shape, 3)), "inliers": np.zeros(shape, np.int64)}
         arrays["found"] = np.zeros(shape, bool)
@@ -108,6 +109,11 @@ class PoseCache(EntryFolder):
 
     def _path(self, identity: dict) -> Path:
         return self.entry_path(identity["pair"], identity)
+
+
+def _estimator_names(identity: dict) -> list[str]:
+    """The estimators of ``identity`` in the order of the entry's rows."""
+    return [name for name, _ in identity["estimators"]]
 
 
 def check_estimates(arrays: dict[str, np.ndarray], estimators: int, thresholds: int, num_matches: int) -> None:

@@ -63,6 +63,24 @@ def test_a_second_lookup_runs_no_estimator_and_gives_the_same_errors(tmp_path):
     assert list(second) == ["ransac", "poselib"] and list(second["ransac"]) == [0.5, 1.0, 2.0]
 
 
+class _Nothing:
+    """An estimator that never finds a pose."""
+
+    def __call__(self, x0, x1, threshold):
+        return None
+
+    def __repr__(self) -> str:
+        return "_Nothing()"
+
+
+def test_estimators_in_another_order_get_their_own_estimates(tmp_path):
+    forward = {"ransac": make_estimator("ransac"), "nothing": _Nothing()}
+    first, _ = _errors(PoseCache(tmp_path), estimators=forward)
+    second, _ = _errors(PoseCache(tmp_path), estimators=dict(reversed(forward.items())))
+    assert second == first
+    assert first["ransac"][1.0].error_pose < 1e-3 and first["nothing"][1.0].error_pose == np.inf
+
+
 def test_no_estimate_is_cached_as_none(tmp_path):
     geometry = _geometry()
     few = _matches(geometry, n=4)  # below the five-point minimum
@@ -99,7 +117,7 @@ def test_every_input_of_an_estimate_is_in_its_key(tmp_path, change):
     assert identity(base) != identity(other)
     cache = PoseCache(tmp_path)
     assert cache.entry_path("a b", identity(base)) != cache.entry_path("a b", identity(other))
-    assert "opencv" in identity(base)["estimators"]["ransac"]  # the library's version is part of it
+    assert "opencv" in dict(identity(base)["estimators"])["ransac"]  # the library's version is part of it
 
 
 @pytest.mark.parametrize(
