@@ -70,7 +70,10 @@ def local_task(config: BuildConfig, out: Path, job: SceneJob, report: Report):
             progress = lambda *step: report(job.scene, *step)  # noqa: E731
             return score_chunk(scene, job.plan, scorer, job.start, job.stop, progress), dict(timer.seconds)
         timer.add(job.seconds)
-        return write_chosen(config, scene, job.split, out, job.plan, list(job.chunks), scorer, timer, report)
+        try:
+            return write_chosen(config, scene, job.split, out, job.plan, list(job.chunks), scorer, timer, report)
+        finally:
+            HELD.release()  # the scene's last job: an idle worker holds no depth maps
     except BadInputError as e:
         return SceneFailure(e.reason, str(e))
 

@@ -27,7 +27,7 @@ import importlib.util
 import logging
 import os
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from datagen.build.scene import HELD, SCORE_CHUNK, SceneFailure, write_chosen
@@ -60,10 +60,11 @@ def ray_available() -> bool:
 class ScenePlan:
     """A planned scene: its candidates to score, and the scene as loaded, for workers that do not hold it (it
     pickles in milliseconds where loading it takes seconds: its SfM model read point by point). The tasks'
-    memory is estimated from its views' sizes."""
+    memory is estimated from its views' sizes. ``seconds``: per stage, of the plan task (loading the scene)."""
 
     plan: PairPlan
     scene: Scene
+    seconds: dict[str, float] = field(default_factory=dict)
 
     @property
     def pixels(self) -> list[int]:
@@ -107,9 +108,10 @@ def _ignore_progress(*_) -> None:
 
 def plan_task(config: BuildConfig, scene_id: str) -> ScenePlan | SceneFailure:
     """The body of a scene's plan task."""
+    timer = StageTimer()
     try:
-        scene, _ = HELD.get(config, scene_id, StageTimer())
-        return ScenePlan(plan_pairs(scene, config), scene)
+        scene, _ = HELD.get(config, scene_id, timer)
+        return ScenePlan(plan_pairs(scene, config), scene, dict(timer.seconds))
     except BadInputError as e:
         return SceneFailure(e.reason, str(e))
 
@@ -136,6 +138,7 @@ def write_task(config: BuildConfig, scene_id: str, split: str, out: Path, plan: 
     if failure:
         return (scene_id, failure), node
     timer = StageTimer()
+    timer.add(plan.seconds)
     for _, seconds in chunks:
         timer.add(seconds)
     try:
@@ -145,6 +148,8 @@ def write_task(config: BuildConfig, scene_id: str, split: str, out: Path, plan: 
         return (scene_id, stats), node
     except BadInputError as e:
         return (scene_id, SceneFailure(e.reason, str(e))), node
+    finally:
+        HELD.release()  # the scene's last task: an idle worker holds no depth maps
 
 
 def _connect(address: str | None, workers: int) -> bool:

@@ -1,8 +1,9 @@
 """One scene of a build: load it, choose and score its pairs, write them to its shards and done file.
 
 The half of a build that the local workers (:mod:`datagen.build.local`) and the Ray executor
-(:mod:`datagen.build.ray`) share: :func:`scene_task` builds a scene in this process; both executors run
-:func:`load_scene`, the scoring chunks and :func:`write_chosen` as tasks of their own.
+(:mod:`datagen.build.ray`) share: :func:`scene_task` builds a scene in this process (one local worker); the
+pool's workers and Ray's tasks plan, score chunks and write (:func:`write_chosen`) as jobs of their own, each
+worker process keeping its last scene in :data:`HELD`.
 """
 
 from __future__ import annotations
@@ -144,6 +145,10 @@ class HeldScene:
         self.scorer.timer = timer
         return self.scene, self.scorer
 
+    def release(self) -> None:
+        """Hold nothing (after a scene's last job)."""
+        self.key = self.scene = self.scorer = None
+
 
 HELD = HeldScene()  # a worker process's, one scene at a time (local pool and Ray tasks alike)
 
@@ -159,7 +164,7 @@ class SceneFailure:
 def scene_task(
     config: BuildConfig, scene_id: str, split: str, out: Path, report: Report
 ) -> tuple[str, dict | SceneFailure]:
-    """One scene, in this process or a worker's: its statistics, or why it could not be built."""
+    """One scene, built in this process from start to end: its statistics, or why it could not be built."""
     try:
         return scene_id, build_scene(config, scene_id, split, out, report)
     except BadInputError as e:

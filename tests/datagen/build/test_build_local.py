@@ -11,9 +11,9 @@ from build_processes import PAIRS, assert_same_build, small_config, small_scenes
 
 import datagen.build.local
 import datagen.build.run
-from datagen.build.local import SceneJob, Schedule
+from datagen.build.local import SceneJob, Schedule, local_task
 from datagen.build.run import run_build
-from datagen.build.scene import SceneFailure
+from datagen.build.scene import HELD, SceneFailure
 from datagen.cli import main
 from datagen.errors import SkipCounter
 from datagen.pairs.selection import PairPlan, ScoredChunk
@@ -116,6 +116,16 @@ def _where(choice) -> tuple[int, int] | None:
 
 
 LOADED = object()  # stands for a loaded scene, as a plan job returns it
+
+
+def test_a_worker_holds_its_scene_from_the_plan_to_the_write_and_nothing_after(one_scene, tmp_path):
+    report = lambda *_: None  # noqa: E731
+    plan, seconds, loaded = local_task(one_scene, tmp_path, SceneJob("plan", SCENE, "train"), report)
+    assert HELD.key == (one_scene, SCENE) and HELD.scene is loaded and "load_scene" in seconds
+    write = SceneJob("write", SCENE, "train", plan, seconds=seconds)
+    stats = local_task(one_scene, tmp_path, write, report)
+    assert stats["pairs"] > 0 and "load_scene" in stats["seconds"]
+    assert HELD.key is None and HELD.scene is None and HELD.scorer is None  # an idle worker holds no depth maps
 
 
 def test_a_planned_scene_is_cut_and_its_chunks_lead_to_its_write():

@@ -80,6 +80,8 @@ def cluster():
 def test_ray_build_is_byte_identical_to_local(dataset, reference, cluster, tmp_path):
     run_build(small_config(dataset), tmp_path / "out", progress=False, executor="ray")
     assert_same_build(tmp_path / "out", reference)
+    for stats in (tmp_path / "out" / "scenes").glob("*.json"):  # the plan task's loading is counted too
+        assert "load_scene" in json.loads(stats.read_text())["stats"]["seconds"], stats.name
 
 
 def test_a_lost_worker_is_retried_and_the_output_is_the_same(dataset, reference, cluster, tmp_path):
