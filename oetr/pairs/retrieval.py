@@ -20,19 +20,24 @@ nearest hold, at N = 3 / 5, and CPU milliseconds an image (its decoding included
 ===================================  ============  =============  ===========  ===========  ==============
 descriptor                           fountain-P11  Herz-Jesus-P8  Sceaux       Monstree     CPU ms/image
 ===================================  ============  =============  ===========  ===========  ==============
-XFeat cells, mean                    0.94 / 0.84   0.88 / 1.00    0.52 / 0.73  0.64 / 0.69  78-195
-**XFeat cells, VLAD-32** (chosen)    0.94 / 1.00   0.92 / 0.95    0.88 / 0.95  0.84 / 0.78  80-159
-EfficientNet-Lite0 (ImageNet), GeM   0.94 / 0.93   0.96 / 0.97    0.70 / 0.80  0.71 / 0.75  145-221
-RootSIFT bag of 256 words, tf-idf    0.73 / 0.85   0.83 / 0.95    0.70 / 0.80  0.49 / 0.54  182-214
+XFeat cells, mean                    0.97 / 0.84   0.88 / 1.00    0.45 / 0.73  0.64 / 0.66  78-195
+**XFeat cells, VLAD-32** (chosen)    0.94 / 1.00   0.96 / 0.95    0.88 / 0.95  0.84 / 0.78  80-159
+EfficientNet-Lite0 (ImageNet), GeM   0.94 / 0.91   0.96 / 1.00    0.64 / 0.80  0.72 / 0.75  145-221
+RootSIFT bag of 256 words, tf-idf    0.85 / 0.82   0.92 / 0.88    0.64 / 0.80  0.51 / 0.52  182-214
 ===================================  ============  =============  ===========  ===========  ==============
 
-VLAD of XFeat cells is the best on the two walks around an object (Sceaux, Monstree: by 0.03-0.18) and within
+The recalls are those of the code since large images are shrunk by halvings first
+(:func:`oetr.model.inference.resize_long_side`), against the same references; the CPU times were measured before
+it. The earlier resize gave the chosen descriptor 0.92 / 0.95 on Herz-Jesus-P8 and the same elsewhere, and moved
+the others by up to 0.12 (RootSIFT on fountain-P11).
+
+VLAD of XFeat cells is the best on the two walks around an object (Sceaux, Monstree: by 0.03-0.24) and within
 0.05 of the best on Strecha, at about the cost of the plain mean, with weights the package already holds (the
 ImageNet network needs another wheel). XFeat was trained for matching, so its cells describe local structure that
 two views of a place share; the ImageNet network describes what the image is a picture of (the same building from
-every side). In a side run against the same Strecha references and 1024 px reconstructions of Sceaux and
-Monstree, the shipped vocabulary scored 0.94 / 1.00, 0.92 / 0.95, 0.82 / 0.91, 0.86 / 0.79 and one fitted to each
-collection 0.94 / 0.95, 0.96 / 0.93, 0.82 / 0.80, 0.80 / 0.70.
+every side). In a side run (before the halvings) against the same Strecha references and 1024 px reconstructions
+of Sceaux and Monstree, the shipped vocabulary scored 0.94 / 1.00, 0.92 / 0.95, 0.82 / 0.91, 0.86 / 0.79 and one
+fitted to each collection 0.94 / 0.95, 0.96 / 0.93, 0.82 / 0.80, 0.80 / 0.70.
 """
 
 from __future__ import annotations
