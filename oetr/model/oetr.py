@@ -171,22 +171,25 @@ class OETR(nn.Module):
     def _features(self, image0, extent0, image1, extent1, evidence=None):
         """Backbone (each image in its own call: as fast as a batch of both on a CPU, with half the peak
         memory), evidence maps, projection and MSF: ``((f0, e0), (f1, e1))``, ``[B, C, h, w]`` and ``[B, 2]``."""
+        if self.evidence is None:
+            # One image through to its MSF before the other's backbone: the second backbone's full-size maps then
+            # start from a smaller heap (paper at 1216x912: peak growth 161-209 MiB against 184-241).
+            return tuple(self._project(*self._backbone(x, e)) for x, e in ((image0, extent0), (image1, extent1)))
         pending = evidence if isinstance(evidence, Future) else None
-        if self.evidence is not None and evidence is None:
+        if evidence is None:
             # OpenCV computes the evidence in a thread of its own while torch runs the backbone; the
             # thread gets numpy images only (torch's inference and autograd modes are per thread).
             shapes = [(-(-x.shape[-2] // CELL), -(-x.shape[-1] // CELL)) for x in (image0, image1)]
             rgb = rgb_uint8(image0, extent0), rgb_uint8(image1, extent1)
             pending = evidence_thread().submit(self._evidence_arrays, *rgb, *shapes)
         (x0, c0), (x1, c1) = self._backbone(image0, extent0), self._backbone(image1, extent1)
-        if self.evidence is not None:
-            if pending is not None:
-                evidence = [torch.from_numpy(m).to(x) for m, x in zip(pending.result(), (image0, image1), strict=True)]
-            for x, ev, k in ((x0, evidence[0], 0), (x1, evidence[1], 1)):
-                if ev.shape != (x.shape[0], EVIDENCE_CHANNELS, *x.shape[-2:]):
-                    wanted = [x.shape[0], EVIDENCE_CHANNELS, *x.shape[-2:]]
-                    raise ValueError(f"evidence{k} must be a {wanted} tensor, got {list(ev.shape)}")
-            x0, x1 = torch.cat([x0, evidence[0].to(x0)], dim=1), torch.cat([x1, evidence[1].to(x1)], dim=1)
+        if pending is not None:
+            evidence = [torch.from_numpy(m).to(x) for m, x in zip(pending.result(), (image0, image1), strict=True)]
+        for x, ev, k in ((x0, evidence[0], 0), (x1, evidence[1], 1)):
+            if ev.shape != (x.shape[0], EVIDENCE_CHANNELS, *x.shape[-2:]):
+                wanted = [x.shape[0], EVIDENCE_CHANNELS, *x.shape[-2:]]
+                raise ValueError(f"evidence{k} must be a {wanted} tensor, got {list(ev.shape)}")
+        x0, x1 = torch.cat([x0, evidence[0].to(x0)], dim=1), torch.cat([x1, evidence[1].to(x1)], dim=1)
         return self._project(x0, c0), self._project(x1, c1)
 
     def _project(self, x, extent):

@@ -13,12 +13,16 @@ the pair with SIFT at 640 px costs (0.29-0.59 CPU s on the sets below). Candidat
 
 Measured (``python bench/pairs.py``, candidates 2N): at the same N it chose no better pairs than retrieval alone.
 Top-N recall of the pairs sharing most 3D points, N = 3 / 5: fountain-P11 0.85 / 0.95 (retrieval 0.94 / 1.00),
-Herz-Jesus-P8 0.88 / 0.95 (0.92 / 0.95), Sceaux 0.39 / 0.56 (0.88 / 0.95), Monstree 0.78 / 0.71 (0.84 / 0.78); the
-same images registered on every set, fewer 3D points on Sceaux (980 against 1438 at N = 3), pose errors within each
-other's noise, for 6-31 CPU s to make the pairs against 1-2 s for retrieval alone. The boxes do not rank pairs that
-all overlap: on Sceaux, where every pair shares 3D points, the scores of all 55 pairs lie in 0.63-0.83 (Spearman
-0.41 against the shared points of a 1024 px reconstruction), and the larger box of a pair is anti-correlated with
-them (Spearman -0.71): large boxes are the network's prior where it sees little, which this score reads as overlap.
+Herz-Jesus-P8 0.88 / 0.95 (0.96 / 0.95), Sceaux 0.39 / 0.65 (0.88 / 0.95), Monstree 0.77 / 0.73 (0.84 / 0.78); the
+same images registered, but on Monstree at N = 3 (18 of 23 against retrieval's 23), fewer 3D points on Sceaux (1013
+against 1451 at N = 3), pose errors within each other's noise, for 5-30 CPU s to make the pairs against 1-2 s for
+retrieval alone. Before ``predict`` shrank large images by halvings (which moves the shipped model's boxes as a grey
+level of noise does), Monstree at N = 3 registered 23 of 23 from pairs of recall 0.78: a pair or two decide it.
+
+The boxes do not rank pairs that all overlap: on Sceaux, where every pair shares 3D points, the scores of all 55
+pairs lie in 0.63-0.83 (Spearman 0.41 against the shared points of a 1024 px reconstruction), and the larger box of
+a pair is anti-correlated with them (Spearman -0.71): large boxes are the network's prior where it sees little,
+which this score reads as overlap.
 """
 
 from __future__ import annotations

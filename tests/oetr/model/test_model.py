@@ -85,6 +85,17 @@ def test_a_padded_image_beside_an_unpadded_one_of_the_same_shape():
         torch.testing.assert_close(padded[key], alone[key], atol=1e-3, rtol=0)
 
 
+def test_without_evidence_each_image_reaches_its_msf_before_the_next_backbone():
+    # Peak memory: the second backbone's full-size maps should not start above the first image's.
+    model = small_model().eval()
+    calls = []
+    for name in ("backbone", "msf"):
+        getattr(model, name).register_forward_hook(lambda *_, name=name: calls.append(name))
+    with torch.no_grad():
+        model(torch.randn(1, 3, 96, 128), torch.randn(1, 3, 96, 128))
+    assert calls == ["backbone", "msf", "backbone", "msf"]
+
+
 def test_gradients_reach_every_parameter():
     model = small_model().train()
     image0, mask0 = pad_batch([torch.randn(3, 128, 160), torch.randn(3, 160, 128)])
