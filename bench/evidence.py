@@ -41,8 +41,8 @@ Conventions: boxes are xyxy in original pixels (COLMAP convention); timings run 
 pair in turn (their order rotating from pair to pair, after one warm-up pair), so that a busy machine
 slows every candidate alike. ``report.json`` and ``report.md`` go to ``--out``.
 
-One file, as every ``bench/`` script: the candidates are measured side by side in one run, and the XFeat
-wrappers exist only for this comparison (no candidate earned a place in :mod:`oetr.matchers`).
+Over 300 lines in one file, as every ``bench/`` script: the candidates are measured side by side in one run,
+and the XFeat wrappers exist only for this comparison (no candidate earned a place in :mod:`oetr.matchers`).
 """
 
 from __future__ import annotations
