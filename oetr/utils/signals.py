@@ -5,12 +5,16 @@ Native libraries install their own SIGTERM handlers: pycolmap (glog's failure ha
 native stack dump) when it is imported, and ``ray.init`` (``sys.exit``), whose ``ray.shutdown`` then leaves
 the default (a silent death). :func:`sigterm_as_interrupt` imports pycolmap before installing ours, so
 that a later import cannot replace it; :func:`keeping_sigterm_handler` puts it back around Ray's calls.
+:func:`release_interrupted` frees what the interrupted call held without the tracebacks of half-built objects.
 """
 
 from __future__ import annotations
 
+import gc
 import signal
+import sys
 import threading
+import traceback
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -50,6 +54,27 @@ def sigterm_as_interrupt() -> Iterator[None]:
 def exit_status(interrupt: KeyboardInterrupt) -> int:
     """The exit status of a command ended by ``interrupt``: 143 for SIGTERM, 130 for Ctrl-C."""
     return getattr(interrupt, "exit_status", 128 + signal.SIGINT)
+
+
+def release_interrupted(interrupt: KeyboardInterrupt) -> None:
+    """Free the objects that the frames of the call ended by ``interrupt`` hold, the errors of their ``__del__``
+    not printed. A signal can land inside a library's constructor and leave its object half-built; tqdm's bar
+    (4.60-4.70 at least) then fails in ``__del__`` on an attribute it never set, which Python prints as an
+    "Exception ignored" traceback under the command's one line when the frames are freed. Call it in the
+    ``except`` block, where the command's one line is printed; the chained exceptions' frames are freed too."""
+    previous = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        seen: set[int] = set()
+        error: BaseException | None = interrupt
+        while error is not None and id(error) not in seen:
+            seen.add(id(error))
+            traceback.clear_frames(error.__traceback__)  # the running frames (the caller's) are left as they are
+            error.__traceback__ = None
+            error = error.__cause__ or error.__context__
+        gc.collect()  # objects in reference cycles, freed now rather than at exit
+    finally:
+        sys.unraisablehook = previous
 
 
 @contextmanager

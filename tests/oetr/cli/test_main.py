@@ -43,3 +43,27 @@ def test_a_signal_during_match_is_one_line_and_leaves_no_file(views, tmp_path, s
     assert match.returncode == status, err
     assert err.strip().splitlines() == ["error: interrupted"]
     assert list(out.iterdir()) == []  # features.h5 and matches.h5 are written at the end, whole
+
+
+# `oetr match` with the interrupt landing inside the construction of its tqdm bar, where the signal above lands now
+# and then: the bar is left half-built (no `pos`), and its __del__ fails when the frames are freed (tqdm 4.70; 4.60
+# fails so on a hidden bar too).
+INTERRUPTED_BAR = """
+import sys
+import tqdm.std
+def interrupt(bar):
+    raise KeyboardInterrupt
+tqdm.std.tqdm._get_free_pos = staticmethod(interrupt)
+from oetr.cli.main import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_an_interrupt_inside_a_progress_bar_constructor_is_one_line(views, tmp_path):
+    folder, pairs = views
+    out = tmp_path / "out"
+    command = [sys.executable, "-c", INTERRUPTED_BAR, "match", "--images", str(folder), "--pairs", str(pairs)]
+    command += ["--out", str(out), "--overlap", "none", "--matcher", "sift"]  # a bar shown: a bar that fails
+    match = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert match.returncode == 130, match.stderr
+    assert match.stderr.strip().splitlines() == ["error: interrupted"]

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import time
 
 import pytest
 
-from oetr.utils.signals import Terminated, exit_status, keeping_sigterm_handler, sigterm_as_interrupt
+from oetr.utils.signals import (
+    Terminated,
+    exit_status,
+    keeping_sigterm_handler,
+    release_interrupted,
+    sigterm_as_interrupt,
+)
 
 
 def test_sigterm_raises_an_interrupt_within_the_block_only():
@@ -43,3 +50,36 @@ def test_a_handler_replaced_within_the_block_is_put_back():
         with keeping_sigterm_handler():
             signal.signal(signal.SIGTERM, signal.SIG_DFL)  # as ray.init and ray.shutdown do
         assert signal.getsignal(signal.SIGTERM) is ours
+
+
+class HalfBuilt:
+    """An object whose constructor a signal interrupts before it sets what its ``__del__`` reads (as tqdm's bar)."""
+
+    deleted = 0
+
+    def __init__(self):
+        raise KeyboardInterrupt
+
+    def __del__(self):
+        HalfBuilt.deleted += 1
+        self.position  # noqa: B018  (never set: AttributeError)
+
+
+def interrupted_construction(release: bool) -> None:
+    try:
+        HalfBuilt()
+    except KeyboardInterrupt as e:
+        if release:
+            release_interrupted(e)
+
+
+@pytest.mark.parametrize("release", [False, True])
+def test_released_frames_free_a_half_built_object_without_its_traceback(monkeypatch, release):
+    printed = []
+    monkeypatch.setattr(sys, "unraisablehook", printed.append)
+    deleted = HalfBuilt.deleted
+    interrupted_construction(release)
+    assert HalfBuilt.deleted == deleted + 1
+    # Without the release its __del__ fails as the except block ends, and Python prints it ("Exception ignored")
+    assert [type(u.exc_value) for u in printed] == ([] if release else [AttributeError])
+    assert sys.unraisablehook == printed.append  # the hook put back
