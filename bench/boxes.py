@@ -22,7 +22,8 @@ Estimators: the whole image, the ``matches`` baseline (:mod:`oetr.guidance.first
 * ``heldout-synthetic``: the val pairs of a build of the ``photos-heldout`` pipeline, when given.
 
 Boxes are compared by IoU (``oetr.geometry.boxes``), both images of every pair. One script for every set and
-estimator, so that they are always printed side by side; each set is one function that makes its pairs.
+estimator, so that they are always printed side by side; each set is one function that makes its pairs. Over
+300 lines because of that: split up, the sets would be printed by different scripts and no longer side by side.
 ``report.json`` and ``report.md`` go to ``--out``.
 """
 

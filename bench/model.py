@@ -11,7 +11,7 @@ Cases are ``NETWORK@WxH`` for one image pair of that size:
   every ratio is against it.
 * ``paper``, ``small``: :meth:`oetr.model.OETR.predict` on uint8 images of that size, at that size, as
   a user calls it (normalisation included; its ResNet trunk with BatchNorm folded into the convolutions,
-  :meth:`oetr.model.backbone.ResNetTrunk.folded`, made in the warm-up call);
+  :meth:`oetr.model.folding.FoldsBatchNorms.folded`, made in the warm-up call);
 * ``lite``, ``shipped`` (the shipped ``lite`` model): the same, at the network's own long side (384 px:
   ``WxH`` is the size of the photos given, which ``predict`` resizes), correspondence evidence included.
   ``shipped@4000x3000`` is a pair of 12-megapixel photos, already decoded: the resizing, the evidence and

@@ -335,8 +335,9 @@ def add_build(subparsers) -> None:
         "--score-chunk",
         type=int,
         metavar="N",
-        help="a scene with more candidate pairs than N has them scored by several tasks of at most N "
-        "(default 500), so that one huge scene spreads over the workers (--workers 2 or more) or the cluster",
+        help="a scene with more candidate pairs than N has them scored by several jobs of at most N "
+        "(default 500), so that one huge scene spreads over the workers (--workers 2 or more) or the cluster; "
+        "Ray cuts a scene only past a CPU's share of the candidates left to score",
     )
     p.add_argument("--overwrite", action="store_true", help="replace a build made with another configuration")
     p.set_defaults(func=cmd_build)

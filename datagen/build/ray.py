@@ -26,6 +26,7 @@ from __future__ import annotations
 import importlib.util
 import logging
 import os
+import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,11 +61,14 @@ def ray_available() -> bool:
 class ScenePlan:
     """A planned scene: its candidates to score, and the scene as loaded, for workers that do not hold it (it
     pickles in milliseconds where loading it takes seconds: its SfM model read point by point). The tasks'
-    memory is estimated from its views' sizes. ``seconds``: per stage, of the plan task (loading the scene)."""
+    memory is estimated from its views' sizes. ``seconds``: per stage, of the plan task (loading the scene).
+    ``id``: this plan's own, the key a worker holds the scene under, so that a Ray session's workers, which
+    outlive a build, never take the scene or depth maps of an earlier build for this one's."""
 
     plan: PairPlan
     scene: Scene
     seconds: dict[str, float] = field(default_factory=dict)
+    id: str = ""
 
     @property
     def pixels(self) -> list[int]:
@@ -108,10 +112,10 @@ def _ignore_progress(*_) -> None:
 
 def plan_task(config: BuildConfig, scene_id: str) -> ScenePlan | SceneFailure:
     """The body of a scene's plan task."""
-    timer = StageTimer()
+    timer, plan_id = StageTimer(), uuid.uuid4().hex
     try:
-        scene, _ = HELD.get(config, scene_id, timer)
-        return ScenePlan(plan_pairs(scene, config), scene, dict(timer.seconds))
+        scene, _ = HELD.get(config, scene_id, timer, plan_id=plan_id)
+        return ScenePlan(plan_pairs(scene, config), scene, dict(timer.seconds), plan_id)
     except BadInputError as e:
         return SceneFailure(e.reason, str(e))
 
@@ -121,7 +125,7 @@ def chunk_task(config: BuildConfig, scene_id: str, plan: ScenePlan, start: int, 
     the scene and the depth maps it reads (:data:`datagen.build.scene.HELD`) for the scene's next task."""
     timer = StageTimer()
     try:
-        scene, scorer = HELD.get(config, scene_id, timer, plan.scene)
+        scene, scorer = HELD.get(config, scene_id, timer, plan.scene, plan.id)
         return score_chunk(scene, plan.plan, scorer, start, stop, _ignore_progress), dict(timer.seconds)
     except BadInputError as e:  # a depth map changed or damaged since the plan
         return SceneFailure(e.reason, str(e))
@@ -134,22 +138,22 @@ def write_task(config: BuildConfig, scene_id: str, split: str, out: Path, plan: 
 
     _kill_on_ticket(scene_id)
     node = ray.get_runtime_context().get_node_id()
-    failure = next((c for c in chunks if isinstance(c, SceneFailure)), None)
-    if failure:
-        return (scene_id, failure), node
     timer = StageTimer()
-    timer.add(plan.seconds)
-    for _, seconds in chunks:
-        timer.add(seconds)
     try:
-        scene, scorer = HELD.get(config, scene_id, timer, plan.scene)
+        failure = next((c for c in chunks if isinstance(c, SceneFailure)), None)
+        if failure:
+            return (scene_id, failure), node
+        timer.add(plan.seconds)
+        for _, seconds in chunks:
+            timer.add(seconds)
+        scene, scorer = HELD.get(config, scene_id, timer, plan.scene, plan.id)
         scored = [chunk for chunk, _ in chunks]
         stats = write_chosen(config, scene, split, out, plan.plan, scored, scorer, timer, _ignore_progress)
         return (scene_id, stats), node
     except BadInputError as e:
         return (scene_id, SceneFailure(e.reason, str(e))), node
     finally:
-        HELD.release()  # the scene's last task: an idle worker holds no depth maps
+        HELD.release()  # the scene's last task; a worker that scored a chunk of it drops it at its next scene
 
 
 def _connect(address: str | None, workers: int) -> bool:

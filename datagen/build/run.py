@@ -151,7 +151,8 @@ def run_build(
 
     ``executor`` is ``"local"`` (``workers`` processes here) or ``"ray"`` (tasks on the Ray cluster at
     ``ray_address``, or on a local Ray instance with ``workers`` CPUs); either scores a scene's candidates
-    in tasks of ``score_chunk`` pairs (one local worker: a scene at a time, unchunked). The output is the same.
+    in tasks of at most ``score_chunk`` pairs (one local worker: a scene at a time, unchunked; Ray: only a scene
+    past a CPU's share of the candidates left, :class:`datagen.build.ray.ChunkPolicy`). The output is the same.
     ``out`` may be a URL fsspec reaches: the build is made in ``stage`` (default: one folder per URL in
     the user's cache) and published there scene by scene, the manifest last.
     """

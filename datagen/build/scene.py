@@ -128,20 +128,22 @@ class HeldScene:
     """A worker's last scene and its scorer (with the depth maps read so far), for its next job of that scene."""
 
     def __init__(self) -> None:
-        self.key: tuple[BuildConfig, str] | None = None
+        self.key: tuple[BuildConfig, str, str] | None = None
         self.scene: Scene | None = None
         self.scorer: PairScorer | None = None
 
     def get(
-        self, config: BuildConfig, scene_id: str, timer: StageTimer, loaded: Scene | None = None
+        self, config: BuildConfig, scene_id: str, timer: StageTimer, loaded: Scene | None = None, plan_id: str = ""
     ) -> tuple[Scene, PairScorer]:
         """The scene: held, else ``loaded``, else loaded here; its scorer adds its seconds to ``timer``.
+        ``plan_id``: which plan of the scene the job belongs to, where workers outlive a build (Ray's).
         Raises ``BadInputError``."""
-        if self.key != (config, scene_id):
+        key = (config, scene_id, plan_id)
+        if self.key != key:
             self.key = self.scene = self.scorer = None  # the last scene's depth maps go before these are read
             self.scene = loaded or load_scene(config, scene_id, timer)
             self.scorer = PairScorer(self.scene.views, config.stride, config.depth_tolerance)
-            self.key = (config, scene_id)
+            self.key = key
         self.scorer.timer = timer
         return self.scene, self.scorer
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import os
+import threading
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -173,17 +174,35 @@ def opencv_blas_on_one_thread() -> Iterator[None]:
     """Run the block with OpenCV's own OpenBLAS on one thread (opencv-python ships one for its LAPACK and
     ``cv2.gemm``: MAGSAC's fits and :func:`two_nearest` call it). Its worker threads spin after every call:
     on 2 cores one of them took 60 ms of CPU per ``predict``, stolen from the evidence and the backbone.
-    The calls here are small, one thread is what they need; nothing changes where OpenCV has no OpenBLAS."""
+    The calls here are small, one thread is what they need; nothing changes where OpenCV has no OpenBLAS.
+    The setting is the process's: blocks running at once in several threads share it, the first one in sets
+    it and the last one out puts back what was there before."""
     blas = _opencv_openblas()
     if blas is None:
         yield
         return
-    before = blas.openblas_get_num_threads()
-    blas.openblas_set_num_threads(1)
+    with _BLAS_STATE.lock:
+        if _BLAS_STATE.inside == 0:
+            _BLAS_STATE.before = blas.openblas_get_num_threads()
+            blas.openblas_set_num_threads(1)
+        _BLAS_STATE.inside += 1
     try:
         yield
     finally:
-        blas.openblas_set_num_threads(before)
+        with _BLAS_STATE.lock:
+            _BLAS_STATE.inside -= 1
+            if _BLAS_STATE.inside == 0:
+                blas.openblas_set_num_threads(_BLAS_STATE.before)
+
+
+class _BlasState:
+    """How many :func:`opencv_blas_on_one_thread` blocks are running, and the thread count before the first."""
+
+    def __init__(self) -> None:
+        self.lock, self.inside, self.before = threading.Lock(), 0, 1
+
+
+_BLAS_STATE = _BlasState()
 
 
 @functools.cache

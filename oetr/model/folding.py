@@ -37,11 +37,13 @@ class FoldsBatchNorms(nn.Module):
         XFeat), made again if the weights changed.
         ``key``: the weights' key if the caller has it (:meth:`_weights_key`)."""
         key = key or self._weights_key()
-        if self._folded is None or self._folded[0] != key:
-            self._folded = None  # the old copy goes before the new one is made
+        held = self._folded  # read once: threads sharing the model may replace it meanwhile
+        if held is None or held[0] != key:
+            self._folded = held = None  # the old copy goes before the new one is made
             with torch.inference_mode(False), torch.no_grad():  # plain tensors, whatever mode calls this
-                self._folded = (key, _fold_batchnorms(self))
-        return self._folded[1]
+                held = (key, _fold_batchnorms(self))
+            self._folded = held
+        return held[1]
 
     def _foldable_key(self) -> tuple | None:
         """The weights' key where :meth:`runner` gives the folded copy, else ``None``."""

@@ -121,7 +121,7 @@ LOADED = object()  # stands for a loaded scene, as a plan job returns it
 def test_a_worker_holds_its_scene_from_the_plan_to_the_write_and_nothing_after(one_scene, tmp_path):
     report = lambda *_: None  # noqa: E731
     plan, seconds, loaded = local_task(one_scene, tmp_path, SceneJob("plan", SCENE, "train"), report)
-    assert HELD.key == (one_scene, SCENE) and HELD.scene is loaded and "load_scene" in seconds
+    assert HELD.key == (one_scene, SCENE, "") and HELD.scene is loaded and "load_scene" in seconds
     write = SceneJob("write", SCENE, "train", plan, seconds=seconds)
     stats = local_task(one_scene, tmp_path, write, report)
     assert stats["pairs"] > 0 and "load_scene" in stats["seconds"]

@@ -3,13 +3,14 @@ cluster) chooses exactly the pairs of one uncut pass, whatever the cut."""
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import pytest
 from build_processes import small_config, small_scenes
 
 from datagen.build.ray import ScenePlan, chunk_task
-from datagen.build.scene import load_scene
+from datagen.build.scene import HeldScene, load_scene
 from datagen.pairs.overlap import PairScorer
 from datagen.pairs.selection import choose_pairs, plan_pairs, score_chunk, select_pairs
 from datagen.timing import StageTimer
@@ -92,3 +93,13 @@ def test_a_chunk_whose_depth_maps_are_gone_since_the_plan_counts_them_as_skips(t
     chunk, _ = chunk_task(config, "synth001", planned, 0, 4)
     assert chunk.scored == [] and chunk.skips.as_dict() == {"missing-depth": 4}
     assert chunk.bad_views and set(chunk.bad_views.values()) == {"missing-depth"}
+
+
+def test_a_worker_holds_a_scene_for_its_own_plan_only(scene_and_config):
+    """Ray's workers outlive a build: a held scene serves the jobs of the plan it was loaded for, and a later
+    plan of the same scene and configuration (the files may have changed since) gets its own."""
+    scene, config = scene_and_config
+    held, later = HeldScene(), copy.deepcopy(scene)
+    assert held.get(config, scene.id, StageTimer(), scene, "plan-1")[0] is scene
+    assert held.get(config, scene.id, StageTimer(), later, "plan-1")[0] is scene  # the same plan: held
+    assert held.get(config, scene.id, StageTimer(), later, "plan-2")[0] is later

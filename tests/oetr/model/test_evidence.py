@@ -72,3 +72,18 @@ def test_opencvs_blas_runs_on_one_thread_inside_the_block_only():
     with opencv_blas_on_one_thread():
         assert blas.openblas_get_num_threads() == 1
     assert blas.openblas_get_num_threads() == before
+
+
+def test_overlapping_blocks_put_back_the_thread_count_of_before_the_first():
+    """Two threads' blocks, the first out before the second: neither leaves the other's one thread behind."""
+    blas = _opencv_openblas()
+    if blas is None:
+        pytest.skip("this OpenCV has no OpenBLAS of its own")
+    before = blas.openblas_get_num_threads()
+    first, second = opencv_blas_on_one_thread(), opencv_blas_on_one_thread()
+    first.__enter__()
+    second.__enter__()
+    first.__exit__(None, None, None)
+    assert blas.openblas_get_num_threads() == 1  # the second block is still running
+    second.__exit__(None, None, None)
+    assert blas.openblas_get_num_threads() == before
