@@ -28,7 +28,7 @@ from datagen.scene import select_scenes
 from datagen.sources import load_scenes, open_source
 from datagen.synth.generate import SynthConfig, write_synthetic
 from oetr.utils.files import os_error_line
-from oetr.utils.signals import exit_status, release_interrupted, sigterm_as_interrupt
+from oetr.utils.signals import report_interrupt, sigterm_as_interrupt
 
 # What `show` and `stats` read; a string, not a Path, which would turn s3://bucket into s3:/bucket.
 SHARDS_HELP = "a build folder, local or a URL (s3://bucket/prefix), or shard files, a glob or a URL of them"
@@ -402,9 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}; finished scenes are kept, run the same command again to resume", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM
-        print("error: interrupted; finished scenes are kept, run the same command again to resume", file=sys.stderr)
-        release_interrupted(e)  # no traceback of a half-built object after the line above
-        return exit_status(e)
+        return report_interrupt(e, "error: interrupted; finished scenes are kept, run the same command again to resume")
 
 
 if __name__ == "__main__":

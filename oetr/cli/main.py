@@ -41,7 +41,7 @@ from oetr.cli.predict import add_predict
 from oetr.cli.reconstruct import add_reconstruct
 from oetr.model.checkpoint import CheckpointError
 from oetr.utils.files import os_error_line
-from oetr.utils.signals import exit_status, release_interrupted, sigterm_as_interrupt
+from oetr.utils.signals import report_interrupt, sigterm_as_interrupt
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -68,9 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {os_error_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM
-        print("error: interrupted", file=sys.stderr)
-        release_interrupted(e)  # no traceback of a half-built object after the line above
-        return exit_status(e)
+        return report_interrupt(e, "error: interrupted")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@ Native libraries install their own SIGTERM handlers: pycolmap (glog's failure ha
 native stack dump) when it is imported, and ``ray.init`` (``sys.exit``), whose ``ray.shutdown`` then leaves
 the default (a silent death). :func:`sigterm_as_interrupt` imports pycolmap before installing ours, so
 that a later import cannot replace it; :func:`keeping_sigterm_handler` puts it back around Ray's calls.
-:func:`release_interrupted` frees what the interrupted call held without the tracebacks of half-built objects.
+:func:`report_interrupt` ends a command on it: one line, and what the interrupted call held freed without the
+tracebacks of half-built objects (:func:`release_interrupted`).
 """
 
 from __future__ import annotations
@@ -75,6 +76,15 @@ def release_interrupted(interrupt: KeyboardInterrupt) -> None:
         gc.collect()  # objects in reference cycles, freed now rather than at exit
     finally:
         sys.unraisablehook = previous
+
+
+def report_interrupt(interrupt: KeyboardInterrupt, line: str) -> int:
+    """What a command does when ``interrupt`` (Ctrl-C or SIGTERM) ends it: print its one ``line`` to stderr,
+    free what the interrupted call held with nothing printed after the line (:func:`release_interrupted`), and
+    return the exit status (:func:`exit_status`). Call it in the ``except`` block."""
+    print(line, file=sys.stderr)
+    release_interrupted(interrupt)
+    return exit_status(interrupt)
 
 
 @contextmanager

@@ -14,6 +14,7 @@ from oetr.utils.signals import (
     exit_status,
     keeping_sigterm_handler,
     release_interrupted,
+    report_interrupt,
     sigterm_as_interrupt,
 )
 
@@ -83,3 +84,19 @@ def test_released_frames_free_a_half_built_object_without_its_traceback(monkeypa
     # Without the release its __del__ fails as the except block ends, and Python prints it ("Exception ignored")
     assert [type(u.exc_value) for u in printed] == ([] if release else [AttributeError])
     assert sys.unraisablehook == printed.append  # the hook put back
+
+
+class TerminatedHalfBuilt(HalfBuilt):
+    def __init__(self):
+        raise Terminated
+
+
+@pytest.mark.parametrize(("half_built", "status"), [(HalfBuilt, 130), (TerminatedHalfBuilt, 143)])
+def test_a_reported_interrupt_is_its_line_and_its_status_only(monkeypatch, capsys, half_built, status):
+    printed = []
+    monkeypatch.setattr(sys, "unraisablehook", printed.append)
+    try:
+        half_built()
+    except KeyboardInterrupt as e:
+        assert report_interrupt(e, "error: interrupted") == status
+    assert capsys.readouterr().err == "error: interrupted\n" and printed == []
