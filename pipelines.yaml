@@ -130,3 +130,27 @@ photos-hard:
     depth_size: 192
     seed: 0
     val_scenes: [synth194, synth195, synth196, synth197, synth198, synth199]
+
+# Real photographs, reconstructed by the toolkit's own SfM path (`datagen reconstruct`: exhaustive pairs up to 100
+# images, COLMAP's SIFT, one self-calibrated camera per device, pycolmap's mapping, a quality gate; see
+# OUT/report.md), then built with depth interpolated from each view's SfM points (`depth: points`, gt "points":
+# the dense definition between the points, and exact labels under the training's crops). Six scenes of different
+# kinds are the validation split and never trained on.
+#   datagen reconstruct --pipeline real-photos && datagen build --pipeline real-photos --workers 2
+real-photos:
+  source: colmap
+  root: data/real-photos/workspaces
+  out: data/shards/real-photos
+  options:
+    depth: points
+  reconstruct:
+    photos: ../shared/data/photo_collections
+    out: data/real-photos
+  build:
+    pairs_per_scene: 200
+    min_overlap: 0.05
+    max_overlap: 0.95
+    max_size: 1024
+    depth_size: 384
+    seed: 0
+    val_scenes: [apl_building, palm_desert_drone, living_room, tum_office, llff_fern, kermit]

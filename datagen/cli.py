@@ -1,4 +1,5 @@
-"""``datagen``: render synthetic scenes, read and check scene sources, build shards, show and count them.
+"""``datagen``: render synthetic scenes, reconstruct photo collections, read and check scene sources, build shards,
+show and count them.
 
 Every command prints one clear line and exits with status 2 on bad input or a refused file operation
 (disk full, read-only folder, permissions), and 130 when interrupted (143 for SIGTERM, which is handled as
@@ -6,7 +7,7 @@ Ctrl-C); details are logged.
 
 Each subcommand is a ``cmd_<name>(args) -> int`` (its run) and an ``add_<name>(subparsers)`` (its options), as
 :mod:`oetr.cli` spells them; the commands that read scenes share :func:`add_source_arguments`. Over 300 lines:
-the five subcommands, runs and options, are still one module; one module per subcommand, as in :mod:`oetr.cli`,
+the six subcommands, runs and options, are still one module; one module per subcommand, as in :mod:`oetr.cli`,
 is the split left to do.
 """
 
@@ -60,7 +61,11 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--scene-info", type=Path, help="megadepth: a scene_info .npz file or folder of them")
     g.add_argument("--model-dir", type=Path, help="colmap: model folder, if not sparse/, sparse/0/, ...")
     g.add_argument("--image-dir", type=Path, help="colmap: image folder (default: images)")
-    g.add_argument("--depth", choices=["geometric", "photometric", "none"], help="colmap: which dense depth maps")
+    g.add_argument(
+        "--depth",
+        choices=["geometric", "photometric", "points", "none"],
+        help="colmap: which dense depth maps (points: interpolated from each view's SfM points)",
+    )
     g.add_argument(
         "--undistort-to",
         type=Path,
@@ -194,6 +199,49 @@ def cmd_build(args: argparse.Namespace) -> int:
     shards = ", ".join(f"{split}/ {len(info['shards'])} shard(s)" for split, info in sorted(manifest["splits"].items()))
     print(f"{manifest['pairs']} pairs in {out} (pairs.jsonl, manifest.json, {shards})")
     return 0 if manifest["pairs"] else 2
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from datagen.photos.config import SfMConfig
+    from datagen.photos.report import table
+    from datagen.photos.run import run_reconstruct
+    from datagen.photos.scene import SceneResult
+
+    settings = dict((load_pipeline(args.pipeline, args.pipelines) if args.pipeline else {}).get("reconstruct") or {})
+    out = args.out or settings.pop("out", None)
+    settings.pop("out", None)
+    settings.update(flag_values(args, SfMConfig))
+    if args.photos is not None:
+        settings["photos"] = str(args.photos)
+    if args.scenes:
+        settings["scenes"] = args.scenes
+    problem = None
+    if out is None or "photos" not in settings:
+        problem = "give --photos DIR and --out DIR (or --pipeline NAME with a 'reconstruct' entry)"
+    elif args.workers < 1:
+        problem = "--workers must be at least 1"
+    else:
+        try:
+            config = SfMConfig(**settings)
+        except (TypeError, ValueError) as e:  # an unknown or out-of-range setting (a pipeline's `reconstruct:`)
+            problem = f"reconstruct settings: {e}"
+    if problem is None and args.executor == "ray":
+        from datagen.build.ray import MISSING, ray_available
+
+        problem = None if ray_available() else MISSING
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
+    report = run_reconstruct(
+        config, out, args.workers, args.executor, args.ray_address, args.overwrite, progress=not args.quiet
+    )
+    print(table([SceneResult(**r) for r in report["results"]], report["bad_input"]))
+    print(
+        f"{report['passed']} of {report['scenes']} scenes passed the quality gate and are COLMAP workspaces in "
+        f"{report['workspaces']} (report.md and report.json in {out}); build shards with "
+        f"`datagen build --source colmap --root {report['workspaces']} --out SHARDS`"
+    )
+    return 0 if report["passed"] else 2
 
 
 def cmd_show(args: argparse.Namespace) -> int:
@@ -343,6 +391,41 @@ def add_build(subparsers) -> None:
     p.set_defaults(func=cmd_build)
 
 
+def add_reconstruct(subparsers) -> None:
+    """``datagen reconstruct``: photo collections -> COLMAP workspaces (:mod:`datagen.photos`)."""
+    from datagen.photos.config import SfMConfig
+
+    p = subparsers.add_parser(
+        "reconstruct",
+        help="reconstruct photo collections (one folder a scene) into COLMAP workspaces for datagen build",
+        description="For each photo collection under --photos (<scene>/images/ or <scene>/ holding the photos): "
+        "choose pairs (exhaustive for small scenes, retrieval above), match them (SIFT, no overlap guidance), map "
+        "with pycolmap (one self-calibrated camera per device), keep the largest model, check its quality "
+        "(registered share, reprojection error, track length, points per image) and lay a passing one out as an "
+        "undistorted COLMAP workspace in OUT/workspaces/<scene>. Writes OUT/report.md and report.json (per scene: "
+        "registered, points, track length, error, pairs, seconds). Resumes scene by scene; other settings into "
+        "the same folder are refused unless --overwrite. Then: datagen build --source colmap --root "
+        "OUT/workspaces.",
+    )
+    p.add_argument("--photos", type=Path, help="the folder of photo collections (one sub-folder a scene)")
+    p.add_argument("--out", type=Path, help="output folder")
+    p.add_argument("--scenes", nargs="+", metavar="ID", help="only these scenes (default: all found)")
+    p.add_argument("--pipeline", help="take the settings of this pipelines.yaml entry's 'reconstruct' section")
+    p.add_argument("--pipelines", type=Path, help="pipelines file (default: ./pipelines.yaml)")
+    add_build_arguments(p, SfMConfig)
+    p.add_argument("--workers", type=int, default=1, help="scenes reconstructed in parallel (default 1)")
+    p.add_argument(
+        "--executor",
+        choices=["local", "ray"],
+        default="local",
+        help="run scenes here (default) or as Ray tasks (pip install 'oetr[ray]'; OUT must be a folder every node "
+        "sees)",
+    )
+    p.add_argument("--ray-address", metavar="ADDR", help="with --executor ray: the cluster to join")
+    p.add_argument("--overwrite", action="store_true", help="replace a folder reconstructed with other settings")
+    p.set_defaults(func=cmd_reconstruct)
+
+
 def add_show(subparsers) -> None:
     """``datagen show``: which pairs are drawn, and where."""
     p = subparsers.add_parser(
@@ -380,6 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_synth(subparsers)
     add_inspect(subparsers)
     add_build(subparsers)
+    add_reconstruct(subparsers)
     add_show(subparsers)
     add_stats(subparsers)
     return parser

@@ -132,7 +132,8 @@ def views_from_model(
     """Views of a model, with their sparse observations.
 
     Args:
-        depth_for: image name -> ``(depth file, format)`` or ``None`` when it has no depth.
+        depth_for: image name -> ``(depth file, format)``, ``(None, "points")`` for depth interpolated from its
+            points (:mod:`datagen.point_depth`), or ``None`` when it has no depth.
         skips: receives images without a pose (including image files in ``image_dir`` that the
             model does not register) and images whose file is missing.
     Returns:
@@ -152,16 +153,19 @@ def views_from_model(
         camera = rec.cameras[image.camera_id]
         observed = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
         depth = depth_for(image.name)
+        cam_from_world = Pose.from_rigid3d(image.cam_from_world())
+        xyz = np.array([rec.points3D[pid].xyz for _, pid in observed], dtype=np.float64).reshape(-1, 3)
         views.append(
             View(
                 name=image.name,
                 image_path=path,
                 camera=Camera(pinhole_K(camera, model_dir), int(camera.width), int(camera.height)),
-                cam_from_world=Pose.from_rigid3d(image.cam_from_world()),
+                cam_from_world=cam_from_world,
                 depth_path=depth[0] if depth else None,
                 depth_format=depth[1] if depth else None,
                 keypoints=np.array([xy for xy, _ in observed], dtype=np.float64).reshape(-1, 2),
                 point3D_ids=np.array([pid for _, pid in observed], dtype=np.int64),
+                point_depths=cam_from_world.transform(xyz)[:, 2],
             )
         )
     registered = {im.name for im in rec.images.values()}

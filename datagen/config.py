@@ -10,8 +10,8 @@ from dataclasses import asdict, dataclass, field
 
 
 def _setting(default, help: str, group: str, **argparse_options):
-    """A field that is also a ``datagen build`` flag; ``help`` gets ``(default ...)`` appended
-    unless it already says what the default is."""
+    """A field that is also a ``datagen`` flag (of ``build`` or ``reconstruct``); ``help`` gets ``(default ...)``
+    appended unless it already says what the default is."""
     metadata = {"help": help, "group": group, "argparse": argparse_options}
     return field(default=default, metadata=metadata)
 
@@ -81,25 +81,38 @@ class BuildConfig:
         return json.loads(json.dumps(asdict(self)))
 
 
+def setting_flags(settings: type | None = None) -> list[dataclasses.Field]:
+    """The fields of a settings dataclass (default :class:`BuildConfig`) that are flags, in definition order."""
+    return [f for f in dataclasses.fields(settings or BuildConfig) if "group" in f.metadata]
+
+
 def build_flags() -> list[dataclasses.Field]:
     """The fields of :class:`BuildConfig` that are ``datagen build`` flags, in definition order."""
-    return [f for f in dataclasses.fields(BuildConfig) if "group" in f.metadata]
+    return setting_flags(BuildConfig)
 
 
-def add_build_arguments(parser: argparse.ArgumentParser) -> None:
-    """One ``--flag-name`` per :func:`build_flags` field, in its group, defaulting to ``None`` (unset:
-    the pipeline's value or the field's default applies)."""
+def _default_text(value) -> str:
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (list, tuple)):
+        return " ".join(map(str, value))
+    return str(value)
+
+
+def add_build_arguments(parser: argparse.ArgumentParser, settings: type | None = None) -> None:
+    """One ``--flag-name`` per :func:`setting_flags` field of ``settings`` (default :class:`BuildConfig`), in its
+    group, defaulting to ``None`` (unset: the pipeline's value or the field's default applies)."""
     groups: dict[str, argparse._ArgumentGroup] = {}
-    for f in build_flags():
+    for f in setting_flags(settings):
         group = groups.get(f.metadata["group"]) or groups.setdefault(
             f.metadata["group"], parser.add_argument_group(f.metadata["group"])
         )
         help_text = f.metadata["help"]
         if "default" not in help_text:
-            help_text += f" (default {f.default:g})" if isinstance(f.default, float) else f" (default {f.default})"
+            help_text += f" (default {_default_text(f.default)})"
         group.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, help=help_text, **f.metadata["argparse"])
 
 
-def flag_values(args: argparse.Namespace) -> dict:
-    """The build flags given on the command line (those not ``None``)."""
-    return {f.name: getattr(args, f.name) for f in build_flags() if getattr(args, f.name) is not None}
+def flag_values(args: argparse.Namespace, settings: type | None = None) -> dict:
+    """The flags of ``settings`` (default :class:`BuildConfig`) given on the command line (those not ``None``)."""
+    return {f.name: getattr(args, f.name) for f in setting_flags(settings) if getattr(args, f.name) is not None}

@@ -18,6 +18,7 @@ import scipy.sparse as sp
 
 from datagen.errors import BadInputError, SkipCounter
 from datagen.io import read_colmap_depth, read_depth_h5, read_image
+from datagen.point_depth import POINTS, interpolated_depth
 from oetr.geometry.cameras import Camera, Pose
 
 DEPTH_READERS = {"h5": read_depth_h5, "colmap": read_colmap_depth}
@@ -32,10 +33,12 @@ class View:
         image_path: absolute path of the image file.
         camera: its pinhole camera (no distortion) and image size, pixels as in the module doc.
         cam_from_world: the world-to-camera transform.
-        depth_path: dense depth map for this image, or ``None`` (sparse-only scene).
-        depth_format: ``"h5"`` (MegaDepth) or ``"colmap"`` (``stereo/depth_maps/*.bin``).
+        depth_path: dense depth map for this image, or ``None`` (sparse-only scene, or depth from points).
+        depth_format: ``"h5"`` (MegaDepth), ``"colmap"`` (``stereo/depth_maps/*.bin``), ``"points"`` (no file:
+            interpolated from this view's observed SfM points, :mod:`datagen.point_depth`) or ``None``.
         keypoints: ``(N, 2)`` float64 pixel positions of the sparse 3D points seen in this view.
         point3D_ids: ``(N,)`` int64 ids of those points (keys of ``Scene.point3D_ids``).
+        point_depths: ``(N,)`` float64 z-depth of those points in this view's camera (scene units), or ``None``.
     """
 
     name: str
@@ -46,10 +49,11 @@ class View:
     depth_format: str | None = None
     keypoints: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     point3D_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    point_depths: np.ndarray | None = None
 
     @property
     def has_depth(self) -> bool:
-        return self.depth_path is not None
+        return self.depth_path is not None or self.depth_format == POINTS
 
     def load_image(self) -> np.ndarray:
         """``(H, W, 3)`` uint8 RGB; raises ``BadInputError`` on a bad or wrongly sized file."""
@@ -57,6 +61,8 @@ class View:
 
     def load_depth(self) -> np.ndarray:
         """``(H, W)`` float32 z-depth, 0 = invalid; raises ``BadInputError`` on a bad file."""
+        if self.depth_format == POINTS:
+            return interpolated_depth(self.keypoints, self.point_depths, self.camera.size)
         if self.depth_path is None:
             raise BadInputError(self.image_path, "this view has no dense depth", "no-depth")
         return DEPTH_READERS[self.depth_format](self.depth_path, expected_hw=(self.camera.height, self.camera.width))

@@ -1,12 +1,16 @@
-"""Scene layouts that the source and build-safety tests write: the glue-factory layout of a synthetic scene."""
+"""Scene layouts that the source and build-safety tests write: the glue-factory layout and a COLMAP workspace of a
+synthetic scene."""
 
 from __future__ import annotations
 
 import shutil
 
+import cv2  # noqa: F401  (cv2 before pycolmap)
 import numpy as np
+import pycolmap
 
 from datagen.io import write_depth_h5
+from datagen.sources import open_source
 
 SCENE = "synth000"
 
@@ -40,4 +44,21 @@ def _glue_factory_layout(synthetic_root, reference, dest, drop_pose_of=None):
         }.items()
     }
     np.savez(dest / "scene_info" / f"{SCENE}.npz", **arrays)
+    return dest
+
+
+def colmap_workspace(synthetic_root, dest, text: bool, with_depth: bool = True):
+    """A COLMAP workspace (images/, sparse/, stereo/depth_maps/) made from a synthetic scene."""
+    rec = pycolmap.Reconstruction(synthetic_root / "Undistorted_SfM" / SCENE / "sparse")
+    (dest / "sparse").mkdir(parents=True)
+    (rec.write_text if text else rec.write_binary)(dest / "sparse")
+    shutil.copytree(synthetic_root / "Undistorted_SfM" / SCENE / "images", dest / "images")
+    if with_depth:
+        reference = open_source("megadepth", synthetic_root).load_scene(SCENE)
+        (dest / "stereo" / "depth_maps").mkdir(parents=True)
+        for view in reference.views:
+            depth = view.load_depth()
+            pycolmap.DepthMap.from_array(depth, 0.0, float(depth.max())).write(
+                str(dest / "stereo" / "depth_maps" / f"{view.name}.geometric.bin")
+            )
     return dest

@@ -43,6 +43,7 @@ ORDERS = {
         "datagen.cache",
         "datagen.timing",
         "datagen.config",
+        "datagen.point_depth",
         "datagen.scene",
         "datagen.colmap_binary",
         "datagen.colmap_model",
@@ -52,6 +53,7 @@ ORDERS = {
         "datagen.pairs",
         "datagen.build",
         "datagen.report",
+        "datagen.photos",
         "datagen.cli",
     ],
     "training": [

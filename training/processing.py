@@ -2,9 +2,10 @@
 
 Both images are resized with the aspect ratio kept (long side ``resize``) and padded to a square of
 side ``pad_to`` (with padding masks), their ground-truth boxes and cameras carried along. In
-training, augmentations (:mod:`training.augment`) come first: random crops, which change the
-overlap and its scale ratio, with the boxes of *both* images recomputed exactly from the depth
-stored in the shard; photometric jitter; mirroring of the pair and swapping its two views (exact,
+training, augmentations (:mod:`training.augment`) come first: random crops, and zoom crops (one image cut to a
+window up to 8 times smaller inside its overlap, so that it lies inside the other: large scale changes from real
+pixels), which change the overlap and its scale ratio, with the boxes of *both* images recomputed exactly from the
+depth stored in the shard; photometric jitter; mirroring of the pair and swapping its two views (exact,
 with the cameras and the pose changed to match, :mod:`oetr.geometry.cameras`).
 """
 
@@ -23,7 +24,7 @@ from oetr.geometry.boxes import box_size
 from oetr.geometry.cameras import Camera, PairGeometry, Pose
 from oetr.geometry.visibility import depth_overlap
 from oetr.model.evidence import CELL, EVIDENCE_CHANNELS, MatchEvidence, pair_evidence
-from training.augment import Augmentation, photometric, random_crop
+from training.augment import Augmentation, photometric, random_crop, zoom_crop
 
 
 def crop_labels(record: PairRecord, depths, crops) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -152,10 +153,18 @@ class PairProcessor:
         aug = self.augmentation
         if aug is None or decoded.depths is None:
             return boxes, overlaps, crops
+        sizes = (record.size0, record.size1)
+        if aug.zoom_prob and rng.random() < aug.zoom_prob:
+            k = rng.randrange(2)
+            trial = list(crops)
+            trial[k] = zoom_crop(sizes[k], boxes[k], rng, aug.zoom_range)
+            box0, box1, o0, o1 = crop_labels(record, decoded.depths, trial)
+            zoomed = (o0, o1)[k]
+            if box0 is not None and zoomed >= aug.zoom_min_overlap and (box_size(np.stack([box0, box1])) >= 4).all():
+                return [box0, box1], [o0, o1], trial
         wanted = [rng.random() < aug.crop_prob for _ in (0, 1)]
         if not any(wanted):
             return boxes, overlaps, crops
-        sizes = (record.size0, record.size1)
         trial = [random_crop(sizes[k], boxes[k], rng, aug.min_crop) if wanted[k] else crops[k] for k in (0, 1)]
         box0, box1, o0, o1 = crop_labels(record, decoded.depths, trial)
         if box0 is None or min(o0, o1) < aug.min_overlap or (box_size(np.stack([box0, box1])) < 4).any():

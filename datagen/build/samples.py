@@ -16,6 +16,7 @@ from datagen.pairs.overlap import PairScorer
 from datagen.pairs.selection import ScoredPair
 from datagen.scene import Scene
 from datagen.timing import StageTimer
+from oetr.data.record_checks import DEPTH_GT_KINDS
 from oetr.data.records import DEPTH_FIELDS, IMAGE_FIELDS, PairRecord
 from oetr.geometry.boxes import scale_ratio
 from oetr.geometry.cameras import PairGeometry
@@ -137,7 +138,7 @@ def pair_sample(
         covisible_points=int(pair.covisible),
         source_size0=list(v0.camera.size),
         source_size1=list(v1.camera.size),
-        depth_tolerance=config.depth_tolerance if overlap.gt == "dense" else None,
+        depth_tolerance=config.depth_tolerance if overlap.gt in DEPTH_GT_KINDS else None,
         stride=max(scorer.stride_of(i), scorer.stride_of(j)) if scorer is not None else None,
         **depth_fields,
     )

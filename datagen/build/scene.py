@@ -20,6 +20,7 @@ from datagen.config import BuildConfig
 from datagen.errors import BadInputError, logger
 from datagen.pairs.overlap import PairScorer
 from datagen.pairs.selection import PairPlan, ScoredChunk, Selection, choose_pairs, score_chunk, select_pairs
+from datagen.point_depth import POINTS
 from datagen.scene import Scene
 from datagen.sources import open_source
 from datagen.timing import StageTimer
@@ -86,7 +87,7 @@ def write_scene(
     stats = {
         "scene": scene.id,
         "split": split,
-        "gt": "dense" if dense else "sparse",
+        "gt": _gt_kind(scene),
         "views": len(scene.views),
         "views_skipped": scene.skipped.as_dict(),
         "bad_views": len(bad_views),
@@ -103,6 +104,14 @@ def write_scene(
     }
     write_scene_done(out, scene.id, stats, records, writer.digests)
     return stats
+
+
+def _gt_kind(scene: Scene) -> str:
+    """How a scene's pairs are labelled: ``"dense"`` (depth maps), ``"points"`` (depth interpolated from SfM
+    points) or ``"sparse"`` (covisible points)."""
+    if not scene.has_dense_depth:
+        return "sparse"
+    return POINTS if any(v.depth_format == POINTS for v in scene.views) else "dense"
 
 
 def write_chosen(

@@ -7,9 +7,10 @@ convention are in :mod:`oetr.geometry.visibility`). ``box_i`` is the tight box o
 computed from image i's own pixels; both directions are computed, never one projected into the
 other. A pair's overlap is ``min(overlap0, overlap1)``.
 
-Without dense depth, the same quantities come from the SfM points both views observe (``gt =
-"sparse"``): ``overlap_i`` = shared points / points of i, ``box_i`` = tight box of i's observations
-of the shared points.
+With depth interpolated from each view's SfM points (:mod:`datagen.point_depth`), the same dense definition
+applies to those maps (``gt = "points"``). Without any depth, the same quantities come from the SfM points both
+views observe (``gt = "sparse"``): ``overlap_i`` = shared points / points of i, ``box_i`` = tight box of i's
+observations of the shared points.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 
 from datagen.cache import ByteLRU
 from datagen.errors import BadInputError
+from datagen.point_depth import POINTS
 from datagen.scene import View
 from datagen.timing import StageTimer
 from oetr.geometry.cameras import PairGeometry
@@ -61,16 +63,17 @@ def dense_overlap(
     rel_tol: float,
     region0=None,
     region1=None,
+    gt: str = "dense",
 ) -> Overlap:
     """Overlap of a pair from dense depth, in both directions (see the module docstring): the views'
     :func:`oetr.geometry.visibility.samples_overlap`, with their intrinsics and relative pose.
 
     ``region0``/``region1`` (xyxy, depth pixels) restrict each view to a crop; the samples must
-    then have been made with the same region.
+    then have been made with the same region. ``gt`` labels the result (``"points"``: interpolated depth).
     """
     geometry = PairGeometry.from_views(view0.camera, view0.cam_from_world, view1.camera, view1.cam_from_world)
     result = samples_overlap(samples0, samples1, depth0, depth1, geometry, rel_tol, region0, region1)
-    return Overlap(*result, "dense")
+    return Overlap(*result, gt)
 
 
 def sparse_overlap(view0: View, view1: View) -> Overlap:
@@ -157,4 +160,11 @@ class PairScorer:
         samples_i, samples_j = self.samples(i), self.samples(j)
         depth_i, depth_j = self.depth(i), self.depth(j)
         with self.timer("score"):
-            return dense_overlap(self.views[i], self.views[j], samples_i, samples_j, depth_i, depth_j, self.rel_tol)
+            return dense_overlap(
+                self.views[i], self.views[j], samples_i, samples_j, depth_i, depth_j, self.rel_tol, gt=self.gt(i, j)
+            )
+
+    def gt(self, i: int, j: int) -> str:
+        """The ground-truth kind of views ``i`` and ``j``'s dense overlap: ``"points"`` when either view's depth is
+        interpolated from SfM points, ``"dense"`` otherwise."""
+        return POINTS if POINTS in (self.views[i].depth_format, self.views[j].depth_format) else "dense"

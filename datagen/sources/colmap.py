@@ -3,7 +3,9 @@
 A workspace is a folder with ``images/`` and a model in ``sparse/``, ``sparse/0/``, ``sparse-txt/``,
 ``reconstruction/`` or the folder itself; dense depth is read from
 ``stereo/depth_maps/<image name>.geometric.bin`` (or ``.photometric.bin``), as written by
-``colmap patch_match_stereo``. Without depth the scene is sparse-only.
+``colmap patch_match_stereo``, or interpolated from each view's observed SfM points (``depth="points"``,
+:mod:`datagen.point_depth`: for workspaces without dense depth, such as ``datagen reconstruct``'s). Without depth
+the scene is sparse-only.
 
 The root is either one workspace (one scene, named after the folder) or a folder of workspaces.
 Distorted cameras are refused unless ``undistort_to`` is given, in which case the workspace is
@@ -23,6 +25,7 @@ from datagen.colmap_model import (
     views_from_model,
 )
 from datagen.errors import BadInputError, SkipCounter
+from datagen.point_depth import POINTS
 from datagen.scene import Scene
 from datagen.sources.base import require_dir
 
@@ -36,7 +39,8 @@ class ColmapSource:
         root: a workspace, or a folder whose sub-folders are workspaces.
         model_dir: model folder (absolute, or relative to each workspace) when not a default one.
         image_dir: image folder (absolute, or relative to each workspace); default ``images``.
-        depth: ``"geometric"`` (default, falls back to photometric), ``"photometric"`` or ``"none"``.
+        depth: ``"geometric"`` (default, falls back to photometric), ``"photometric"``, ``"points"`` (interpolated
+            from the SfM points, for every view) or ``"none"``.
         undistort_to: folder for undistorted copies of workspaces with distorted cameras.
     """
 
@@ -51,8 +55,8 @@ class ColmapSource:
         undistort_to: str | Path | None = None,
     ):
         self.root = require_dir(root, "COLMAP workspace")
-        if depth not in (*DEPTH_KINDS, "none"):
-            raise ValueError(f"depth must be one of {', '.join(DEPTH_KINDS)}, none; got {depth!r}")
+        if depth not in (*DEPTH_KINDS, POINTS, "none"):
+            raise ValueError(f"depth must be one of {', '.join(DEPTH_KINDS)}, {POINTS}, none; got {depth!r}")
         self.model_dir = Path(model_dir) if model_dir is not None else None
         self.image_dir = Path(image_dir)
         self.depth = depth
@@ -98,6 +102,8 @@ class ColmapSource:
         return Scene(scene_id, self.root, views, self.name, point_ids, xyz, skips)
 
     def _depth_lookup(self, workspace: Path):
+        if self.depth == POINTS:
+            return lambda name: (None, POINTS)
         kinds = () if self.depth == "none" else (self.depth, *(k for k in DEPTH_KINDS if k != self.depth))
         depth_dir = workspace / "stereo" / "depth_maps"
 

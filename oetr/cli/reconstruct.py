@@ -13,10 +13,10 @@ from oetr.hloc.match import FEATURES, MATCHES_FILE
 from oetr.hloc.pairs import check_name, read_pairs
 from oetr.sfm import ReconstructionOptions, reconstruct
 from oetr.sfm.camera_file import read_cameras
+from oetr.sfm.database import CAMERA_MODES
 from oetr.utils.files import write_text_atomically
 
 RESULT = "reconstruction.json"
-CAMERA_MODES = ("per_image", "per_folder", "single")
 
 
 def add_reconstruct(subparsers) -> None:
@@ -38,7 +38,9 @@ def add_reconstruct(subparsers) -> None:
         "--camera-mode",
         choices=CAMERA_MODES,
         default=ReconstructionOptions.camera_mode,
-        help="a camera per image (default), per folder of images, or one for all",
+        help="auto (default): one camera for the images of a folder with the same size and EXIF camera (or no EXIF "
+        "focal length: one device, its focal length found by bundle adjustment); per_image: a camera each (only "
+        "where every image has an EXIF focal length); per_folder; single: one for all",
     )
     p.add_argument(
         "--camera-model",
@@ -54,6 +56,15 @@ def add_reconstruct(subparsers) -> None:
     )
     p.add_argument(
         "--min-model-size", type=int, metavar="N", help="keep models of at least N images (default: COLMAP's)"
+    )
+    p.add_argument(
+        "--mapping-trials",
+        type=int,
+        default=ReconstructionOptions.mapping_trials,
+        metavar="N",
+        help="incremental mappings tried with seeds SEED, SEED+1, ... until one registers every image with a "
+        "verified pair; the one registering most images is kept (default "
+        f"{ReconstructionOptions.mapping_trials}: the mapper's initial pair decides much, and varies with the seed)",
     )
     add_max_pixels(p)
     p.add_argument("--threads", type=int, default=-1, help="CPU threads of verification and mapping (default: all)")
@@ -128,6 +139,10 @@ def image_sizes(folder: Path, names, max_pixels: int = MAX_PIXELS) -> dict[str, 
 def run_reconstruct(args) -> int:
     check_camera_model(args.camera_model)
     check_max_pixels(args)
+    if args.mapping_trials < 1:
+        raise CommandError("--mapping-trials must be at least 1")
+    if args.min_model_size is not None and args.min_model_size < 0:
+        raise CommandError("--min-model-size must not be negative")
     keypoints, matches = read_match_files(args.matches, args.pairs)
     mapping = {} if args.min_model_size is None else {"min_model_size": args.min_model_size}
     options = ReconstructionOptions(
@@ -135,6 +150,7 @@ def run_reconstruct(args) -> int:
         camera_model=args.camera_model,
         num_threads=args.threads,
         seed=args.seed,
+        mapping_trials=args.mapping_trials,
         mapping=mapping,
         verbose=args.verbose,
     )

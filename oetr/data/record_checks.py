@@ -20,7 +20,8 @@ SAFE_KEY = re.compile(r"[A-Za-z0-9_-]{1,200}")
 MAX_SIDE = 1 << 16  # pixels: an image or depth map side beyond this is not a real record
 ROTATION_TOLERANCE = 1e-3  # R^T R = I to this (records hold rounded float64, pairs files 5 decimals)
 BOX_TOLERANCE = 0.5  # pixels a box may reach past its image (rounding)
-GT_KINDS = ("dense", "sparse")
+GT_KINDS = ("dense", "points", "sparse")
+DEPTH_GT_KINDS = ("dense", "points")  # labelled by depth reprojection: the shard stores the depth
 
 
 def _number(value, name: str) -> float:
@@ -115,7 +116,7 @@ def check_record(data: dict) -> None:
             raise ValueError(f"{name} {data[name]} is not in [0, 1]")
     if _number(data["scale_ratio"], "scale_ratio") < 1:
         raise ValueError(f"scale_ratio {data['scale_ratio']} is below 1")
-    if data["gt"] == "dense":
+    if data["gt"] in DEPTH_GT_KINDS:
         for k in (0, 1):
             _size(data.get(f"depth_size{k}"), f"depth_size{k}")
             if _number(data.get(f"depth_unit{k}", 1.0), f"depth_unit{k}") <= 0:

@@ -57,7 +57,8 @@ class PairRecord:
         overlap0, overlap1: share of each image's valid pixels (or sparse points) seen by the other.
         overlap: ``min(overlap0, overlap1)``.
         scale_ratio: paper Eq. 5 on the two boxes (>= 1).
-        gt: ``"dense"`` (depth reprojection) or ``"sparse"`` (covisible SfM points).
+        gt: ``"dense"`` (depth reprojection), ``"points"`` (the same, of depth interpolated from SfM points) or
+            ``"sparse"`` (covisible SfM points).
         covisible_points: sparse 3D points the two views share (0 when unknown).
         depth_size0, depth_size1: ``[Wd, Hd]`` of the stored depth maps (``None`` when sparse).
         depth_unit0, depth_unit1: scene units per stored depth unit.

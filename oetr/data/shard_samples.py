@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from oetr.data.images import MAX_PIXELS, decode_image, header_size
+from oetr.data.record_checks import DEPTH_GT_KINDS
 from oetr.data.records import DEPTH_FIELDS, IMAGE_FIELDS, META_FIELD, PairRecord
 from oetr.data.shard_specs import is_fsspec_url, url_filesystem
 
@@ -77,7 +78,7 @@ def decode_sample(sample: dict, depth: bool = True, max_pixels: int = MAX_PIXELS
     key, record = sample_key(sample), sample_record(sample)
     images = decode_images(key, record, encoded_images(sample, record, max_pixels), max_pixels)
     depths = None
-    if depth and record.gt == "dense" and all(f in sample for f in DEPTH_FIELDS):
+    if depth and record.gt in DEPTH_GT_KINDS and all(f in sample for f in DEPTH_FIELDS):
         depths = tuple(_depth(key, sample, k, record) for k in (0, 1))
     return ShardSample(record, images, depths)
 

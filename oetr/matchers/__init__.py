@@ -4,7 +4,10 @@ A matcher is a feature extractor plus a descriptor matcher (:class:`FeatureMatch
 :mod:`oetr.matchers.base`); the registry (:data:`MATCHERS`) lists them and :func:`make_matcher` builds
 every one of them through the same signature:
 
-* ``sift``: OpenCV SIFT, mutual nearest neighbours with Lowe's ratio test (0.8), :mod:`oetr.matchers.opencv`;
+* ``sift``: OpenCV SIFT as COLMAP detects and describes (RootSIFT), mutual nearest neighbours with Lowe's ratio
+  test (0.8), :mod:`oetr.matchers.opencv`;
+* ``colmap-sift``: COLMAP's own SIFT (pycolmap's CPU extractor), matched as ``sift``, :mod:`oetr.matchers.colmap`:
+  for structure from motion (``datagen reconstruct``'s default);
 * ``orb``: OpenCV ORB, mutual nearest neighbours in Hamming distance;
 * ``disk``: DISK (kornia, pretrained "depth" weights), mutual nearest neighbours, :mod:`oetr.matchers.learned`;
 * ``disk+lightglue``: DISK matched by LightGlue (kornia, the DISK-trained weights).
@@ -19,7 +22,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path
 
 from oetr.matchers.base import Extractor, FeatureMatcher, Features, Matcher, Matches
@@ -75,6 +78,12 @@ def _sift(o: MatcherOptions) -> FeatureMatcher:
     return FeatureMatcher(SIFT(o.max_keypoints), NearestNeighbour("l2", 0.8))
 
 
+def _colmap_sift(o: MatcherOptions) -> FeatureMatcher:
+    from oetr.matchers.colmap import ColmapSIFT
+
+    return FeatureMatcher(ColmapSIFT(o.max_keypoints), NearestNeighbour("l2", 0.8))
+
+
 def _orb(o: MatcherOptions) -> FeatureMatcher:
     return FeatureMatcher(ORB(o.max_keypoints), NearestNeighbour("hamming"))
 
@@ -92,7 +101,8 @@ def _disk_lightglue(o: MatcherOptions) -> FeatureMatcher:
 
 
 MATCHERS: dict[str, MatcherEntry] = {
-    "sift": MatcherEntry(_sift, 4096),
+    "sift": MatcherEntry(_sift, 8192),  # COLMAP's max_num_features
+    "colmap-sift": MatcherEntry(_colmap_sift, 8192),  # places (up to two orientations each), as COLMAP counts
     "orb": MatcherEntry(_orb, 4096),
     "disk": MatcherEntry(_disk, 2048, ("weights",)),
     "disk+lightglue": MatcherEntry(_disk_lightglue, 2048, ("weights", "lightglue_weights")),
@@ -139,6 +149,8 @@ def make_matcher(
     )
     matcher = entry.build(options)
     settings = {"name": name, "max_keypoints": options.max_keypoints}
+    if is_dataclass(matcher.extractor):  # SIFT's threshold and descriptor, ORB's pyramid
+        settings["extractor"] = {k: v for k, v in asdict(matcher.extractor).items() if k != "max_keypoints"}
     if learned:  # what the weights and the device make of the same images
         settings["device"] = options.device
         models = [matcher.extractor, matcher.matcher]

@@ -1,4 +1,10 @@
-"""Descriptor matching by mutual nearest neighbours (L2 or Hamming), with Lowe's optional ratio test."""
+"""Descriptor matching by mutual nearest neighbours (L2 or Hamming), with Lowe's optional ratio test.
+
+L2 matching (:func:`l2_mutual_nearest_neighbours`) goes through image 0's descriptors in blocks of
+:data:`BLOCK_BYTES` of distances, so that its memory stays bounded whatever the keypoint budget (16384 x 16384
+float32 distances would take 1 GiB, and as much again for each temporary) and each block stays in cache; it
+gives the matches of :func:`mutual_nearest_neighbours` on :func:`l2_distances` (tested).
+"""
 
 from __future__ import annotations
 
@@ -27,6 +33,51 @@ def mutual_nearest_neighbours(distances: np.ndarray, ratio: float | None = None)
     return matches, -distances[idx0, nn01[idx0]]
 
 
+BLOCK_BYTES = 32 << 20  # float32 distances of one block of image 0's descriptors against all of image 1's
+
+
+def l2_mutual_nearest_neighbours(
+    d0: np.ndarray, d1: np.ndarray, ratio: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`mutual_nearest_neighbours` of the Euclidean distances between the rows of ``d0`` ``(N, D)`` and
+    ``d1`` ``(M, D)``, computed block by block: ``(K, 2)`` index pairs (image 0's order) and ``(K,)`` scores
+    ``= -distance``. The ratio test compares squared distances (``d1^2 < ratio^2 d2^2``, the same test)."""
+    d0, d1 = np.ascontiguousarray(d0, np.float32), np.ascontiguousarray(d1, np.float32)
+    n, m = len(d0), len(d1)
+    if not n or not m:
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
+    norms0, norms1 = np.einsum("ij,ij->i", d0, d0), np.einsum("ij,ij->i", d1, d1)
+    nn01 = np.empty(n, np.int64)
+    best01, second01 = np.empty(n, np.float32), np.full(n, np.inf, np.float32)
+    best10, nn10 = np.full(m, np.inf, np.float32), np.zeros(m, np.int64)
+    rows = max(1, BLOCK_BYTES // (4 * m))
+    for start in range(0, n, rows):
+        stop = min(n, start + rows)
+        # squared distances less the row's own norm: the same order along a row, one pass cheaper
+        block = d0[start:stop] @ d1.T
+        block *= -2
+        block += norms1[None]
+        local = np.arange(stop - start)
+        nearest = block.argmin(axis=1)
+        nn01[start:stop] = nearest
+        best01[start:stop] = block[local, nearest] + norms0[start:stop]
+        if ratio is not None and m > 1:
+            block[local, nearest] = np.inf
+            second01[start:stop] = block.min(axis=1) + norms0[start:stop]
+            block[local, nearest] = best01[start:stop] - norms0[start:stop]
+        block += norms0[start:stop, None]  # full squared distances, for image 1's nearest
+        column = block.argmin(axis=0)
+        value = block[column, np.arange(m)]
+        better = value < best10
+        best10[better], nn10[better] = value[better], column[better] + start
+    idx0 = np.arange(n)
+    keep = nn10[nn01] == idx0
+    if ratio is not None and m > 1:
+        keep &= best01 < ratio**2 * second01
+    idx0 = idx0[keep]
+    return np.stack([idx0, nn01[idx0]], axis=1), -np.sqrt(np.maximum(best01[idx0], 0))
+
+
 def l2_distances(d0: np.ndarray, d1: np.ndarray) -> np.ndarray:
     """``(N, M)`` Euclidean distances between rows of ``d0`` and ``d1``."""
     d0, d1 = d0.astype(np.float32), d1.astype(np.float32)
@@ -49,5 +100,7 @@ class NearestNeighbour:
     ratio: float | None = None
 
     def __call__(self, features0: Features, features1: Features, size0, size1) -> tuple[np.ndarray, np.ndarray]:
-        distances = {"l2": l2_distances, "hamming": hamming_distances}[self.distance]
-        return mutual_nearest_neighbours(distances(features0.descriptors, features1.descriptors), self.ratio)
+        if self.distance == "l2":
+            return l2_mutual_nearest_neighbours(features0.descriptors, features1.descriptors, self.ratio)
+        distances = hamming_distances(features0.descriptors, features1.descriptors)
+        return mutual_nearest_neighbours(distances, self.ratio)

@@ -5,6 +5,13 @@ each image's size, takes the focal length from EXIF where there is one (``has_pr
 guesses ``1.2 * max(W, H)`` otherwise, and makes the rig and frame that COLMAP 4 expects of every image.
 Known intrinsics replace its guesses afterwards, as PINHOLE cameras with a prior focal length.
 
+Which images share a camera (:data:`CAMERA_MODES`): ``auto`` (the default) gives one camera to the images of
+one folder that have the same size and the same EXIF camera (make, model and focal length), or no EXIF focal
+length at all: a folder of photos from one device, whose focal length bundle adjustment must then find.
+Cameras of their own for such images (``per_image``, pycolmap's ``AUTO``) leave every focal length a guess
+that no pair can correct, and the mapper finds no initial pair (pycolmap's own pipeline registered 0 of the 29
+images of a real cathedral scene that way, 25 with one camera).
+
 Conventions: keypoints are in COLMAP's pixels, ``(0, 0)`` the top-left corner of the top-left pixel and
 pixel centres at ``+0.5`` (the toolkit's convention, :mod:`oetr.geometry.cameras`), and are stored unchanged
 (float32); hloc's keypoints, whose ``(0, 0)`` is the centre of the top-left pixel, need ``+0.5`` first.
@@ -22,7 +29,43 @@ import numpy as np
 
 from oetr.geometry.cameras import Camera
 
-CAMERA_MODES = ("per_image", "per_folder", "single")  # one camera per image, per folder of images, for all
+# One camera per folder, size and EXIF camera (see the module docstring), per image, per folder of images, for all
+AUTO = "auto"
+CAMERA_MODES = (AUTO, "per_image", "per_folder", "single")
+EXIF_IFD, EXIF_MAKE, EXIF_MODEL, EXIF_FOCAL = 0x8769, 271, 272, 37386  # EXIF tags (the Exif IFD, its focal length)
+
+
+def exif_camera(path: Path) -> tuple[str, str, float] | None:
+    """``(make, model, focal length in mm)`` from an image's EXIF, ``None`` without a focal length (or
+    without EXIF); only the header is read."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:
+            exif = image.getexif()
+            focal = exif.get_ifd(EXIF_IFD).get(EXIF_FOCAL)
+            if focal is None or not float(focal) > 0:
+                return None
+            return str(exif.get(EXIF_MAKE, "")).strip(), str(exif.get(EXIF_MODEL, "")).strip(), float(focal)
+    except (OSError, ValueError, TypeError, ZeroDivisionError):  # no EXIF, or EXIF that does not parse
+        return None
+
+
+def camera_groups(
+    images_dir: Path,
+    names: list[str],
+    sizes: Mapping[str, tuple[int, int]],
+    cameras: Mapping[str, Camera] | None = None,
+) -> list[list[str]]:
+    """The images of ``names`` that share a camera in ``auto`` mode, groups in the order of their first
+    image, names in the given order: one group per (folder, ``(W, H)`` of ``sizes``, :func:`exif_camera`), or,
+    with known ``cameras``, per (folder, given intrinsics)."""
+    groups: dict[tuple, list[str]] = {}
+    for name in names:
+        device = exif_camera(images_dir / name) if cameras is None else tuple(cameras[name].K.ravel())
+        key = (str(Path(name).parent), tuple(sizes[name]), device)
+        groups.setdefault(key, []).append(name)
+    return list(groups.values())
 
 
 def check_inputs(
@@ -107,13 +150,37 @@ def _set_known_cameras(db, images, sizes: dict[str, tuple[int, int]], cameras: M
         db.update_camera(_pinhole(camera, image.camera_id, image.name))
 
 
+def _import_images(
+    path: Path, images_dir: Path, names: list[str], camera_mode: str, reader, cameras: Mapping[str, Camera] | None
+) -> None:
+    """pycolmap's image reader on ``names``; ``auto`` reads each :func:`camera_groups` group as one camera."""
+    import pycolmap
+
+    if camera_mode != AUTO:
+        mode = getattr(pycolmap.CameraMode, camera_mode.upper())
+        pycolmap.import_images(path, images_dir, mode, image_names=names, options=reader)
+        return
+    from oetr.data.images import header_size
+
+    sizes = {}
+    for name in names:
+        size = header_size((images_dir / name).read_bytes())
+        if size is None:
+            raise ValueError(f"image {name}: not a decodable image ({images_dir / name})")
+        sizes[name] = size
+    if cameras is not None and (missing := next((n for n in names if n not in cameras), None)):
+        raise ValueError(f"camera of {missing}: not given (known intrinsics need a camera for every image)")
+    for group in camera_groups(images_dir, names, sizes, cameras):
+        pycolmap.import_images(path, images_dir, pycolmap.CameraMode.SINGLE, image_names=group, options=reader)
+
+
 def write_database(
     path: Path,
     images_dir: Path,
     keypoints: dict[str, np.ndarray],
     matches: dict[tuple[str, str], np.ndarray],
     cameras: Mapping[str, Camera] | None = None,
-    camera_mode: str = "per_image",
+    camera_mode: str = AUTO,
     camera_model: str = "SIMPLE_RADIAL",
 ) -> dict[str, int]:
     """Write a new database at ``path`` (replacing one there) with the images, cameras, keypoints and matches.
@@ -137,13 +204,7 @@ def write_database(
     pycolmap.Database.open(path).close()  # the image reader wants an existing database
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
-    pycolmap.import_images(
-        path,
-        images_dir,
-        getattr(pycolmap.CameraMode, camera_mode.upper()),
-        image_names=sorted(keypoints),
-        options=reader,
-    )
+    _import_images(path, images_dir, sorted(keypoints), camera_mode, reader, cameras)
     with pycolmap.Database.open(path) as db:
         images = db.read_all_images()
         ids = {image.name: image.image_id for image in images}

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from oetr.geometry.cameras import Camera, Pose
-from oetr.sfm.database import check_inputs, write_database
+from oetr.sfm.database import AUTO, check_inputs, write_database
 from oetr.sfm.stats import ModelStats, model_stats, registered_poses
 
 FULL_DISK = 1 << 20  # bytes free below which a failed SQLite write is taken for a full disk
@@ -37,24 +37,28 @@ class ReconstructionOptions:
     """How to reconstruct.
 
     Attributes:
-        camera_mode: ``"per_image"`` (a camera each), ``"per_folder"`` (one per folder of images) or ``"single"``.
+        camera_mode: ``"auto"`` (one camera per folder, image size and EXIF camera: :mod:`oetr.sfm.database`),
+            ``"per_image"`` (a camera each), ``"per_folder"`` (one per folder of images) or ``"single"``.
         camera_model: COLMAP camera model of the cameras the image reader makes (EXIF focal length, or a guess
             of ``1.2 * max(W, H)``); known cameras are always PINHOLE.
         refine_intrinsics: whether bundle adjustment refines focal lengths and distortion; ``None``: refine the
             image reader's cameras, keep known ones fixed.
         num_threads: CPU threads of verification and mapping; ``-1``: all.
-        seed: random seed of the verification's RANSAC and of the mapping.
+        seed: random seed of the verification's RANSAC and of the first mapping trial (trial k: ``seed + k``).
+        mapping_trials: incremental mappings tried, each with its own seed, until one registers every image
+            with a verified pair (see :func:`_map`); the best is kept.
         verification: overrides of ``pycolmap.TwoViewGeometryOptions`` (e.g. ``{"min_num_inliers": 30,
             "ransac": {"max_error": 2.0}}``), applied last.
         mapping: overrides of ``pycolmap.IncrementalPipelineOptions`` (e.g. ``{"min_model_size": 3}``), applied last.
         verbose: pycolmap's INFO log on stderr (warnings and errors are always shown).
     """
 
-    camera_mode: str = "per_image"
+    camera_mode: str = AUTO
     camera_model: str = "SIMPLE_RADIAL"
     refine_intrinsics: bool | None = None
     num_threads: int = -1
     seed: int = 0
+    mapping_trials: int = 3
     verification: dict = field(default_factory=dict)
     mapping: dict = field(default_factory=dict)
     verbose: bool = False
@@ -144,27 +148,59 @@ def _verified_counts(database: Path) -> tuple[int, int]:
 
 
 def _map(database: Path, images_dir: Path, out_dir: Path, refine: bool, options: ReconstructionOptions) -> list:
-    """pycolmap's incremental mapping; its models, largest first, are moved into ``out_dir/sparse/<rank>``."""
+    """pycolmap's incremental mapping, tried with up to :attr:`ReconstructionOptions.mapping_trials` seeds until
+    a model registers every image that has verified pairs; the trial whose largest model registers most images
+    (then most points) wins, and its models, largest first, are moved into ``out_dir/sparse/<rank>``.
+
+    Why trials: the mapper starts from one initial pair, and where no pair meets its strict conditions (100
+    inliers, 16 degrees of triangulation angle) it relaxes them and may start from a pair that grows no further
+    (a real 29-image scene gave 2, 21 or 24 registered images over seeds 1-3, from the same matches).
+    """
     import pycolmap
 
     pipeline = pycolmap.IncrementalPipelineOptions()
     pipeline.num_threads = options.num_threads
-    pipeline.random_seed = options.seed
     # The mapper's absolute-pose refinement follows these (IncrementalPipelineOptions.get_mapper).
     pipeline.ba_refine_focal_length = refine
     pipeline.ba_refine_extra_params = refine
     pipeline.mergedict(options.mapping)
+    if pipeline.min_model_size < 0:  # pycolmap's own check would abort the process later, after sparse/ is gone
+        raise ValueError(f"min_model_size must not be negative, got {pipeline.min_model_size}")
+    connected = _connected_images(database)
     sparse = out_dir / "sparse"
-    shutil.rmtree(sparse, ignore_errors=True)
-    # pycolmap writes model k into <output>/k; a scratch folder beside sparse/ lets them be renamed by size.
+    # pycolmap writes model k into <output>/k; scratch folders beside sparse/ let them be renamed by size.
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=".mapping-") as scratch:
-        models = pycolmap.incremental_mapping(database, images_dir, scratch, pipeline)
-        ranked = sorted(models.items(), key=lambda item: (-item[1].num_reg_images(), item[0]))
+        best = None
+        for trial in range(max(1, options.mapping_trials)):
+            pipeline.random_seed = options.seed + trial
+            folder = Path(scratch) / str(trial)
+            models = pycolmap.incremental_mapping(database, images_dir, folder, pipeline)
+            ranked = sorted(models.items(), key=lambda item: (-item[1].num_reg_images(), item[0]))
+            size = (ranked[0][1].num_reg_images(), ranked[0][1].num_points3D()) if ranked else (0, 0)
+            if best is None or size > best[0]:
+                best = (size, folder, ranked)
+            if size[0] >= connected:
+                break
+        _, folder, ranked = best
+        shutil.rmtree(sparse, ignore_errors=True)
         if ranked:
             sparse.mkdir()
         for rank, (key, _) in enumerate(ranked):
-            (Path(scratch) / str(key)).rename(sparse / str(rank))
+            (folder / str(key)).rename(sparse / str(rank))
     return [rec for _, rec in ranked]
+
+
+def _connected_images(database: Path) -> int:
+    """Images of the database with at least one verified pair: the most a model can register."""
+    import pycolmap
+
+    with pycolmap.Database.open(database) as db:
+        pair_ids, geometries = db.read_two_view_geometries()
+    images = set()
+    for pair_id, geometry in zip(pair_ids, geometries, strict=True):
+        if len(geometry.inlier_matches):
+            images.update(pycolmap.pair_id_to_image_pair(pair_id))
+    return len(images)
 
 
 def _write_error(database: Path, error: RuntimeError) -> Exception:

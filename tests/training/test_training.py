@@ -175,6 +175,33 @@ def test_crops_change_the_labels_consistently(shards):
     assert changed > 0
 
 
+def test_zoom_crops_put_one_image_inside_the_other_at_a_large_scale_change(shards):
+    from oetr.geometry.boxes import scale_ratio
+    from training.augment import zoom_crop
+
+    rng = random.Random(0)
+    for _ in range(50):  # a window 2-8 times smaller, inside the image, centred in the box where it can be
+        x0, y0, x1, y1 = zoom_crop((256, 192), [100, 50, 180, 120], rng, (2.0, 8.0))
+        assert 0 <= x0 < x1 <= 256 and 0 <= y0 < y1 <= 192
+        assert 256 / 8 - 1 <= x1 - x0 <= 256 / 2 + 1 and abs((x1 - x0) / (y1 - y0) - 256 / 192) < 0.1
+    aug = Augmentation(crop_prob=0.0, zoom_prob=1.0, zoom_range=(3.0, 6.0), photometric_prob=0.0, swap_prob=0.0)
+    processor = PairProcessor(128, 128, aug)
+    zoomed = 0
+    for sample in _samples(shards)[:12]:
+        decoded = decode_sample(sample)
+        out = processor(decoded, rng)
+        crops = [out[f"crop{k}"].numpy() for k in "01"]
+        small = [k for k in (0, 1) if (crops[k][2] - crops[k][0]) < decoded.record.size0[0] / 2.5]
+        if not small:
+            continue  # the window's overlap fell short: the pair is left as stored
+        zoomed += 1
+        k = small[0]
+        assert out[f"overlap{k}"] >= aug.zoom_min_overlap  # the window lies (mostly) inside the other image
+        boxes = [out["box0"].numpy(), out["box1"].numpy()]
+        assert scale_ratio(*boxes) > 2  # the other image sees it at a fraction of its size
+    assert zoomed >= 4
+
+
 def _shard_with_bad_samples(shards: Path, dest: Path) -> Path:
     """A shard holding a truncated JPEG, a meta.json without box0, then a good sample."""
     good = _samples(shards)[:3]

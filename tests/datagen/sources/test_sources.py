@@ -8,7 +8,7 @@ import cv2  # noqa: F401  (cv2 before pycolmap)
 import numpy as np
 import pycolmap
 import pytest
-from source_layouts import SCENE, _glue_factory_layout
+from source_layouts import SCENE, _glue_factory_layout, colmap_workspace
 
 from datagen.errors import BadInputError, SkipCounter
 from datagen.io import write_depth_h5
@@ -21,23 +21,6 @@ def reference(synthetic_root):
     return open_source("megadepth", synthetic_root).load_scene(SCENE)
 
 
-def _colmap_workspace(synthetic_root, dest, text: bool, with_depth: bool = True):
-    """A COLMAP workspace (images/, sparse/, stereo/depth_maps/) made from a synthetic scene."""
-    rec = pycolmap.Reconstruction(synthetic_root / "Undistorted_SfM" / SCENE / "sparse")
-    (dest / "sparse").mkdir(parents=True)
-    (rec.write_text if text else rec.write_binary)(dest / "sparse")
-    shutil.copytree(synthetic_root / "Undistorted_SfM" / SCENE / "images", dest / "images")
-    if with_depth:
-        reference = open_source("megadepth", synthetic_root).load_scene(SCENE)
-        (dest / "stereo" / "depth_maps").mkdir(parents=True)
-        for view in reference.views:
-            depth = view.load_depth()
-            pycolmap.DepthMap.from_array(depth, 0.0, float(depth.max())).write(
-                str(dest / "stereo" / "depth_maps" / f"{view.name}.geometric.bin")
-            )
-    return dest
-
-
 def _same_views(a, b):
     assert [v.name for v in a.views] == [v.name for v in b.views]
     for va, vb in zip(a.views, b.views, strict=True):
@@ -48,7 +31,7 @@ def _same_views(a, b):
 
 @pytest.mark.parametrize("text", [False, True], ids=["binary", "text"])
 def test_colmap_workspace_with_dense_depth(synthetic_root, reference, tmp_path, text):
-    ws = _colmap_workspace(synthetic_root, tmp_path / "ws", text=text)
+    ws = colmap_workspace(synthetic_root, tmp_path / "ws", text=text)
     source = open_source("colmap", ws)
     assert source.scene_ids() == ["ws"]
     scene = source.load_scene("ws")
@@ -62,8 +45,8 @@ def test_colmap_workspace_with_dense_depth(synthetic_root, reference, tmp_path, 
 
 
 def test_colmap_sparse_only_and_folder_of_workspaces(synthetic_root, reference, tmp_path):
-    _colmap_workspace(synthetic_root, tmp_path / "many" / "b", text=True, with_depth=False)
-    _colmap_workspace(synthetic_root, tmp_path / "many" / "a", text=False, with_depth=False)
+    colmap_workspace(synthetic_root, tmp_path / "many" / "b", text=True, with_depth=False)
+    colmap_workspace(synthetic_root, tmp_path / "many" / "a", text=False, with_depth=False)
     (tmp_path / "many" / "not_a_workspace").mkdir()
     source = open_source("colmap", tmp_path / "many")
     assert source.scene_ids() == ["a", "b"]
@@ -81,7 +64,7 @@ def _distort(ws, k: float):
 
 
 def test_distorted_cameras_are_refused_with_the_way_out(synthetic_root, tmp_path):
-    ws = _colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
+    ws = colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
     _distort(ws, 0.05)
     with pytest.raises(BadInputError, match=r"SIMPLE_RADIAL model with distortion.*--undistort-to") as err:
         open_source("colmap", ws).load_scene("ws")
@@ -89,14 +72,14 @@ def test_distorted_cameras_are_refused_with_the_way_out(synthetic_root, tmp_path
 
 
 def test_zero_distortion_is_a_pinhole(synthetic_root, reference, tmp_path):
-    ws = _colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
+    ws = colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
     _distort(ws, 0.0)
     scene = open_source("colmap", ws).load_scene("ws")
     assert np.allclose([v.camera.K[0, 0] for v in scene.views], [v.camera.K[0, 0] for v in reference.views])
 
 
 def test_undistort_to(synthetic_root, tmp_path):
-    ws = _colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
+    ws = colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
     _distort(ws, 0.05)
     scene = open_source("colmap", ws, undistort_to=tmp_path / "undistorted").load_scene("ws")
     assert len(scene.views) == 5
@@ -106,7 +89,7 @@ def test_undistort_to(synthetic_root, tmp_path):
 
 
 def test_missing_and_unregistered_images_are_counted(synthetic_root, tmp_path):
-    ws = _colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
+    ws = colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
     images = sorted((ws / "images").iterdir())
     images[0].unlink()
     shutil.copy(images[1], ws / "images" / "stray.jpg")
@@ -116,7 +99,7 @@ def test_missing_and_unregistered_images_are_counted(synthetic_root, tmp_path):
 
 
 def test_scene_without_usable_view_is_one_clear_error(synthetic_root, tmp_path):
-    ws = _colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
+    ws = colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
     for image in (ws / "images").iterdir():
         image.unlink()
     with pytest.raises(BadInputError, match=r"scene ws has no usable view.*missing-image") as err:
@@ -194,7 +177,7 @@ def test_scene_selection(synthetic_root):
 
 def test_colmap_model_dir_relative_to_each_workspace(synthetic_root, tmp_path):
     for name in ("a", "b"):
-        ws = _colmap_workspace(synthetic_root, tmp_path / "many" / name, text=False, with_depth=False)
+        ws = colmap_workspace(synthetic_root, tmp_path / "many" / name, text=False, with_depth=False)
         (ws / "sparse").rename(ws / "recon")
     source = open_source("colmap", tmp_path / "many", model_dir="recon")
     assert source.scene_ids() == ["a", "b"]

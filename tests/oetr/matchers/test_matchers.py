@@ -3,6 +3,7 @@ pretrained DISK/LightGlue."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -51,6 +52,75 @@ def test_mutual_nearest_neighbours_hand_computed():
     np.testing.assert_array_equal(matches, [[2, 2], [3, 0]])
 
 
+@pytest.mark.parametrize("ratio", [None, 0.8])
+def test_l2_matching_in_blocks_is_the_full_matrix(monkeypatch, ratio):
+    import oetr.matchers.nearest as nearest
+
+    rng = np.random.default_rng(0)
+    d0, d1 = rng.normal(size=(300, 16)).astype(np.float32), rng.normal(size=(250, 16)).astype(np.float32)
+    d1[:100] = d0[:100] + rng.normal(0, 0.1, (100, 16))  # true matches among the noise
+    expected, expected_scores = mutual_nearest_neighbours(nearest.l2_distances(d0, d1), ratio)
+    monkeypatch.setattr(nearest, "BLOCK_BYTES", 4 * 250 * 7)  # blocks of 7 rows
+    matches, scores = nearest.l2_mutual_nearest_neighbours(d0, d1, ratio)
+    np.testing.assert_array_equal(matches, expected)
+    np.testing.assert_allclose(scores, expected_scores, atol=1e-4)
+    assert len(matches) >= 80
+    empty, _ = nearest.l2_mutual_nearest_neighbours(d0[:0], d1, ratio)
+    assert empty.shape == (0, 2)
+
+
+def _texture(seed: int = 0, size: int = 480) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    noise = cv2.GaussianBlur(rng.uniform(0, 255, (size, size)).astype(np.float32), (0, 0), 2.0)
+    grey = cv2.normalize(noise, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=2)
+
+
+def test_sift_keypoint_budget_is_what_limits_it_and_descriptors_are_rootsift():
+    image = _texture()
+    everything = SIFT(100_000)(image)
+    assert len(everything.keypoints) > 1500  # COLMAP's threshold finds plenty on texture
+    for budget in (300, 1000):
+        features = SIFT(budget)(image)
+        assert len(features.keypoints) == budget  # --max-keypoints does what it says
+    norms = np.linalg.norm(everything.descriptors, axis=1)
+    np.testing.assert_allclose(norms, 1, atol=1e-5)
+    assert (everything.descriptors >= 0).all()
+    opencv = SIFT(100_000, root=False)(image).descriptors  # OpenCV's own: L2 norm 512
+    hellinger = np.sqrt(opencv / opencv.sum(axis=1, keepdims=True))
+    np.testing.assert_allclose(everything.descriptors, hellinger, atol=1e-5)
+
+
+def test_colmap_sift_keypoints_use_the_colmap_pixel_convention():
+    from oetr.matchers.colmap import ColmapSIFT
+
+    center = (100.5, 80.5)
+    ys, xs = np.mgrid[0:200, 0:200] + 0.5
+    blob = 255 - 200 * np.exp(-((xs - center[0]) ** 2 + (ys - center[1]) ** 2) / (2 * 5.0**2))
+    image = np.repeat(blob[..., None], 3, axis=2).round().astype(np.uint8)
+    features = ColmapSIFT()(image)
+    assert np.linalg.norm(features.keypoints - center, axis=1).min() < 0.1
+    np.testing.assert_allclose(np.linalg.norm(features.descriptors, axis=1), 1, atol=1e-5)
+
+
+def test_colmap_sift_gives_the_keypoints_pycolmap_stores(tmp_path):
+    import pycolmap
+
+    from oetr.matchers.colmap import ColmapSIFT
+
+    image = _texture(1, 320)
+    cv2.imwrite(str(tmp_path / "a.png"), image)
+    database = tmp_path / "d.db"
+    options = pycolmap.FeatureExtractionOptions()
+    options.sift.max_num_features = 300
+    pycolmap.extract_features(database, tmp_path, extraction_options=options, device=pycolmap.Device.cpu)
+    with pycolmap.Database.open(database) as db:
+        stored = db.read_keypoints(db.read_all_images()[0].image_id)[:, :2]
+    ours = ColmapSIFT(300)(image).keypoints
+    np.testing.assert_allclose(np.sort(ours, axis=0), np.sort(stored, axis=0), atol=1e-3)
+    assert len(ColmapSIFT(100)(image).keypoints) < len(ours)
+
+
 def test_hamming_distances_count_differing_bits():
     rng = np.random.default_rng(0)
     a, b = rng.integers(0, 256, (5, 32), dtype=np.uint8), rng.integers(0, 256, (7, 32), dtype=np.uint8)
@@ -95,7 +165,8 @@ def test_orb_keeps_the_keypoint_budget():
 
 
 def test_bad_matcher_options_are_named():
-    with pytest.raises(ValueError, match=r"unknown matcher 'superglue'; available: sift, orb, disk, disk\+lightglue"):
+    known = r"sift, colmap-sift, orb, disk, disk\+lightglue"
+    with pytest.raises(ValueError, match=rf"unknown matcher 'superglue'; available: {known}"):
         make_matcher("superglue")
     with pytest.raises(ValueError, match="matcher 'sift' reads no weights file"):
         make_matcher("sift", weights="disk.pth")

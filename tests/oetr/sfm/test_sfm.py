@@ -128,6 +128,50 @@ def test_cameras_shared_per_folder(tmp_path):
         write_database(path, scene.images_dir, keypoints, matches, cameras, camera_mode="per_folder")
 
 
+def _jpeg(path, size, exif: dict | None = None):
+    from PIL import Image
+
+    image = Image.new("RGB", size, (90, 90, 90))
+    tags = Image.Exif()
+    if exif:
+        tags[271], tags[272] = exif["make"], exif["model"]
+        tags.get_ifd(0x8769)[37386] = exif["focal"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    image.save(path, exif=tags)
+
+
+def test_auto_cameras_are_one_per_folder_size_and_exif_camera(tmp_path):
+    from oetr.sfm.database import camera_groups, exif_camera
+
+    phone, other = {"make": "Acme", "model": "P1", "focal": 4.2}, {"make": "Acme", "model": "P1", "focal": 6.0}
+    files = {"a/1.jpg": ((64, 48), None), "a/2.jpg": ((64, 48), None), "a/3.jpg": ((48, 64), None),
+             "a/4.jpg": ((64, 48), phone), "a/5.jpg": ((64, 48), phone), "a/6.jpg": ((64, 48), other),
+             "b/1.jpg": ((64, 48), None)}  # fmt: skip
+    for name, (size, exif) in files.items():
+        _jpeg(tmp_path / name, size, exif)
+    assert exif_camera(tmp_path / "a/4.jpg") == ("Acme", "P1", 4.2) and exif_camera(tmp_path / "a/1.jpg") is None
+    sizes = {name: size for name, (size, _) in files.items()}
+    groups = camera_groups(tmp_path, list(files), sizes)
+    assert groups == [["a/1.jpg", "a/2.jpg"], ["a/3.jpg"], ["a/4.jpg", "a/5.jpg"], ["a/6.jpg"], ["b/1.jpg"]]
+
+
+def test_auto_camera_mode_shares_a_camera_per_device(tmp_path):
+    scene = make_scene(tmp_path, views=6, num_points=50, folders=2)
+    keypoints, matches = check_inputs(scene.images_dir, scene.keypoints, scene.matches)
+    path = tmp_path / "database.db"
+    for mode, cameras in (("auto", 2), ("per_image", 6), ("single", 1)):
+        write_database(path, scene.images_dir, keypoints, matches, camera_mode=mode)
+        with pycolmap.Database.open(path) as db:
+            assert db.num_cameras() == cameras, mode
+    assert ReconstructionOptions().camera_mode == "auto"
+
+
+def test_a_negative_min_model_size_is_refused_before_mapping(small_scene, tmp_path):
+    options = ReconstructionOptions(num_threads=1, mapping={"min_model_size": -4})
+    with pytest.raises(ValueError, match="min_model_size must not be negative"):
+        reconstruct(small_scene.images_dir, small_scene.keypoints, small_scene.matches, tmp_path, options)
+
+
 @pytest.fixture(scope="module")
 def small_scene(tmp_path_factory):
     return make_scene(tmp_path_factory.mktemp("small"), views=3, num_points=150)
@@ -196,7 +240,7 @@ def test_bad_input_names_the_item(small_scene, tmp_path, damage, message):
 def test_unreadable_image_is_named(tmp_path):
     scene = make_scene(tmp_path, views=3, num_points=20)
     (scene.images_dir / "view2.png").write_bytes(b"not an image")
-    with pytest.raises(ValueError, match=r"image view2\.png: not imported by COLMAP's image reader"):
+    with pytest.raises(ValueError, match=r"image view2\.png: not a decodable image"):
         reconstruct(scene.images_dir, scene.keypoints, scene.matches, tmp_path / "out", ONE_THREAD)
 
 
