@@ -15,22 +15,16 @@ from ../shared/data where they are (never copied); what is written goes under ``
   depth registered to the colour camera (``bench/boxes.py``).
 * ``megadepth``: the one MegaDepth pair, T_0to1 = poses[1462] @ inv(poses[1474]), boxes from its depth
   (``bench/guided.py``, :class:`datagen.pairs.overlap.PairScorer`).
-* ``maupertuis``, ``sceaux``, ``monstree``: COLMAP scenes turned into shards with sparse ground truth
-  (boxes of the covisible points) by ``datagen build``; the scene goes to the ``val`` split, images stored
-  at a long side of 1024. Maupertuis has its COLMAP model; the other two are reconstructed first with the
-  project's commands (plain SIFT). Sceaux: one SIMPLE_PINHOLE camera for all images (its ``K.txt`` is
-  pinhole, but no command takes known intrinsics); monstree: a SIMPLE_RADIAL camera per image (19 of its
-  photos are portrait, 4 landscape, so one camera cannot take them all), undistorted by the build:
+* ``maupertuis``: its COLMAP model turned into shards by ``datagen build --depth points`` (depth interpolated from
+  the model's SfM points, ``gt = "points"``), the scene in the ``val`` split, images stored at a long side of 1024.
+* ``sceaux``, ``monstree`` and ``photos-<scene>`` (each of the ``photo_collections`` scenes the ``real-photos``
+  pipeline holds back from training, pipelines.yaml): reconstructed from their photos alone by the toolkit's own SfM
+  path, then built the same way::
 
-      oetr pairs --images IMAGES --out OUT/S/sfm/pairs.txt --exhaustive
-      oetr match --images IMAGES --pairs OUT/S/sfm/pairs.txt --out OUT/S/sfm/match --overlap none -q
-      oetr reconstruct --images IMAGES --matches OUT/S/sfm/match --out OUT/S/sfm/S \\
-          --camera-mode single|per_image --camera-model SIMPLE_PINHOLE|SIMPLE_RADIAL
-      datagen -q build --source colmap --root OUT/S/sfm/S --image-dir IMAGES [--undistort-to OUT/S/undistorted] \\
-          --out OUT/S/shards --min-overlap 0.1 --max-overlap 0.95 --pairs-per-scene 60 --val-scenes S \\
-          --max-size 1024
+      datagen -q reconstruct --photos PHOTOS --scenes S --out OUT/S/sfm
+      datagen -q build --source colmap --root OUT/S/sfm/workspaces/S --depth points --out OUT/S/shards \\
+          --min-overlap 0.1 --max-overlap 0.95 --pairs-per-scene 60 --max-size 1024 --val-scenes S
 
-  (maupertuis: only the last command, ``--root ../shared/data/maupertuis_colmap``).
 * ``graf``: the Oxford graffiti pair; no intrinsics, so no pose: box IoU only (exact homography).
 
 The script is long because each set needs its own preparation; its one job is the per-set table, and the
@@ -68,6 +62,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from datagen.build.pipelines import load_pipeline
 from oetr.cli.common import CHECKED, GUIDANCE
 from oetr.data.record_checks import file_stem
 from oetr.eval.cache import MatchCache
@@ -91,6 +86,9 @@ MODES = ("none", "model", "matches")
 BOX_ESTIMATORS = ("whole image", "matches", "model")
 AUC_THRESHOLDS = (5, 10, 20)  # degrees
 SEVEN_SCENES_MIN_OVERLAP = 0.05
+# The photo_collections scenes held back from training (the real-photos pipeline's validation split): one set each.
+HELD_BACK = load_pipeline("real-photos", Path(__file__).resolve().parents[1] / "pipelines.yaml")["build"]["val_scenes"]
+EARLIER_SFM: Path | None = None  # --sfm: an earlier `datagen reconstruct` output to take scenes from
 SHARD_BUILD = ["--min-overlap", "0.1", "--max-overlap", "0.95", "--pairs-per-scene", "60", "--max-size", "1024"]
 
 
@@ -180,38 +178,46 @@ def build_shards(workspace: Path, scene: str, folder: Path, log: list[str], extr
 
 
 def prepare_maupertuis(root: Path, folder: Path) -> dict:
-    """Shards of the shipped COLMAP text model (scene ``maupertuis_colmap``)."""
-    return build_shards(root, root.name, folder, [])
+    """Shards of the shipped COLMAP text model (scene ``maupertuis_colmap``), depth interpolated from its points."""
+    return build_shards(root, root.name, folder, [], ("--depth", "points"))
 
 
-def reconstruct_and_build(root: Path, folder: Path, scene: str, cameras: tuple[str, str], undistort: bool) -> dict:
-    """Reconstruct the images of ``root/images`` with plain SIFT (``oetr pairs``, ``match``, ``reconstruct``),
-    with ``cameras`` = (``--camera-mode``, ``--camera-model``), then :func:`build_shards` (``undistort``: into
-    ``folder/undistorted``); each step is skipped when its output is there."""
-    images, sfm, log = root / "images", folder / "sfm", []
-    workspace = sfm / scene
-    sfm.mkdir(parents=True, exist_ok=True)  # `oetr pairs` does not make its --out's folder
-    if not (sfm / "pairs.txt").is_file():
-        run_command(["oetr", "pairs", "--images", images, "--out", sfm / "pairs.txt", "--exhaustive"], log)
-    if not (sfm / "match" / "matches.h5").is_file():
-        run_command(["oetr", "match", "--images", images, "--pairs", sfm / "pairs.txt", "--out", sfm / "match",
-                     "--overlap", "none", "-q"], log)  # fmt: skip
-    if not (workspace / "reconstruction.json").is_file():
-        run_command(["oetr", "reconstruct", "--images", images, "--matches", sfm / "match", "--out", workspace,
-                     "--camera-mode", cameras[0], "--camera-model", cameras[1]], log)  # fmt: skip
-    stats = json.loads((workspace / "reconstruction.json").read_text())
-    extra = ("--image-dir", images, *(("--undistort-to", folder / "undistorted") if undistort else ()))
-    return {**build_shards(workspace, scene, folder, log, extra), "reconstruction": stats.get("stats")}
+def reconstruct_and_build(photos: Path, folder: Path, scene: str) -> dict:
+    """Reconstruct one photo collection with the toolkit's SfM path (``datagen reconstruct``: exhaustive pairs,
+    COLMAP's SIFT, one self-calibrated camera per device, the quality gate), then :func:`build_shards` of its
+    undistorted workspace with depth interpolated from its SfM points; each step is skipped when its output is
+    there. ``--sfm DIR`` (:data:`EARLIER_SFM`): a ``datagen reconstruct`` output that holds the scene already (the
+    ``real-photos`` pipeline's) is used as it is."""
+    sfm, log = folder / "sfm", []
+    if EARLIER_SFM is not None and (EARLIER_SFM / "workspaces" / scene / "sparse").is_dir():
+        sfm = EARLIER_SFM
+    workspace = sfm / "workspaces" / scene
+    if not (workspace / "sparse").is_dir():
+        try:
+            run_command(["datagen", "-q", "reconstruct", "--photos", photos, "--scenes", scene, "--out", sfm], log)
+        except subprocess.CalledProcessError as e:
+            raise RuntimeError(f"{scene} did not pass the reconstruction's quality gate ({sfm / 'report.md'})") from e
+    stats = json.loads((sfm / "scenes" / f"{scene}.json").read_text())
+    keys = ("images", "registered", "points", "track_length", "reprojection_error")
+    return {
+        **build_shards(workspace, scene, folder, log, ("--depth", "points")),
+        "reconstruction": {k: stats[k] for k in keys},
+    }
 
 
 def prepare_sceaux(root: Path, folder: Path) -> dict:
-    """Reconstructed with one SIMPLE_PINHOLE camera (all 11 photos share one, pinhole, per ``K.txt``)."""
-    return reconstruct_and_build(root, folder, "sceaux", ("single", "SIMPLE_PINHOLE"), undistort=False)
+    """The 11 photos reconstructed by the toolkit (its ``K.txt`` is not used: self-calibrated, as a user's)."""
+    return reconstruct_and_build(root, folder, root.name)
 
 
 def prepare_monstree(root: Path, folder: Path) -> dict:
-    """Reconstructed with a SIMPLE_RADIAL camera per image (mixed orientations), undistorted by the build."""
-    return reconstruct_and_build(root, folder, "monstree", ("per_image", "SIMPLE_RADIAL"), undistort=True)
+    """The 23 photos (19 portrait, 4 landscape: two cameras of one device) reconstructed by the toolkit."""
+    return reconstruct_and_build(root, folder, root.name)
+
+
+def photo_scene(scene: str):
+    """The preparation of a held-back scene of ``photo_collections`` (never trained on: pipelines.yaml)."""
+    return lambda root, folder: reconstruct_and_build(root, folder, scene)
 
 
 def prepare_graf(root: Path, folder: Path) -> dict:
@@ -229,6 +235,7 @@ SETS = {
     "sceaux": ("sceaux_castle", prepare_sceaux),
     "monstree": ("monstree", prepare_monstree),
     "graf": ("graf_homography", prepare_graf),
+    **{f"photos-{scene}": ("photo_collections", photo_scene(scene)) for scene in HELD_BACK},
 }
 
 
@@ -492,8 +499,13 @@ def main() -> None:
         "--estimators", type=_names(ESTIMATORS), default=["ransac", "poselib"], help="default ransac,poselib"
     )
     parser.add_argument("--no-boxes", action="store_true", help="leave out the box IoU stage")
+    parser.add_argument(
+        "--sfm", type=Path, help="a datagen reconstruct output whose scenes are used instead of reconstructing them"
+    )
     parser.add_argument("--prepare-only", action="store_true", help="materialise the sets, evaluate nothing")
     args = parser.parse_args()
+    global EARLIER_SFM
+    EARLIER_SFM = args.sfm
     if not SHARED_DATA.is_dir():
         print(f"{SHARED_DATA} is absent: nothing to evaluate")
         return

@@ -40,7 +40,9 @@ class SfMConfig:
     exhaustive_up_to: int = _setting(100, "--pairs auto: exhaustive pairs up to this many images", PAIRS, type=int)
     retrieval: int = _setting(20, "partners per image of retrieval pairs", PAIRS, type=int)
     matcher: str = _setting("colmap-sift", "local features (oetr match --matcher)", FEATURES)
-    max_keypoints: int = _setting(8192, "keypoints per image (colmap-sift: places)", FEATURES, type=int)
+    max_keypoints: int = _setting(
+        16384, "keypoints per image, largest scale first (COLMAP: 8192 places, 2 orientations)", FEATURES, type=int
+    )
     long_side: int = _setting(1024, "images longer than this are matched at this long side (px)", FEATURES, type=int)
     camera_mode: str = _setting(
         "auto",

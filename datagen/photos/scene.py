@@ -122,10 +122,6 @@ def scene_pairs(config: SfMConfig, images_dir: Path, names: list[str]) -> list[t
     return top_pairs(names, similarity(global_descriptors(read_bgr, names)), config.retrieval)
 
 
-def _match_settings(config: SfMConfig) -> dict:
-    return {"matcher": config.matcher, "max_keypoints": config.max_keypoints, "long_side": config.long_side}
-
-
 def _matched_before(match_dir: Path, settings: dict) -> float | None:
     """The seconds an earlier, complete match of the same pairs and settings took (``None``: match again)."""
     try:
@@ -203,10 +199,11 @@ def reconstruct_scene(
     result.seconds["pairs"] = time.perf_counter() - start
 
     report(scene, "match")
-    match_dir, settings = work / "match", _match_settings(config)
+    matcher = make_matcher(config.matcher, max_keypoints=config.max_keypoints, device="cpu")
+    # What the matches are made with: the matcher's own settings (extractor, matching) and the long side.
+    match_dir, settings = work / "match", {"matcher": matcher.settings, "long_side": config.long_side}
     seconds = _matched_before(match_dir, settings)
     if seconds is None:
-        matcher = make_matcher(config.matcher, max_keypoints=config.max_keypoints, device="cpu")
         try:
             summary = match_pairs(
                 images_dir,

@@ -6,8 +6,9 @@ every one of them through the same signature:
 
 * ``sift``: OpenCV SIFT as COLMAP detects and describes (RootSIFT), mutual nearest neighbours with Lowe's ratio
   test (0.8), :mod:`oetr.matchers.opencv`;
-* ``colmap-sift``: COLMAP's own SIFT (pycolmap's CPU extractor), matched as ``sift``, :mod:`oetr.matchers.colmap`:
-  for structure from motion (``datagen reconstruct``'s default);
+* ``colmap-sift``: COLMAP's own SIFT (pycolmap's CPU extractor), matched as COLMAP matches (mutual nearest
+  neighbours, ratio 0.8 on descriptor angles, at most 0.7 rad), :mod:`oetr.matchers.colmap`: for structure from
+  motion (``datagen reconstruct``'s default);
 * ``orb``: OpenCV ORB, mutual nearest neighbours in Hamming distance;
 * ``disk``: DISK (kornia, pretrained "depth" weights), mutual nearest neighbours, :mod:`oetr.matchers.learned`;
 * ``disk+lightglue``: DISK matched by LightGlue (kornia, the DISK-trained weights).
@@ -81,7 +82,7 @@ def _sift(o: MatcherOptions) -> FeatureMatcher:
 def _colmap_sift(o: MatcherOptions) -> FeatureMatcher:
     from oetr.matchers.colmap import ColmapSIFT
 
-    return FeatureMatcher(ColmapSIFT(o.max_keypoints), NearestNeighbour("l2", 0.8))
+    return FeatureMatcher(ColmapSIFT(o.max_keypoints), NearestNeighbour("angle", 0.8, max_angle=0.7))
 
 
 def _orb(o: MatcherOptions) -> FeatureMatcher:
@@ -151,6 +152,8 @@ def make_matcher(
     settings = {"name": name, "max_keypoints": options.max_keypoints}
     if is_dataclass(matcher.extractor):  # SIFT's threshold and descriptor, ORB's pyramid
         settings["extractor"] = {k: v for k, v in asdict(matcher.extractor).items() if k != "max_keypoints"}
+    if is_dataclass(matcher.matcher):  # the distance, ratio and largest angle of nearest-neighbour matching
+        settings["matching"] = asdict(matcher.matcher)
     if learned:  # what the weights and the device make of the same images
         settings["device"] = options.device
         models = [matcher.extractor, matcher.matcher]

@@ -1,4 +1,9 @@
-"""Descriptor matching by mutual nearest neighbours (L2 or Hamming), with Lowe's optional ratio test.
+"""Descriptor matching by mutual nearest neighbours (L2, angle or Hamming), with Lowe's optional ratio test.
+
+The ``angle`` distance is COLMAP's, for unit descriptors: the angle between them (``acos`` of their dot product),
+with the ratio test on angles and an optional largest angle (COLMAP: ratio 0.8, at most 0.7 rad). Angles keep more
+matches than Euclidean distances at the same ratio (the chord ``2 sin(a / 2)`` of an angle grows more slowly), and
+the nearest neighbours are the same.
 
 L2 matching (:func:`l2_mutual_nearest_neighbours`) goes through image 0's descriptors in blocks of
 :data:`BLOCK_BYTES` of distances, so that its memory stays bounded whatever the keypoint budget (16384 x 16384
@@ -37,11 +42,14 @@ BLOCK_BYTES = 32 << 20  # float32 distances of one block of image 0's descriptor
 
 
 def l2_mutual_nearest_neighbours(
-    d0: np.ndarray, d1: np.ndarray, ratio: float | None = None
+    d0: np.ndarray, d1: np.ndarray, ratio: float | None = None, angular: bool = False, max_angle: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`mutual_nearest_neighbours` of the Euclidean distances between the rows of ``d0`` ``(N, D)`` and
     ``d1`` ``(M, D)``, computed block by block: ``(K, 2)`` index pairs (image 0's order) and ``(K,)`` scores
-    ``= -distance``. The ratio test compares squared distances (``d1^2 < ratio^2 d2^2``, the same test)."""
+    ``= -distance``. The ratio test compares squared distances (``d1^2 < ratio^2 d2^2``, the same test).
+
+    ``angular`` (unit descriptors): the distance is the angle between the descriptors (radians, ``acos(1 - d^2 /
+    2)``) for the ratio test, ``max_angle`` and the scores, as COLMAP's matcher."""
     d0, d1 = np.ascontiguousarray(d0, np.float32), np.ascontiguousarray(d1, np.float32)
     n, m = len(d0), len(d1)
     if not n or not m:
@@ -72,10 +80,16 @@ def l2_mutual_nearest_neighbours(
         best10[better], nn10[better] = value[better], column[better] + start
     idx0 = np.arange(n)
     keep = nn10[nn01] == idx0
+    if angular:
+        best, second = (np.arccos(np.clip(1 - np.maximum(d, 0) / 2, -1, 1)) for d in (best01, second01))
+        if max_angle is not None:
+            keep &= best <= max_angle
+    else:
+        best, second = np.sqrt(np.maximum(best01, 0)), np.sqrt(np.maximum(second01, 0))
     if ratio is not None and m > 1:
-        keep &= best01 < ratio**2 * second01
+        keep &= best < ratio * second
     idx0 = idx0[keep]
-    return np.stack([idx0, nn01[idx0]], axis=1), -np.sqrt(np.maximum(best01[idx0], 0))
+    return np.stack([idx0, nn01[idx0]], axis=1), -best[idx0]
 
 
 def l2_distances(d0: np.ndarray, d1: np.ndarray) -> np.ndarray:
@@ -94,13 +108,17 @@ def hamming_distances(d0: np.ndarray, d1: np.ndarray) -> np.ndarray:
 
 @dataclass
 class NearestNeighbour:
-    """Mutual nearest neighbours under ``distance`` (``"l2"`` or ``"hamming"``), optional ratio test."""
+    """Mutual nearest neighbours under ``distance`` (``"l2"``, ``"angle"`` for unit descriptors, or ``"hamming"``),
+    optional ratio test, and (``angle``) an optional largest angle in radians."""
 
     distance: str = "l2"
     ratio: float | None = None
+    max_angle: float | None = None
 
     def __call__(self, features0: Features, features1: Features, size0, size1) -> tuple[np.ndarray, np.ndarray]:
-        if self.distance == "l2":
-            return l2_mutual_nearest_neighbours(features0.descriptors, features1.descriptors, self.ratio)
+        if self.distance in ("l2", "angle"):
+            angular = self.distance == "angle"
+            d0, d1 = features0.descriptors, features1.descriptors
+            return l2_mutual_nearest_neighbours(d0, d1, self.ratio, angular, self.max_angle)
         distances = hamming_distances(features0.descriptors, features1.descriptors)
         return mutual_nearest_neighbours(distances, self.ratio)

@@ -69,6 +69,25 @@ def test_l2_matching_in_blocks_is_the_full_matrix(monkeypatch, ratio):
     assert empty.shape == (0, 2)
 
 
+def test_angle_matching_is_colmaps_ratio_test_on_descriptor_angles():
+    import oetr.matchers.nearest as nearest
+
+    rng = np.random.default_rng(1)
+    d0 = rng.normal(size=(200, 8))
+    d1 = np.concatenate([d0[:80] + rng.normal(0, 0.3, (80, 8)), rng.normal(size=(120, 8))])
+    d0, d1 = (d / np.linalg.norm(d, axis=1, keepdims=True) for d in (d0, d1))
+    angles = np.arccos(np.clip(d0 @ d1.T, -1, 1))
+    expected, scores = mutual_nearest_neighbours(angles, 0.8)
+    kept = -scores <= 0.7
+    matches, got = nearest.l2_mutual_nearest_neighbours(d0, d1, 0.8, angular=True, max_angle=0.7)
+    np.testing.assert_array_equal(matches, expected[kept])
+    np.testing.assert_allclose(got, scores[kept], atol=1e-3)
+    # At the same ratio, angles keep every match Euclidean distances keep, and more (a chord grows more slowly)
+    euclidean, _ = nearest.l2_mutual_nearest_neighbours(d0, d1, 0.8)
+    angular, _ = nearest.l2_mutual_nearest_neighbours(d0, d1, 0.8, angular=True)
+    assert {tuple(m) for m in euclidean} < {tuple(m) for m in angular}
+
+
 def _texture(seed: int = 0, size: int = 480) -> np.ndarray:
     rng = np.random.default_rng(seed)
     noise = cv2.GaussianBlur(rng.uniform(0, 255, (size, size)).astype(np.float32), (0, 0), 2.0)
