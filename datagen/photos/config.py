@@ -43,7 +43,9 @@ class SfMConfig:
     max_keypoints: int = _setting(
         16384, "keypoints per image, largest scale first (COLMAP: 8192 places, 2 orientations)", FEATURES, type=int
     )
-    long_side: int = _setting(1024, "images longer than this are matched at this long side (px)", FEATURES, type=int)
+    long_side: int = _setting(
+        3200, "images longer than this are matched at this long side (px; COLMAP's max_image_size)", FEATURES, type=int
+    )
     camera_mode: str = _setting(
         "auto",
         "which images share a camera (oetr reconstruct --camera-mode)",

@@ -35,6 +35,7 @@ from datagen.photos.config import SfMConfig
 from datagen.photos.report import write_report
 from datagen.photos.scene import SceneResult, reconstruct_scene
 from oetr.utils.files import write_text_atomically
+from oetr.utils.signals import keeping_sigterm_handler
 
 logger = logging.getLogger("datagen.photos")
 SETTINGS_FILE = "reconstruct.json"
@@ -115,8 +116,10 @@ def _run_local(config: SfMConfig, jobs, out: Path, workers: int, bar: tqdm, lock
             yield job[1], result
 
 
-def _run_ray(config: SfMConfig, jobs, out: Path, workers: int, address: str | None, bar: tqdm) -> Iterator:
-    """Each scene a Ray task of ``threads`` CPUs; the output folder must be one path every node sees."""
+def _run_ray(config: SfMConfig, jobs, out: Path, workers: int, address: str | None) -> Iterator:
+    """Each scene a Ray task (on the cluster at ``address``, or a local instance of ``workers`` CPUs), of the CPUs
+    a scene gets when the cluster's are shared among the scenes (at least one); the output folder must be one
+    path every node sees. A worker lost to the cluster is retried as a build's are."""
     import ray
     from ray.exceptions import RayError, RayTaskError
 
@@ -124,7 +127,7 @@ def _run_ray(config: SfMConfig, jobs, out: Path, workers: int, address: str | No
 
     started = _connect(address, workers)
     try:
-        threads = min(_threads(workers), max(1, int(ray.cluster_resources().get("CPU", 1))))
+        threads = max(1, int(ray.cluster_resources().get("CPU", 1)) // len(jobs))
         task = ray.remote(num_cpus=threads, max_retries=MAX_RETRIES, retry_exceptions=False)(scene_job)
         pending = {task.remote(config.to_json(), s, str(i), str(out), threads): s for s, i in jobs}
         try:
@@ -132,17 +135,19 @@ def _run_ray(config: SfMConfig, jobs, out: Path, workers: int, address: str | No
                 (ref,), _ = ray.wait(list(pending), num_returns=1)
                 scene = pending.pop(ref)
                 try:
-                    yield scene, ray.get(ref)
+                    result = ray.get(ref)
                 except RayTaskError as e:
                     raise e.cause from None
                 except RayError as e:
                     raise ClusterError(f"scene {scene}: its task failed on the cluster ({type(e).__name__})") from e
+                yield scene, result
         finally:
             for ref in pending:
                 ray.cancel(ref, force=True)
     finally:
         if started:
-            ray.shutdown()
+            with keeping_sigterm_handler():  # ray.shutdown leaves the default one
+                ray.shutdown()
 
 
 def run_reconstruct(
@@ -180,8 +185,8 @@ def run_reconstruct(
         errors: dict[str, str] = {}
         (out / "scenes").mkdir(exist_ok=True)
         with tqdm(total=len(todo), desc="scenes", unit="scene", disable=not progress or not todo) as bar:
-            if executor == "ray":
-                finished = _run_ray(config, todo, out, workers, ray_address, bar)
+            if executor == "ray" and todo:
+                finished = _run_ray(config, todo, out, workers, ray_address)
             elif workers > 1 and len(todo) > 1:
                 finished = _run_local(config, todo, out, workers, bar, lock.fileno())
             else:

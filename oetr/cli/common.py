@@ -65,7 +65,13 @@ def add_matching_options(
 ) -> None:
     """``--matcher``, ``--max-keypoints``, ``--long-side``, ``--min-matches`` and ``--device``."""
     p.add_argument("--matcher", choices=list(MATCHERS), default="sift", help="local features (default sift)")
-    p.add_argument("--max-keypoints", type=int, metavar="N", help="keypoints per image (default: the matcher's)")
+    p.add_argument(
+        "--max-keypoints",
+        type=int,
+        metavar="N",
+        help="keypoints per image, the strongest (default: the matcher's; sift 8192, detected at COLMAP's threshold "
+        "so that this budget is what limits it)",
+    )
     p.add_argument(
         "--long-side",
         type=long_side,

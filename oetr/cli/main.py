@@ -7,8 +7,9 @@
     oetr match --images DIR --pairs FILE --out DIR [--overlap model|matches|none] [--checkpoint C]
         [--matcher sift] [--max-keypoints N] [--long-side N|native] [--box-margin F] [--merge-radius PX]
         [--matches-matcher sift] [--matches-long-side PX] [--model-threads N] [--min-matches N] [--device D] [-q]
-    oetr reconstruct --images DIR --matches DIR --out DIR [--pairs FILE] [--camera-mode per_image|per_folder|single]
-        [--camera-model M] [--min-model-size N] [--threads N] [--seed N] [-v]
+    oetr reconstruct --images DIR --matches DIR --out DIR [--pairs FILE]
+        [--camera-mode auto|per_image|per_folder|single] [--camera-model M] [--min-model-size N] [--mapping-trials N]
+        [--threads N] [--seed N] [-v]
     oetr evaluate (--shards SPEC [--split val] | --pairs FILE --images DIR) --out DIR
         [--overlap none,gt,model,matches] [--checkpoint C] [--matcher sift] [--max-keypoints N] [--long-side N|native]
         [--matches-matcher sift] [--matches-long-side PX] [--box-margin F] [--model-threads N]

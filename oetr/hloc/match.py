@@ -214,6 +214,7 @@ def match_pairs(
     margin = 0.0 if settings.overlap == NONE else settings.box_margin
     shared = SharedKeypoints(matcher, settings.long_side) if settings.keypoints == PER_IMAGE else None
     pooled, per_pair = [], []
+    detected: dict[str, int] = dict.fromkeys(sizes, 0)  # the most keypoints an image was matched with
     for pair in tqdm(pairs.pairs, desc="pairs", unit="pair", disable=not progress, smoothing=0.1):
         pair_start = time.perf_counter()
         image0, image1 = images(pair.name0, pair.line), images(pair.name1, pair.line)
@@ -253,6 +254,9 @@ def match_pairs(
         pixel_sizes = tuple(float(np.mean(1 / w.scale)) for w in result.windows)
         matched = pool.add_pair(pair.name0, pair.name1, result.matches, pixel_sizes)
         pooled.append(PairIndices(pair.name0, pair.name1, matched.matches, matched.scores))
+        used = (len(result.matches.kpts0), len(result.matches.kpts1))
+        for name, count in zip((pair.name0, pair.name1), used, strict=True):
+            detected[name] = max(detected[name], count)
         per_pair.append(
             {
                 "line": pair.line,
@@ -261,6 +265,7 @@ def match_pairs(
                 "path": result.path,
                 "reason": result.reason,
                 "verified": result.verified,
+                "keypoints": list(used),
                 "matches": len(matched.matches),
                 "duplicates": matched.duplicates,
                 "conflicts": matched.conflicts,
@@ -289,6 +294,7 @@ def match_pairs(
             "conflicts": sum(p["conflicts"] for p in per_pair),
         },
         "keypoints": {**_stats(list(keypoints.values())), "images": len(keypoints), "per_image": keypoints},
+        "detected": _stats(list(detected.values())),
         "seconds": {"total": round(seconds, 3), "per_pair": round(seconds / max(len(per_pair), 1), 4)},
         "per_pair": per_pair,
     }
@@ -298,7 +304,7 @@ def match_pairs(
 
 def summary_text(summary: dict) -> str:
     """A few lines for the terminal."""
-    paths, m, k = summary["paths"], summary["matches"], summary["keypoints"]
+    paths, m, k, d = summary["paths"], summary["matches"], summary["keypoints"], summary["detected"]
     taken = ", ".join(f"{path} {n}" for path, n in paths.items() if n)
     lines = [
         f"matched {summary['pairs']} pairs in {summary['seconds']['total']:.1f} s "
@@ -306,7 +312,8 @@ def summary_text(summary: dict) -> str:
         f"matches per pair: mean {m['mean']:g}, median {m['median']:g}, min {m['min']}, max {m['max']} "
         f"({m['total']} in all; after merging keypoints, {m['duplicates']} duplicates and "
         f"{m['conflicts']} conflicting matches dropped)",
-        f"keypoints per image: mean {k['mean']:g}, min {k['min']}, max {k['max']} ({k['images']} images)",
+        f"keypoints per image: {d['mean']:g} detected and matched on average (at most {d['max']}), "
+        f"{k['mean']:g} of them matched and stored (min {k['min']}, max {k['max']}; {k['images']} images)",
     ]
     if summary["duplicate_lines"]:
         lines.append(f"skipped {len(summary['duplicate_lines'])} lines naming a pair again")

@@ -88,3 +88,32 @@ def test_bad_settings_and_unknown_scenes_are_one_line(collections, tmp_path, cap
     assert "error: reconstruct settings: min-registered is a share of the images" in capsys.readouterr().err
     assert main([*base, "--scenes", "nowhere"]) == 2
     assert "no collection named nowhere" in capsys.readouterr().err
+
+
+def test_ray_executor_reconstructs_the_same_scenes(collections, tmp_path):
+    """Scenes as tasks of a local Ray instance (started and stopped by the run): the same results as here."""
+    ray = pytest.importorskip("ray")
+    import logging
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from datagen.photos.config import SfMConfig
+    from datagen.photos.run import run_reconstruct
+
+    config = SfMConfig(photos=str(collections), mapping_trials=1)
+    here = run_reconstruct(config, tmp_path / "here", progress=False)
+    temp = Path(tempfile.mkdtemp(prefix="oetr-ray-", dir="/tmp"))  # Ray's sockets want a short path
+    ray.init(num_cpus=2, include_dashboard=False, _temp_dir=str(temp / "ray"), logging_level=logging.ERROR)
+    try:
+        remote = run_reconstruct(config, tmp_path / "ray", executor="ray", progress=False)
+    finally:
+        ray.shutdown()
+        shutil.rmtree(temp, ignore_errors=True)
+
+    def stats(report):
+        keys = ("scene", "images", "pairs", "registered", "passed")
+        return [{k: r[k] for k in keys} for r in report["results"]]
+
+    assert stats(remote) == stats(here) and remote["passed"] == 1
+    assert (tmp_path / "ray" / "workspaces" / "synth000" / "sparse").is_dir()
