@@ -45,7 +45,7 @@ def interpolated_depth(
         depths: ``(N,)`` z-depth of each observation's 3D point in this view's camera (scene units).
         size: ``(W, H)`` of the image.
     """
-    from scipy.spatial import Delaunay, QhullError
+    from scipy.spatial import Delaunay
 
     width, height = size
     keypoints, depths = np.asarray(keypoints, np.float64).reshape(-1, 2), np.asarray(depths, np.float64).ravel()
@@ -63,9 +63,11 @@ def interpolated_depth(
     empty = np.zeros((height, width), np.float32)
     if len(xy) < 3:
         return empty
+    if np.linalg.matrix_rank(xy - xy.mean(axis=0), tol=1e-9 * max(width, height)) < 2:  # every point on one line
+        return empty
     try:
         triangulation = Delaunay(xy)
-    except QhullError:  # every point on one line
+    except RuntimeError:  # Qhull's error (QhullError, a RuntimeError in every SciPy) on what is nearly a line
         return empty
     corners = xy[triangulation.simplices]  # (T, 3, 2)
     sides = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max(axis=1)

@@ -15,7 +15,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_epochs: 5
+  max_epochs: 4
   log_every_n_steps: 25
   gradient_clip_val: 1.0
   default_root_dir: runs/lite-real-cpu
@@ -45,7 +45,7 @@ model:
   lr: 0.0002
   weight_decay: 0.0001
   warmup_steps: 100
-  milestones: [4]
+  milestones: [3]
   gamma: 0.2
   panel_every_n_steps: 500
   guided_val_pairs: 0

@@ -133,9 +133,11 @@ def _jpeg(path, size, exif: dict | None = None):
 
     image = Image.new("RGB", size, (90, 90, 90))
     tags = Image.Exif()
-    if exif:
+    if exif:  # make, model, and the Exif IFD's focal length (a rational, as cameras write it)
+        from PIL.TiffImagePlugin import IFDRational
+
         tags[271], tags[272] = exif["make"], exif["model"]
-        tags.get_ifd(0x8769)[37386] = exif["focal"]
+        tags[0x8769] = {37386: IFDRational(round(10 * exif["focal"]), 10)}
     path.parent.mkdir(parents=True, exist_ok=True)
     image.save(path, exif=tags)
 
