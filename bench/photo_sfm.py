@@ -8,7 +8,8 @@ and ``monstree``):
 * **pycolmap**, as its documentation runs it: ``extract_features`` (one camera for the scene, ``CameraMode.SINGLE``;
   a scene of several image sizes keeps the images of the first size, as pycolmap does), ``match_exhaustive``,
   ``incremental_mapping``; the largest model;
-* **ours**: ``datagen reconstruct`` with its defaults (``--ours DIR``: an earlier run's output, read as it is).
+* **ours**: ``datagen reconstruct`` with its defaults (``--ours DIR ...``: earlier runs' outputs, one per ``--photos``
+  folder, resumed: read as they are when made with the same settings).
 
 Printed per scene, both side by side: registered images, 3D points, mean track length, and the same two counted
 over *distinct places*: pycolmap keeps the two orientations COLMAP's SIFT gives a place as two keypoints, which
@@ -126,19 +127,23 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--photos", type=Path, nargs="+", default=[SHARED / name for name in DEFAULT_PHOTOS])
     parser.add_argument("--scenes", help="only these scenes (a,b,...)")
-    parser.add_argument("--ours", type=Path, help="an earlier datagen reconstruct output to read (default: run it)")
+    parser.add_argument(
+        "--ours", type=Path, nargs="+", help="earlier datagen reconstruct outputs, one per --photos (default: run it)"
+    )
     parser.add_argument("--out", type=Path, default=Path("bench_out/photo_sfm"))
     args = parser.parse_args()
     if not SHARED.is_dir():
         print(f"skipped: {SHARED} is absent")
         return 0
     rows = []
-    for photos in args.photos:
+    if args.ours and len(args.ours) != len(args.photos):
+        parser.error("--ours needs one output folder per --photos folder")
+    for k, photos in enumerate(args.photos):
         collections = find_collections(photos)
         wanted = [s for s in collections if not args.scenes or s in args.scenes.split(",")]
         if not wanted:
             continue
-        ours_out = args.ours or args.out / "ours" / photos.name
+        ours_out = args.ours[k] if args.ours else args.out / "ours" / photos.name
         results = ours(photos, wanted, ours_out)
         for scene in wanted:
             names = [p for p in collections[scene].rglob("*") if p.is_file()]

@@ -88,7 +88,7 @@ AUC_THRESHOLDS = (5, 10, 20)  # degrees
 SEVEN_SCENES_MIN_OVERLAP = 0.05
 # The photo_collections scenes held back from training (the real-photos pipeline's validation split): one set each.
 HELD_BACK = load_pipeline("real-photos", Path(__file__).resolve().parents[1] / "pipelines.yaml")["build"]["val_scenes"]
-EARLIER_SFM: Path | None = None  # --sfm: an earlier `datagen reconstruct` output to take scenes from
+EARLIER_SFM: list[Path] = []  # --sfm: earlier `datagen reconstruct` outputs to take scenes from
 SHARD_BUILD = ["--min-overlap", "0.1", "--max-overlap", "0.95", "--pairs-per-scene", "60", "--max-size", "1024"]
 
 
@@ -186,11 +186,10 @@ def reconstruct_and_build(photos: Path, folder: Path, scene: str) -> dict:
     """Reconstruct one photo collection with the toolkit's SfM path (``datagen reconstruct``: exhaustive pairs,
     COLMAP's SIFT, one self-calibrated camera per device, the quality gate), then :func:`build_shards` of its
     undistorted workspace with depth interpolated from its SfM points; each step is skipped when its output is
-    there. ``--sfm DIR`` (:data:`EARLIER_SFM`): a ``datagen reconstruct`` output that holds the scene already (the
+    there. ``--sfm DIR ...`` (:data:`EARLIER_SFM`): a ``datagen reconstruct`` output that holds the scene already (the
     ``real-photos`` pipeline's) is used as it is."""
     sfm, log = folder / "sfm", []
-    if EARLIER_SFM is not None and (EARLIER_SFM / "workspaces" / scene / "sparse").is_dir():
-        sfm = EARLIER_SFM
+    sfm = next((d for d in EARLIER_SFM if (d / "workspaces" / scene / "sparse").is_dir()), sfm)
     workspace = sfm / "workspaces" / scene
     if not (workspace / "sparse").is_dir():
         try:
@@ -500,7 +499,11 @@ def main() -> None:
     )
     parser.add_argument("--no-boxes", action="store_true", help="leave out the box IoU stage")
     parser.add_argument(
-        "--sfm", type=Path, help="a datagen reconstruct output whose scenes are used instead of reconstructing them"
+        "--sfm",
+        type=Path,
+        nargs="+",
+        default=[],
+        help="datagen reconstruct outputs whose scenes are used instead of reconstructing them",
     )
     parser.add_argument("--prepare-only", action="store_true", help="materialise the sets, evaluate nothing")
     args = parser.parse_args()

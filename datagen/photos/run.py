@@ -160,7 +160,7 @@ def run_reconstruct(
     progress: bool = True,
 ) -> dict:
     """Reconstruct (or resume) every selected collection of ``config.photos`` into ``out``; returns the report
-    (also ``out/report.json`` and ``out/report.md``).
+    (also ``out/report.json`` and ``out/report.md``), of every scene finished in ``out`` (selected this time or not).
 
     Raises:
         BadInputError: no collections, an unknown scene, another configuration's folder.
@@ -199,5 +199,7 @@ def run_reconstruct(
                     write_text_atomically(out / "scenes" / f"{scene}.json", json.dumps(result, indent=1) + "\n")
                     results[scene] = result
                 bar.update()
-        ordered = [SceneResult(**results[s]) for s in scenes if s in results]
+        # The folder's report holds every scene finished in it, not only the ones selected this time.
+        results = {**_finished(out, list(collections), config.scene_settings()), **results}
+        ordered = [SceneResult(**results[s]) for s in collections if s in results]
         return write_report(out, config, ordered, errors)

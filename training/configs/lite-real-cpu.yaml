@@ -29,6 +29,8 @@ trainer:
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
+        monitor: val_iou
+        mode: max
         filename: "epoch{epoch:02d}-iou{val_iou:.3f}"
         save_top_k: -1         # every epoch's: chosen afterwards on the real dev sets
         auto_insert_metric_name: false
