@@ -15,7 +15,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_epochs: 4
+  max_epochs: 3
   log_every_n_steps: 25
   gradient_clip_val: 1.0
   default_root_dir: runs/lite-real-cpu
@@ -47,7 +47,7 @@ model:
   lr: 0.0002
   weight_decay: 0.0001
   warmup_steps: 100
-  milestones: [3]
+  milestones: [2]
   gamma: 0.2
   panel_every_n_steps: 500
   guided_val_pairs: 0
@@ -57,7 +57,7 @@ data:
   batch_size: 12
   resize: 384
   pad_to: 384
-  epoch_samples: 7200          # 600 steps an epoch
+  epoch_samples: 6000          # 500 steps an epoch
   num_workers: 2
   evidence: true               # SIFT evidence computed in the loader workers, beside the training step
   seed: 0
