@@ -50,12 +50,13 @@ import importlib.util
 import itertools
 import json
 import logging
+import math
 import os
 import shlex
 import subprocess
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 # cv2 before anything that may import pycolmap (see oetr.cli.main).
@@ -279,12 +280,16 @@ def open_input(spec: dict) -> PairInput | None:
     return None
 
 
-def run_tag(matcher_name: str, settings: EvaluationSettings, checkpoint: Path | None = None) -> str:
-    """The name of a matcher, long side, guidance and network's runs and report entries, e.g.
-    ``sift-640-checked100`` (the shipped network) or ``sift-640-checked100-last`` (``last.ckpt``)."""
+def run_tag(
+    matcher_name: str, settings: EvaluationSettings, checkpoint: Path | None = None, max_pairs: int | None = None
+) -> str:
+    """The name of a matcher, long side, guidance, network and pair count's runs and report entries, e.g.
+    ``sift-640-checked100`` (the shipped network, every pair) or ``disk-lightglue-640-checked100-last-first20``
+    (``last.ckpt``, at most 20 pairs of each set)."""
     guidance = "always" if settings.check is None else f"checked{settings.check.plain_enough}"
     network = f"-{checkpoint.stem}" if checkpoint else ""
-    return file_stem(f"{matcher_name}-{settings.long_side or 'native'}-{guidance}{network}")
+    first = f"-first{max_pairs}" if max_pairs else ""
+    return file_stem(f"{matcher_name}-{settings.long_side or 'native'}-{guidance}{network}{first}")
 
 
 def evaluate_sets(
@@ -295,11 +300,13 @@ def evaluate_sets(
     out: Path = Path("bench_out/real_sets"),
     model: OETR | None = None,
     checkpoint: Path | None = None,
+    max_pairs: int | None = None,
 ) -> dict[str, dict]:
     """:func:`run_evaluation` of every prepared set with poses (``out/<set>/input.json``) in ``modes``,
     with the shipped network for ``model`` unless one is given (loaded from ``checkpoint``, which names
-    the runs); ``{set: report}`` (``report.json``'s content, plus ``run``, its folder, and ``seconds``,
-    its wall time)."""
+    the runs), on at most ``max_pairs`` pairs of each set (all by default; every k-th pair, so that the
+    subset spans the set's images and overlaps as the whole does: a set lists its pairs image by image);
+    ``{set: report}`` (``report.json``'s content, plus ``run``, its folder, and ``seconds``, its wall time)."""
     settings = settings or EvaluationSettings(long_side=640)
     if "model" in modes and model is None:
         model = OETR.pretrained()
@@ -309,9 +316,13 @@ def evaluate_sets(
         pair_input = open_input(json.loads((out / name / INPUT).read_text()))
         if pair_input is None:
             continue
+        if max_pairs and pair_input.total and pair_input.total > max_pairs:
+            step = math.ceil(pair_input.total / max_pairs)
+            pairs = itertools.islice(pair_input.pairs, 0, None, step)
+            pair_input = replace(pair_input, pairs=pairs, total=len(range(0, pair_input.total, step)))
         print(f"{name}: evaluating {pair_input.total} pairs, {matcher_name}, modes {', '.join(modes)}", flush=True)
         start = time.perf_counter()
-        run = out / name / run_tag(matcher_name, settings, checkpoint)
+        run = out / name / run_tag(matcher_name, settings, checkpoint, max_pairs)
         cache = MatchCache(out / name / "cache")
         report = run_evaluation(pair_input, matcher, modes, run, settings, model=model, match_pictures=2,
                                 progress=False, info={"matcher": matcher_name}, cache=cache)  # fmt: skip
@@ -497,6 +508,11 @@ def main() -> None:
     parser.add_argument(
         "--estimators", type=_names(ESTIMATORS), default=["ransac", "poselib"], help="default ransac,poselib"
     )
+    parser.add_argument(
+        "--max-pairs",
+        type=int,
+        help="match at most N pairs of each set, every k-th (DISK takes seconds a pair on CPUs)",
+    )
     parser.add_argument("--no-boxes", action="store_true", help="leave out the box IoU stage")
     parser.add_argument(
         "--sfm",
@@ -519,12 +535,14 @@ def main() -> None:
     check = GuidanceCheck(plain_enough=args.plain_enough) if args.guidance == CHECKED else None
     settings = EvaluationSettings(long_side=args.long_side, estimators=tuple(args.estimators), check=check)
     model = OETR.from_checkpoint(args.checkpoint) if args.checkpoint else OETR.pretrained()
-    reports = evaluate_sets(names, args.matcher, args.modes, settings, args.out, model, args.checkpoint)
+    if args.max_pairs is not None and args.max_pairs < 1:
+        parser.error("--max-pairs must be at least 1")
+    reports = evaluate_sets(names, args.matcher, args.modes, settings, args.out, model, args.checkpoint, args.max_pairs)
     start = time.perf_counter()
     boxes = {} if args.no_boxes else evaluate_boxes(names, model, args.out, settings.model_threads)
     print(f"boxes: {time.perf_counter() - start:.0f} s")
     entry = summary(reports, boxes, args.matcher, args.modes, settings)
-    write_reports(args.out, run_tag(args.matcher, settings, args.checkpoint), entry)
+    write_reports(args.out, run_tag(args.matcher, settings, args.checkpoint, args.max_pairs), entry)
     print(markdown(json.loads(json.dumps(entry))))
     print(f"reports in {args.out / 'report.json'} and {args.out / 'report.md'}")
 

@@ -31,10 +31,10 @@ def small_config(root: Path):
 
 
 def start_build(root: Path, out: Path, *flags: str, **popen) -> tuple[subprocess.Popen, str]:
-    """``python -m datagen.cli -q build`` of the synthetic ``root`` into ``out``; returns the process
+    """``python -m datagen.cli.main -q build`` of the synthetic ``root`` into ``out``; returns the process
     and the mark carried by it and all its descendants."""
     mark = uuid.uuid4().hex
-    command = [sys.executable, "-m", "datagen.cli", "-q", "build", "--source", "synthetic", "--root", str(root)]
+    command = [sys.executable, "-m", "datagen.cli.main", "-q", "build", "--source", "synthetic", "--root", str(root)]
     popen = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "text": True, **popen}
     process = subprocess.Popen([*command, "--out", str(out), *flags], env={**os.environ, MARK: mark}, **popen)
     return process, mark

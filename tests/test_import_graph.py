@@ -4,7 +4,7 @@ up a package's declared order of folders (:data:`ORDERS`), and ``oetr match`` re
 
 Every import counts, at any level (module top, ``TYPE_CHECKING`` blocks, lazy imports inside functions),
 relative ones resolved. A *unit* is a folder (a sub-package: ``oetr.geometry``); a module at the top of a
-package (``datagen/scene.py``, ``datagen/cli.py``) is a unit of its own. Run ``python
+package (``datagen/scene.py``, ``datagen/config.py``) is a unit of its own. Run ``python
 tests/test_import_graph.py`` for the figures (modules, units, layers, edges).
 """
 

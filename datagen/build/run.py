@@ -48,9 +48,9 @@ from datagen.build.shards import (
 from datagen.config import BuildConfig
 from datagen.errors import BadInputError, logger
 from datagen.pairs.sampling import overlap_edges
-from datagen.pairs.splits import assign_splits, default_exclusion, default_val_scenes
+from datagen.pairs.splits import assign_splits
 from datagen.scene import select_scenes
-from datagen.sources import open_source
+from datagen.sources import open_source, source_entry
 from oetr.data.records import record_line
 from oetr.geometry.boxes import SCALE_STRATUM_NAMES
 
@@ -165,10 +165,11 @@ def run_build(
     source = open_source(config.source, config.root, **config.source_options)
     scene_ids = select_scenes(source.scene_ids(), config.scenes, source.root)
     _check_keys_are_unique(scene_ids, source.root)
+    entry = source_entry(config.source)
     config = replace(
         config,
-        exclude=config.exclude or default_exclusion(config.source),
-        val_scenes=config.val_scenes if config.val_scenes is not None else default_val_scenes(config.source, scene_ids),
+        exclude=config.exclude or entry.exclusion,
+        val_scenes=config.val_scenes if config.val_scenes is not None else entry.val_scenes(scene_ids),
     )
     try:
         splits = assign_splits(scene_ids, config.exclude, config.val_scenes)

@@ -2,7 +2,7 @@
 
 MegaDepth scenes that overlap the IMC2021 / PhotoTourism test data must never reach training
 (glue-factory's clean lists): ``--exclude imc2021`` drops them, and is the default for MegaDepth.
-Validation scenes (MegaDepth-1500's 0015 and 0022 by default) go to the ``val`` split.
+Validation scenes go to the ``val`` split (each source's defaults: ``datagen.sources.SOURCES``).
 Both lists match scenes by their MegaDepth id (:func:`megadepth_id`): a scene named
 ``0008_0.1_0.3`` or ``0008.0`` (say, a COLMAP folder named after one of LoFTR's scene_info files;
 the megadepth source itself reads those as ``0008``) is split as the scene ``0008`` is.
@@ -18,21 +18,7 @@ IMC2021_DROPPED = (
     "0176", "0177", "0178", "0209", "0229", "0265", "0349", "0366", "0412", "0430", "0443", "0474", "0494",
     "0860", "1001", "4541", "5014", "5015", "5016",
 )  # fmt: skip
-MEGADEPTH_VAL = ("0015", "0022")
 EXCLUSION_LISTS = {"imc2021": IMC2021_TEST + IMC2021_DROPPED, "none": ()}
-
-
-def default_exclusion(source: str) -> str:
-    return "imc2021" if source == "megadepth" else "none"
-
-
-def default_val_scenes(source: str, scene_ids: list[str]) -> list[str]:
-    """MegaDepth: 0015 and 0022; synthetic: the last scene (when there are two or more); else none."""
-    if source == "megadepth":
-        return list(MEGADEPTH_VAL)
-    if source == "synthetic" and len(scene_ids) >= 2:
-        return [sorted(scene_ids)[-1]]
-    return []
 
 
 def assign_splits(scene_ids: list[str], exclude: str, val_scenes: list[str]) -> dict[str, str]:

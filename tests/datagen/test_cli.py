@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.cli import main
+from datagen.cli.main import main
 from datagen.io import read_image
 from datagen.sources import open_source
 from datagen.synth.generate import SynthConfig, write_synthetic
@@ -105,13 +105,13 @@ def test_inspect_counts_bad_scenes_and_views(synthetic_root, tmp_path, capsys):
 
 def test_bad_input_is_one_line_and_status_2(tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "datagen.cli", "inspect", "--source", "colmap", "--root", str(tmp_path / "missing")],
+        [sys.executable, "-m", "datagen.cli.main", "inspect", "--source", "colmap", "--root", str(tmp_path / "nope")],
         capture_output=True,
         text=True,
     )
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
-        f"error: {tmp_path / 'missing'}: COLMAP workspace does not exist or is not a folder"
+        f"error: {tmp_path / 'nope'}: COLMAP workspace does not exist or is not a folder"
     ]
 
 

@@ -20,7 +20,7 @@ import webdataset as wds
 from exact_overlap import exact_overlap
 
 from datagen.build.run import BuildConfig, run_build
-from datagen.cli import main
+from datagen.cli.main import main
 from datagen.errors import BadInputError
 from datagen.io import write_depth_h5
 from datagen.pairs.overlap import dense_overlap
@@ -175,7 +175,7 @@ def _build_args(dataset, out, pairs_per_scene: int) -> list[str]:
 
 def test_sigkill_mid_build_then_resume_equals_uninterrupted(dataset, built, tmp_path):
     out = tmp_path / "killed"
-    command = [sys.executable, "-m", "datagen.cli", *_build_args(dataset, out, 12)]
+    command = [sys.executable, "-m", "datagen.cli.main", *_build_args(dataset, out, 12)]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while not list((out / "scenes").glob("*.json")) and time.time() < deadline and process.poll() is None:

@@ -14,7 +14,7 @@ import datagen.build.run
 from datagen.build.local import SceneJob, Schedule, local_task
 from datagen.build.run import run_build
 from datagen.build.scene import HELD, SceneFailure
-from datagen.cli import main
+from datagen.cli.main import main
 from datagen.errors import SkipCounter
 from datagen.pairs.selection import PairPlan, ScoredChunk
 

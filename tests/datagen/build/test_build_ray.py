@@ -28,7 +28,7 @@ from build_processes import (
 
 from datagen.build.ray import KILL_TICKETS, MAX_RETRIES
 from datagen.build.run import run_build
-from datagen.cli import main
+from datagen.cli.main import main
 
 ray = pytest.importorskip("ray")
 

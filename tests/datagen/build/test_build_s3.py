@@ -17,7 +17,7 @@ pytest.importorskip("s3fs")
 moto_server = pytest.importorskip("moto.server")
 
 from datagen.build.run import BuildConfig, run_build  # noqa: E402
-from datagen.cli import main as datagen_main  # noqa: E402
+from datagen.cli.main import main as datagen_main  # noqa: E402
 from datagen.errors import BadInputError  # noqa: E402
 from datagen.report.stats import read_records  # noqa: E402
 from oetr.cli.main import main as oetr_main  # noqa: E402

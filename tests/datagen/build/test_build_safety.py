@@ -32,7 +32,7 @@ import datagen.build.lock
 from datagen.build.lock import BuildLock
 from datagen.build.run import run_build
 from datagen.build.shards import scene_done_path
-from datagen.cli import main
+from datagen.cli.main import main
 from datagen.sources import open_source
 
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from datagen.pairs.sampling import balanced_sample, overlap_edges, scene_rng
-from datagen.pairs.splits import assign_splits, default_val_scenes
+from datagen.pairs.splits import assign_splits
+from datagen.sources import SOURCES
 
 # glue-factory's clean lists, as the design notes give them.
 GLUE_FACTORY_TEST = "0008 0019 0021 0024 0025 0032 0063 1589"
@@ -53,14 +54,15 @@ def test_overlap_edges_validation():
 
 def test_splits():
     scenes = ["0008", "0015", "0022", "0100", "0101"]
-    splits = assign_splits(scenes, "imc2021", default_val_scenes("megadepth", scenes))
+    splits = assign_splits(scenes, "imc2021", SOURCES["megadepth"].val_scenes(scenes))
     assert splits == {"0008": "excluded", "0015": "val", "0022": "val", "0100": "train", "0101": "train"}
     assert assign_splits(scenes, "none", [])["0008"] == "train"
     with pytest.raises(ValueError, match="0008"):
         assign_splits(scenes, "imc2021", ["0008"])
     with pytest.raises(ValueError, match="unknown exclusion"):
         assign_splits(scenes, "imc2030", [])
-    assert default_val_scenes("synthetic", ["synth000", "synth001"]) == ["synth001"]
+    assert SOURCES["synthetic"].val_scenes(["synth000", "synth001"]) == ["synth001"]
+    assert SOURCES["synthetic"].val_scenes(["synth000"]) == SOURCES["colmap"].val_scenes(["a", "b"]) == []
 
 
 def test_imc2021_exclusion_drops_glue_factorys_test_and_dropped_scenes():
@@ -69,7 +71,7 @@ def test_imc2021_exclusion_drops_glue_factorys_test_and_dropped_scenes():
     test, dropped = GLUE_FACTORY_TEST.split(), GLUE_FACTORY_DROPPED.split()
     kept = ["0001", "0015", "0022", "0100", "1590", "5017"]
     scenes = test + dropped + [f"{s}_0.1_0.3" for s in test] + kept
-    splits = assign_splits(scenes, "imc2021", default_val_scenes("megadepth", scenes))
+    splits = assign_splits(scenes, "imc2021", SOURCES["megadepth"].val_scenes(scenes))
     assert sorted(s for s, split in splits.items() if split == "excluded") == sorted(scenes[: -len(kept)])
     assert [splits[s] for s in kept] == ["train", "val", "val", "train", "train", "train"]
     assert set(assign_splits(scenes, "none", [kept[1]]).values()) == {"train", "val"}  # nothing excluded
@@ -78,7 +80,7 @@ def test_imc2021_exclusion_drops_glue_factorys_test_and_dropped_scenes():
 def test_splits_match_loftr_scene_info_names():
     """LoFTR names its scene_info files ``<scene>_<lo>_<hi>.npz``: 0008's must not reach train."""
     scenes = ["0008_0.1_0.3", "0008_0.3_0.5", "0015_0.1_0.3", "0100_0.1_0.3", "00081", "synth000"]
-    splits = assign_splits(scenes, "imc2021", default_val_scenes("megadepth", scenes))
+    splits = assign_splits(scenes, "imc2021", SOURCES["megadepth"].val_scenes(scenes))
     assert splits == {
         "0008_0.1_0.3": "excluded",
         "0008_0.3_0.5": "excluded",

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen.cli import main
+from datagen.cli.main import main
 from datagen.errors import BadInputError
 from datagen.photos.collections import find_collections
 from datagen.sources import open_source
