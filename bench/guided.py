@@ -42,8 +42,8 @@ from oetr.eval.pairs import Pair
 from oetr.eval.runner import EvaluationSettings
 from oetr.geometry.boxes import scale_ratio
 from oetr.geometry.cameras import PairGeometry
-from oetr.guidance.check import GuidanceCheck, checked_match
-from oetr.guidance.matching import match_pair
+from oetr.guidance.guide import guide_pair
+from oetr.guidance.modes import GT, MODEL, NONE
 from oetr.matchers import make_matcher
 from oetr.model import OETR
 
@@ -101,16 +101,19 @@ def best_time(fn, repeats: int):
 
 def bench(matcher_name: str, pairs: list[Pair], long_side: int, max_keypoints: int, repeats: int) -> None:
     matcher = make_matcher(matcher_name, max_keypoints=max_keypoints)
-    match_pair(matcher, pairs[0].image0, pairs[0].image1, long_side=long_side)  # warm-up
+    settings = EvaluationSettings(long_side=long_side)
+    guide_pair(matcher, pairs[0].image0, pairs[0].image1, NONE, None, settings)  # warm-up
     print(f"\n{matcher_name} (long side {long_side}, {max_keypoints} keypoints, best of {repeats})")
     header = f"{'pair':34s} {'scale':>5s} {'plain s':>8s} {'guided s':>8s} {'ratio':>6s}"
     print(f"{header}  matches p/g   error p/g (deg)  path")
     totals = np.zeros(2)
     for pair in pairs:
         row = []
-        for boxes in ((), (pair.box0, pair.box1)):
-            run = partial(match_pair, matcher, pair.image0, pair.image1, *boxes, long_side=long_side)
-            seconds, result = best_time(run, repeats)
+        for mode in (NONE, GT):
+            run = partial(
+                guide_pair, matcher, pair.image0, pair.image1, mode, lambda p=pair: (p.box0, p.box1), settings
+            )
+            seconds, (result, _) = best_time(run, repeats)
             m = result.matches
             metrics = evaluate_pair(m.mkpts0, m.mkpts1, pair.geometry, len(m.kpts0), len(m.kpts1))
             row.append((seconds, len(m), metrics.error_pose, result.path))
@@ -150,10 +153,11 @@ def bench_model(model: OETR, matcher_name: str, pairs: list[Pair], long_side: in
     """Plain matching vs model-guided matching as users run it, per thread count, idle and busy: the
     default, checked guidance (:func:`oetr.guidance.check.checked_match`: plain first, the network
     and the crops only where plain matching verifies fewer than ``plain_enough`` inliers) and
-    ``--guidance always`` (prediction + crops for every pair)."""
+    ``--guidance always`` (prediction + crops for every pair), each one :func:`oetr.guidance.guide.guide_pair`."""
     matcher = make_matcher(matcher_name, max_keypoints=max_keypoints)
-    match_pair(matcher, pairs[0].image0, pairs[0].image1, long_side=long_side)  # warm-up
-    margin = EvaluationSettings.box_margin
+    checked_settings = EvaluationSettings(long_side=long_side)  # the default check
+    always_settings = EvaluationSettings(long_side=long_side, check=None)
+    guide_pair(matcher, pairs[0].image0, pairs[0].image1, NONE, None, checked_settings)  # warm-up
     print(f"\n{matcher_name}: plain vs model-guided matching, seconds over {len(pairs)} pairs (ratios to plain)")
     header = f"{'load':6s} {'threads':>7s} {'plain':>8s} {'checked':>8s} {'ratio':>6s} {'always':>8s} {'ratio':>6s}"
     print(f"{header}  paths")
@@ -162,23 +166,20 @@ def bench_model(model: OETR, matcher_name: str, pairs: list[Pair], long_side: in
             for n in threads:
                 totals, paths = np.zeros(3), Counter()
                 for pair in pairs:
-                    plain, _ = best_time(partial(match_pair, matcher, pair.image0, pair.image1, long_side=long_side),
-                                         repeats)  # fmt: skip
+                    images = (pair.image0, pair.image1)
+                    plain, _ = best_time(partial(guide_pair, matcher, *images, NONE, None, checked_settings), repeats)
 
                     def predict(pair=pair, n=n):
                         boxes = model.predict(pair.image0, pair.image1, threads=n)
                         return boxes["box0"], boxes["box1"]
 
-                    checked, (result, _) = best_time(partial(checked_match, matcher, pair.image0, pair.image1,
-                                                             predict, GuidanceCheck(), long_side=long_side,
-                                                             box_margin=margin), repeats)  # fmt: skip
+                    checked, (result, _) = best_time(
+                        partial(guide_pair, matcher, *images, MODEL, predict, checked_settings), repeats
+                    )
                     paths[result.path] += 1
-
-                    def always(pair=pair, predict=predict):
-                        return match_pair(matcher, pair.image0, pair.image1, *predict(), long_side=long_side,
-                                          box_margin=margin)  # fmt: skip
-
-                    always, _ = best_time(always, repeats)
+                    always, _ = best_time(
+                        partial(guide_pair, matcher, *images, MODEL, predict, always_settings), repeats
+                    )
                     totals += (plain, checked, always)
                 taken = ", ".join(f"{path} {count}" for path, count in paths.most_common())
                 print(f"{'busy' if busy else 'idle':6s} {n:7d} {totals[0]:8.3f} {totals[1]:8.3f} "

@@ -9,7 +9,7 @@ Validation metrics, over both images of every valid pair (``oetr.geometry.boxes`
   a trained model must beat;
 * ``val/auc@{5,10,20}_{plain,guided}`` (with ``guided_val_pairs``): relative-pose AUC of SIFT
   matching on the first validation pairs, plain and guided by the predicted boxes
-  (:func:`oetr.guidance.matching.match_pair`, :func:`oetr.eval.metrics.evaluate_pair`): what the boxes buy.
+  (:func:`oetr.guidance.guide.guide_pair`, :func:`oetr.eval.metrics.evaluate_pair`): what the boxes buy.
 
 Image panels (pairs with ground truth in green, predictions in red) go to TensorBoard when the
 logger has ``add_image``, and to PNG files under the log folder otherwise.
@@ -29,7 +29,8 @@ from torchmetrics import MeanMetric, SumMetric
 from oetr.eval.metrics import AUC_THRESHOLDS, evaluate_pair, pose_auc
 from oetr.geometry.boxes import RECALL_THRESHOLDS, box_area, box_iou, intersection
 from oetr.geometry.cameras import Camera, PairGeometry, Pose
-from oetr.guidance.matching import match_pair
+from oetr.guidance.guide import guide_pair
+from oetr.guidance.modes import MODEL, NONE
 from oetr.guidance.settings import GuidanceSettings
 from oetr.matchers import make_matcher
 from oetr.model import OETR
@@ -39,7 +40,8 @@ from oetr.model.losses import LossWeights, OETRLoss
 from oetr.utils.drawing import draw_box, fit_height
 
 logger = logging.getLogger("training")
-GUIDE_BOX_MARGIN = GuidanceSettings.box_margin  # predicted boxes are widened as `oetr evaluate` does
+# The pair as the network saw it, natively; predicted boxes always guide, widened as `oetr evaluate` does.
+GUIDED_VALIDATION = GuidanceSettings(long_side=None, check=None)
 
 
 def _recall_key(threshold: float) -> str:
@@ -175,10 +177,11 @@ class OETRModule(pl.LightningModule):
                 boxes.append(pred[f"box{k}"][b].detach().float().cpu().numpy())
                 cameras.append(Camera(batch[f"K{k}"][b].cpu().numpy(), w, h))
             geometry = PairGeometry(*cameras, Pose(batch["T_0to1"][b].cpu().numpy()))
-            for mode, guide in (("plain", (None, None)), ("guided", tuple(boxes))):
-                m = match_pair(matcher, images[0], images[1], *guide, box_margin=GUIDE_BOX_MARGIN).matches
+            predicted = tuple(boxes)
+            for name, mode in (("plain", NONE), ("guided", MODEL)):
+                m = guide_pair(matcher, *images, mode, lambda p=predicted: p, GUIDED_VALIDATION)[0].matches
                 result = evaluate_pair(m.mkpts0, m.mkpts1, geometry, len(m.kpts0), len(m.kpts1))
-                self._pose_errors[mode].append(result.error_pose)
+                self._pose_errors[name].append(result.error_pose)
 
     def _log_pose_auc(self) -> None:
         for mode, errors in self._pose_errors.items():

@@ -1,11 +1,10 @@
 """What overlap guidance buys: match every pair with and without boxes and measure the poses.
 
 The overlap modes (:mod:`oetr.guidance.modes`) run side by side over the same pairs (a pair that
-cannot run in one mode is skipped in all of them). Each pair is matched once per mode with
-:func:`oetr.guidance.matching.match_pair` (plain matching resizes each image to ``long_side``; guided matching
-crops and rescales, falling back to plain matching for degenerate boxes or too few matches), or, in the
-``model`` mode, with the per-pair decision between guided and plain matching of
-:func:`oetr.guidance.check.checked_match` (:attr:`EvaluationSettings.check`), the matches optionally
+cannot run in one mode is skipped in all of them). Each pair is matched once per mode by
+:func:`oetr.guidance.guide.guide_pair` (plain matching resizes each image to ``long_side``; guided matching
+crops and rescales, falling back to plain matching for degenerate boxes or too few matches; the ``model`` mode
+decides per pair between guided and plain matching, :attr:`EvaluationSettings.check`), the matches optionally
 cached (:mod:`oetr.eval.cache`), and then measured with every pose estimator of
 :attr:`EvaluationSettings.estimators` (:mod:`oetr.geometry.estimators`) at every threshold of the sweep.
 
@@ -54,9 +53,9 @@ from oetr.eval.report import (
 )
 from oetr.eval.settings import EvaluationSettings
 from oetr.geometry.estimators import make_estimator, normalized_threshold
-from oetr.guidance.check import checked_match
 from oetr.guidance.first_pass import MatchesOverlap
-from oetr.guidance.matching import Window, match_pair
+from oetr.guidance.guide import guide_pair
+from oetr.guidance.matching import Window
 from oetr.guidance.modes import (
     MATCHES,
     MODEL,
@@ -81,22 +80,15 @@ def _match_mode(
     """Boxes and matches of ``pair`` in ``mode``; a checked mode starts from ``plain`` (the ``none``
     mode's entry) when given, its seconds counted in."""
     start = time.perf_counter() - (plain.seconds if plain is not None else 0.0)
-    check = settings.check_of(mode)
-    if check is None:
-        box0, box1 = overlap_boxes(mode, pair, sources, settings.model_threads)
-        matched = match_pair(matcher, pair.image0, pair.image1, box0, box1, **settings.matching(mode))
-    else:
-        matched, (box0, box1) = checked_match(
-            matcher,
-            pair.image0,
-            pair.image1,
-            lambda: overlap_boxes(mode, pair, sources, settings.model_threads),
-            check,
-            long_side=settings.long_side,
-            min_box_side=settings.min_box_side,
-            box_margin=settings.box_margin,
-            plain=None if plain is None else plain.matched.matches,
-        )
+    matched, (box0, box1) = guide_pair(
+        matcher,
+        pair.image0,
+        pair.image1,
+        mode,
+        lambda: overlap_boxes(mode, pair, sources, settings.model_threads),
+        settings,
+        plain=None if plain is None else plain.matched.matches,
+    )
     return CachedMatches(box0, box1, matched, time.perf_counter() - start)
 
 

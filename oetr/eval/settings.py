@@ -6,7 +6,6 @@ from dataclasses import asdict, dataclass
 
 from oetr.eval.metrics import RANSAC_THRESHOLD
 from oetr.geometry.estimators import ESTIMATORS
-from oetr.guidance.modes import GT
 from oetr.guidance.settings import GuidanceSettings
 
 
@@ -45,12 +44,11 @@ class EvaluationSettings(GuidanceSettings):
 
     def matching(self, mode: str) -> dict:
         """The settings that shape ``mode``'s matches (part of their cache identity)."""
-        margin = 0.0 if mode == GT else self.box_margin
         check = self.check_of(mode)
         return {
             "long_side": self.long_side,
             "min_matches": self.min_matches,
             "min_box_side": self.min_box_side,
-            "box_margin": margin,
+            "box_margin": self.margin_of(mode),
             **({"check": asdict(check)} if check is not None else {}),
         }

@@ -42,9 +42,10 @@ from oetr.guidance.matching import (
     PairMatches,
     Window,
     WindowMatcher,
+    image_size,
     match_windows,
     plan_windows,
-    widen_box,
+    whole_windows,
 )
 from oetr.matchers import Matcher, Matches
 
@@ -143,8 +144,7 @@ def checked_match(
         The chosen result (its ``path``, ``reason`` and ``verified`` say which and why) and the boxes
         (``None, None`` when they were not needed).
     """
-    size0, size1 = (image0.shape[1], image0.shape[0]), (image1.shape[1], image1.shape[0])
-    plain_windows = (Window.whole(*size0, long_side), Window.whole(*size1, long_side))
+    plain_windows = whole_windows(image0, image1, long_side)
     if plain is None:
         plain = match_windows(matcher, image0, image1, plain_windows)
     verified = {"plain": check.verify(plain, plain_windows)}
@@ -157,8 +157,7 @@ def checked_match(
         reason = f"plain matching has {n_plain} verified inliers (>= {check.plain_enough})"
         return result(KEPT_PLAIN_ENOUGH, reason), (None, None)
     boxes = estimate_boxes()
-    box0, box1 = widen_box(boxes[0], box_margin, *size0), widen_box(boxes[1], box_margin, *size1)
-    guided_windows = plan_windows(size0, size1, box0, box1, long_side, min_box_side)
+    guided_windows = plan_windows(image_size(image0), image_size(image1), *boxes, long_side, min_box_side, box_margin)
     if guided_windows is None:
         return result(FALLBACK_DEGENERATE, "missing or degenerate box"), boxes
     if not check.changes(guided_windows, plain_windows):

@@ -150,6 +150,16 @@ def widen_box(box: ArrayLike | None, margin: float, width: int, height: int) -> 
     return clip_boxes(box + margin * np.array([-w, -h, w, h]), width, height)
 
 
+def image_size(image: np.ndarray) -> tuple[int, int]:
+    """``(W, H)`` of an ``(H, W, ...)`` image."""
+    return image.shape[1], image.shape[0]
+
+
+def whole_windows(image0: np.ndarray, image1: np.ndarray, long_side: int | None) -> tuple[Window, Window]:
+    """Plain matching's windows: both whole images, each resized to ``long_side`` (``None``: native)."""
+    return Window.whole(*image_size(image0), long_side), Window.whole(*image_size(image1), long_side)
+
+
 def plan_windows(
     size0: tuple[int, int],
     size1: tuple[int, int],
@@ -157,6 +167,7 @@ def plan_windows(
     box1: ArrayLike | None,
     long_side: int | None = None,
     min_box_side: float = 8.0,
+    margin: float = 0.0,
 ) -> tuple[Window, Window] | None:
     """Crops and resizes of guided matching (the rule in the module docstring), or ``None`` for a
     degenerate box.
@@ -164,7 +175,10 @@ def plan_windows(
     Args:
         size0, size1: ``(W, H)`` of the images; box0, box1: ``(4,)`` xyxy overlap boxes in their pixels.
         long_side: plain matching's long side (``None``: native resolution), also the crops' limit.
+        min_box_side: boxes thinner than this (pixels) are degenerate.
+        margin: the boxes are widened by this fraction of their size first (:func:`widen_box`).
     """
+    box0, box1 = widen_box(box0, margin, *size0), widen_box(box1, margin, *size1)
     windows = box_window(box0, *size0, min_box_side), box_window(box1, *size1, min_box_side)
     if windows[0] is None or windows[1] is None:
         return None
@@ -227,12 +241,10 @@ def match_pair(
         box_margin: widen the boxes by this fraction of their size on every side first (for estimated
             boxes; see the module docstring).
     """
-    size0, size1 = (image0.shape[1], image0.shape[0]), (image1.shape[1], image1.shape[0])
-    plain = (Window.whole(*size0, long_side), Window.whole(*size1, long_side))
+    plain = whole_windows(image0, image1, long_side)
     if box0 is None and box1 is None:
         return PairMatches(match_windows(matcher, image0, image1, plain), PLAIN, plain, "no boxes")
-    box0, box1 = widen_box(box0, box_margin, *size0), widen_box(box1, box_margin, *size1)
-    guided = plan_windows(size0, size1, box0, box1, long_side, min_box_side)
+    guided = plan_windows(image_size(image0), image_size(image1), box0, box1, long_side, min_box_side, box_margin)
     if guided is None:
         plain_matches = match_windows(matcher, image0, image1, plain)
         return PairMatches(plain_matches, FALLBACK_DEGENERATE, plain, "missing or degenerate box")

@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from oetr.guidance.check import GuidanceCheck
-from oetr.guidance.modes import MODEL
+from oetr.guidance.modes import GT, MODEL
 
 
 @dataclass(frozen=True)
@@ -48,3 +48,12 @@ class GuidanceSettings:
     def check_of(self, mode: str) -> GuidanceCheck | None:
         """The guidance check ``mode`` is matched with (``model`` only)."""
         return self.check if mode == MODEL else None
+
+    def margin_of(self, mode: str) -> float:
+        """The margin ``mode``'s boxes are widened by: ``box_margin`` for estimated boxes, none for the ground
+        truth's (``none`` has no boxes to widen)."""
+        return 0.0 if mode == GT else self.box_margin
+
+    def pair_long_side(self, shape0: tuple[int, ...], shape1: tuple[int, ...]) -> int | None:
+        """The long side a pair of images of ``(H, W, ...)`` shapes is matched at (``None``: native): ``long_side``."""
+        return self.long_side

@@ -1,10 +1,10 @@
 """``oetr match``'s work: match every pair of a pairs file, guided by overlap boxes, into hloc's files.
 
 For each pair in file order: decode both images, estimate their overlap boxes (``none``, ``model``
-or ``matches``, :func:`oetr.guidance.modes.image_boxes`), match them
-(:func:`oetr.guidance.matching.match_pair`: the boxes' windows, or the whole images on a fallback; with ``model``,
-the per-pair decision of :func:`oetr.guidance.check.checked_match`, which keeps the guided result only
-where it has more verified inliers than plain matching) and pool the matched keypoints into one
+or ``matches``, :func:`oetr.guidance.modes.image_boxes`), match them (:func:`oetr.guidance.guide.guide_pair`:
+the boxes' windows, or the whole images on a fallback; with ``model``, the per-pair decision of
+:func:`oetr.guidance.check.checked_match`, which keeps the guided result only where it verifies better than
+plain matching) and pool the matched keypoints into one
 keypoint set per image (:mod:`oetr.hloc.keypoint_pool`). At the end, write ``features.h5`` and
 ``matches.h5`` (:mod:`oetr.hloc.io`) and ``summary.json`` into the output folder.
 
@@ -33,8 +33,9 @@ import numpy as np
 from tqdm import tqdm
 
 from oetr.data.images import MAX_PIXELS, check_pixels, decode_image, header_size
-from oetr.guidance.check import CHECKED_PATHS, checked_match
-from oetr.guidance.matching import FALLBACK_FEW_MATCHES, PLAIN, match_pair
+from oetr.guidance.check import CHECKED_PATHS
+from oetr.guidance.guide import guide_pair
+from oetr.guidance.matching import FALLBACK_FEW_MATCHES, PLAIN
 from oetr.guidance.modes import MATCHES, MODEL, NONE, OverlapSources, image_boxes
 from oetr.guidance.settings import GuidanceSettings
 from oetr.guidance.shared_keypoints import SharedKeypoints
@@ -74,11 +75,6 @@ class MatchSettings(GuidanceSettings):
     merge_radius: float = MERGE_RADIUS
     max_pixels: int = MAX_PIXELS
 
-    @property
-    def checked(self) -> bool:
-        """Whether pairs are matched with the guidance check."""
-        return self.check_of(self.overlap) is not None
-
     def __post_init__(self):
         if self.overlap not in MATCH_MODES:
             raise ValueError(f"--overlap must be one of {', '.join(MATCH_MODES)}, got {self.overlap!r}")
@@ -89,7 +85,8 @@ class MatchSettings(GuidanceSettings):
         super().__post_init__()
 
     def pair_long_side(self, shape0: tuple[int, ...], shape1: tuple[int, ...]) -> int | None:
-        """The long side a pair of images of ``(H, W, ...)`` shapes is matched at (``None``: native)."""
+        """The long side a pair of images of ``(H, W, ...)`` shapes is matched at (``None``: native): a pair of
+        images no longer than ``long_side`` at their native size."""
         if self.long_side is None or max(*shape0[:2], *shape1[:2]) <= self.long_side:
             return None
         return self.long_side
@@ -211,7 +208,6 @@ def match_pairs(
     pool = FeaturePool(settings.merge_radius)
     for name, size in sizes.items():
         pool.add_image(name, size)
-    margin = 0.0 if settings.overlap == NONE else settings.box_margin
     shared = SharedKeypoints(matcher, settings.long_side) if settings.keypoints == PER_IMAGE else None
     pooled, per_pair = [], []
     detected: dict[str, int] = dict.fromkeys(sizes, 0)  # the most keypoints an image was matched with
@@ -225,32 +221,8 @@ def match_pairs(
             except ValueError as e:  # e.g. an image the model cannot take
                 raise ValueError(f"{pairs.path}:{pair.line}: {pair.name0} {pair.name1}: {e}") from e
 
-        long_side = settings.pair_long_side(image0.shape, image1.shape)
         pair_matcher = matcher if shared is None else shared.pair(pair.name0, pair.name1)
-        if settings.checked:
-            result, (box0, box1) = checked_match(
-                pair_matcher,
-                image0,
-                image1,
-                boxes,
-                settings.check,
-                long_side=long_side,
-                min_box_side=settings.min_box_side,
-                box_margin=margin,
-            )
-        else:
-            box0, box1 = boxes()
-            result = match_pair(
-                pair_matcher,
-                image0,
-                image1,
-                box0,
-                box1,
-                long_side=long_side,
-                min_matches=settings.min_matches,
-                min_box_side=settings.min_box_side,
-                box_margin=margin,
-            )
+        result, (box0, box1) = guide_pair(pair_matcher, image0, image1, settings.overlap, boxes, settings)
         pixel_sizes = tuple(float(np.mean(1 / w.scale)) for w in result.windows)
         matched = pool.add_pair(pair.name0, pair.name1, result.matches, pixel_sizes)
         pooled.append(PairIndices(pair.name0, pair.name1, matched.matches, matched.scores))
