@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import argparse
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from oetr.cli.common import MIN_LONG_SIDE, CommandError, load_model
-from oetr.cli.predict import read_image
+from oetr.data.images import read_image_file
 from oetr.hloc.pairs import exhaustive_pairs, folder_images, sequential_pairs, top_pairs, write_pairs
 from oetr.pairs.retrieval import LONG_SIDE
 
@@ -87,10 +88,15 @@ def _check(args: argparse.Namespace) -> None:
         raise CommandError(f"--long-side must be at least {MIN_LONG_SIDE}")
 
 
+def _read_bgr(folder: Path, name: str) -> np.ndarray:
+    """``(H, W, 3)`` uint8 BGR of an image of the folder (:func:`oetr.data.images.read_image_file`)."""
+    return read_image_file(folder / name, color="bgr")
+
+
 def _retrieval_scores(args: argparse.Namespace, names: list[str]) -> np.ndarray:
     from oetr.pairs.retrieval import global_descriptors, similarity
 
-    return similarity(global_descriptors(lambda name: read_image(args.images / name), names, args.long_side))
+    return similarity(global_descriptors(partial(_read_bgr, args.images), names, args.long_side))
 
 
 def _covisibility_scores(args: argparse.Namespace, names: list[str]) -> tuple[np.ndarray, str]:
@@ -117,7 +123,7 @@ def _overlap_scores(args: argparse.Namespace, names: list[str]) -> tuple[np.ndar
     k = args.candidates or CANDIDATES * args.overlap_score
     candidates = top_pairs(names, _retrieval_scores(args, names), k)
     model = load_model(args.checkpoint, torch_device(args.device))
-    scores = overlap_scores(model, lambda name: read_image(args.images / name), names, candidates)
+    scores = overlap_scores(model, partial(_read_bgr, args.images), names, candidates)
     return scores, f"; {len(candidates)} network calls on the {k} most similar images of each"
 
 

@@ -11,33 +11,11 @@ import cv2
 import numpy as np
 
 from oetr.cli.common import MIN_LONG_SIDE, CommandError, load_model
-from oetr.data.images import MAX_PIXELS, check_pixels, header_size
+from oetr.data.images import MAX_PIXELS, read_image_file
 from oetr.utils.device import torch_device
 from oetr.utils.drawing import draw_box, fit_height
 
 VIS_HEIGHT = 480  # px, height of each image in the drawing
-
-
-def read_image(path: str | Path, max_pixels: int = MAX_PIXELS) -> np.ndarray:
-    """Decode an image file to ``(H, W, 3)`` uint8 BGR (grey is replicated, alpha dropped, EXIF
-    orientation ignored: boxes refer to the stored pixel grid, as in SfM). Its header is read first:
-    an image of more than ``max_pixels`` pixels is refused before it is decoded."""
-    path = Path(path)
-    try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except OSError as e:
-        raise CommandError(f"{path}: cannot read image ({e.strerror or e})") from e
-    size = header_size(data) if data.size else None
-    if size is None:
-        raise CommandError(f"{path}: not a decodable image")
-    try:
-        check_pixels(size, max_pixels)
-    except ValueError as e:
-        raise CommandError(f"{path}: {e} (--max-pixels raises it)") from e
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    if image is None:
-        raise CommandError(f"{path}: not a decodable image")
-    return image
 
 
 def draw_boxes(image0: np.ndarray, image1: np.ndarray, box0, box1, color_bgr, height: int = VIS_HEIGHT) -> np.ndarray:
@@ -85,7 +63,7 @@ def run_predict(args) -> int:
         raise CommandError(f"--long-side must be at least {MIN_LONG_SIDE}")
     if args.max_pixels < 1:
         raise CommandError("--max-pixels must be at least 1")
-    image0, image1 = read_image(args.image0, args.max_pixels), read_image(args.image1, args.max_pixels)
+    image0, image1 = (read_image_file(path, args.max_pixels, color="bgr") for path in (args.image0, args.image1))
     model = load_model(args.checkpoint, device)
     boxes = model.predict(image0, image1, color="bgr", long_side=args.long_side)
     if not all(np.isfinite(boxes[k]).all() for k in ("box0", "box1")):

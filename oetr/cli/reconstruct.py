@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from oetr.cli.common import CommandError, add_max_pixels, check_max_pixels
-from oetr.data.images import MAX_PIXELS, check_pixels, header_size
+from oetr.data.images import MAX_PIXELS, image_file_size
 from oetr.hloc.io import list_images, list_pairs, read_colmap_keypoints, read_matches
 from oetr.hloc.match import FEATURES, MATCHES_FILE
 from oetr.hloc.pairs import check_name, read_pairs
@@ -117,23 +117,10 @@ def check_camera_model(name: str) -> None:
 
 
 def image_sizes(folder: Path, names, max_pixels: int = MAX_PIXELS) -> dict[str, tuple[int, int]]:
-    """``{name: (W, H)}`` from the images' headers (nothing decoded); raises ``CommandError`` naming a
-    missing or undecodable image, or one of more than ``max_pixels`` pixels."""
-    sizes = {}
-    for name in names:
-        path = folder / name
-        try:
-            size = header_size(path.read_bytes())
-        except OSError as e:
-            raise CommandError(f"{path}: cannot read the image ({e.strerror or e})") from e
-        if size is None:
-            raise CommandError(f"{path}: not a decodable image")
-        try:
-            check_pixels(size, max_pixels)
-        except ValueError as e:
-            raise CommandError(f"{path}: {e} (--max-pixels raises it)") from e
-        sizes[name] = size
-    return sizes
+    """``{name: (W, H)}`` from the images' headers (nothing decoded); raises
+    :class:`oetr.data.images.ImageFileError` naming a missing or undecodable image, or one of more than
+    ``max_pixels`` pixels."""
+    return {name: image_file_size(folder / name, max_pixels) for name in names}
 
 
 def run_reconstruct(args) -> int:

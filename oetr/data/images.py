@@ -1,13 +1,21 @@
-"""Decoding images from bytes, the one way every reader of the toolkit does it, and the pixel limit.
+"""Reading and decoding images, the one way every reader of the toolkit does it, and the pixel limit.
 
 An image's size is read from its header (Pillow, nothing decoded) before OpenCV decodes it: a PNG of
 30000x30000 pixels in one colour is under 3 MB on disk and 2.7 GB decoded (5.5 GB at the peak of
 ``oetr predict``). Images above :data:`MAX_PIXELS` are refused; callers may raise the limit.
+
+Image *files* (``oetr predict``, ``match``, ``reconstruct``, ``evaluate --pairs``) are read through
+:func:`image_file_size` and :func:`read_image_file`, which raise :class:`ImageFileError` with one wording per
+failure: ``<path>: no such image file``, ``<path>: cannot read the image (<system's reason>)``,
+``<path>: not a decodable image`` (no header Pillow reads, damaged data, or data that decode to another size
+than the header's) and ``<path>: <W>x<H> image: <n> pixels, above the limit of <max> (--max-pixels raises it)``.
+Encoded bytes already in memory (shard samples) are decoded by :func:`decode_image`.
 """
 
 from __future__ import annotations
 
 import io
+from pathlib import Path
 
 # cv2 before anything that may import pycolmap (see oetr.cli.main).
 import cv2
@@ -62,3 +70,57 @@ def decode_image(data: bytes | np.ndarray | None, *, max_pixels: int = MAX_PIXEL
         return None
     image = cv2.imdecode(buffer, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     return None if image is None else np.ascontiguousarray(image[..., ::-1])
+
+
+class ImageFileError(ValueError):
+    """An image file that cannot be used: ``"<path>: <problem>"`` in the module docstring's wordings."""
+
+    def __init__(self, path: str | Path, problem: str):
+        super().__init__(f"{path}: {problem}")
+        self.path, self.problem = Path(path), problem
+
+
+def image_file_bytes(path: str | Path) -> np.ndarray:
+    """The encoded bytes of an image file, ``(N,)`` uint8."""
+    path = Path(path)
+    if not path.is_file():
+        raise ImageFileError(path, "no such image file")
+    try:
+        return np.fromfile(path, np.uint8)
+    except OSError as e:
+        raise ImageFileError(path, f"cannot read the image ({e.strerror or e})") from e
+
+
+def checked_size(path: str | Path, data: np.ndarray, max_pixels: int = MAX_PIXELS) -> tuple[int, int]:
+    """``(W, H)`` of an image file's bytes ``data`` from their header, within ``max_pixels``."""
+    size = header_size(data) if data.size else None
+    if size is None:
+        raise ImageFileError(path, "not a decodable image")
+    try:
+        check_pixels(size, max_pixels)
+    except ValueError as e:
+        raise ImageFileError(path, f"{e} (--max-pixels raises it)") from e
+    return size
+
+
+def image_file_size(path: str | Path, max_pixels: int = MAX_PIXELS) -> tuple[int, int]:
+    """``(W, H)`` of an image file from its header (nothing decoded), within ``max_pixels``."""
+    return checked_size(path, image_file_bytes(path), max_pixels)
+
+
+def decode_image_file(
+    path: str | Path, data: np.ndarray, max_pixels: int = MAX_PIXELS, color: str = "rgb"
+) -> np.ndarray:
+    """An image file's bytes ``data`` -> ``(H, W, 3)`` uint8, checked as :func:`read_image_file` does."""
+    size = checked_size(path, data, max_pixels)
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if image is None or (image.shape[1], image.shape[0]) != size:
+        raise ImageFileError(path, "not a decodable image")
+    return image if color == "bgr" else np.ascontiguousarray(image[..., ::-1])
+
+
+def read_image_file(path: str | Path, max_pixels: int = MAX_PIXELS, color: str = "rgb") -> np.ndarray:
+    """An image file -> ``(H, W, 3)`` uint8 in ``color`` order (``"rgb"`` or OpenCV's ``"bgr"``; grey replicated,
+    alpha dropped, EXIF orientation ignored: boxes and intrinsics refer to the stored pixel grid), its size read
+    from the header and checked first."""
+    return decode_image_file(path, image_file_bytes(path), max_pixels, color)

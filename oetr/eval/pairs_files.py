@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oetr.data.images import MAX_PIXELS, decode_image, header_size
+from oetr.data.images import MAX_PIXELS, ImageFileError, checked_size, decode_image_file, image_file_bytes
 from oetr.data.record_checks import check_camera_matrix, check_rigid, file_stem
 from oetr.eval.cache import encoded_digest
 from oetr.eval.pairs import UNREADABLE_IMAGE, EncodedImages, InputError, Pair, PairInput, Skipped, UndecodableError
@@ -163,7 +163,7 @@ def _unique_keys(lines: list[PairLine]) -> list[str]:
 
 def open_pairs_file(pairs: str | Path, images: str | Path, max_pixels: int = MAX_PIXELS) -> PairInput:
     """A pairs file (either format) over the images under ``images``; an image of more than
-    ``max_pixels`` pixels (read from its header) counts as undecodable.
+    ``max_pixels`` pixels (read from its header) skips its pair, as an undecodable one does.
 
     Every named image must exist (checked here, before anything is matched); one that exists but
     does not decode skips its pair (:data:`UNREADABLE_IMAGE`).
@@ -186,10 +186,10 @@ def open_pairs_file(pairs: str | Path, images: str | Path, max_pixels: int = MAX
     def read() -> Iterator[Pair | Skipped]:
         for key, line in zip(_unique_keys(lines), lines, strict=True):
             names, turns = (line.name0, line.name1), (line.rotation0, line.rotation1)
-            encoded = [_encoded_image(images / name, max_pixels) for name in names]
-            bad = [n for n, e in zip(names, encoded, strict=True) if e is None]
-            if bad:
-                yield Skipped(key, UNREADABLE_IMAGE, _undecodable(images / bad[0]))
+            try:
+                encoded = [_encoded_image(images / name, max_pixels) for name in names]
+            except ImageFileError as e:
+                yield Skipped(key, UNREADABLE_IMAGE, str(e))
                 continue
             (camera0, turn0), (camera1, turn1) = (
                 turned_camera(K, size, t) for K, (_, size), t in zip((line.K0, line.K1), encoded, turns, strict=True)
@@ -205,28 +205,22 @@ def open_pairs_file(pairs: str | Path, images: str | Path, max_pixels: int = MAX
     return PairInput(description, read(), len(lines), has_boxes=fmt == OETR_ASSETS)
 
 
-def _encoded_image(path: Path, max_pixels: int) -> tuple[np.ndarray, tuple[int, int]] | None:
-    """The bytes of an image file and its ``(W, H)`` from the header, ``None`` when the file cannot be
-    read, is not an image whose size Pillow reads, or has more than ``max_pixels`` pixels."""
-    try:
-        data = np.fromfile(path, np.uint8)
-    except OSError:
-        return None
-    size = header_size(data) if data.size else None
-    return None if size is None or size[0] * size[1] > max_pixels else (data, size)
+def _encoded_image(path: Path, max_pixels: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """The bytes of an image file and its ``(W, H)`` from the header; :class:`~oetr.data.images.ImageFileError`
+    for a file that cannot be read, is not an image whose size Pillow reads, or has more than ``max_pixels``
+    pixels."""
+    data = image_file_bytes(path)
+    return data, checked_size(path, data, max_pixels)
 
 
 def _decode(key: str, paths: list[Path], encoded: list, turns: tuple[int, int], max_pixels: int):
     """Both images of a pair decoded and turned; :class:`UndecodableError` for one that does not decode
     (to the size of its header)."""
     decoded = []
-    for path, (data, size), t in zip(paths, encoded, turns, strict=True):
-        image = decode_image(data, max_pixels=max_pixels)
-        if image is None or (image.shape[1], image.shape[0]) != size:
-            raise UndecodableError(Skipped(key, UNREADABLE_IMAGE, _undecodable(path)))
+    for path, (data, _), t in zip(paths, encoded, turns, strict=True):
+        try:
+            image = decode_image_file(path, data, max_pixels)
+        except ImageFileError as e:
+            raise UndecodableError(Skipped(key, UNREADABLE_IMAGE, str(e))) from e
         decoded.append(turned_image(image, t))
     return decoded[0], decoded[1]
-
-
-def _undecodable(path: Path) -> str:
-    return f"{path}: not a decodable image"

@@ -26,13 +26,15 @@ import json
 import statistics
 import time
 from collections import Counter, OrderedDict
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 from tqdm import tqdm
 
-from oetr.data.images import MAX_PIXELS, check_pixels, decode_image, header_size
+from oetr.data.images import MAX_PIXELS, ImageFileError, image_file_size, read_image_file
 from oetr.guidance.check import CHECKED_PATHS
 from oetr.guidance.guide import guide_pair
 from oetr.guidance.matching import FALLBACK_FEW_MATCHES, PLAIN
@@ -51,6 +53,7 @@ ALL_PATHS = (PLAIN, FALLBACK_FEW_MATCHES, *CHECKED_PATHS)  # guided, plain and e
 IMAGE_CACHE = 8  # decoded images kept between pairs (sequential pairs reuse their neighbours)
 PER_IMAGE, PER_PAIR = "per-image", "per-pair"
 KEYPOINT_MODES = (PER_IMAGE, PER_PAIR)  # keypoints detected once per image, or in every pair's crops
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -99,38 +102,23 @@ class _Images:
         self.folder, self.pairs, self.max_pixels = folder, pairs, max_pixels
         self.cache: OrderedDict[str, np.ndarray] = OrderedDict()
 
-    def _where(self, line: int, name: str) -> str:
-        return f"{self.pairs.path}:{line}: {self.folder / name}"
-
-    def _bytes(self, name: str, line: int) -> np.ndarray:
-        path = self.folder / name
-        if not path.is_file():
-            raise ValueError(f"{self.pairs.path}:{line}: image {name} not found in {self.folder}")
+    def _at(self, line: int, read: Callable[[], T]) -> T:
+        """``read()``, its :class:`~oetr.data.images.ImageFileError` naming the pairs file's line too."""
         try:
-            return np.fromfile(path, np.uint8)
-        except OSError as e:
-            raise ValueError(f"{self._where(line, name)}: cannot read the image ({e.strerror or e})") from e
+            return read()
+        except ImageFileError as e:
+            raise ValueError(f"{self.pairs.path}:{line}: {e}") from e
 
     def size(self, name: str, line: int) -> tuple[int, int]:
         """``(W, H)`` from the header (nothing decoded)."""
-        data = self._bytes(name, line)
-        size = header_size(data) if data.size else None
-        if size is None:
-            raise ValueError(f"{self._where(line, name)}: not a decodable image")
-        try:
-            check_pixels(size, self.max_pixels)
-        except ValueError as e:
-            raise ValueError(f"{self._where(line, name)}: {e} (--max-pixels raises it)") from e
-        return size
+        return self._at(line, lambda: image_file_size(self.folder / name, self.max_pixels))
 
     def __call__(self, name: str, line: int) -> np.ndarray:
         """``(H, W, 3)`` uint8 RGB."""
         if name in self.cache:
             self.cache.move_to_end(name)
             return self.cache[name]
-        image = decode_image(self._bytes(name, line), max_pixels=self.max_pixels)
-        if image is None:
-            raise ValueError(f"{self._where(line, name)}: not a decodable image")
+        image = self._at(line, lambda: read_image_file(self.folder / name, self.max_pixels))
         self.cache[name] = image
         if len(self.cache) > IMAGE_CACHE:
             self.cache.popitem(last=False)

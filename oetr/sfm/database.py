@@ -160,14 +160,9 @@ def _import_images(
         mode = getattr(pycolmap.CameraMode, camera_mode.upper())
         pycolmap.import_images(path, images_dir, mode, image_names=names, options=reader)
         return
-    from oetr.data.images import header_size
+    from oetr.data.images import image_file_size
 
-    sizes = {}
-    for name in names:
-        size = header_size((images_dir / name).read_bytes())
-        if size is None:
-            raise ValueError(f"image {name}: not a decodable image ({images_dir / name})")
-        sizes[name] = size
+    sizes = {name: image_file_size(images_dir / name) for name in names}
     if cameras is not None and (missing := next((n for n in names if n not in cameras), None)):
         raise ValueError(f"camera of {missing}: not given (known intrinsics need a camera for every image)")
     for group in camera_groups(images_dir, names, sizes, cameras):

@@ -39,13 +39,13 @@ def _pairs_file(folder, *lines: tuple[str, str, int, int]):
 @pytest.fixture
 def decodes(monkeypatch) -> list[int]:
     """Counts the images the pairs-file reader decodes."""
-    calls, real = [], oetr.eval.pairs_files.decode_image
+    calls, real = [], oetr.eval.pairs_files.decode_image_file
 
-    def counted(data, **settings):
+    def counted(*args, **settings):
         calls.append(1)
-        return real(data, **settings)
+        return real(*args, **settings)
 
-    monkeypatch.setattr(oetr.eval.pairs_files, "decode_image", counted)
+    monkeypatch.setattr(oetr.eval.pairs_files, "decode_image_file", counted)
     return calls
 
 
@@ -127,14 +127,15 @@ def test_images_whose_header_passes_but_that_do_not_decode_are_skips(tmp_path, m
     the reason and message of the input, without a cache too."""
     _write_images(tmp_path)
     pairs = _pairs_file(tmp_path, ("a.png", "b.png", 0, 0))
-    monkeypatch.setattr(oetr.eval.pairs_files, "decode_image", lambda data, **settings: None)
     (pair,) = open_pairs_file(pairs, tmp_path).pairs
+    monkeypatch.setattr(cv2, "imdecode", lambda *args: None)  # the pixels fail, not the header
     assert isinstance(pair, Pair) and pair.sizes == ((160, 120), (160, 120))
     with pytest.raises(UndecodableError):
         pair.images()
     (skipped,) = evaluate_pairs([pair], make_matcher("sift"), ["none"], EvaluationSettings())
     assert skipped == Skipped(pair.key, UNREADABLE_IMAGE, f"{tmp_path / 'a.png'}: not a decodable image")
 
+    monkeypatch.undo()
     monkeypatch.setattr("oetr.data.shard_samples.decode_image", lambda data, **settings: None)
     image = (tmp_path / "a.png").read_bytes()
     sample = _sample(image, image, (160, 120))

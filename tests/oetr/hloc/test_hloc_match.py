@@ -144,7 +144,7 @@ def test_bad_input_is_one_line_naming_the_file_and_line(images, tmp_path, capsys
         (tmp_path / name).write_text(text)
     runs = {
         "three.txt:2: expected 'name0 name1', got 3 fields": "three.txt",
-        f"missing.txt:2: image nope.png not found in {tmp_path}": "missing.txt",
+        f"missing.txt:2: {tmp_path / 'nope.png'}: no such image file": "missing.txt",
         f"broken.txt:2: {tmp_path / 'broken.png'}: not a decodable image": "broken.txt",
         f"truncated.txt:2: {tmp_path / 'truncated.png'}: not a decodable image": "truncated.txt",
         "self.txt:1: pairs a.png with itself": "self.txt",

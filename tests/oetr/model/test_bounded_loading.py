@@ -244,12 +244,13 @@ def test_decode_image_is_bounded_too(tmp_path):
 
 
 def test_pairs_file_readers_skip_images_above_the_limit(tmp_path):
-    """Through :func:`decode_image`, the evaluation's readers count an oversized image as undecodable."""
+    """The evaluation's pairs-file reader skips a pair with an oversized image, saying so (not "undecodable")."""
     (tmp_path / "big.png").write_bytes(constant_png(12000, 10000))
     cv2.imwrite(str(tmp_path / "small.png"), np.zeros((100, 200, 3), np.uint8))
     write_pairs(tmp_path / "pairs.txt", "big.png", "small.png")
     (skipped,) = open_pairs_file(tmp_path / "pairs.txt", tmp_path).pairs
-    assert isinstance(skipped, Skipped) and "big.png: not a decodable image" in skipped.message
+    expected = "big.png: 12000x10000 image: 120,000,000 pixels, above the limit of 100,000,000 (--max-pixels raises it)"
+    assert isinstance(skipped, Skipped) and skipped.message == f"{tmp_path / expected}"
 
 
 def test_evaluate_max_pixels_raises_the_limit_of_its_readers(tmp_path):

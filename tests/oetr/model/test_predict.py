@@ -213,7 +213,7 @@ def test_cli_errors_are_one_line(tmp_path, checkpoint, pair, capsys):
     cv2.imwrite(str(tiny), np.zeros((16, 16, 3), np.uint8))
     runs = {
         "not a decodable image": [str(checkpoint), str(tmp_path / "notes.txt"), image1],
-        "cannot read image": [str(checkpoint), str(tmp_path / "nowhere.png"), image1],
+        "nowhere.png: no such image file": [str(checkpoint), str(tmp_path / "nowhere.png"), image1],
         "no such checkpoint": [str(tmp_path / "none.ckpt"), image0, image1],
         "not a PyTorch checkpoint": [str(tmp_path / "notes.txt"), image0, image1],
         "network stride": [str(checkpoint), str(tiny), image1],

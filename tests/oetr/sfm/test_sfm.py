@@ -242,7 +242,7 @@ def test_bad_input_names_the_item(small_scene, tmp_path, damage, message):
 def test_unreadable_image_is_named(tmp_path):
     scene = make_scene(tmp_path, views=3, num_points=20)
     (scene.images_dir / "view2.png").write_bytes(b"not an image")
-    with pytest.raises(ValueError, match=r"image view2\.png: not a decodable image"):
+    with pytest.raises(ValueError, match=r"view2\.png: not a decodable image"):
         reconstruct(scene.images_dir, scene.keypoints, scene.matches, tmp_path / "out", ONE_THREAD)
 
 
