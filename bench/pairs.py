@@ -35,8 +35,9 @@ from descriptors import CANDIDATES
 from reconstruct import ground_truth, load_result
 
 from oetr.cli.main import main as oetr
+from oetr.data.colmap_model import read_colmap_model
 from oetr.hloc.pairs import folder_images, read_pairs, top_pairs
-from oetr.pairs.covisibility import read_model, shared_points
+from oetr.pairs.covisibility import shared_points
 from oetr.sfm import pose_accuracy
 
 SETS = {  # name: (images folder under --data, ground-truth scene folder or None, reconstruct flags)
@@ -104,7 +105,7 @@ def bench_set(name: str, args: argparse.Namespace) -> list[str]:
     reference, match_s = match_and_reconstruct(images, pairs, out / "exhaustive", args.long_side, sfm_flags)
     if reference.model_dir is None:
         return [f"| {name} | exhaustive | - | no model: nothing to compare |"]
-    model = read_model(reference.model_dir)
+    model = read_colmap_model(reference.model_dir)
     shared = shared_points(model, names)
     truth = ground_truth(args.data / gt_scene) if gt_scene else {k: (None, p) for k, p in reference.poses.items()}
     count = len(read_pairs(pairs).pairs)

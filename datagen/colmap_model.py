@@ -1,25 +1,20 @@
-"""COLMAP models through pycolmap: finding, reading (binary files checked first, :mod:`datagen.colmap_binary`),
-undistorting and writing them, and the views of a model.
-
-``cv2`` is imported before ``pycolmap`` on purpose: the other order makes ``cv2.imwrite`` of PNG
-files abort the process (the two bundle clashing zlib builds). Import pycolmap from here only (and from
-:mod:`datagen.colmap_binary`, which does the same).
-"""
+"""COLMAP models through pycolmap: finding, reading (:func:`oetr.data.colmap_model.read_colmap_model`, the
+binary files checked first), undistorting and writing them, and the views of a model. pycolmap comes from
+:mod:`oetr.utils.colmap` (after cv2)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
 
-import cv2  # noqa: F401  (must precede pycolmap, see the module docstring)
 import numpy as np
-import pycolmap
 
-from datagen.colmap_binary import check_binary_model
 from datagen.errors import BadInputError, SkipCounter
 from datagen.io import IMAGE_SUFFIXES
 from datagen.scene import View
+from oetr.data.colmap_model import ColmapModelError, is_model_dir, read_colmap_model
 from oetr.geometry.cameras import Camera, Pose
+from oetr.utils.colmap import pycolmap
 
 DepthLookup = Callable[[str], "tuple[Path, str] | None"]
 
@@ -27,11 +22,6 @@ PINHOLE_MODELS = {"SIMPLE_PINHOLE", "PINHOLE"}
 # Perspective models that reduce to a pinhole when all their distortion parameters are zero.
 ZERO_DISTORTION_OK = {"SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV"}
 MODEL_SUBDIRS = ("sparse", "sparse/0", "sparse-txt", "reconstruction", "model", ".")
-
-
-def is_model_dir(path: Path) -> bool:
-    """True when ``path`` holds a COLMAP model (binary or text)."""
-    return any((path / f"cameras{ext}").is_file() and (path / f"images{ext}").is_file() for ext in (".bin", ".txt"))
 
 
 def find_model_dir(workspace: Path) -> Path | None:
@@ -43,15 +33,12 @@ def find_model_dir(workspace: Path) -> Path | None:
 
 
 def read_model(model_dir: Path) -> pycolmap.Reconstruction:
-    """Read a binary or text model; a missing or corrupt one raises ``BadInputError`` (naming the file
-    when the binary layout says which)."""
-    if not is_model_dir(model_dir):
-        raise BadInputError(model_dir, "no COLMAP model here (cameras.bin/images.bin or .txt)", "no-model")
-    check_binary_model(model_dir)
+    """Read a binary or text model (:func:`oetr.data.colmap_model.read_colmap_model`); a missing or corrupt one
+    raises ``BadInputError`` (naming the file when the binary layout says which)."""
     try:
-        return pycolmap.Reconstruction(model_dir)
-    except Exception as e:  # pycolmap raises ValueError, RuntimeError, IndexError, MemoryError, ... on bad files
-        raise BadInputError(model_dir, f"cannot read the COLMAP model ({type(e).__name__}: {e})", "bad-model") from e
+        return read_colmap_model(model_dir)
+    except ColmapModelError as e:
+        raise BadInputError(e.path, e.problem, e.kind) from e
 
 
 def pinhole_K(camera: pycolmap.Camera, where: Path) -> np.ndarray:

@@ -45,7 +45,6 @@ ORDERS = {
         "datagen.config",
         "datagen.point_depth",
         "datagen.scene",
-        "datagen.colmap_binary",
         "datagen.colmap_model",
         "datagen.workers",
         "datagen.synth",
@@ -69,6 +68,7 @@ ORDERS = {
 # What ``oetr match`` may never reach, even lazily: the evaluation and the shard reader (webdataset).
 MATCH_COMMAND = "oetr.cli.match"
 NOT_FOR_MATCHING = ("oetr.eval", "oetr.data.shard_specs", "oetr.data.shard_samples")
+PYCOLMAP_GUARD = "oetr.utils.colmap"  # the one module that imports pycolmap (after cv2)
 
 
 def modules() -> dict[str, tuple[Path, bool]]:
@@ -238,6 +238,20 @@ def test_match_command_reaches_no_evaluation():
                 todo.append(target)
     bad = sorted(m for m in reached if m.startswith(NOT_FOR_MATCHING))
     assert not bad, f"{MATCH_COMMAND} reaches {bad} ({figures()})"
+
+
+def test_pycolmap_is_imported_in_one_place():
+    """pycolmap before cv2 makes ``cv2.imwrite`` of PNG files abort the process: every module takes pycolmap from
+    :mod:`oetr.utils.colmap`, which imports cv2 first."""
+    found = modules()
+    importers = sorted(
+        module
+        for module, (path, _) in found.items()
+        for node in ast.walk(ast.parse(path.read_text(), str(path)))
+        if (isinstance(node, ast.Import) and any(alias.name.split(".")[0] == "pycolmap" for alias in node.names))
+        or (isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "pycolmap")
+    )
+    assert set(importers) == {PYCOLMAP_GUARD}, f"modules importing pycolmap themselves: {importers}"
 
 
 if __name__ == "__main__":

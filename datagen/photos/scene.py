@@ -29,8 +29,6 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-# cv2 before pycolmap (see datagen.colmap_model)
-import cv2  # noqa: F401
 import numpy as np
 
 from datagen.errors import BadInputError
@@ -143,7 +141,7 @@ def _read_matches(match_dir: Path) -> tuple[dict, dict]:
 
 def _layout(model_dir: Path, images_dir: Path, workspace: Path) -> None:
     """Undistort the model and its registered images into ``workspace`` (made beside it, then renamed)."""
-    import pycolmap
+    from oetr.utils.colmap import pycolmap
 
     partial = workspace.with_name(f".{workspace.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)

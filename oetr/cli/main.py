@@ -30,9 +30,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-# cv2 before anything that may import pycolmap: the other order aborts in cv2.imwrite(".png").
-import cv2  # noqa: F401
-
 from oetr.cli.box_report import add_box_report
 from oetr.cli.common import CommandError
 from oetr.cli.evaluate import add_evaluate

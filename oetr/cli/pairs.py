@@ -100,9 +100,10 @@ def _retrieval_scores(args: argparse.Namespace, names: list[str]) -> np.ndarray:
 
 
 def _covisibility_scores(args: argparse.Namespace, names: list[str]) -> tuple[np.ndarray, str]:
-    from oetr.pairs.covisibility import model_images, read_model, shared_points
+    from oetr.data.colmap_model import read_colmap_model
+    from oetr.pairs.covisibility import model_images, shared_points
 
-    reconstruction = read_model(args.model)
+    reconstruction = read_colmap_model(args.model)
     registered = model_images(reconstruction)
     absent = sorted(set(registered) - set(names))
     if absent:

@@ -6,7 +6,6 @@ import argparse
 import json
 from pathlib import Path
 
-# cv2 before anything that may import pycolmap: the other order aborts in cv2.imwrite(".png").
 import cv2
 import numpy as np
 

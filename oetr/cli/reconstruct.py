@@ -109,7 +109,7 @@ def read_match_files(folder: Path, pairs_file: Path | None = None):
 
 def check_camera_model(name: str) -> None:
     """Refuse a camera model pycolmap does not know, naming the ones it does (before anything is read)."""
-    import pycolmap
+    from oetr.utils.colmap import pycolmap
 
     known = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
     if name not in known:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
-# cv2 before anything that may import pycolmap (see oetr.cli.main).
 import cv2
 import numpy as np
 from PIL import Image

@@ -31,7 +31,6 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 
-# cv2 before anything that may import pycolmap (see oetr.cli.main).
 import cv2
 from tqdm import tqdm
 

@@ -31,7 +31,7 @@ class ColmapSIFT:
     max_keypoints: int = 8192
 
     def __post_init__(self):
-        import pycolmap
+        from oetr.utils.colmap import pycolmap
 
         options = pycolmap.FeatureExtractionOptions()
         options.sift.max_num_features = self.max_keypoints

@@ -1,36 +1,13 @@
 """Pairs from an existing COLMAP model: each image with the images sharing the most 3D points with it (as
-hloc's ``pairs_from_covisibility``), for matching again with other features or at another size."""
+hloc's ``pairs_from_covisibility``), for matching again with other features or at another size. The model is read
+by :func:`oetr.data.colmap_model.read_colmap_model` (checked before pycolmap reads it)."""
 
 from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
-
-MODEL_FILES = ("cameras", "images", "points3D")  # each as .bin or .txt
-
-
-def read_model(model_dir: str | Path):
-    """The ``pycolmap.Reconstruction`` in ``model_dir``.
-
-    Raises:
-        ValueError: no folder, no COLMAP model in it, or one pycolmap cannot read (the message names it).
-    """
-    import cv2  # noqa: F401  (before pycolmap: the other order breaks cv2's PNG writing)
-    import pycolmap
-
-    model_dir = Path(model_dir)
-    if not model_dir.is_dir():
-        raise ValueError(f"{model_dir}: no such model folder")
-    missing = [f for f in MODEL_FILES if not any((model_dir / f"{f}{s}").is_file() for s in (".bin", ".txt"))]
-    if missing:
-        raise ValueError(f"{model_dir}: not a COLMAP model (no {', '.join(f + '.bin/.txt' for f in missing)})")
-    try:
-        return pycolmap.Reconstruction(str(model_dir))
-    except Exception as e:  # pycolmap raises its own errors (ValueError, RuntimeError) for a broken file
-        raise ValueError(f"{model_dir}: not a readable COLMAP model ({type(e).__name__}: {e})") from e
 
 
 def shared_points(reconstruction, names: Sequence[str]) -> np.ndarray:

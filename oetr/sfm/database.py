@@ -23,8 +23,6 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
-# cv2 before anything that may import pycolmap (see oetr.cli.main).
-import cv2  # noqa: F401
 import numpy as np
 
 from oetr.geometry.cameras import Camera
@@ -120,7 +118,7 @@ def check_inputs(
 
 
 def _pinhole(camera: Camera, camera_id: int, name: str):
-    import pycolmap
+    from oetr.utils.colmap import pycolmap
 
     K = camera.K
     if abs(K[0, 1]) > 1e-9 * K[0, 0] or K[1, 0] or K[2, 0] or K[2, 1] or K[2, 2] != 1:
@@ -154,7 +152,7 @@ def _import_images(
     path: Path, images_dir: Path, names: list[str], camera_mode: str, reader, cameras: Mapping[str, Camera] | None
 ) -> None:
     """pycolmap's image reader on ``names``; ``auto`` reads each :func:`camera_groups` group as one camera."""
-    import pycolmap
+    from oetr.utils.colmap import pycolmap
 
     if camera_mode != AUTO:
         mode = getattr(pycolmap.CameraMode, camera_mode.upper())
@@ -191,7 +189,7 @@ def write_database(
     Returns:
         ``{image name: image id}``.
     """
-    import pycolmap
+    from oetr.utils.colmap import pycolmap
 
     if camera_mode not in CAMERA_MODES:
         raise ValueError(f"camera mode {camera_mode!r}: expected one of {', '.join(CAMERA_MODES)}")

@@ -110,7 +110,7 @@ class ReconstructionResult:
 @contextlib.contextmanager
 def _colmap_log(verbose: bool):
     """pycolmap's log at INFO level (``verbose``) or from WARNING up, restored afterwards."""
-    import pycolmap
+    from oetr.utils.colmap import pycolmap
 
     before = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 0 if verbose else 1
@@ -124,7 +124,7 @@ def _verify(database: Path, options: ReconstructionOptions) -> None:
     """pycolmap's geometric verification of every matched pair of the database: an essential matrix for
     pairs of cameras with a prior focal length (EXIF or known), a fundamental matrix otherwise, a homography
     to tell planar and rotation-only pairs; the inliers of the best model become the pair's verified matches."""
-    import pycolmap
+    from oetr.utils.colmap import pycolmap
 
     two_view = pycolmap.TwoViewGeometryOptions()
     two_view.ransac.random_seed = options.seed
@@ -139,7 +139,7 @@ def _verify(database: Path, options: ReconstructionOptions) -> None:
 
 def _verified_counts(database: Path) -> tuple[int, int]:
     """Pairs with verified (inlier) matches and the number of those matches."""
-    import pycolmap
+    from oetr.utils.colmap import pycolmap
 
     with pycolmap.Database.open(database) as db:
         _, geometries = db.read_two_view_geometries()
@@ -156,7 +156,7 @@ def _map(database: Path, images_dir: Path, out_dir: Path, refine: bool, options:
     inliers, 16 degrees of triangulation angle) it relaxes them and may start from a pair that grows no further
     (a real 29-image scene gave 2, 21 or 24 registered images over seeds 1-3, from the same matches).
     """
-    import pycolmap
+    from oetr.utils.colmap import pycolmap
 
     pipeline = pycolmap.IncrementalPipelineOptions()
     pipeline.num_threads = options.num_threads
@@ -192,7 +192,7 @@ def _map(database: Path, images_dir: Path, out_dir: Path, refine: bool, options:
 
 def _connected_images(database: Path) -> int:
     """Images of the database with at least one verified pair: the most a model can register."""
-    import pycolmap
+    from oetr.utils.colmap import pycolmap
 
     with pycolmap.Database.open(database) as db:
         pair_ids, geometries = db.read_two_view_geometries()

@@ -32,8 +32,7 @@ def sigterm_as_interrupt() -> Iterator[None]:
     command in it); the handler before it is put back after. A native library's blocking call that checks for
     signals (Ray's ``ray.wait``) may catch the :class:`Terminated` raised inside it and raise a plain
     ``KeyboardInterrupt`` of its own: after a SIGTERM, that leaves the block as :class:`Terminated` too."""
-    import cv2  # noqa: F401  (before pycolmap: the other order aborts in cv2.imwrite(".png"))
-    import pycolmap  # noqa: F401  (installs glog's handlers when imported: now, so that ours replaces them)
+    from oetr.utils.colmap import pycolmap  # noqa: F401  (installs glog's handlers: now, so that ours replaces them)
 
     received = threading.Event()
 

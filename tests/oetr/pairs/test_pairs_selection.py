@@ -114,8 +114,9 @@ def test_covisibility_pairs_each_image_with_those_sharing_most_points(covisible,
     "case, expected",
     [
         ("missing", "model-missing: no such model folder"),
-        ("not a model", "images: not a COLMAP model (no cameras.bin/.txt"),
-        ("broken", "broken: not a readable COLMAP model"),
+        ("not a model", "images: no COLMAP model here (cameras.bin/images.bin or .txt)"),
+        ("broken", "broken/cameras.bin: truncated or corrupt COLMAP model file"),
+        ("truncated", "points3D.bin: truncated or corrupt COLMAP model file (the file ends at byte"),
         ("other images", "model: 1 of its images are not in"),
         ("zero", "--covisibility needs at least 1 neighbour, got 0"),
         ("no model flag", "--covisibility and --model go together"),
@@ -133,6 +134,14 @@ def test_covisibility_bad_inputs_are_one_line_errors(covisible, tmp_path, capsys
         where.mkdir()
         for f in ("cameras", "images", "points3D"):
             (where / f"{f}.bin").write_bytes(b"\x07not a model")
+    elif case == "truncated":  # a binary model whose points3D.bin was cut: checked before pycolmap reads it
+        from oetr.utils.colmap import pycolmap
+
+        where = tmp_path / "binary"
+        where.mkdir()
+        pycolmap.Reconstruction(model).write_binary(where)
+        points = where / "points3D.bin"
+        points.write_bytes(points.read_bytes()[:-9])
     elif case == "other images":
         where = write_model(tmp_path / "other" / "model", ["a.png", "e.png"], [[1, 2]])
     elif case == "zero":

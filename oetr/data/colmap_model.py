@@ -1,8 +1,12 @@
-"""The binary COLMAP model checker: the records of a model's ``.bin`` files walked, every count and length
-checked against the bytes there, before COLMAP reads them (:func:`check_binary_model`).
+"""COLMAP models read the one checked way (:func:`read_colmap_model`), for ``oetr pairs --covisibility`` and
+``datagen``'s sources alike: the folder must hold a model, the records of a binary model's ``.bin`` files are
+walked and every count and length checked against the bytes there (:func:`check_binary_model`), and only then
+does pycolmap read it.
 
-pycolmap only says how many parameters each camera model has; ``cv2`` is imported before it, as in
-:mod:`datagen.colmap_model` (the other order makes ``cv2.imwrite`` of PNG files abort the process).
+COLMAP reads binary files without checking the stream: a truncated or garbage file makes it read past the end,
+allocate what a garbage count says (a truncated ``points3D.bin`` grew ``oetr pairs`` to 16.9 GB), fail with an
+unrelated ``IndexError``, or loop for ever. Here each of those is one :class:`ColmapModelError` naming the file.
+Text models are left to pycolmap (its text reader checks).
 """
 
 from __future__ import annotations
@@ -12,23 +16,47 @@ import mmap
 import struct
 from pathlib import Path
 
-import cv2  # noqa: F401  (must precede pycolmap, see the module docstring)
-import pycolmap
-
-from datagen.errors import BadInputError
-
 BINARY_FILES = ("cameras.bin", "images.bin", "points3D.bin")  # all three: COLMAP reads the binary model
+
+
+class ColmapModelError(ValueError):
+    """A folder that holds no COLMAP model, or a model file that cannot be read: ``"<path>: <problem>"``."""
+
+    def __init__(self, path: str | Path, problem: str, kind: str = "bad-model"):
+        super().__init__(f"{path}: {problem}")
+        self.path, self.problem, self.kind = Path(path), problem, kind
+
+
+def is_model_dir(path: Path) -> bool:
+    """True when ``path`` holds a COLMAP model (its cameras and images, binary or text)."""
+    return any((path / f"cameras{ext}").is_file() and (path / f"images{ext}").is_file() for ext in (".bin", ".txt"))
+
+
+def read_colmap_model(model_dir: str | Path):
+    """The ``pycolmap.Reconstruction`` of ``model_dir``, its binary files checked first.
+
+    Raises:
+        ColmapModelError: no such folder or no model in it (``kind`` ``"no-model"``), a binary file whose
+            records do not fit its bytes or a model pycolmap cannot read (``"bad-model"``).
+    """
+    from oetr.utils.colmap import pycolmap
+
+    model_dir = Path(model_dir)
+    if not model_dir.is_dir():
+        raise ColmapModelError(model_dir, "no such model folder", "no-model")
+    if not is_model_dir(model_dir):
+        raise ColmapModelError(model_dir, "no COLMAP model here (cameras.bin/images.bin or .txt)", "no-model")
+    check_binary_model(model_dir)
+    try:
+        return pycolmap.Reconstruction(model_dir)
+    except Exception as e:  # pycolmap raises ValueError, RuntimeError, IndexError, MemoryError, ... on bad files
+        raise ColmapModelError(model_dir, f"cannot read the COLMAP model ({type(e).__name__}: {e})") from e
 
 
 def check_binary_model(model_dir: Path) -> None:
     """Walk the records of a binary model's files (COLMAP's layout: ``rigs.bin`` and ``frames.bin`` when
-    present, ``cameras.bin``, ``images.bin``, ``points3D.bin``) without reading their values.
-
-    COLMAP reads them without checking the stream: a truncated or garbage file makes it read past the end,
-    allocate what a garbage count says, fail with an unrelated ``IndexError``, or loop for ever. Here a
-    count that the rest of the file cannot hold, or a record that runs past its end, is one
-    ``BadInputError`` naming the file. Text models are left to pycolmap (its text reader checks).
-    """
+    present, ``cameras.bin``, ``images.bin``, ``points3D.bin``) without reading their values; a count that the
+    rest of the file cannot hold, or a record that runs past its end, raises :class:`ColmapModelError`."""
     if not all((model_dir / name).is_file() for name in BINARY_FILES):
         return
     for name, walk in _WALKERS.items():
@@ -55,10 +83,10 @@ class _BinaryFile:
             self.data.close()
         self._file.close()
 
-    def error(self, problem: str) -> BadInputError:
-        return BadInputError(self.path, f"truncated or corrupt COLMAP model file ({problem})", "bad-model")
+    def error(self, problem: str) -> ColmapModelError:
+        return ColmapModelError(self.path, f"truncated or corrupt COLMAP model file ({problem})")
 
-    def _cut(self, what: str) -> BadInputError:
+    def _cut(self, what: str) -> ColmapModelError:
         return self.error(f"the file ends at byte {len(self.data)}, inside {what}")
 
     def take(self, fmt: str, what: str) -> tuple:
@@ -144,6 +172,8 @@ _WALKERS = {
 @functools.cache
 def _camera_params(model_id: int) -> int | None:
     """How many parameters COLMAP's camera model ``model_id`` has; ``None`` for an unknown id."""
+    from oetr.utils.colmap import pycolmap
+
     try:
         return len(pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId(model_id), 1.0, 1, 1).params)
     except (ValueError, TypeError, RuntimeError):
