@@ -7,6 +7,8 @@ JSON with the wall-clock fields removed for reports). Run it on two commits and 
     git stash; python bench/reference_outputs.py --json /tmp/before.json; git stash pop
     python bench/reference_outputs.py --json /tmp/after.json --compare /tmp/before.json
 
+(or run the earlier commit from a ``git worktree`` with ``OETR_SHARED_DATA`` naming ``../shared/data``).
+
 Covered: ``datagen synth``; ``datagen build`` of the synthetic and COLMAP sources (``pairs.jsonl``,
 every shard); ``oetr evaluate`` with every overlap mode on those shards and on a pairs file (``report.json``,
 ``pairs.jsonl``); ``oetr pairs`` and ``oetr match`` in both keypoint modes (``pairs.txt``, ``features.h5``,
@@ -28,7 +30,8 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap, which otherwise breaks PNG writing)
 import numpy as np
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# ../shared/data, or OETR_SHARED_DATA (as the tests read it): a worktree of another commit elsewhere needs it
+SHARED = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 # Fields of reports that measure wall-clock time or name this run's folders
 VOLATILE = {"seconds", "elapsed", "time", "wall_s", "created", "out", "cache_dir", "duration", "timing", "timings"}
 
