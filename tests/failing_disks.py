@@ -23,11 +23,12 @@ class _FullDiskFile(io.FileIO):
         return super().write(data)
 
 
-def full_disk(monkeypatch, limit: int = 0) -> None:
-    """Every file :mod:`oetr.utils.files` writes takes ``limit`` bytes, then the disk is full."""
+def full_disk(monkeypatch, limit: int = 0, folder: Path | None = None) -> None:
+    """Every file :mod:`oetr.utils.files` writes (under ``folder`` only, when given: a disk of its own) takes
+    ``limit`` bytes, then the disk is full."""
 
     def open_on_a_full_disk(path, mode="r", *args, **kwargs):
-        if "w" not in mode:
+        if "w" not in mode or (folder is not None and not str(path).startswith(str(folder) + os.sep)):
             return builtins.open(path, mode, *args, **kwargs)
         file = _FullDiskFile(path, "w")
         file.limit = limit

@@ -66,6 +66,7 @@ from oetr.guidance.modes import (
     overlap_boxes,
 )
 from oetr.matchers import Matcher
+from oetr.utils.files import write_text_atomically
 
 
 def _match_mode(
@@ -220,33 +221,10 @@ def run_evaluation(
 
     pairs = itertools.islice(pair_input.pairs, max_pairs)
     total = pair_input.total if max_pairs is None else min(max_pairs, pair_input.total or max_pairs)
-    results: dict[str, list[PairResult]] = {mode: [] for mode in modes}
-    seconds: dict[str, list[float]] = {mode: [] for mode in modes}
-    errors = {mode: {e: {t: [] for t in settings.thresholds} for e in settings.estimators} for mode in modes}
-    skipped: list[Skipped] = []
+    tally = _Tally(modes, settings)
     outcomes = evaluate_pairs(pairs, matcher, modes, settings, sources, cache)
-    bar = tqdm(outcomes, total=total, unit="pair", disable=not progress)
-    with open(out / "pairs.jsonl", "w") as lines:
-        for item in bar:
-            if not isinstance(item, Skipped) and len(results[modes[0]]) < match_pictures:
-                item = _drawable(item)
-            if isinstance(item, Skipped):
-                skipped.append(item)
-                bar.set_postfix(skipped=len(skipped))
-                continue
-            drawn = len(results[modes[0]]) < match_pictures
-            for mode, outcome in item.modes.items():
-                results[mode].append(outcome.result)
-                seconds[mode].append(outcome.seconds)
-                for estimator, by_threshold in outcome.poses.items():
-                    for t, pose in by_threshold.items():
-                        errors[mode][estimator][t].append(pose.error_pose)
-                lines.write(json.dumps(pair_record(item.pair, outcome)) + "\n")
-                if drawn:
-                    picture = pictures / f"{file_stem(item.pair.key)}_{mode}.png"  # keys come from untrusted inputs
-                    cv2.imwrite(str(picture), match_picture(item.pair, outcome))
-    bar.close()
-
+    with tqdm(outcomes, total=total, unit="pair", disable=not progress) as bar:
+        _write_outcomes(bar, tally, out, match_pictures)
     report = {
         "oetr_version": __version__,
         "input": pair_input.description,
@@ -255,15 +233,68 @@ def run_evaluation(
             **asdict(settings),
             **({"matches": first_pass.settings()} if MATCHES in modes else {}),
         },
-        "overlap_modes": modes,
-        "pairs": len(results[modes[0]]),
-        "skipped": skipped_summary(skipped),
-        "modes": {mode: mode_summary(results[mode], seconds[mode]) for mode in modes},
-        "poses": {mode: sweep_summary(errors[mode]) for mode in modes},
+        **tally.summary(),
     }
     if cache is not None:
         report["cache"] = {"folder": str(cache.folder), **cache.counts(), "poses": cache.poses.counts()}
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-    (out / "report.md").write_text(markdown_report(report))
-    plot_pose_errors({mode: [r.error_pose for r in results[mode]] for mode in modes}, out / "pose_error.png")
+    write_text_atomically(out / "report.json", json.dumps(report, indent=2) + "\n")
+    write_text_atomically(out / "report.md", markdown_report(report))
+    plot_pose_errors({mode: [r.error_pose for r in tally.results[mode]] for mode in modes}, out / "pose_error.png")
     return report
+
+
+class _Tally:
+    """What the report sums over the evaluated pairs: per mode their results, seconds and pose errors per
+    estimator and threshold; the skipped pairs."""
+
+    def __init__(self, modes: list[str], settings: EvaluationSettings):
+        self.modes = modes
+        self.results: dict[str, list[PairResult]] = {mode: [] for mode in modes}
+        self.seconds: dict[str, list[float]] = {mode: [] for mode in modes}
+        self.errors = {m: {e: {t: [] for t in settings.thresholds} for e in settings.estimators} for m in modes}
+        self.skipped: list[Skipped] = []
+
+    @property
+    def pairs(self) -> int:
+        return len(self.results[self.modes[0]])
+
+    def add(self, mode: str, outcome: ModeOutcome) -> None:
+        self.results[mode].append(outcome.result)
+        self.seconds[mode].append(outcome.seconds)
+        for estimator, by_threshold in outcome.poses.items():
+            for t, pose in by_threshold.items():
+                self.errors[mode][estimator][t].append(pose.error_pose)
+
+    def summary(self) -> dict:
+        """The report's ``overlap_modes``, ``pairs``, ``skipped``, ``modes`` and ``poses``."""
+        return {
+            "overlap_modes": self.modes,
+            "pairs": self.pairs,
+            "skipped": skipped_summary(self.skipped),
+            "modes": {mode: mode_summary(self.results[mode], self.seconds[mode]) for mode in self.modes},
+            "poses": {mode: sweep_summary(self.errors[mode]) for mode in self.modes},
+        }
+
+
+def _write_outcomes(bar, tally: _Tally, out: Path, match_pictures: int) -> None:
+    """Every outcome of ``bar`` (a progress bar over :func:`evaluate_pairs`) into ``tally``, one line per mode
+    into ``out/pairs.jsonl`` (written beside and moved into place at the end: a run that stops leaves the earlier
+    file whole) and the first ``match_pictures`` pairs drawn into ``out/matches/``."""
+    pictures = out / "matches"
+    partial = out / "pairs.jsonl.partial"
+    with open(partial, "w") as lines:
+        for item in bar:
+            if not isinstance(item, Skipped) and tally.pairs < match_pictures:
+                item = _drawable(item)
+            if isinstance(item, Skipped):
+                tally.skipped.append(item)
+                bar.set_postfix(skipped=len(tally.skipped))
+                continue
+            drawn = tally.pairs < match_pictures
+            for mode, outcome in item.modes.items():
+                tally.add(mode, outcome)
+                lines.write(json.dumps(pair_record(item.pair, outcome)) + "\n")
+                if drawn:
+                    picture = pictures / f"{file_stem(item.pair.key)}_{mode}.png"  # keys come from untrusted inputs
+                    cv2.imwrite(str(picture), match_picture(item.pair, outcome))
+    partial.replace(out / "pairs.jsonl")

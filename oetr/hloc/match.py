@@ -217,36 +217,51 @@ def match_pairs(
         used = (len(result.matches.kpts0), len(result.matches.kpts1))
         for name, count in zip((pair.name0, pair.name1), used, strict=True):
             detected[name] = max(detected[name], count)
-        per_pair.append(
-            {
-                "line": pair.line,
-                "name0": pair.name0,
-                "name1": pair.name1,
-                "path": result.path,
-                "reason": result.reason,
-                "verified": result.verified,
-                "keypoints": list(used),
-                "matches": len(matched.matches),
-                "duplicates": matched.duplicates,
-                "conflicts": matched.conflicts,
-                "boxes": [None if b is None else [round(float(v), 2) for v in b] for b in (box0, box1)],
-                "seconds": round(time.perf_counter() - pair_start, 4),
-            }
-        )
+        per_pair.append(_pair_record(pair, result, (box0, box1), used, matched, time.perf_counter() - pair_start))
     features = pool.features()
     write_features(out / FEATURES, features)
     write_matches(out / MATCHES_FILE, pooled, {name: len(f.keypoints) for name, f in features.items()})
-    seconds = time.perf_counter() - start
+    run = {"images": str(folder), "pairs_file": str(pairs.path), "out": str(out)}
+    recorded = {**asdict(settings), **(info or {})}
+    summary = _summary(run, recorded, pairs.duplicates, per_pair, features, detected, time.perf_counter() - start)
+    write_text_atomically(out / SUMMARY, json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def _pair_record(pair, result, boxes, used: tuple[int, int], matched, seconds: float) -> dict:
+    """A pair's entry of ``summary.json``'s ``per_pair``: its line and names, the path taken and why, the
+    keypoints it was matched with, the matches stored (after pooling) and what pooling dropped, its boxes
+    (xyxy, image pixels) and seconds."""
+    return {
+        "line": pair.line,
+        "name0": pair.name0,
+        "name1": pair.name1,
+        "path": result.path,
+        "reason": result.reason,
+        "verified": result.verified,
+        "keypoints": list(used),
+        "matches": len(matched.matches),
+        "duplicates": matched.duplicates,
+        "conflicts": matched.conflicts,
+        "boxes": [None if b is None else [round(float(v), 2) for v in b] for b in boxes],
+        "seconds": round(seconds, 4),
+    }
+
+
+def _summary(
+    run: dict, settings: dict, duplicate_lines: list, per_pair: list[dict], features: dict, detected: dict,
+    seconds: float,
+) -> dict:  # fmt: skip
+    """``summary.json``: the run's folders (``run``), its settings, the paths taken, match and keypoint
+    statistics (``detected``: the most keypoints each image was matched with), seconds and every pair's record."""
     paths = Counter(p["path"] for p in per_pair)
     keypoints = {name: len(f.keypoints) for name, f in features.items()}
-    summary = {
-        "images": str(folder),
-        "pairs_file": str(pairs.path),
-        "out": str(out),
+    return {
+        **run,
         "files": {"features": FEATURES, "matches": MATCHES_FILE},
-        "settings": {**asdict(settings), **(info or {})},
+        "settings": settings,
         "pairs": len(per_pair),
-        "duplicate_lines": pairs.duplicates,
+        "duplicate_lines": duplicate_lines,
         "paths": {path: paths.get(path, 0) for path in ALL_PATHS},
         "matches": {
             **_stats([p["matches"] for p in per_pair]),
@@ -258,8 +273,6 @@ def match_pairs(
         "seconds": {"total": round(seconds, 3), "per_pair": round(seconds / max(len(per_pair), 1), 4)},
         "per_pair": per_pair,
     }
-    write_text_atomically(out / SUMMARY, json.dumps(summary, indent=1) + "\n")
-    return summary
 
 
 def summary_text(summary: dict) -> str:

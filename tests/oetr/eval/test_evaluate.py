@@ -282,6 +282,30 @@ def _figures(lines: list[dict]) -> list[dict]:
     return [{k: v for k, v in line.items() if k != "cached"} for line in lines]
 
 
+class _StoppedSIFT(_CountingSIFT):
+    """SIFT interrupted at its ``stop_at``-th call, as Ctrl-C (or SIGTERM) would stop it."""
+
+    def __init__(self, stop_at: int):
+        super().__init__()
+        self.stop_at = stop_at
+
+    def match(self, image0, image1) -> Matches:
+        if self.calls + 1 >= self.stop_at:
+            raise KeyboardInterrupt
+        return super().match(image0, image1)
+
+
+def test_a_run_that_stops_leaves_the_earlier_outputs_whole(build, tmp_path):
+    """``pairs.jsonl`` and ``report.json`` are written beside and moved into place: an interrupted run into the
+    folder of an earlier one leaves that run's files as they were (issue 34's cut ``pairs.jsonl``)."""
+    out = tmp_path / "run"
+    _run(build, out, _CountingSIFT(), ["none"], None)
+    before = {name: (out / name).read_bytes() for name in ("pairs.jsonl", "report.json")}
+    with pytest.raises(KeyboardInterrupt):
+        _run(build, out, _StoppedSIFT(stop_at=3), ["none"], None)
+    assert {name: (out / name).read_bytes() for name in before} == before
+
+
 def test_a_second_run_and_another_estimator_match_nothing_again(build, tmp_path):
     matcher = _CountingSIFT()
     first, first_lines = _run(build, tmp_path / "a", matcher, ["none", "gt"], MatchCache(tmp_path / "cache"))
@@ -418,7 +442,7 @@ def test_a_cache_that_cannot_be_written_is_logged_once_and_counted(build, tmp_pa
     if disk == "read-only":
         read_only(monkeypatch, cache)
     else:
-        full_disk(monkeypatch, limit=100)
+        full_disk(monkeypatch, limit=100, folder=cache)  # the cache's disk: the report is written elsewhere
     report, lines = _run(build, tmp_path / "a", _CountingSIFT(), ["none"], MatchCache(cache))
     assert report["cache"]["unwritten"] == report["cache"]["misses"] == 4
     assert report["cache"]["poses"]["unwritten"] == report["cache"]["poses"]["misses"] > 0
