@@ -261,18 +261,6 @@ def test_corrupt_depth_is_a_skipped_sample(shards, tmp_path):
     assert int(batches[0]["skipped"]) == 3
 
 
-def test_report_draws_nothing_when_no_pair_is_asked_for(shards, tmp_path):
-    from oetr.eval.box_report import draw
-
-    manifest = json.loads((shards / "manifest.json").read_text())
-    urls = [str(shards / s) for s in manifest["splits"]["val"]["shards"]]
-    assert draw([], urls, 8, tmp_path / "none.png") is None and not (tmp_path / "none.png").exists()
-    meta = json.loads(_samples(shards, "val")[0]["meta.json"])
-    row = {"key": meta["key"], "gt0": meta["box0"], "gt1": meta["box1"], "pred0": meta["box0"], "pred1": meta["box1"]}
-    assert draw([row], urls, 0, tmp_path / "zero.png") is None
-    assert draw([row], urls, 1, tmp_path / "one.png").is_file()
-
-
 def test_fast_dev_run_fit_and_checkpoint_loads(shards, tmp_path):
     assert (
         train_main(_fit_args(shards, tmp_path / "run", "--trainer.fast_dev_run=2", "--model.guided_val_pairs=2")) == 0

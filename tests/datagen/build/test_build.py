@@ -11,6 +11,8 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -312,6 +314,21 @@ def test_frustum_fallback_without_sparse_points(dataset, tmp_path):
     )
     manifest = run_build(config, tmp_path / "out", progress=False)
     assert manifest["scenes"]["s"]["candidate_method"] == "frustum" and manifest["pairs"] > 5
+    # The labels do not depend on how candidates were found: every pair the covisible points also find has the
+    # same overlaps and boxes (both from the depth maps).
+    reference = replace(config, root=str(dataset), scenes=["synth000"], source_options={})
+    run_build(reference, tmp_path / "covisible", progress=False)
+
+    def labels(out: Path) -> dict:
+        records = [json.loads(line) for line in (out / "pairs.jsonl").read_text().splitlines()]
+        fields = ("overlap0", "overlap1", "box0", "box1")
+        return {(Path(r["image0"]).name, Path(r["image1"]).name): [r[f] for f in fields] for r in records}
+
+    frustum, covisible = labels(tmp_path / "out"), labels(tmp_path / "covisible")
+    common = sorted(set(frustum) & set(covisible))
+    assert len(common) >= len(covisible) // 2, (len(common), len(covisible))
+    for pair in common:
+        np.testing.assert_allclose(np.hstack(frustum[pair]), np.hstack(covisible[pair]), rtol=1e-5, err_msg=str(pair))
 
 
 def test_cli_build_show_stats(dataset, tmp_path, capsys):

@@ -143,10 +143,20 @@ def test_a_planned_scene_is_cut_and_its_chunks_lead_to_its_write():
 
 
 def test_a_small_scene_is_written_by_one_job_that_scores_it():
-    schedule = Schedule([("a", "train")], workers=2, chunk=4, report=lambda *_: None)
-    (plan,) = schedule.first_jobs()
-    (write,), _ = schedule.follow(plan, (_plan(4), {}, LOADED))
-    assert write.kind == "write" and write.chunks == ()
+    """A scene with no more candidates than a chunk is not cut: its plan is followed by one write job, which
+    scores every candidate itself (it carries the plan and no scored chunks); one candidate more and the
+    scene is cut into chunks covering all of them."""
+    schedule = Schedule([("a", "train"), ("b", "val")], workers=2, chunk=4, report=lambda *_: None)
+    plan_a, plan_b = schedule.first_jobs()
+    small = _plan(4)
+    jobs, finished = schedule.follow(plan_a, (small, {"load_scene": 1.0}, LOADED))
+    assert finished is None and [job.kind for job in jobs] == ["write"]
+    (write,) = jobs
+    assert (write.scene, write.split, write.chunks, write.seconds) == ("a", "train", (), {"load_scene": 1.0})
+    assert write.plan is small
+    chunks, finished = schedule.follow(plan_b, (_plan(5), {}, LOADED))
+    assert finished is None and {job.kind for job in chunks} == {"chunk"} and len(chunks) == 2
+    assert [(job.start, job.stop) for job in chunks] == [(0, 2), (2, 5)]
 
 
 def test_a_failed_plan_or_chunk_is_the_scene_failure_once_every_chunk_answered():

@@ -72,10 +72,17 @@ def test_distorted_cameras_are_refused_with_the_way_out(synthetic_root, tmp_path
 
 
 def test_zero_distortion_is_a_pinhole(synthetic_root, reference, tmp_path):
+    """A SIMPLE_RADIAL camera with k = 0 is read as the pinhole it is: the whole K (focal lengths, principal
+    point, no skew), the image size and the pose of every view as the reference's, the images read in place."""
     ws = colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
     _distort(ws, 0.0)
     scene = open_source("colmap", ws).load_scene("ws")
-    assert np.allclose([v.camera.K[0, 0] for v in scene.views], [v.camera.K[0, 0] for v in reference.views])
+    assert [v.name for v in scene.views] == [v.name for v in reference.views]
+    for view, expected in zip(scene.views, reference.views, strict=True):
+        np.testing.assert_allclose(view.camera.K, expected.camera.K, rtol=1e-6)
+        assert (view.camera.width, view.camera.height) == (expected.camera.width, expected.camera.height)
+        np.testing.assert_allclose(view.cam_from_world.matrix, expected.cam_from_world.matrix, atol=1e-6)
+        assert view.image_path.parent == ws / "images"
 
 
 def test_undistort_to(synthetic_root, tmp_path):

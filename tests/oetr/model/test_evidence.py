@@ -4,6 +4,7 @@ and the descriptor matching is OpenCV's brute-force k-nearest matching to the bi
 from __future__ import annotations
 
 import pickle
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
@@ -13,7 +14,13 @@ import torch
 from matching_pairs import zoom_pair
 
 from oetr.model import OETR
-from oetr.model.evidence import MatchEvidence, _opencv_openblas, opencv_blas_on_one_thread, two_nearest
+from oetr.model.evidence import (
+    MatchEvidence,
+    _opencv_openblas,
+    keypoint_thread,
+    opencv_blas_on_one_thread,
+    two_nearest,
+)
 
 
 def test_concurrent_detection_gives_the_sequential_maps():
@@ -40,8 +47,30 @@ def test_concurrent_evidence_from_several_threads_and_after_pickling():
             torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-def test_the_network_detects_keypoints_concurrently():
-    assert OETR("lite").evidence.concurrent
+class _RecordingDetector:
+    """A SIFT detector that records the thread of each call."""
+
+    def __init__(self, sift):
+        self.sift, self.threads = sift, []
+
+    def detectAndCompute(self, image, mask):
+        self.threads.append(threading.get_ident())
+        return self.sift.detectAndCompute(image, mask)
+
+
+def test_the_network_detects_its_second_image_in_the_keypoint_thread():
+    """The network's own evidence pass (what ``predict`` runs) detects both images at once: the first in the
+    caller's thread, the second in :func:`keypoint_thread`, the maps those of the sequential pass."""
+    evidence = OETR("lite").evidence
+    image0, image1, _ = zoom_pair(factor=2)
+    expected = MatchEvidence()(image0, image1)
+    evidence(image0, image1)  # makes the detectors
+    evidence._sift = [_RecordingDetector(sift) for sift in evidence._sift]
+    for a, b in zip(evidence(image0, image1), expected, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    first, second = (detector.threads for detector in evidence._sift)
+    assert first == [threading.get_ident()] and len(second) == 1
+    assert second[0] == keypoint_thread().submit(threading.get_ident).result() != first[0]
 
 
 def _knn_match(d0, d1):
