@@ -162,19 +162,7 @@ def run_build(
         overlap_edges(config.min_overlap, config.max_overlap, config.overlap_bins)
     except ValueError as e:  # checked before any scene is read: each would fail the same way
         raise BadInputError("--min-overlap/--max-overlap/--overlap-bins", str(e), "bad-config") from e
-    source = open_source(config.source, config.root, **config.source_options)
-    scene_ids = select_scenes(source.scene_ids(), config.scenes, source.root)
-    _check_keys_are_unique(scene_ids, source.root)
-    entry = source_entry(config.source)
-    config = replace(
-        config,
-        exclude=config.exclude or entry.exclusion,
-        val_scenes=config.val_scenes if config.val_scenes is not None else entry.val_scenes(scene_ids),
-    )
-    try:
-        splits = assign_splits(scene_ids, config.exclude, config.val_scenes)
-    except ValueError as e:
-        raise BadInputError(source.root, str(e), "bad-splits") from e
+    config, scene_ids, splits = _scenes_and_splits(config)
     built = [s for s in scene_ids if splits[s] != "excluded"]
     out.mkdir(parents=True, exist_ok=True)
     with BuildLock(out) as lock:
@@ -223,6 +211,23 @@ def run_build(
             remote.put_atomic(out / "pairs.jsonl", "pairs.jsonl")
             remote.put_atomic(out / "manifest.json", "manifest.json")  # last: a reader trusts what it lists
         return manifest
+
+
+def _scenes_and_splits(config: BuildConfig) -> tuple[BuildConfig, list[str], dict[str, str]]:
+    """The config with its source's split defaults filled in, the scenes it selects, and each one's split."""
+    source = open_source(config.source, config.root, **config.source_options)
+    scene_ids = select_scenes(source.scene_ids(), config.scenes, source.root)
+    _check_keys_are_unique(scene_ids, source.root)
+    entry = source_entry(config.source)
+    config = replace(
+        config,
+        exclude=config.exclude or entry.exclusion,
+        val_scenes=config.val_scenes if config.val_scenes is not None else entry.val_scenes(scene_ids),
+    )
+    try:
+        return config, scene_ids, assign_splits(scene_ids, config.exclude, config.val_scenes)
+    except ValueError as e:
+        raise BadInputError(source.root, str(e), "bad-splits") from e
 
 
 def _finished_scenes(

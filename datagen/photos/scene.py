@@ -197,46 +197,11 @@ def reconstruct_scene(
     result.seconds["pairs"] = time.perf_counter() - start
 
     report(scene, "match")
-    matcher = make_matcher(config.matcher, max_keypoints=config.max_keypoints, device="cpu")
-    # What the matches are made with: the matcher's own settings (extractor, matching) and the long side.
-    match_dir, settings = work / "match", {"matcher": matcher.settings, "long_side": config.long_side}
-    seconds = _matched_before(match_dir, settings)
-    if seconds is None:
-        try:
-            summary = match_pairs(
-                images_dir,
-                read_pairs(pairs_file),
-                match_dir,
-                matcher,
-                MatchSettings(overlap="none", long_side=config.long_side),
-                progress=progress,
-                info={"photos": settings},
-            )
-        except ValueError as e:  # an image that does not decode, naming it
-            raise BadInputError(images_dir, str(e), "bad-image") from e
-        seconds = summary["seconds"]["total"]
-    result.seconds["match"] = seconds
+    result.seconds["match"] = _match(config, images_dir, pairs_file, work / "match", progress)
 
     report(scene, "map")
     start = time.perf_counter()
-    keypoints, matches = _read_matches(match_dir)
-    options = ReconstructionOptions(
-        camera_mode=config.camera_mode,
-        camera_model=config.camera_model,
-        num_threads=threads,
-        seed=config.seed,
-        mapping_trials=config.mapping_trials,
-        mapping={"min_model_size": config.min_model_size},
-    )
-    if matches:
-        mapped = reconstruct(images_dir, keypoints, matches, work, options)
-        (work / "reconstruction.json").write_text(json.dumps(mapped.to_dict(), indent=1) + "\n")
-        stats = mapped.stats
-        result.verified_pairs, result.models = mapped.num_verified_pairs, mapped.num_models
-        result.registered, result.points = stats.num_registered, stats.num_points3D
-        result.track_length, result.reprojection_error = stats.mean_track_length, stats.mean_reprojection_error
-        if stats.num_registered:
-            result.points_per_image = stats.num_points3D / stats.num_registered
+    _map(config, images_dir, work, threads, result)
     result.seconds["map"] = time.perf_counter() - start
 
     result.failures = gate(result, config)
@@ -252,6 +217,52 @@ def reconstruct_scene(
     result.seconds["layout"] = time.perf_counter() - start
     result.seconds = {k: round(v, 2) for k, v in result.seconds.items()}
     return result.to_json()
+
+
+def _match(config: SfMConfig, images_dir: Path, pairs_file: Path, match_dir: Path, progress: bool) -> float:
+    """Plain matching of the pairs into ``match_dir`` (unless done before with the same settings); its seconds."""
+    matcher = make_matcher(config.matcher, max_keypoints=config.max_keypoints, device="cpu")
+    # What the matches are made with: the matcher's own settings (extractor, matching) and the long side.
+    settings = {"matcher": matcher.settings, "long_side": config.long_side}
+    seconds = _matched_before(match_dir, settings)
+    if seconds is not None:
+        return seconds
+    try:
+        summary = match_pairs(
+            images_dir,
+            read_pairs(pairs_file),
+            match_dir,
+            matcher,
+            MatchSettings(overlap="none", long_side=config.long_side),
+            progress=progress,
+            info={"photos": settings},
+        )
+    except ValueError as e:  # an image that does not decode, naming it
+        raise BadInputError(images_dir, str(e), "bad-image") from e
+    return summary["seconds"]["total"]
+
+
+def _map(config: SfMConfig, images_dir: Path, work: Path, threads: int, result: SceneResult) -> None:
+    """Verification and mapping of ``work/match``'s matches into ``work`` (pycolmap), its figures into ``result``."""
+    keypoints, matches = _read_matches(work / "match")
+    if not matches:
+        return
+    options = ReconstructionOptions(
+        camera_mode=config.camera_mode,
+        camera_model=config.camera_model,
+        num_threads=threads,
+        seed=config.seed,
+        mapping_trials=config.mapping_trials,
+        mapping={"min_model_size": config.min_model_size},
+    )
+    mapped = reconstruct(images_dir, keypoints, matches, work, options)
+    (work / "reconstruction.json").write_text(json.dumps(mapped.to_dict(), indent=1) + "\n")
+    stats = mapped.stats
+    result.verified_pairs, result.models = mapped.num_verified_pairs, mapped.num_models
+    result.registered, result.points = stats.num_registered, stats.num_points3D
+    result.track_length, result.reprojection_error = stats.mean_track_length, stats.mean_reprojection_error
+    if stats.num_registered:
+        result.points_per_image = stats.num_points3D / stats.num_registered
 
 
 def scene_job(config: dict, scene: str, images_dir: str, out: str, threads: int, report=None) -> dict:

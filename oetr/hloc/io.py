@@ -35,10 +35,8 @@ import (``triangulation.import_features``, used by ``reconstruction.main``) adds
 COLMAP's convention, where ``(0, 0)`` is the top-left *corner* of the image. This package works in
 COLMAP's convention, so :func:`write_features` subtracts 0.5 and :func:`read_colmap_keypoints`
 adds it back: files written here are read by hloc (and by :func:`read_keypoints`) exactly as its
-own, and a COLMAP database filled by hloc from them holds this package's keypoints.
-
-Over 300 lines because the writers and the readers of both files share what they know of hloc's layout
-(names, dtypes, conventions) here, in one place.
+own, and a COLMAP database filled by hloc from them holds this package's keypoints. Writers and readers of both
+files share what they know of hloc's layout (names, dtypes, conventions) here, in one place.
 """
 
 from __future__ import annotations
