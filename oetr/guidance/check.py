@@ -23,9 +23,11 @@ homography for a planar scene). So :func:`checked_match` decides per pair, plain
 Both results are verified in the same units, pixels at the plain matching resolution, so the counts
 compare the same thing. :attr:`oetr.guidance.matching.PairMatches.reason` says in words why a path was taken,
 with the counts; :attr:`~oetr.guidance.matching.PairMatches.verified` holds them. The thresholds were chosen on
-the real development sets of ``../shared/data`` (``bench/real_sets.py``; see the model card): with
-``plain_enough`` 100 no set lost more than 0.2 pose AUC@10 to plain matching, where the crops on every
-pair lost up to 5.3, and only the pairs that plain matching cannot solve pay for the network.
+the 13 real development sets with poses (``bench/real_sets.py --plain-enough 0``, then ``bench/gate_sweep.py``;
+figures in the model card) by one rule: the largest mean pose AUC@10 over the sets, with OpenCV's RANSAC and with
+PoseLib, among the gates that leave no set more than 0.5 below plain matching with either. For the shipped model
+that is ``min_gain`` 1.3 (``plain_enough`` 50, 100 or 200 move that mean by under 0.1; 100 is kept): with
+``min_gain`` 1 the crops lost 1.1 (RANSAC) on the drone set, where they won 0.9 on the mean.
 """
 
 from __future__ import annotations
@@ -80,14 +82,15 @@ class GuidanceCheck:
     Attributes:
         plain_enough: verified plain inliers from which plain matching is kept without trying guidance
             (0: never, always compare both).
-        min_gain: guided matching is kept with more than this many times plain's verified inliers.
+        min_gain: guided matching is kept where its verified inliers cover more than this many times the grid
+            cells plain's cover.
         min_change: crops are matched only when they change the matcher's view of an image by more than
             this: a share of the image cut away, or a relative change of its resize ratio.
         threshold: RANSAC inlier threshold of the verification, pixels at the plain matching resolution.
     """
 
     plain_enough: int = 100
-    min_gain: float = 1.0
+    min_gain: float = 1.3
     min_change: float = 0.1
     threshold: float = 2.0
     grid: int = 16
