@@ -9,13 +9,14 @@ Conventions used throughout the package (and stated again where they matter):
 * Depth maps are z-depth (distance along the optical axis), float32, ``0`` meaning invalid.
 * Images are handed around as RGB ``uint8`` arrays of shape ``(H, W, 3)``.
 
-Layout: the top-level modules are the vocabulary the folders share (``errors``, ``io``, ``scene``,
-``colmap_binary``, ``colmap_model``, ``cache``, ``timing``, ``config``) and the command (``cli``); the folders,
-lowest first: :mod:`datagen.workers` (processes that die with their parent), :mod:`datagen.synth` (the renderer),
-:mod:`datagen.sources` (one module per input layout), :mod:`datagen.pairs` (candidates, ground truth,
-selection, sampling, splits), :mod:`datagen.build` (a build into shards), :mod:`datagen.report` (previews,
-pictures, statistics). A folder imports only folders before it; ``datagen`` imports ``oetr`` (geometry, the
-shard format, drawing) and never ``training``.
+Layout: the top-level modules are the vocabulary the folders share (``errors``, ``io``, ``megadepth_layout``,
+``scene``, ``colmap_model``, ``point_depth``, ``cache``, ``timing``, ``config``); the folders, lowest first:
+:mod:`datagen.workers` (processes that die with their parent), :mod:`datagen.synth` (the renderer),
+:mod:`datagen.sources` (one module per input layout, and their registry), :mod:`datagen.pairs` (candidates,
+ground truth, selection, sampling, splits), :mod:`datagen.build` (a build into shards), :mod:`datagen.report`
+(previews, pictures, statistics), :mod:`datagen.photos` (photo collections reconstructed), :mod:`datagen.cli`
+(the command). A folder imports only folders before it; ``datagen`` imports ``oetr`` (geometry, the shard format,
+drawing) and never ``training``.
 """
 
 from importlib.metadata import PackageNotFoundError, version

@@ -40,6 +40,7 @@ ORDERS = {
         "datagen",  # __init__: the version
         "datagen.errors",
         "datagen.io",
+        "datagen.megadepth_layout",
         "datagen.cache",
         "datagen.timing",
         "datagen.config",

@@ -24,12 +24,11 @@ import numpy as np
 from datagen.colmap_model import find_model_dir, read_model, views_from_model
 from datagen.errors import BadInputError, SkipCounter
 from datagen.io import image_size
+from datagen.megadepth_layout import DEPTH_DIRS, SFM_DIR
 from datagen.scene import Scene, View
 from datagen.sources.base import require_dir
 from oetr.geometry.cameras import Camera, Pose
 
-SFM_DIR = "Undistorted_SfM"
-DEPTH_DIRS = ("phoenix/S6/zl548/MegaDepth_v1/{scene}", "depth_undistorted/{scene}")
 PICKLE_WARNING = (
     "scene_info .npz files hold pickled Python objects, and loading them can run arbitrary code; "
     "pass --trust-pickle (trust_pickle=True) only for files from a source you trust, or provide the "

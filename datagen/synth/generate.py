@@ -30,6 +30,7 @@ from datagen import __version__
 from datagen.colmap_model import write_model
 from datagen.errors import BadInputError
 from datagen.io import write_depth_h5, write_image
+from datagen.megadepth_layout import DEPTH_ROOT, SFM_DIR
 from datagen.synth.appearance import CHANGED, changed_appearance
 from datagen.synth.cameras import planar_cameras, random_cameras
 from datagen.synth.photos import PHOTO_SPLITS, photo_files
@@ -42,8 +43,6 @@ from oetr.geometry.cameras import Camera, Pose
 MARKER = "synthetic.json"
 SCENE_STAMP = "synth_config.json"  # in each finished scene folder: the configuration that rendered it
 # The MegaDepth folders written (:mod:`datagen.sources.megadepth` reads them; synth may not import sources)
-SFM_DIR = "Undistorted_SfM"
-DEPTH_ROOT = "phoenix/S6/zl548/MegaDepth_v1"
 
 
 @dataclass
