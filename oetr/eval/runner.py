@@ -282,19 +282,23 @@ def _write_outcomes(bar, tally: _Tally, out: Path, match_pictures: int) -> None:
     file whole) and the first ``match_pictures`` pairs drawn into ``out/matches/``."""
     pictures = out / "matches"
     partial = out / "pairs.jsonl.partial"
-    with open(partial, "w") as lines:
-        for item in bar:
-            if not isinstance(item, Skipped) and tally.pairs < match_pictures:
-                item = _drawable(item)
-            if isinstance(item, Skipped):
-                tally.skipped.append(item)
-                bar.set_postfix(skipped=len(tally.skipped))
-                continue
-            drawn = tally.pairs < match_pictures
-            for mode, outcome in item.modes.items():
-                tally.add(mode, outcome)
-                lines.write(json.dumps(pair_record(item.pair, outcome)) + "\n")
-                if drawn:
-                    picture = pictures / f"{file_stem(item.pair.key)}_{mode}.png"  # keys come from untrusted inputs
-                    cv2.imwrite(str(picture), match_picture(item.pair, outcome))
+    try:
+        with open(partial, "w") as lines:
+            for item in bar:
+                if not isinstance(item, Skipped) and tally.pairs < match_pictures:
+                    item = _drawable(item)
+                if isinstance(item, Skipped):
+                    tally.skipped.append(item)
+                    bar.set_postfix(skipped=len(tally.skipped))
+                    continue
+                drawn = tally.pairs < match_pictures
+                for mode, outcome in item.modes.items():
+                    tally.add(mode, outcome)
+                    lines.write(json.dumps(pair_record(item.pair, outcome)) + "\n")
+                    if drawn:
+                        picture = pictures / f"{file_stem(item.pair.key)}_{mode}.png"  # keys come from untrusted inputs
+                        cv2.imwrite(str(picture), match_picture(item.pair, outcome))
+    except BaseException:  # an interrupt or an error: the earlier pairs.jsonl stays, the partial one goes
+        partial.unlink(missing_ok=True)
+        raise
     partial.replace(out / "pairs.jsonl")

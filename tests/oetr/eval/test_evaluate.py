@@ -304,6 +304,7 @@ def test_a_run_that_stops_leaves_the_earlier_outputs_whole(build, tmp_path):
     with pytest.raises(KeyboardInterrupt):
         _run(build, out, _StoppedSIFT(stop_at=3), ["none"], None)
     assert {name: (out / name).read_bytes() for name in before} == before
+    assert not (out / "pairs.jsonl.partial").exists()
 
 
 def test_a_second_run_and_another_estimator_match_nothing_again(build, tmp_path):
