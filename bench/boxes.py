@@ -7,7 +7,7 @@ Estimators: the whole image, the ``matches`` baseline (:mod:`oetr.guidance.first
 ``../shared/data`` are skipped when it is absent):
 
 * ``graf``: the Oxford graffiti pair, exact homography;
-* ``megadepth``: the MegaDepth sample pair, boxes from its depth maps (``datagen.pairs.overlap``);
+* ``megadepth``: the MegaDepth sample pair, boxes from its depth maps (``datagen.training_pairs.overlap``);
 * ``7scenes``: every pair of the 12 Kinect frames with an overlap of at least 0.05, boxes from the depth
   maps registered to the colour camera (the depth camera sees only the central ~90 % of the colour
   image, so boxes never reach its outer ~30 px);
@@ -72,8 +72,8 @@ def graf_pairs(root: Path) -> list[dict]:
 def megadepth_pairs(root: Path) -> list[dict]:
     if not (root / "sample.npz").is_file():
         return []
-    from datagen.pairs.overlap import PairScorer
     from datagen.sources import open_source
+    from datagen.training_pairs.overlap import PairScorer
 
     scene = open_source("megadepth", root, scene_info=root / "sample.npz", trust_pickle=True).load_scene("sample")
     names = [v.name for v in scene.views]

@@ -32,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.build.run import BuildConfig, run_build
-from datagen.pairs.overlap import PairScorer, dense_overlap
+from datagen.build.run import BuildSettings, run_build
 from datagen.sources import open_source
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthSettings, write_synthetic
+from datagen.training_pairs.overlap import PairScorer, dense_overlap
 from oetr.geometry.boxes import box_iou
 from oetr.geometry.visibility import sample_depth
 
@@ -50,7 +50,7 @@ def naive_scores(views, pairs, rel_tol):
     return out
 
 
-def timed_build(config: BuildConfig, out: Path, **options) -> float:
+def timed_build(config: BuildSettings, out: Path, **options) -> float:
     shutil.rmtree(out, ignore_errors=True)
     start = time.perf_counter()
     run_build(config, out, progress=False, **options)
@@ -67,10 +67,12 @@ def compare_executors(args) -> None:
         if args.data is None:
             print(f"rendering {args.scenes} scenes x {args.views} views, long side {args.long_side} ...")
             # One colour ray per pixel: the images' quality does not matter here, and rendering is the slow part.
-            synth = SynthConfig(scenes=args.scenes, views=args.views, long_side=args.long_side, seed=11, supersample=1)
+            synth = SynthSettings(
+                scenes=args.scenes, views=args.views, long_side=args.long_side, seed=11, supersample=1
+            )
             write_synthetic(root, synth, progress=False, workers=args.workers)
         scenes = sorted(open_source("synthetic", root).scene_ids())[: args.scenes]
-        config = BuildConfig("synthetic", str(root), scenes=scenes, val_scenes=[])
+        config = BuildSettings("synthetic", str(root), scenes=scenes, val_scenes=[])
         times: dict[str, list[float]] = {"local": [], "ray, with start-up": [], "ray, running instance": []}
         for _ in range(args.rounds):
             times["local"].append(timed_build(config, tmp / "local", workers=args.workers))
@@ -124,13 +126,13 @@ def main() -> None:
         if args.data is None:
             print(f"rendering 1 scene x {args.views} views, long side {args.long_side} ...")
             write_synthetic(
-                root, SynthConfig(scenes=1, views=args.views, long_side=args.long_side, seed=3), progress=False
+                root, SynthSettings(scenes=1, views=args.views, long_side=args.long_side, seed=3), progress=False
             )
         source = open_source("synthetic", root)
         scene = source.load_scene(source.scene_ids()[0])
         pairs, _ = scene.covisibility()
         pairs = [tuple(p) for p in pairs[: args.pairs].tolist()]
-        rel_tol = BuildConfig("synthetic", str(root)).depth_tolerance
+        rel_tol = BuildSettings("synthetic", str(root)).depth_tolerance
 
         start = time.perf_counter()
         naive = naive_scores(scene.views, pairs, rel_tol)
@@ -157,7 +159,9 @@ def main() -> None:
 
         out = Path(tmp) / "build"
         start = time.perf_counter()
-        manifest = run_build(BuildConfig("synthetic", str(root), pairs_per_scene=0, val_scenes=[]), out, progress=False)
+        manifest = run_build(
+            BuildSettings("synthetic", str(root), pairs_per_scene=0, val_scenes=[]), out, progress=False
+        )
         total = time.perf_counter() - start
         seconds = next(iter(manifest["scenes"].values()))["seconds"]
         print(f"\nfull scene build: {manifest['pairs']} pairs written in {total:.2f} s")

@@ -1,10 +1,10 @@
 """The global image descriptors considered for ``oetr pairs --retrieval`` (``bench/pairs.py --descriptors``
-compares them; :mod:`oetr.pairs.retrieval` holds the chosen one). Each maps image paths and a long side (px) to
+compares them; :mod:`oetr.pair_selection.retrieval` holds the chosen one). Each maps image paths and a long side (px) to
 ``(n, D)`` unit-norm descriptors compared by dot product; the SIFT words are fitted to the images themselves.
 
     python bench/descriptors.py --fit-vocabulary ../shared/data/photos_bsds500 oetr/weights/xfeat-vlad32.npy
 
-writes the shipped VLAD vocabulary (:mod:`oetr.pairs.retrieval`)."""
+writes the shipped VLAD vocabulary (:mod:`oetr.pair_selection.retrieval`)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import torch.nn.functional as F  # noqa: N812 (the usual name)
 
 from oetr.model.efficientnet import EfficientNetLite0, load_efficientnet_weights
 from oetr.model.inference import resize_long_side
-from oetr.pairs.retrieval import VOCABULARY, fit_vocabulary, global_descriptors, image_cells, shipped_trunk
+from oetr.pair_selection.retrieval import VOCABULARY, fit_vocabulary, global_descriptors, image_cells, shipped_trunk
 
 PHOTO_CELLS = 200  # cells drawn from each photograph for the vocabulary
 PHOTO_LONG_SIDE = 480  # px
@@ -37,7 +37,7 @@ def xfeat_mean(paths: list[str], long_side: int) -> np.ndarray:
 
 
 def xfeat_vlad(paths: list[str], long_side: int) -> np.ndarray:
-    """:func:`oetr.pairs.retrieval.global_descriptors` (the chosen one)."""
+    """:func:`oetr.pair_selection.retrieval.global_descriptors` (the chosen one)."""
     return global_descriptors(_read, paths, long_side)
 
 
@@ -93,7 +93,7 @@ def fit_photo_vocabulary(photos: Path) -> np.ndarray:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description="fit the shipped VLAD vocabulary of oetr.pairs.retrieval")
+    parser = argparse.ArgumentParser(description="fit the shipped VLAD vocabulary of oetr.pair_selection.retrieval")
     parser.add_argument("--fit-vocabulary", nargs=2, type=Path, metavar=("PHOTOS", "OUT"), required=True)
     photos, out = parser.parse_args().fit_vocabulary
     torch.set_num_threads(1)

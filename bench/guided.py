@@ -13,7 +13,7 @@ loader would): the thread setting ``oetr evaluate`` uses is chosen from this tab
 
 Pairs: views of freshly rendered synthetic scenes (in a temporary folder) and, when present, the
 real MegaDepth pair of ``../shared/data/megadepth_sample``; ground-truth boxes come from depth
-reprojection (``datagen.pairs.overlap``, as in the shards). A pair's time is the best of ``--repeats``
+reprojection (``datagen.training_pairs.overlap``, as in the shards). A pair's time is the best of ``--repeats``
 runs of :func:`oetr.guidance.matching.match_pair` (crop, resize, extract, match, map back; not image
 loading), after one warm-up run per matcher. The pose error of each result is printed beside its
 time, so that speed is never read alone.
@@ -35,10 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.pairs.overlap import PairScorer
 from datagen.sources import open_source
+from datagen.training_pairs.overlap import PairScorer
 from oetr.eval.metrics import evaluate_pair
-from oetr.eval.pairs import Pair
+from oetr.eval.pair_stream import Pair
 from oetr.eval.runner import EvaluationSettings
 from oetr.geometry.boxes import scale_ratio
 from oetr.geometry.cameras import PairGeometry

@@ -15,8 +15,8 @@ Sceaux is reconstructed with one SIMPLE_PINHOLE camera, Monstree with a SIMPLE_R
 and landscape photos), Strecha with the default, as ``bench/real_sets.py`` does.
 
 ``--descriptors`` also prints, per set, the top-N recall of the global descriptors considered for
-``--retrieval`` (:mod:`oetr.pairs.retrieval` explains the choice): XFeat cells averaged, XFeat VLAD (the chosen one),
-EfficientNet-Lite0 (ImageNet) GeM-pooled, RootSIFT bag of words.
+``--retrieval`` (:mod:`oetr.pair_selection.retrieval` explains the choice): XFeat cells averaged, XFeat VLAD
+(the chosen one), EfficientNet-Lite0 (ImageNet) GeM-pooled, RootSIFT bag of words.
 
     python bench/pairs.py [--data ../shared/data] [--sets fountain-P11,Herz-Jesus-P8,sceaux,monstree]
         [--n 3,5] [--long-side 640] [--descriptors] [--out bench_out/pairs]
@@ -36,8 +36,8 @@ from reconstruct import ground_truth, load_result
 
 from oetr.cli.main import main as oetr
 from oetr.data.colmap_model import read_colmap_model
-from oetr.hloc.pairs import folder_images, read_pairs, top_pairs
-from oetr.pairs.covisibility import shared_points
+from oetr.hloc.pair_lists import folder_images, read_pairs, top_pairs
+from oetr.pair_selection.covisibility import shared_points
 from oetr.sfm import pose_accuracy
 
 SETS = {  # name: (images folder under --data, ground-truth scene folder or None, reconstruct flags)

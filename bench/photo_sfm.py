@@ -36,7 +36,7 @@ import cv2  # noqa: F401  (before pycolmap)
 import pycolmap
 
 from datagen.photos.collections import find_collections
-from datagen.photos.config import SfMConfig
+from datagen.photos.config import SfMSettings
 from datagen.photos.run import run_reconstruct
 
 SHARED = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -99,7 +99,7 @@ def pycolmap_pipeline(images: Path, out: Path) -> tuple[Path | None, float]:
 
 
 def ours(photos: Path, scenes: list[str], out: Path) -> dict[str, dict]:
-    report = run_reconstruct(SfMConfig(photos=str(photos), scenes=scenes), out, progress=False)
+    report = run_reconstruct(SfMSettings(photos=str(photos), scenes=scenes), out, progress=False)
     return {r["scene"]: r for r in report["results"]}
 
 

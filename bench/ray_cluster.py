@@ -23,8 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from datagen.build.run import BuildConfig, run_build
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.build.run import BuildSettings, run_build
+from datagen.synth.generate import SynthSettings, write_synthetic
 
 
 class NodeLog(logging.Handler):
@@ -70,9 +70,9 @@ def main() -> None:
     logging.getLogger("datagen").setLevel(logging.INFO)
     with tempfile.TemporaryDirectory(dir="/tmp", prefix="rc") as tmp:  # short: Ray's socket paths
         tmp = Path(tmp)
-        synth = SynthConfig(scenes=args.scenes, views=args.views, long_side=args.long_side, seed=0)
+        synth = SynthSettings(scenes=args.scenes, views=args.views, long_side=args.long_side, seed=0)
         write_synthetic(tmp / "scenes", synth, progress=False, workers=2)
-        config = BuildConfig(source="synthetic", root=str(tmp / "scenes"), pairs_per_scene=40, val_scenes=[])
+        config = BuildSettings(source="synthetic", root=str(tmp / "scenes"), pairs_per_scene=40, val_scenes=[])
         start = time.perf_counter()
         run_build(config, tmp / "local", workers=2, progress=False)
         local_s = time.perf_counter() - start

@@ -4,7 +4,7 @@
         [--long-side 640] [--checkpoint CKPT] [--out bench_out/real_sets] [--prepare-only]
 
 Two stages. ``prepare`` makes each set an evaluation input under ``OUT/<set>/`` (``input.json`` names it;
-a re-run reuses what is there): an OETR-assets pairs file (``oetr.eval.pairs_files``; ground-truth boxes in
+a re-run reuses what is there): an OETR-assets pairs file (``oetr.eval.ground_truth_files``; ground-truth boxes in
 image pixels) where boxes can be had, a SuperGlue pairs file otherwise, or datagen shards. Images are read
 from ../shared/data where they are (never copied); what is written goes under ``OUT``. The sets:
 
@@ -14,7 +14,7 @@ from ../shared/data where they are (never copied); what is written goes under ``
   camera-to-world ``.pose.txt`` files, RGB intrinsics fx = fy = 525, cx = 320, cy = 240; boxes from the
   depth registered to the colour camera (``bench/boxes.py``).
 * ``megadepth``: the one MegaDepth pair, T_0to1 = poses[1462] @ inv(poses[1474]), boxes from its depth
-  (``bench/guided.py``, :class:`datagen.pairs.overlap.PairScorer`).
+  (``bench/guided.py``, :class:`datagen.training_pairs.overlap.PairScorer`).
 * ``maupertuis``: its COLMAP model turned into shards by ``datagen build --depth points`` (depth interpolated from
   the model's SfM points, ``gt = "points"``), the scene in the ``val`` split, images stored at a long side of 1024.
 * ``sceaux``, ``monstree`` and ``photos-<scene>`` (each of the ``photo_collections`` scenes the ``real-photos``
@@ -64,11 +64,11 @@ import cv2
 import numpy as np
 
 from datagen.build.pipelines import load_pipeline
-from oetr.cli.common import CHECKED, GUIDANCE
+from oetr.cli.common import CHECKED, GUIDANCE_POLICIES
 from oetr.data.record_checks import file_stem
 from oetr.eval.cache import MatchCache
 from oetr.eval.inputs import PairInput, open_pairs_file, open_shards
-from oetr.eval.pairs import Pair
+from oetr.eval.pair_stream import Pair
 from oetr.eval.runner import run_evaluation
 from oetr.eval.settings import EvaluationSettings
 from oetr.eval.strecha import write_pairs_file
@@ -503,7 +503,9 @@ def main() -> None:
     parser.add_argument("--long-side", type=int, default=640, help="plain matching's long side (default 640)")
     parser.add_argument("--checkpoint", type=Path, help="the network of the model mode (default: the shipped one)")
     parser.add_argument("--out", type=Path, default=Path("bench_out/real_sets"), help="default bench_out/real_sets")
-    parser.add_argument("--guidance", choices=GUIDANCE, default=CHECKED, help="the model mode's (default checked)")
+    parser.add_argument(
+        "--guidance", choices=GUIDANCE_POLICIES, default=CHECKED, help="the model mode's (default checked)"
+    )
     parser.add_argument("--plain-enough", type=int, default=GuidanceCheck.plain_enough, help="of --guidance checked")
     parser.add_argument(
         "--estimators", type=_names(ESTIMATORS), default=["ransac", "poselib"], help="default ransac,poselib"

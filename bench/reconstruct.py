@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2  # noqa: F401  (before pycolmap: the other order breaks cv2's PNG writing)
 
 from datagen.sources import open_source
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthSettings, write_synthetic
 from oetr.cli.main import main as oetr
 from oetr.eval.strecha import SCENES, read_camera
 from oetr.sfm import Run, pose_accuracy, write_report
@@ -72,7 +72,7 @@ def load_result(folder: Path) -> ReconstructionResult:
 def rendered(long_side: int, out: Path) -> tuple[Path, dict, Path]:
     """The scene of ``tests/oetr/cli/test_guided_reconstruction.py`` rendered at ``long_side`` under ``out``: its
     image folder, ``{name: (Camera, cam_from_world)}`` and a cameras file of its intrinsics."""
-    config = SynthConfig(
+    config = SynthSettings(
         scenes=1, views=8, long_side=long_side, seed=2, distance=(8.0, 12.0), supersample=1, photometric=0.0
     )
     if not (out / "synth000").is_dir():

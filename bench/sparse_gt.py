@@ -12,7 +12,7 @@ its match in view j (and the other way round), the kept matches chained into tra
 least two views). Then, for every pair with a dense-truth overlap of at least 0.05:
 
 * **truth**: the dense boxes (:mod:`oetr.geometry.visibility`, reprojection both ways) from the true depth and poses;
-* **sparse**: the tight boxes of the pair's covisible points (:func:`datagen.pairs.overlap.sparse_overlap`);
+* **sparse**: the tight boxes of the pair's covisible points (:func:`datagen.training_pairs.overlap.sparse_overlap`);
 * **points @ tol**: the dense definition on depth interpolated from each view's points (:mod:`datagen.point_depth`,
   the colmap source's ``depth="points"``), at relative depth tolerance ``tol``.
 
@@ -43,10 +43,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datagen.pairs.overlap import PairScorer, sparse_overlap
 from datagen.point_depth import POINTS
 from datagen.scene import View
 from datagen.sources import open_source
+from datagen.training_pairs.overlap import PairScorer, sparse_overlap
 from oetr.geometry.boxes import box_iou
 from oetr.geometry.cameras import Camera, PairGeometry, Pose
 from oetr.geometry.visibility import depth_overlap
@@ -76,10 +76,10 @@ def bench_module(name: str):
 
 
 def rendered_frames(out: Path) -> list[list[Frame]]:
-    from datagen.synth.generate import SynthConfig, write_synthetic
+    from datagen.synth.generate import SynthSettings, write_synthetic
 
     root = out / "rendered-worlds"
-    config = SynthConfig(scenes=4, views=10, seed=7, long_side=512, textures=str(SHARED / "photos_bsds500"),
+    config = SynthSettings(scenes=4, views=10, seed=7, long_side=512, textures=str(SHARED / "photos_bsds500"),
                          photo_split="heldout", planar_share=0.5, photometric=0.2)  # fmt: skip
     if not (root / "done").is_file():
         write_synthetic(root, config)

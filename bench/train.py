@@ -36,8 +36,8 @@ import lightning.pytorch as pl
 import torch
 import yaml
 
-from datagen.build.run import BuildConfig, run_build
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.build.run import BuildSettings, run_build
+from datagen.synth.generate import SynthSettings, write_synthetic
 from training.augment import Augmentation
 from training.cli import OETRTrainCLI
 from training.data import ShardDataModule
@@ -257,8 +257,8 @@ def main() -> None:
         if shards is None:
             root = Path(tmp) / "synthetic"
             print("rendering and building a small synthetic dataset ...")
-            write_synthetic(root, SynthConfig(scenes=3, views=8, long_side=max(320, s.resize)), progress=False)
-            run_build(BuildConfig("synthetic", str(root), pairs_per_scene=40), Path(tmp) / "shards", progress=False)
+            write_synthetic(root, SynthSettings(scenes=3, views=8, long_side=max(320, s.resize)), progress=False)
+            run_build(BuildSettings("synthetic", str(root), pairs_per_scene=40), Path(tmp) / "shards", progress=False)
             shards = str(Path(tmp) / "shards")
         if not args.no_loader:
             bench_loader(args, shards, s)

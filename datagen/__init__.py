@@ -12,7 +12,7 @@ Conventions used throughout the package (and stated again where they matter):
 Layout: the top-level modules are the vocabulary the folders share (``errors``, ``io``, ``megadepth_layout``,
 ``scene``, ``colmap_model``, ``point_depth``, ``cache``, ``timing``, ``config``); the folders, lowest first:
 :mod:`datagen.workers` (processes that die with their parent), :mod:`datagen.synth` (the renderer),
-:mod:`datagen.sources` (one module per input layout, and their registry), :mod:`datagen.pairs` (candidates,
+:mod:`datagen.sources` (one module per input layout, and their registry), :mod:`datagen.training_pairs` (candidates,
 ground truth, selection, sampling, splits), :mod:`datagen.build` (a build into shards), :mod:`datagen.report`
 (previews, pictures, statistics), :mod:`datagen.photos` (photo collections reconstructed), :mod:`datagen.cli`
 (the command). A folder imports only folders before it; ``datagen`` imports ``oetr`` (geometry, the shard format,

@@ -1,26 +1,27 @@
-"""What determines a build's output (:class:`BuildConfig`, saved as ``build.json``), and the
+"""What determines a build's output (:class:`BuildSettings`, saved as ``build.json``), and the
 ``datagen build`` flags generated from it: one definition of each setting, its default and its help."""
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from dataclasses import asdict, dataclass, field
 
+from oetr.utils.settings_flags import add_setting_flags, setting
+from oetr.utils.settings_flags import flag_values as given_flag_values
+
 
 def _setting(default, help: str, group: str, **argparse_options):
-    """A field that is also a ``datagen`` flag (of ``build`` or ``reconstruct``); ``help`` gets ``(default ...)``
-    appended unless it already says what the default is."""
-    metadata = {"help": help, "group": group, "argparse": argparse_options}
-    return field(default=default, metadata=metadata)
+    """A field that is also a ``datagen`` flag (of ``build`` or ``reconstruct``), in ``group``
+    (:func:`oetr.utils.settings_flags.setting`)."""
+    return setting(default, help, group, **argparse_options)
 
 
 PAIRS, SPLITS, LABELS = "pairs", "splits", "labels and storage"
 
 
 @dataclass
-class BuildConfig:
+class BuildSettings:
     """Everything that determines a build's output (``build.json`` holds it).
 
     Attributes:
@@ -81,38 +82,12 @@ class BuildConfig:
         return json.loads(json.dumps(asdict(self)))
 
 
-def setting_flags(settings: type | None = None) -> list[dataclasses.Field]:
-    """The fields of a settings dataclass (default :class:`BuildConfig`) that are flags, in definition order."""
-    return [f for f in dataclasses.fields(settings or BuildConfig) if "group" in f.metadata]
-
-
-def build_flags() -> list[dataclasses.Field]:
-    """The fields of :class:`BuildConfig` that are ``datagen build`` flags, in definition order."""
-    return setting_flags(BuildConfig)
-
-
-def _default_text(value) -> str:
-    if isinstance(value, float):
-        return f"{value:g}"
-    if isinstance(value, (list, tuple)):
-        return " ".join(map(str, value))
-    return str(value)
-
-
 def add_build_arguments(parser: argparse.ArgumentParser, settings: type | None = None) -> None:
-    """One ``--flag-name`` per :func:`setting_flags` field of ``settings`` (default :class:`BuildConfig`), in its
-    group, defaulting to ``None`` (unset: the pipeline's value or the field's default applies)."""
-    groups: dict[str, argparse._ArgumentGroup] = {}
-    for f in setting_flags(settings):
-        group = groups.get(f.metadata["group"]) or groups.setdefault(
-            f.metadata["group"], parser.add_argument_group(f.metadata["group"])
-        )
-        help_text = f.metadata["help"]
-        if "default" not in help_text:
-            help_text += f" (default {_default_text(f.default)})"
-        group.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, help=help_text, **f.metadata["argparse"])
+    """One ``--flag-name`` per flag field of ``settings`` (default :class:`BuildSettings`), in its group,
+    defaulting to ``None`` (unset: the pipeline's value or the field's default applies)."""
+    add_setting_flags(parser, settings or BuildSettings, unset=True)
 
 
 def flag_values(args: argparse.Namespace, settings: type | None = None) -> dict:
-    """The flags of ``settings`` (default :class:`BuildConfig`) given on the command line (those not ``None``)."""
-    return {f.name: getattr(args, f.name) for f in setting_flags(settings) if getattr(args, f.name) is not None}
+    """The flags of ``settings`` (default :class:`BuildSettings`) given on the command line (those not ``None``)."""
+    return given_flag_values(args, settings or BuildSettings, unset=True)

@@ -1,10 +1,10 @@
 """Per-view depth interpolated from the SfM points the view observes, for scenes without dense depth.
 
 The sparse ground truth (the tight box of the covisible points' observations,
-:func:`datagen.pairs.overlap.sparse_overlap`) only reaches where SfM triangulated points, so it is biased small
+:func:`datagen.training_pairs.overlap.sparse_overlap`) only reaches where SfM triangulated points, so it is biased small
 wherever matching found little texture. A depth map interpolated between the view's observed points lets the dense
-path (:func:`datagen.pairs.overlap.dense_overlap`: reprojection both ways, a relative depth test) decide visibility
-pixel by pixel between them as well.
+path (:func:`datagen.training_pairs.overlap.dense_overlap`: reprojection both ways, a relative depth test) decide
+visibility pixel by pixel between them as well.
 
 Definition (:func:`interpolated_depth`): the view's observations ``(x, y)`` with their z-depth ``z`` (in the view's
 camera) are triangulated (Delaunay, in the image); inside a triangle, *inverse* depth is interpolated linearly

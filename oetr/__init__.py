@@ -12,7 +12,7 @@ checks this, and that there is no import cycle):
 * :mod:`oetr.model`: the network, its inputs, checkpoints and loss;
 * :mod:`oetr.matchers`: SIFT, ORB, DISK, LightGlue behind one protocol;
 * :mod:`oetr.guidance`: guided matching, the first-pass boxes, the overlap modes, the guidance check;
-* :mod:`oetr.pairs`: which image pairs to match (retrieval, predicted overlap, covisibility);
+* :mod:`oetr.pair_selection`: which image pairs to match (retrieval, predicted overlap, covisibility);
 * :mod:`oetr.hloc`: hloc's files and the match step; :mod:`oetr.sfm`: reconstruction with pycolmap;
 * :mod:`oetr.eval`: evaluation pairs and their files, the runner, metrics, cache, reports;
 * :mod:`oetr.cli`: the ``oetr`` subcommands.

@@ -17,17 +17,19 @@ PAIRS = 8  # pairs per scene of the small builds
 
 def small_scenes(root: Path, seed: int) -> Path:
     """Four synthetic scenes of six views at 160 px: small enough to build many times in a test."""
-    from datagen.synth.generate import SynthConfig, write_synthetic
+    from datagen.synth.generate import SynthSettings, write_synthetic
 
-    write_synthetic(root, SynthConfig(scenes=4, views=6, seed=seed, long_side=160, points_per_view=200), progress=False)
+    write_synthetic(
+        root, SynthSettings(scenes=4, views=6, seed=seed, long_side=160, points_per_view=200), progress=False
+    )
     return root
 
 
 def small_config(root: Path):
-    """The :class:`~datagen.build.run.BuildConfig` of a small build of ``root`` (:data:`PAIRS` per scene)."""
-    from datagen.build.run import BuildConfig
+    """The :class:`~datagen.build.run.BuildSettings` of a small build of ``root`` (:data:`PAIRS` per scene)."""
+    from datagen.build.run import BuildSettings
 
-    return BuildConfig(source="synthetic", root=str(root), pairs_per_scene=PAIRS)
+    return BuildSettings(source="synthetic", root=str(root), pairs_per_scene=PAIRS)
 
 
 def start_build(root: Path, out: Path, *flags: str, **popen) -> tuple[subprocess.Popen, str]:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthSettings, write_synthetic
 
 SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
@@ -17,7 +17,7 @@ SHARED_DATA = Path(os.environ.get("OETR_SHARED_DATA", Path(__file__).resolve().p
 def synthetic_root(tmp_path_factory) -> Path:
     """Two small synthetic scenes of five views each (MegaDepth layout), shared by the session."""
     root = tmp_path_factory.mktemp("synthetic")
-    write_synthetic(root, SynthConfig(scenes=2, views=5, seed=7, long_side=256, points_per_view=200), progress=False)
+    write_synthetic(root, SynthSettings(scenes=2, views=5, seed=7, long_side=256, points_per_view=200), progress=False)
     return root
 
 

@@ -10,7 +10,7 @@ from datagen.synth.cameras import intrinsics, look_at
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import random_world
-from oetr.eval.pairs import Pair
+from oetr.eval.pair_stream import Pair
 from oetr.geometry.cameras import Camera, PairGeometry
 from oetr.geometry.visibility import depth_overlap
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import webdataset as wds
 
-from datagen.build.run import BuildConfig, run_build
+from datagen.build.run import BuildSettings, run_build
 from datagen.errors import BadInputError
 from datagen.report.show import show
 from datagen.report.stats import read_records
@@ -19,8 +19,8 @@ from oetr.cli.main import main as oetr_main
 from oetr.data.record_checks import check_record
 from oetr.data.records import PairRecord
 from oetr.data.shard_samples import ShardReadError, SkipLog, decoded_samples
+from oetr.eval.ground_truth_files import parse_pairs_file
 from oetr.eval.inputs import BAD_SAMPLE, InputError, Skipped, open_shards
-from oetr.eval.pairs_files import parse_pairs_file
 from oetr.utils.drawing import draw_box
 from training.cli import main as train_main
 from training.data import ShardPairs
@@ -30,7 +30,7 @@ from training.processing import PairProcessor
 @pytest.fixture(scope="module")
 def build(synthetic_root, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("untrusted")
-    run_build(BuildConfig(source="synthetic", root=str(synthetic_root), pairs_per_scene=6), out, progress=False)
+    run_build(BuildSettings(source="synthetic", root=str(synthetic_root), pairs_per_scene=6), out, progress=False)
     return out
 
 
@@ -226,7 +226,7 @@ def test_show_and_stats_on_bad_input_end_in_one_error_or_a_counted_skip(build, s
         read_records(folder)
 
 
-def test_pairs_files_refuse_a_reflection(tmp_path):
+def test_ground_truth_files_refuse_a_reflection(tmp_path):
     K = "500 0 320 0 510 240 0 0 1"
     mirror = "-1 0 0 0.5 0 1 0 0 0 0 1 0.1 0 0 0 1"
     path = tmp_path / "pairs.txt"

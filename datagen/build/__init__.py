@@ -7,5 +7,5 @@ chunks), :mod:`.ray` (scenes as Ray tasks), :mod:`.samples` (the stored images, 
 (fsspec URLs), :mod:`.pipelines` (named settings from ``pipelines.yaml``).
 
 May import: the top-level modules of ``datagen``, :mod:`datagen.workers`, :mod:`datagen.sources`,
-:mod:`datagen.pairs`; :mod:`oetr.geometry`, :mod:`oetr.data`.
+:mod:`datagen.training_pairs`; :mod:`oetr.geometry`, :mod:`oetr.data`.
 """

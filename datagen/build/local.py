@@ -2,8 +2,8 @@
 a few huge scenes keeps every worker busy.
 
 Each scene is the same three steps as a Ray scene (:mod:`datagen.build.ray`): a *plan* job (load the scene,
-find its candidates: :func:`datagen.pairs.selection.plan_pairs`); for more than ``score_chunk`` candidates,
-*chunk* jobs, one per slice of :meth:`~datagen.pairs.selection.PairPlan.chunks`; a *write* job that chooses
+find its candidates: :func:`datagen.training_pairs.selection.plan_pairs`); for more than ``score_chunk`` candidates,
+*chunk* jobs, one per slice of :meth:`~datagen.training_pairs.selection.PairPlan.chunks`; a *write* job that chooses
 the pairs from the chunks (or, for a smaller scene, scores them itself) and writes the scene
 (:func:`datagen.build.scene.write_chosen`). The output depends on neither the cut nor which worker ran what.
 
@@ -25,11 +25,11 @@ from itertools import chain
 from pathlib import Path
 
 from datagen.build.scene import HELD, Report, SceneFailure, scene_task, write_chosen
-from datagen.config import BuildConfig
+from datagen.config import BuildSettings
 from datagen.errors import BadInputError
-from datagen.pairs.selection import PairPlan, ScoredChunk, plan_pairs, score_chunk
 from datagen.scene import Scene
 from datagen.timing import StageTimer
+from datagen.training_pairs.selection import PairPlan, ScoredChunk, plan_pairs, score_chunk
 from datagen.workers.pool import WorkerPool
 
 TARGET = "datagen.build.local:local_task"
@@ -56,7 +56,7 @@ class SceneJob:
         return f"{self.kind} job of scene {self.scene}{pairs}"
 
 
-def local_task(config: BuildConfig, out: Path, job: SceneJob, report: Report):
+def local_task(config: BuildSettings, out: Path, job: SceneJob, report: Report):
     """A worker's job: a plan's ``(PairPlan, seconds, Scene)``, a chunk's ``(ScoredChunk, seconds)``, a
     write's statistics; or a ``SceneFailure``."""
     timer = StageTimer()
@@ -174,7 +174,7 @@ class Schedule:
 
 
 def run_local(
-    config: BuildConfig,
+    config: BuildSettings,
     jobs: list[tuple[str, str]],
     out: Path,
     workers: int,

@@ -2,14 +2,15 @@
 
 Each scene is a small graph of tasks, so that one huge scene does not hold up a cluster:
 
-* a *plan* task loads the scene and finds the candidate pairs to score (:func:`datagen.pairs.selection.plan_pairs`);
+* a *plan* task loads the scene and finds the candidate pairs to score
+  (:func:`datagen.training_pairs.selection.plan_pairs`);
 * a scene with more than ``score_chunk`` candidates, and more than a CPU's share of those left to score
   (:class:`ChunkPolicy`), has them scored by several *chunk* tasks, each a slice of the plan
-  (:func:`datagen.pairs.selection.score_chunk`), in parallel wherever the cluster has room;
+  (:func:`datagen.training_pairs.selection.score_chunk`), in parallel wherever the cluster has room;
 * a *write* task chooses the pairs from the chunks (or, for a smaller scene, scores them itself) and
   writes the scene's shards and done file into the shared output folder, exactly as a local worker does.
 
-The chosen pairs do not depend on how the plan is cut (:func:`datagen.pairs.selection.choose_pairs` takes the
+The chosen pairs do not depend on how the plan is cut (:func:`datagen.training_pairs.selection.choose_pairs` takes the
 chunks in order), so the output is byte-identical to a local build (whose workers run the same three steps,
 :mod:`datagen.build.local`). Each task declares one CPU and the memory it is estimated to need from the
 scene's image and depth sizes. A scene that fails for its data comes back as a ``SceneFailure`` result, not
@@ -32,11 +33,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from datagen.build.scene import HELD, SCORE_CHUNK, SceneFailure, write_chosen
-from datagen.config import BuildConfig
+from datagen.config import BuildSettings
 from datagen.errors import BadInputError, ClusterError, logger
-from datagen.pairs.selection import PairPlan, plan_pairs, score_chunk
 from datagen.scene import Scene
 from datagen.timing import StageTimer
+from datagen.training_pairs.selection import PairPlan, plan_pairs, score_chunk
 from oetr.utils.signals import keeping_sigterm_handler
 
 MISSING = '--executor ray needs Ray: pip install "oetr[ray]"'
@@ -110,7 +111,7 @@ def _ignore_progress(*_) -> None:
     """Progress within a task stays in the worker: the driver's bars count finished tasks."""
 
 
-def plan_task(config: BuildConfig, scene_id: str) -> ScenePlan | SceneFailure:
+def plan_task(config: BuildSettings, scene_id: str) -> ScenePlan | SceneFailure:
     """The body of a scene's plan task."""
     timer, plan_id = StageTimer(), uuid.uuid4().hex
     try:
@@ -120,7 +121,7 @@ def plan_task(config: BuildConfig, scene_id: str) -> ScenePlan | SceneFailure:
         return SceneFailure(e.reason, str(e))
 
 
-def chunk_task(config: BuildConfig, scene_id: str, plan: ScenePlan, start: int, stop: int):
+def chunk_task(config: BuildSettings, scene_id: str, plan: ScenePlan, start: int, stop: int):
     """The body of a chunk task: ``(ScoredChunk, seconds per stage)``, or a ``SceneFailure``. The worker keeps
     the scene and the depth maps it reads (:data:`datagen.build.scene.HELD`) for the scene's next task."""
     timer = StageTimer()
@@ -131,7 +132,7 @@ def chunk_task(config: BuildConfig, scene_id: str, plan: ScenePlan, start: int, 
         return SceneFailure(e.reason, str(e))
 
 
-def write_task(config: BuildConfig, scene_id: str, split: str, out: Path, plan: ScenePlan, *chunks):
+def write_task(config: BuildSettings, scene_id: str, split: str, out: Path, plan: ScenePlan, *chunks):
     """The body of a scene's write task: ``((scene, statistics or SceneFailure), node id)``. With no
     ``chunks`` it scores the whole plan itself."""
     import ray
@@ -221,7 +222,7 @@ Report = Callable[[str, str, int, int], None]  # (scene, stage, done, total)
 
 
 def run_scenes(
-    config: BuildConfig,
+    config: BuildSettings,
     jobs: list[tuple[str, str]],
     out: Path,
     workers: int = 1,

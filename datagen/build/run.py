@@ -45,16 +45,16 @@ from datagen.build.shards import (
     scene_done_path,
     write_atomic,
 )
-from datagen.config import BuildConfig
+from datagen.config import BuildSettings
 from datagen.errors import BadInputError, logger
-from datagen.pairs.sampling import overlap_edges
-from datagen.pairs.splits import assign_splits
 from datagen.scene import select_scenes
 from datagen.sources import open_source, source_entry
+from datagen.training_pairs.sampling import overlap_edges
+from datagen.training_pairs.splits import assign_splits
 from oetr.data.records import record_line
 from oetr.geometry.boxes import SCALE_STRATUM_NAMES
 
-__all__ = ["BuildConfig", "build_scene", "run_build"]
+__all__ = ["BuildSettings", "build_scene", "run_build"]
 
 
 def _check_keys_are_unique(scene_ids: list[str], root: Path) -> None:
@@ -137,7 +137,7 @@ def _prepare_out(out: Path, fingerprint: dict, overwrite: bool, where: str | Non
 
 
 def run_build(
-    config: BuildConfig,
+    config: BuildSettings,
     out: str | Path,
     workers: int = 1,
     overwrite: bool = False,
@@ -213,7 +213,7 @@ def run_build(
         return manifest
 
 
-def _scenes_and_splits(config: BuildConfig) -> tuple[BuildConfig, list[str], dict[str, str]]:
+def _scenes_and_splits(config: BuildSettings) -> tuple[BuildSettings, list[str], dict[str, str]]:
     """The config with its source's split defaults filled in, the scenes it selects, and each one's split."""
     source = open_source(config.source, config.root, **config.source_options)
     scene_ids = select_scenes(source.scene_ids(), config.scenes, source.root)
@@ -266,7 +266,7 @@ def _collect(scene_id: str, result: dict | SceneFailure, results: dict, failed: 
         results[scene_id] = result
 
 
-def _finish(out: Path, config: BuildConfig, scene_ids, splits, results, failed, rebuilt) -> dict:
+def _finish(out: Path, config: BuildSettings, scene_ids, splits, results, failed, rebuilt) -> dict:
     """Assemble ``pairs.jsonl`` and ``manifest.json`` from the finished scenes, in scene order."""
     lines = []
     split_info: dict[str, dict] = {}

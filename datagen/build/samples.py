@@ -10,12 +10,12 @@ import numpy as np
 
 from datagen.build.shards import npy_bytes
 from datagen.cache import ByteLRU
-from datagen.config import BuildConfig
+from datagen.config import BuildSettings
 from datagen.errors import BadInputError
-from datagen.pairs.overlap import PairScorer
-from datagen.pairs.selection import ScoredPair
 from datagen.scene import Scene
 from datagen.timing import StageTimer
+from datagen.training_pairs.overlap import PairScorer
+from datagen.training_pairs.selection import ScoredPair
 from oetr.data.record_checks import DEPTH_GT_KINDS
 from oetr.data.records import DEPTH_FIELDS, IMAGE_FIELDS, PairRecord
 from oetr.geometry.boxes import scale_ratio
@@ -31,7 +31,7 @@ class StoredViews:
     with cv2; depth maps are reduced to ``depth_size`` by nearest sampling and stored as float16.
     """
 
-    def __init__(self, scene: Scene, config: BuildConfig, timer: StageTimer, cache_bytes: int = 1 << 29):
+    def __init__(self, scene: Scene, config: BuildSettings, timer: StageTimer, cache_bytes: int = 1 << 29):
         self.scene, self.config, self.timer = scene, config, timer
         self._images: ByteLRU[bytes] = ByteLRU(cache_bytes, size_of=len)  # view index -> JPEG bytes
         self._bad: dict[int, BadInputError] = {}
@@ -99,7 +99,7 @@ def _round(values, digits: int = 4) -> list:
 
 
 def pair_sample(
-    scene: Scene, stored: StoredViews, scorer: PairScorer | None, config: BuildConfig, split: str, pair: ScoredPair
+    scene: Scene, stored: StoredViews, scorer: PairScorer | None, config: BuildSettings, split: str, pair: ScoredPair
 ) -> tuple[PairRecord, dict[str, bytes]]:
     """The record and shard files of a chosen pair (``scorer``: its depth maps, ``None`` for sparse
     ground truth); raises ``BadInputError`` for a bad image."""

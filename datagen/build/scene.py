@@ -16,14 +16,14 @@ from pathlib import Path
 from datagen import __version__
 from datagen.build.samples import StoredViews, pair_sample
 from datagen.build.shards import SceneShardWriter, write_scene_done
-from datagen.config import BuildConfig
+from datagen.config import BuildSettings
 from datagen.errors import BadInputError, logger
-from datagen.pairs.overlap import PairScorer
-from datagen.pairs.selection import PairPlan, ScoredChunk, Selection, choose_pairs, score_chunk, select_pairs
 from datagen.point_depth import POINTS
 from datagen.scene import Scene
 from datagen.sources import open_source
 from datagen.timing import StageTimer
+from datagen.training_pairs.overlap import PairScorer
+from datagen.training_pairs.selection import PairPlan, ScoredChunk, Selection, choose_pairs, score_chunk, select_pairs
 from oetr.data.records import PairRecord
 from oetr.geometry.boxes import scale_stratum
 
@@ -32,7 +32,7 @@ Report = Callable[[str, str, int, int], None]  # (scene, stage, done, total)
 SCORE_CHUNK = 500  # candidate pairs per chunk task (about 10 to 30 s of scoring at MegaDepth's sizes)
 
 
-def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, report: Report) -> dict:
+def build_scene(config: BuildSettings, scene_id: str, split: str, out: Path, report: Report) -> dict:
     """Build one scene into ``out``; returns its statistics (also in ``scenes/<scene>.json``).
 
     Raises ``BadInputError`` when the scene as a whole cannot be used.
@@ -45,14 +45,14 @@ def build_scene(config: BuildConfig, scene_id: str, split: str, out: Path, repor
     return write_scene(config, scene, split, out, selection, scorer, timer, report)
 
 
-def load_scene(config: BuildConfig, scene_id: str, timer: StageTimer) -> Scene:
+def load_scene(config: BuildSettings, scene_id: str, timer: StageTimer) -> Scene:
     """The scene as the build's source reads it; raises ``BadInputError``."""
     with timer("load_scene"):
         return open_source(config.source, config.root, **config.source_options).load_scene(scene_id)
 
 
 def write_scene(
-    config: BuildConfig,
+    config: BuildSettings,
     scene: Scene,
     split: str,
     out: Path,
@@ -115,7 +115,7 @@ def _gt_kind(scene: Scene) -> str:
 
 
 def write_chosen(
-    config: BuildConfig,
+    config: BuildSettings,
     scene: Scene,
     split: str,
     out: Path,
@@ -137,12 +137,12 @@ class HeldScene:
     """A worker's last scene and its scorer (with the depth maps read so far), for its next job of that scene."""
 
     def __init__(self) -> None:
-        self.key: tuple[BuildConfig, str, str] | None = None
+        self.key: tuple[BuildSettings, str, str] | None = None
         self.scene: Scene | None = None
         self.scorer: PairScorer | None = None
 
     def get(
-        self, config: BuildConfig, scene_id: str, timer: StageTimer, loaded: Scene | None = None, plan_id: str = ""
+        self, config: BuildSettings, scene_id: str, timer: StageTimer, loaded: Scene | None = None, plan_id: str = ""
     ) -> tuple[Scene, PairScorer]:
         """The scene: held, else ``loaded``, else loaded here; its scorer adds its seconds to ``timer``.
         ``plan_id``: which plan of the scene the job belongs to, where workers outlive a build (Ray's).
@@ -173,7 +173,7 @@ class SceneFailure:
 
 
 def scene_task(
-    config: BuildConfig, scene_id: str, split: str, out: Path, report: Report
+    config: BuildSettings, scene_id: str, split: str, out: Path, report: Report
 ) -> tuple[str, dict | SceneFailure]:
     """One scene, built in this process from start to end: its statistics, or why it could not be built."""
     try:

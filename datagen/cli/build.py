@@ -9,7 +9,7 @@ from pathlib import Path
 
 from datagen.build.pipelines import find_pipelines_file
 from datagen.cli.common import add_source_arguments, source_settings
-from datagen.config import BuildConfig, add_build_arguments, flag_values
+from datagen.config import BuildSettings, add_build_arguments, flag_values
 from datagen.errors import BadInputError
 from datagen.report.tables import print_build_summary
 
@@ -72,7 +72,7 @@ def run_build_command(args: argparse.Namespace) -> int:
 
     name, root, options, settings = source_settings(args)
     values = dict(settings.get("build") or {})
-    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(BuildConfig)})
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(BuildSettings)})
     if unknown:
         file = find_pipelines_file(args.pipelines)
         raise BadInputError(
@@ -82,7 +82,7 @@ def run_build_command(args: argparse.Namespace) -> int:
     out = args.out or settings.get("out")
     if out is None:
         raise SystemExit("error: give --out DIR (or a pipeline with an 'out' entry)")
-    config = BuildConfig(source=name, root=root, source_options=options, scenes=args.scenes, **values)
+    config = BuildSettings(source=name, root=root, source_options=options, scenes=args.scenes, **values)
     if args.executor == "ray":
         from datagen.build.ray import MISSING, ray_available
 

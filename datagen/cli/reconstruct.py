@@ -13,7 +13,7 @@ from datagen.config import add_build_arguments, flag_values
 
 def add_reconstruct(subparsers) -> None:
     """``datagen reconstruct``: photo collections -> COLMAP workspaces (:mod:`datagen.photos`)."""
-    from datagen.photos.config import SfMConfig
+    from datagen.photos.config import SfMSettings
 
     p = subparsers.add_parser(
         "reconstruct",
@@ -31,7 +31,7 @@ def add_reconstruct(subparsers) -> None:
     p.add_argument("--out", type=Path, help="output folder")
     p.add_argument("--scenes", nargs="+", metavar="ID", help="only these scenes (default: all found)")
     add_pipeline_arguments(p, "the settings of the 'reconstruct' section")
-    add_build_arguments(p, SfMConfig)
+    add_build_arguments(p, SfMSettings)
     p.add_argument("--workers", type=int, default=1, help="scenes reconstructed in parallel (default 1)")
     p.add_argument(
         "--executor",
@@ -46,7 +46,7 @@ def add_reconstruct(subparsers) -> None:
 
 
 def run_reconstruct_command(args: argparse.Namespace) -> int:
-    from datagen.photos.config import SfMConfig
+    from datagen.photos.config import SfMSettings
     from datagen.photos.report import table
     from datagen.photos.run import run_reconstruct
     from datagen.photos.scene import SceneResult
@@ -54,7 +54,7 @@ def run_reconstruct_command(args: argparse.Namespace) -> int:
     settings = dict((load_pipeline(args.pipeline, args.pipelines) if args.pipeline else {}).get("reconstruct") or {})
     out = args.out or settings.pop("out", None)
     settings.pop("out", None)
-    settings.update(flag_values(args, SfMConfig))
+    settings.update(flag_values(args, SfMSettings))
     if args.photos is not None:
         settings["photos"] = str(args.photos)
     if args.scenes:
@@ -66,7 +66,7 @@ def run_reconstruct_command(args: argparse.Namespace) -> int:
         problem = "--workers must be at least 1"
     else:
         try:
-            config = SfMConfig(**settings)
+            config = SfMSettings(**settings)
         except (TypeError, ValueError) as e:  # an unknown or out-of-range setting (a pipeline's `reconstruct:`)
             problem = f"reconstruct settings: {e}"
     if problem is None and args.executor == "ray":

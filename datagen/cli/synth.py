@@ -7,7 +7,7 @@ from pathlib import Path
 
 from datagen.build.pipelines import load_pipeline
 from datagen.cli.common import add_pipeline_arguments
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthSettings, write_synthetic
 
 
 def add_synth(subparsers) -> None:
@@ -75,7 +75,7 @@ def run_synth(args: argparse.Namespace) -> int:
     if out is None:
         raise SystemExit("error: give --out DIR (or --pipeline NAME)")
     try:
-        synth_config = SynthConfig(**config)
+        synth_config = SynthSettings(**config)
     except (TypeError, ValueError) as e:  # an unknown or out-of-range setting (a pipeline's `synth:`)
         raise SystemExit(f"error: synth settings: {e}") from None
     ids = write_synthetic(out, synth_config, progress=not args.quiet, workers=args.workers)

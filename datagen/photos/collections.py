@@ -12,7 +12,7 @@ import re
 from pathlib import Path
 
 from datagen.errors import BadInputError
-from oetr.hloc.pairs import IMAGE_SUFFIXES
+from oetr.hloc.pair_lists import IMAGE_SUFFIXES
 
 SCENE_ID = re.compile(r"^[A-Za-z0-9_-]+$")  # scene ids become record keys and file names
 

@@ -1,4 +1,4 @@
-"""What determines a reconstruction of photo collections (:class:`SfMConfig`, saved as ``reconstruct.json``),
+"""What determines a reconstruction of photo collections (:class:`SfMSettings`, saved as ``reconstruct.json``),
 and the ``datagen reconstruct`` flags generated from it (as ``datagen build``'s are from its config)."""
 
 from __future__ import annotations
@@ -13,14 +13,14 @@ PAIR_MODES = ("auto", "exhaustive", "retrieval")
 
 
 @dataclass
-class SfMConfig:
+class SfMSettings:
     """Everything that determines a reconstruction's output (``reconstruct.json`` holds it).
 
     Attributes:
         photos: the folder of photo collections (one sub-folder a scene, see :mod:`datagen.photos.collections`).
         scenes: only these scenes (``None``: every one found).
         pairs: which pairs are matched: ``exhaustive``, ``retrieval`` (each image with its :attr:`retrieval`
-            most similar, :mod:`oetr.pairs.retrieval`) or ``auto`` (exhaustive up to :attr:`exhaustive_up_to`
+            most similar, :mod:`oetr.pair_selection.retrieval`) or ``auto`` (exhaustive up to :attr:`exhaustive_up_to`
             images, retrieval above).
         matcher, max_keypoints, long_side: the features and their budget (``oetr match``'s ``--matcher``,
             ``--max-keypoints``, ``--long-side``); matched plainly (no overlap guidance: the data a model is

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from datagen import __version__
-from datagen.photos.config import SfMConfig
+from datagen.photos.config import SfMSettings
 from datagen.photos.scene import STEPS, SceneResult
 from oetr.utils.files import write_text_atomically
 
@@ -47,7 +47,7 @@ def table(results: list[SceneResult], errors: dict[str, str]) -> str:
     return "\n".join(lines)
 
 
-def write_report(out: Path, config: SfMConfig, results: list[SceneResult], errors: dict[str, str]) -> dict:
+def write_report(out: Path, config: SfMSettings, results: list[SceneResult], errors: dict[str, str]) -> dict:
     """``out/report.json`` (settings, thresholds, per-scene results, totals) and ``out/report.md``; returns the
     report."""
     passed = [r for r in results if r.passed]

@@ -2,7 +2,7 @@
 
 The output folder::
 
-    OUT/reconstruct.json          the settings (SfMConfig without the folder and scene list) and the version
+    OUT/reconstruct.json          the settings (SfMSettings without the folder and scene list) and the version
     OUT/scenes/<scene>.json       a finished scene's result (its done file: datagen.photos.scene.SceneResult)
     OUT/sfm/<scene>/              its work: pairs.txt, match/, database.db, sparse/0 ..., reconstruction.json
     OUT/workspaces/<scene>/       the COLMAP workspace of a scene that passed the quality gate (images/, sparse/)
@@ -31,7 +31,7 @@ from datagen import __version__
 from datagen.build.lock import BuildLock
 from datagen.errors import BadInputError, ClusterError
 from datagen.photos.collections import find_collections
-from datagen.photos.config import SfMConfig
+from datagen.photos.config import SfMSettings
 from datagen.photos.report import write_report
 from datagen.photos.scene import SceneResult, reconstruct_scene
 from oetr.utils.files import write_text_atomically
@@ -45,12 +45,12 @@ TARGET = "datagen.photos.run:scene_job"
 def scene_job(config: dict, scene: str, images_dir: str, out: str, threads: int, report=None) -> dict:
     """One scene in a worker (plain arguments that pickle): its result, or a failed one naming bad input."""
     try:
-        return reconstruct_scene(SfMConfig(**config), scene, Path(images_dir), Path(out), threads, report)
+        return reconstruct_scene(SfMSettings(**config), scene, Path(images_dir), Path(out), threads, report)
     except BadInputError as e:  # the scene's data: recorded, not retried, the other scenes go on
         return {"scene": scene, "error": str(e)}
 
 
-def _prepare(out: Path, config: SfMConfig, overwrite: bool) -> None:
+def _prepare(out: Path, config: SfMSettings, overwrite: bool) -> None:
     """Refuse another configuration's folder (unless ``overwrite``, which clears it); record ours."""
     settings_file = out / SETTINGS_FILE
     wanted = {"settings": config.scene_settings(), "version": __version__}
@@ -92,7 +92,7 @@ def _threads(workers: int) -> int:
     return max(1, (os.cpu_count() or 1) // max(1, workers))
 
 
-def _run_here(config: SfMConfig, jobs: list[tuple[str, Path]], out: Path, bar: tqdm, progress: bool) -> Iterator:
+def _run_here(config: SfMSettings, jobs: list[tuple[str, Path]], out: Path, bar: tqdm, progress: bool) -> Iterator:
     """The scenes one after the other in this process, with a progress bar over each one's pairs."""
     for scene, images in jobs:
         try:
@@ -106,7 +106,7 @@ def _step(bar: tqdm):
     return lambda scene, step: bar.set_postfix_str(f"{scene}: {step}")
 
 
-def _run_local(config: SfMConfig, jobs, out: Path, workers: int, bar: tqdm, lock_fd: int) -> Iterator:
+def _run_local(config: SfMSettings, jobs, out: Path, workers: int, bar: tqdm, lock_fd: int) -> Iterator:
     from datagen.workers.pool import WorkerPool
 
     threads = _threads(workers)
@@ -116,7 +116,7 @@ def _run_local(config: SfMConfig, jobs, out: Path, workers: int, bar: tqdm, lock
             yield job[1], result
 
 
-def _run_ray(config: SfMConfig, jobs, out: Path, workers: int, address: str | None) -> Iterator:
+def _run_ray(config: SfMSettings, jobs, out: Path, workers: int, address: str | None) -> Iterator:
     """Each scene a Ray task (on the cluster at ``address``, or a local instance of ``workers`` CPUs), of the CPUs
     a scene gets when the cluster's are shared among the scenes (at least one); the output folder must be one
     path every node sees. A worker lost to the cluster is retried as a build's are."""
@@ -151,7 +151,7 @@ def _run_ray(config: SfMConfig, jobs, out: Path, workers: int, address: str | No
 
 
 def run_reconstruct(
-    config: SfMConfig,
+    config: SfMSettings,
     out: str | Path,
     workers: int = 1,
     executor: str = "local",

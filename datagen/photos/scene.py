@@ -3,7 +3,7 @@
 ``reconstruct_scene`` runs the steps a user runs by hand with ``oetr pairs``, ``oetr match --overlap none`` and
 ``oetr reconstruct``, in the scene's work folder ``OUT/sfm/<scene>/``:
 
-1. **pairs** (``pairs.txt``): every pair, or each image with its most similar by retrieval (:class:`SfMConfig`);
+1. **pairs** (``pairs.txt``): every pair, or each image with its most similar by retrieval (:class:`SfMSettings`);
 2. **match** (``match/``: hloc's ``features.h5``, ``matches.h5``, ``summary.json``): plain matching, no overlap
    guidance (the boxes a model is trained on must not come from a model);
 3. **map** (``database.db``, ``sparse/0`` the largest model, ``reconstruction.json``): pycolmap's verification
@@ -32,13 +32,13 @@ from pathlib import Path
 import numpy as np
 
 from datagen.errors import BadInputError
-from datagen.photos.config import SfMConfig
+from datagen.photos.config import SfMSettings
 from oetr.data.images import decode_image
 from oetr.hloc.io import list_images, list_pairs, read_colmap_keypoints, read_matches
 from oetr.hloc.match import MATCHES_FILE, SUMMARY, MatchSettings, match_pairs
-from oetr.hloc.pairs import exhaustive_pairs, folder_images, read_pairs, top_pairs, write_pairs
+from oetr.hloc.pair_lists import exhaustive_pairs, folder_images, read_pairs, top_pairs, write_pairs
 from oetr.matchers import make_matcher
-from oetr.sfm import ReconstructionOptions, reconstruct
+from oetr.sfm import ReconstructionSettings, reconstruct
 
 Report = Callable[[str, str], None]  # (scene, step)
 STEPS = ("pairs", "match", "map", "layout")
@@ -60,7 +60,7 @@ class SceneResult:
         workspace: the laid-out workspace (relative to the output folder), ``None`` when the gate failed.
         seconds: per step (``pairs``, ``match``, ``map``, ``layout``), wall-clock; steps reused from an earlier
             run report the seconds they took then.
-        settings: :meth:`SfMConfig.scene_settings` it was made with.
+        settings: :meth:`SfMSettings.scene_settings` it was made with.
     """
 
     scene: str
@@ -83,8 +83,8 @@ class SceneResult:
         return asdict(self)
 
 
-def gate(result: SceneResult, config: SfMConfig) -> list[str]:
-    """Why the scene's largest model fails the quality gate (empty: it passes). Thresholds (:class:`SfMConfig`):
+def gate(result: SceneResult, config: SfMSettings) -> list[str]:
+    """Why the scene's largest model fails the quality gate (empty: it passes). Thresholds (:class:`SfMSettings`):
     registered share of the images ``>= min_registered``, mean reprojection error ``<= max_reprojection_error``
     px, mean track length ``>= min_track_length``, 3D points per registered image ``>= min_points_per_image``."""
     if not result.registered:
@@ -104,12 +104,12 @@ def gate(result: SceneResult, config: SfMConfig) -> list[str]:
     return failures
 
 
-def scene_pairs(config: SfMConfig, images_dir: Path, names: list[str]) -> list[tuple[str, str]]:
-    """The pairs to match: exhaustive, or each image with its :attr:`SfMConfig.retrieval` most similar."""
+def scene_pairs(config: SfMSettings, images_dir: Path, names: list[str]) -> list[tuple[str, str]]:
+    """The pairs to match: exhaustive, or each image with its :attr:`SfMSettings.retrieval` most similar."""
     exhaustive = config.pairs == "exhaustive" or (config.pairs == "auto" and len(names) <= config.exhaustive_up_to)
     if exhaustive or len(names) <= config.retrieval + 1:
         return exhaustive_pairs(names)
-    from oetr.pairs.retrieval import global_descriptors, similarity
+    from oetr.pair_selection.retrieval import global_descriptors, similarity
 
     def read_bgr(name: str) -> np.ndarray:
         image = decode_image(np.fromfile(images_dir / name, np.uint8))
@@ -158,7 +158,7 @@ def _layout(model_dir: Path, images_dir: Path, workspace: Path) -> None:
 
 
 def reconstruct_scene(
-    config: SfMConfig,
+    config: SfMSettings,
     scene: str,
     images_dir: Path,
     out: Path,
@@ -219,7 +219,7 @@ def reconstruct_scene(
     return result.to_json()
 
 
-def _match(config: SfMConfig, images_dir: Path, pairs_file: Path, match_dir: Path, progress: bool) -> float:
+def _match(config: SfMSettings, images_dir: Path, pairs_file: Path, match_dir: Path, progress: bool) -> float:
     """Plain matching of the pairs into ``match_dir`` (unless done before with the same settings); its seconds."""
     matcher = make_matcher(config.matcher, max_keypoints=config.max_keypoints, device="cpu")
     # What the matches are made with: the matcher's own settings (extractor, matching) and the long side.
@@ -242,12 +242,12 @@ def _match(config: SfMConfig, images_dir: Path, pairs_file: Path, match_dir: Pat
     return summary["seconds"]["total"]
 
 
-def _map(config: SfMConfig, images_dir: Path, work: Path, threads: int, result: SceneResult) -> None:
+def _map(config: SfMSettings, images_dir: Path, work: Path, threads: int, result: SceneResult) -> None:
     """Verification and mapping of ``work/match``'s matches into ``work`` (pycolmap), its figures into ``result``."""
     keypoints, matches = _read_matches(work / "match")
     if not matches:
         return
-    options = ReconstructionOptions(
+    options = ReconstructionSettings(
         camera_mode=config.camera_mode,
         camera_model=config.camera_model,
         num_threads=threads,
@@ -268,5 +268,5 @@ def _map(config: SfMConfig, images_dir: Path, work: Path, threads: int, result: 
 def scene_job(config: dict, scene: str, images_dir: str, out: str, threads: int, report=None) -> dict:
     """:func:`reconstruct_scene` as a job of a worker process (plain arguments that pickle)."""
     return reconstruct_scene(
-        SfMConfig(**config), scene, Path(images_dir), Path(out), threads, report=lambda *args: report(*args)
+        SfMSettings(**config), scene, Path(images_dir), Path(out), threads, report=lambda *args: report(*args)
     )

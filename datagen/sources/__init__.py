@@ -56,7 +56,8 @@ class SourceEntry:
             loaded only when it is read).
         root: what ``--root`` is for it.
         options: its constructor options that are flags.
-        exclusion: the scene list kept out of every split by default (``datagen.pairs.splits.EXCLUSION_LISTS``).
+        exclusion: the scene list kept out of every split by default
+            (``datagen.training_pairs.splits.EXCLUSION_LISTS``).
         val_scenes: ``scene ids -> validation scenes`` by default.
         pipeline_section: a pipelines.yaml section whose settings are constructor options too (``synth``: a
             synthetic source renders its scenes with them), or ``None``.

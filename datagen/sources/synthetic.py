@@ -6,14 +6,14 @@ from pathlib import Path
 
 from datagen.scene import Scene
 from datagen.sources.megadepth import MegaDepthSource
-from datagen.synth.generate import MARKER, SynthConfig, write_synthetic
+from datagen.synth.generate import MARKER, SynthSettings, write_synthetic
 
 
 class SyntheticSource(MegaDepthSource):
     """Synthetic scenes under ``root``, rendered there first unless already there.
 
     Reads exactly like :class:`MegaDepthSource` (that is the point). The options are those of
-    :class:`SynthConfig`; with none, an existing dataset is read whatever its configuration.
+    :class:`SynthSettings`; with none, an existing dataset is read whatever its configuration.
     """
 
     name = "synthetic"
@@ -22,7 +22,7 @@ class SyntheticSource(MegaDepthSource):
         root = Path(root)
         if config or not (root / MARKER).is_file():
             root.mkdir(parents=True, exist_ok=True)
-            write_synthetic(root, SynthConfig(**config), progress=progress)
+            write_synthetic(root, SynthSettings(**config), progress=progress)
         super().__init__(root)
 
     def load_scene(self, scene_id: str) -> Scene:

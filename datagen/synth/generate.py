@@ -46,7 +46,7 @@ SCENE_STAMP = "synth_config.json"  # in each finished scene folder: the configur
 
 
 @dataclass
-class SynthConfig:
+class SynthSettings:
     """What to render.
 
     Attributes:
@@ -105,7 +105,7 @@ class SynthConfig:
     def same_as(self, stored: dict) -> bool:
         """Whether a stored configuration (``to_json`` of a dataset, maybe written before a setting
         existed: a missing setting had its default value) is this one."""
-        defaults = SynthConfig().to_json()
+        defaults = SynthSettings().to_json()
         return {**defaults, **stored} == self.to_json()
 
 
@@ -113,7 +113,7 @@ def scene_name(index: int) -> str:
     return f"synth{index:03d}"
 
 
-def write_synthetic(out: str | Path, config: SynthConfig, progress: bool = True, workers: int = 1) -> list[str]:
+def write_synthetic(out: str | Path, config: SynthSettings, progress: bool = True, workers: int = 1) -> list[str]:
     """Render and write ``config.scenes`` scenes under ``out``; returns their ids.
 
     A folder that already holds the same dataset is left as is; one holding a different
@@ -151,7 +151,7 @@ def write_synthetic(out: str | Path, config: SynthConfig, progress: bool = True,
     return ids
 
 
-def _render_in_parallel(out: Path, scenes: list[tuple[str, int]], config: SynthConfig, workers: int, bar) -> None:
+def _render_in_parallel(out: Path, scenes: list[tuple[str, int]], config: SynthSettings, workers: int, bar) -> None:
     """Render ``(scene_id, index)`` scenes in ``workers`` processes that die with this one
     (:class:`datagen.workers.pool.WorkerPool`); the first that fails stops the others and is raised (its folders
     are not in place, the finished scenes are kept)."""
@@ -160,26 +160,26 @@ def _render_in_parallel(out: Path, scenes: list[tuple[str, int]], config: SynthC
             bar.update()
 
 
-def render_task(out: Path, scene_id: str, index: int, config: SynthConfig, report) -> None:
+def render_task(out: Path, scene_id: str, index: int, config: SynthSettings, report) -> None:
     """One scene, in a pool worker (``report``: the pool's progress callback, unused: a scene is one step)."""
     _render_scene(out, scene_id, index, config)
 
 
-def _scene_done(out: Path, scene_id: str, config: SynthConfig) -> bool:
+def _scene_done(out: Path, scene_id: str, config: SynthSettings) -> bool:
     """A scene of an interrupted run that is complete (its folders are renamed into place last)
     and was rendered with the same configuration."""
     stamp = out / SFM_DIR / scene_id / SCENE_STAMP
     return stamp.is_file() and config.same_as(json.loads(stamp.read_text()))
 
 
-def _render_scene(out: Path, scene_id: str, index: int, config: SynthConfig) -> None:
+def _render_scene(out: Path, scene_id: str, index: int, config: SynthSettings) -> None:
     _write_scene(out, scene_id, np.random.default_rng([config.seed, index]), config)
 
 
 MOSAIC_TILE = 320  # texels of one photo of a planar world's mosaic (BSDS500 photos are 481 x 321)
 
 
-def _write_scene(out: Path, scene_id: str, rng: np.random.Generator, config: SynthConfig) -> None:
+def _write_scene(out: Path, scene_id: str, rng: np.random.Generator, config: SynthSettings) -> None:
     planar = config.planar_share > 0 and rng.random() < config.planar_share
     if planar:
         grid = int(rng.integers(3, 6))
@@ -229,7 +229,7 @@ def _write_scene(out: Path, scene_id: str, rng: np.random.Generator, config: Syn
 
 
 def _usable_cameras(
-    rng, world: World, renderer: Renderer, config: SynthConfig, planar: bool
+    rng, world: World, renderer: Renderer, config: SynthSettings, planar: bool
 ) -> list[tuple[Camera, Pose]]:
     """Cameras that see mostly scene (not sky; on a planar world, nothing but the plane) and are
     not inside a solid."""

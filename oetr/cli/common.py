@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TypeVar
 
 import torch
 
@@ -16,10 +17,13 @@ from oetr.guidance.modes import MATCHES, MODEL
 from oetr.guidance.settings import GuidanceSettings
 from oetr.matchers import MATCHERS, FeatureMatcher, make_matcher
 from oetr.model import OETR
+from oetr.utils.settings_flags import GUIDANCE, MATCHING, add_setting_flags, argument_group, flag_values
 
 MIN_LONG_SIDE = 32  # px: the coarsest network stride
 CHECKED, ALWAYS = "checked", "always"
-GUIDANCE = (CHECKED, ALWAYS)  # --guidance: the per-pair decision, or the crops every time
+GUIDANCE_POLICIES = (CHECKED, ALWAYS)  # --guidance: the per-pair decision, or the crops every time
+FIRST_PASS = "matches"  # the prefix of the first pass's flags: --matches-matcher, --matches-long-side
+S = TypeVar("S", bound=GuidanceSettings)
 
 
 class CommandError(Exception):
@@ -49,104 +53,55 @@ def load_model(checkpoint: Path | None, device: torch.device) -> OETR:
     return OETR.from_checkpoint(checkpoint, map_location=device)
 
 
-def long_side(text: str) -> int | None:
-    """``--long-side``: a number of pixels, or ``native`` (``None``: the images' own size)."""
-    if text == "native":
-        return None
-    if not text.isdigit():
-        raise argparse.ArgumentTypeError(f"expected a number of pixels or 'native', got {text!r}")
-    return int(text)
-
-
-def add_matching_options(
-    p: argparse.ArgumentParser,
-    default_long_side: int,
-    long_side_help: str = "plain matching resizes images to this long side, guided crops are capped at it",
-) -> None:
-    """``--matcher``, ``--max-keypoints``, ``--long-side``, ``--min-matches`` and ``--device``."""
-    p.add_argument("--matcher", choices=list(MATCHERS), default="sift", help="local features (default sift)")
-    p.add_argument(
+def add_matcher_options(p: argparse.ArgumentParser) -> None:
+    """``--matcher``, ``--max-keypoints`` and ``--device``: the matcher, built by :func:`build_matcher`."""
+    matching = argument_group(p, MATCHING)
+    matching.add_argument("--matcher", choices=list(MATCHERS), default="sift", help="local features (default sift)")
+    matching.add_argument(
         "--max-keypoints",
         type=int,
         metavar="N",
         help="keypoints per image, the strongest (default: the matcher's; sift 8192, detected at COLMAP's threshold "
         "so that this budget is what limits it)",
     )
-    p.add_argument(
-        "--long-side",
-        type=long_side,
-        default=default_long_side,
-        metavar="PX",
-        help=f"{long_side_help}; 'native' keeps the images' size (default {default_long_side})",
+    matching.add_argument(
+        "--device", help="torch device of the model and learned matchers (default: cuda if available)"
     )
-    p.add_argument(
-        "--min-matches",
-        type=int,
-        default=GuidanceSettings.min_matches,
-        metavar="N",
-        help=f"guided results with fewer fall back (default {GuidanceSettings.min_matches})",
-    )
-    p.add_argument("--device", help="torch device of the model and learned matchers (default: cuda if available)")
 
 
-def add_overlap_options(p: argparse.ArgumentParser, default_box_margin: float) -> None:
-    """``--checkpoint`` and ``--guidance``/``--plain-enough`` (``model``), ``--matches-matcher``/
-    ``--matches-long-side`` (``matches``), ``--box-margin`` and ``--model-threads``."""
-    p.add_argument(
+def add_guidance_options(p: argparse.ArgumentParser, settings: type[GuidanceSettings]) -> None:
+    """The flags of ``settings`` (:func:`~oetr.utils.settings_flags.add_setting_flags`), ``--checkpoint`` and
+    ``--guidance`` (``model``) with the check's ``--plain-enough``, and the first pass's ``--matches-*``
+    (``matches``)."""
+    add_setting_flags(p, settings)
+    guidance = argument_group(p, GUIDANCE)
+    guidance.add_argument(
         "--checkpoint",
         type=Path,
         metavar="FILE",
         help="the OETR checkpoint of --overlap model (default: the shipped lite model)",
     )
-    p.add_argument(
-        "--matches-matcher",
-        choices=list(MATCHERS),
-        default="sift",
-        help="--overlap matches: matcher of the first pass (default sift)",
-    )
-    p.add_argument(
-        "--matches-long-side",
-        type=int,
-        default=MatchesOverlap.long_side,
-        metavar="PX",
-        help=f"--overlap matches: long side of the first pass (default {MatchesOverlap.long_side})",
-    )
-    p.add_argument(
-        "--box-margin",
-        type=float,
-        default=default_box_margin,
-        metavar="F",
-        help="widen estimated boxes (model, matches) by this fraction of their size on every side before "
-        f"guiding (default {default_box_margin:g}; ground-truth boxes never)",
-    )
-    p.add_argument(
+    guidance.add_argument(
         "--guidance",
-        choices=GUIDANCE,
+        choices=GUIDANCE_POLICIES,
         default=CHECKED,
         help="--overlap model: 'checked' (default) matches the whole images first and keeps them when they have "
         "--plain-enough verified inliers, else also the crops, keeping whichever result's verified inliers cover "
         "more of the images (oetr/guidance/check.py); 'always' matches the crops every time",
     )
-    p.add_argument(
-        "--plain-enough",
-        type=int,
-        default=GuidanceCheck.plain_enough,
-        metavar="N",
-        help="--guidance checked: plain results with this many verified inliers are kept without trying the "
-        f"boxes (default {GuidanceCheck.plain_enough}; 0: always compare both)",
-    )
-    p.add_argument(
-        "--model-threads",
-        type=int,
-        default=GuidanceSettings.model_threads,
-        metavar="N",
-        help=f"torch threads of --overlap model's predictions (default {GuidanceSettings.model_threads}: fastest "
-        "between matching calls)",
-    )
+    add_setting_flags(p, GuidanceCheck)
+    add_setting_flags(p, MatchesOverlap, prefix=FIRST_PASS)
+
+
+def guidance_settings(args: argparse.Namespace, settings: type[S], **values) -> S:
+    """``settings`` of its flags in ``args``, with the check of ``--guidance``/``--plain-enough`` and ``values``."""
+    check = GuidanceCheck(**flag_values(args, GuidanceCheck)) if args.guidance == CHECKED else None
+    return settings(**flag_values(args, settings), check=check, **values)
 
 
 def check_options(args: argparse.Namespace, modes: Sequence[str]) -> None:
-    """The checks of :func:`add_matching_options` and :func:`add_overlap_options` for ``modes``."""
+    """The checks of :func:`add_matcher_options` and :func:`add_guidance_options` for ``modes`` that the settings
+    classes do not make (or make only when they are used)."""
     if args.checkpoint is not None and MODEL not in modes:
         raise CommandError("--checkpoint is only used by --overlap model")
     if args.plain_enough < 0:
@@ -155,13 +110,6 @@ def check_options(args: argparse.Namespace, modes: Sequence[str]) -> None:
         raise CommandError(f"--matches-long-side must be at least {MIN_LONG_SIDE}")
     if args.max_keypoints is not None and args.max_keypoints < 1:
         raise CommandError("--max-keypoints must be at least 1")
-    if args.min_matches < 0:
-        raise CommandError("--min-matches must not be negative")
-
-
-def guidance_check(args: argparse.Namespace) -> GuidanceCheck | None:
-    """The guidance check of ``--guidance``/``--plain-enough`` (``None`` for ``always``)."""
-    return GuidanceCheck(plain_enough=args.plain_enough) if args.guidance == CHECKED else None
 
 
 def _loaded(build):
@@ -183,5 +131,5 @@ def build_overlap_sources(
     model = load_model(args.checkpoint, device) if MODEL in modes else None
     first_pass = None
     if MATCHES in modes:
-        first_pass = _loaded(lambda: MatchesOverlap(args.matches_matcher, args.matches_long_side).load())
+        first_pass = _loaded(lambda: MatchesOverlap(**flag_values(args, MatchesOverlap, prefix=FIRST_PASS)).load())
     return model, first_pass

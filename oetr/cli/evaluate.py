@@ -2,45 +2,23 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 from oetr.cli.common import (
     CommandError,
-    add_matching_options,
-    add_overlap_options,
+    add_guidance_options,
+    add_matcher_options,
     build_matcher,
     build_overlap_sources,
     check_max_pixels,
     check_options,
-    guidance_check,
+    guidance_settings,
 )
 from oetr.data.images import MAX_PIXELS
-from oetr.eval.metrics import RANSAC_THRESHOLD
 from oetr.eval.settings import EvaluationSettings
-from oetr.geometry.estimators import ESTIMATORS
 from oetr.guidance.modes import MODEL, NONE, OVERLAP_MODES, check_modes
 from oetr.utils.device import torch_device
-
-
-def _names(choices, what: str):
-    def parse(text: str) -> list[str]:
-        names = [m.strip() for m in text.split(",") if m.strip()]
-        if not names or any(n not in choices for n in names):
-            raise argparse.ArgumentTypeError(f"expected {what} of {', '.join(choices)} (comma-separated), got {text!r}")
-        return names
-
-    return parse
-
-
-def _pixels(text: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        values = []
-    if not values:
-        raise argparse.ArgumentTypeError(f"expected pixel thresholds (comma-separated numbers), got {text!r}")
-    return values
+from oetr.utils.settings_flags import comma_separated
 
 
 def add_evaluate(subparsers) -> None:
@@ -71,36 +49,12 @@ def add_evaluate(subparsers) -> None:
     p.add_argument(
         "--overlap",
         action="append",
-        type=_names(OVERLAP_MODES, "overlap modes"),
+        type=comma_separated(OVERLAP_MODES, "overlap modes"),
         metavar="MODES",
         help="none, gt, model, matches: repeat or comma-separate to compare them on the same pairs (default none)",
     )
-    add_overlap_options(p, EvaluationSettings.box_margin)
-    add_matching_options(p, default_long_side=EvaluationSettings.long_side)
-    p.add_argument(
-        "--estimator",
-        type=_names(ESTIMATORS, "pose estimators"),
-        default=["ransac"],
-        metavar="NAMES",
-        help="pose estimators, comma-separated: ransac (OpenCV, the field's protocol), magsac (OpenCV USAC "
-        "MAGSAC++), poselib (LO-RANSAC with refinement, as LightGlue/glue-factory); the first gives the "
-        "main table (default ransac)",
-    )
-    p.add_argument(
-        "--ransac-threshold",
-        type=float,
-        default=RANSAC_THRESHOLD,
-        metavar="PX",
-        help=f"inlier threshold of the main table, pixels at the --long-side resolution (default {RANSAC_THRESHOLD:g})",
-    )
-    p.add_argument(
-        "--sweep",
-        type=_pixels,
-        default=[],
-        metavar="PX,PX,...",
-        help="more thresholds (same units) every estimator runs at; the report gives each estimator's AUC "
-        "at its best one, as glue-factory does (e.g. 0.5,1,1.5,2,2.5,3)",
-    )
+    add_guidance_options(p, EvaluationSettings)
+    add_matcher_options(p)
     p.add_argument("--max-pairs", type=int, metavar="N", help="evaluate the first N pairs of the input only")
     p.add_argument(
         "--max-pixels",
@@ -155,16 +109,7 @@ def run_evaluate(args) -> int:
 
     modes = check_modes(dict.fromkeys(m for group in args.overlap or [[NONE]] for m in group))
     _check_evaluate_args(args, modes)
-    settings = EvaluationSettings(
-        long_side=args.long_side,
-        estimators=tuple(dict.fromkeys(args.estimator)),
-        ransac_threshold=args.ransac_threshold,
-        threshold_sweep=tuple(args.sweep),
-        min_matches=args.min_matches,
-        box_margin=args.box_margin,
-        model_threads=args.model_threads,
-        check=guidance_check(args),
-    )
+    settings = guidance_settings(args, EvaluationSettings)
     check_max_pixels(args)
     if args.shards is not None:
         pair_input = open_shards(args.shards, args.split or "val", max_pixels=args.max_pixels)

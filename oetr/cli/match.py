@@ -7,19 +7,17 @@ from pathlib import Path
 
 from oetr.cli.common import (
     CommandError,
-    add_matching_options,
-    add_max_pixels,
-    add_overlap_options,
+    add_guidance_options,
+    add_matcher_options,
     build_matcher,
     build_overlap_sources,
     check_max_pixels,
     check_options,
-    guidance_check,
+    guidance_settings,
 )
 from oetr.guidance.modes import MODEL, OverlapSources
-from oetr.hloc.keypoint_pool import MERGE_RADIUS
-from oetr.hloc.match import KEYPOINT_MODES, MATCH_MODES, MatchSettings, match_pairs, summary_text
-from oetr.hloc.pairs import read_pairs
+from oetr.hloc.match import MATCH_MODES, MatchSettings, match_pairs, summary_text
+from oetr.hloc.pair_lists import read_pairs
 from oetr.matchers.tiled import tiled_matcher
 from oetr.utils.device import torch_device
 
@@ -43,28 +41,8 @@ def add_match(subparsers) -> None:
     p.add_argument(
         "--overlap", choices=MATCH_MODES, default=MODEL, help="what guides matching (default model: the network)"
     )
-    p.add_argument(
-        "--keypoints",
-        choices=KEYPOINT_MODES,
-        default=MatchSettings.keypoints,
-        help="per-image (default): each image's keypoints are detected once per resolution level and "
-        "the boxes choose which are matched and at which level, so that they chain into tracks; per-pair: "
-        "detected in each pair's crops (the paper's guided matching)",
-    )
-    add_overlap_options(p, MatchSettings.box_margin)
-    add_matching_options(
-        p,
-        default_long_side=MatchSettings.long_side,
-        long_side_help="pairs with an image longer than this are matched at this long side (guided crops capped "
-        "at it), smaller pairs at their size, never enlarged",
-    )
-    p.add_argument(
-        "--merge-radius",
-        type=float,
-        default=MERGE_RADIUS,
-        metavar="PX",
-        help=f"keypoints of one image this close (original pixels) are one keypoint (default {MERGE_RADIUS:g})",
-    )
+    add_guidance_options(p, MatchSettings)
+    add_matcher_options(p)
     p.add_argument(
         "--tile-size",
         type=int,
@@ -73,7 +51,6 @@ def add_match(subparsers) -> None:
         help="what the matcher detects on (an image, a resolution level, a crop) is detected in overlapping tiles "
         f"of at most this long side when larger, one at a time (memory of one tile; default {TILE_SIZE}; 0: never)",
     )
-    add_max_pixels(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run_match)
 
@@ -84,17 +61,7 @@ def run_match(args) -> int:
     check_max_pixels(args)
     if args.tile_size and args.tile_size < MIN_TILE_SIZE:
         raise CommandError(f"--tile-size must be 0 (never) or at least {MIN_TILE_SIZE} px, got {args.tile_size}")
-    settings = MatchSettings(
-        overlap=args.overlap,
-        keypoints=args.keypoints,
-        long_side=args.long_side,
-        min_matches=args.min_matches,
-        box_margin=args.box_margin,
-        merge_radius=args.merge_radius,
-        model_threads=args.model_threads,
-        max_pixels=args.max_pixels,
-        check=guidance_check(args),
-    )
+    settings = guidance_settings(args, MatchSettings, overlap=args.overlap)
     pairs = read_pairs(args.pairs)
     device = torch_device(args.device)
     matcher = build_matcher(args, device)

@@ -1,10 +1,10 @@
 """``oetr pairs``: a pairs file in hloc's format for the images of a folder.
 
 Every pair (``--exhaustive``, ``n (n - 1) / 2``), each image with the next N by name (``--sequential``), with
-its N most similar by a global descriptor (``--retrieval``, :mod:`oetr.pairs.retrieval`), with the N sharing the most
-3D points in an existing COLMAP model (``--covisibility``, :mod:`oetr.pairs.covisibility`), or with the N of
-largest overlap predicted by the OETR network among its retrieval candidates (``--overlap-score``,
-:mod:`oetr.pairs.overlap`). Pairs are unordered and listed once (:func:`oetr.hloc.pairs.top_pairs`).
+its N most similar by a global descriptor (``--retrieval``, :mod:`oetr.pair_selection.retrieval`), with the N sharing
+the most 3D points in an existing COLMAP model (``--covisibility``, :mod:`oetr.pair_selection.covisibility`), or
+with the N of largest overlap predicted by the OETR network among its retrieval candidates (``--overlap-score``,
+:mod:`oetr.pair_selection.overlap`). Pairs are unordered and listed once (:func:`oetr.hloc.pair_lists.top_pairs`).
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import numpy as np
 
 from oetr.cli.common import MIN_LONG_SIDE, CommandError, load_model
 from oetr.data.images import read_image_file
-from oetr.hloc.pairs import exhaustive_pairs, folder_images, sequential_pairs, top_pairs, write_pairs
-from oetr.pairs.retrieval import LONG_SIDE
+from oetr.hloc.pair_lists import exhaustive_pairs, folder_images, sequential_pairs, top_pairs, write_pairs
+from oetr.pair_selection.retrieval import LONG_SIDE
 
 CANDIDATES = 2  # --overlap-score: candidates per image, as a multiple of N
 
@@ -94,14 +94,14 @@ def _read_bgr(folder: Path, name: str) -> np.ndarray:
 
 
 def _retrieval_scores(args: argparse.Namespace, names: list[str]) -> np.ndarray:
-    from oetr.pairs.retrieval import global_descriptors, similarity
+    from oetr.pair_selection.retrieval import global_descriptors, similarity
 
     return similarity(global_descriptors(partial(_read_bgr, args.images), names, args.long_side))
 
 
 def _covisibility_scores(args: argparse.Namespace, names: list[str]) -> tuple[np.ndarray, str]:
     from oetr.data.colmap_model import read_colmap_model
-    from oetr.pairs.covisibility import model_images, shared_points
+    from oetr.pair_selection.covisibility import model_images, shared_points
 
     reconstruction = read_colmap_model(args.model)
     registered = model_images(reconstruction)
@@ -118,7 +118,7 @@ def _covisibility_scores(args: argparse.Namespace, names: list[str]) -> tuple[np
 
 
 def _overlap_scores(args: argparse.Namespace, names: list[str]) -> tuple[np.ndarray, str]:
-    from oetr.pairs.overlap import overlap_scores
+    from oetr.pair_selection.overlap import overlap_scores
     from oetr.utils.device import torch_device
 
     k = args.candidates or CANDIDATES * args.overlap_score

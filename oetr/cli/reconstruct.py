@@ -10,8 +10,8 @@ from oetr.cli.common import CommandError, add_max_pixels, check_max_pixels
 from oetr.data.images import MAX_PIXELS, image_file_size
 from oetr.hloc.io import list_images, list_pairs, read_colmap_keypoints, read_matches
 from oetr.hloc.match import FEATURES, MATCHES_FILE
-from oetr.hloc.pairs import check_name, read_pairs
-from oetr.sfm import ReconstructionOptions, reconstruct
+from oetr.hloc.pair_lists import check_name, read_pairs
+from oetr.sfm import ReconstructionSettings, reconstruct
 from oetr.sfm.camera_file import read_cameras
 from oetr.sfm.database import CAMERA_MODES
 from oetr.utils.files import write_text_atomically
@@ -37,14 +37,14 @@ def add_reconstruct(subparsers) -> None:
     p.add_argument(
         "--camera-mode",
         choices=CAMERA_MODES,
-        default=ReconstructionOptions.camera_mode,
+        default=ReconstructionSettings.camera_mode,
         help="auto (default): one camera for the images of a folder with the same size and EXIF camera (or no EXIF "
         "focal length: one device, its focal length found by bundle adjustment); per_image: a camera each (only "
         "where every image has an EXIF focal length); per_folder; single: one for all",
     )
     p.add_argument(
         "--camera-model",
-        default=ReconstructionOptions.camera_model,
+        default=ReconstructionSettings.camera_model,
         help="COLMAP camera model, focal length from EXIF or 1.2 x the long side (default SIMPLE_RADIAL)",
     )
     p.add_argument(
@@ -60,11 +60,11 @@ def add_reconstruct(subparsers) -> None:
     p.add_argument(
         "--mapping-trials",
         type=int,
-        default=ReconstructionOptions.mapping_trials,
+        default=ReconstructionSettings.mapping_trials,
         metavar="N",
         help="incremental mappings tried with seeds SEED, SEED+1, ... until one registers every image with a "
         "verified pair; the one registering most images is kept (default "
-        f"{ReconstructionOptions.mapping_trials}: the mapper's initial pair decides much, and varies with the seed)",
+        f"{ReconstructionSettings.mapping_trials}: the mapper's initial pair decides much, and varies with the seed)",
     )
     add_max_pixels(p)
     p.add_argument("--threads", type=int, default=-1, help="CPU threads of verification and mapping (default: all)")
@@ -132,7 +132,7 @@ def run_reconstruct(args) -> int:
         raise CommandError("--min-model-size must not be negative")
     keypoints, matches = read_match_files(args.matches, args.pairs)
     mapping = {} if args.min_model_size is None else {"min_model_size": args.min_model_size}
-    options = ReconstructionOptions(
+    options = ReconstructionSettings(
         camera_mode=args.camera_mode,
         camera_model=args.camera_model,
         num_threads=args.threads,

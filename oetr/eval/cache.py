@@ -7,7 +7,7 @@ keypoints, matches and scores (original pixels), the matching path (with its rea
 check verified), the two windows the matcher saw,
 the guiding boxes and the seconds the boxes and matching took. ``digest`` is the SHA-256 of the entry's
 *identity*, a JSON object of everything the matches depend on (:func:`entry_identity`): the pair (its
-key and a digest of both images: :attr:`oetr.eval.pairs.Pair.digest`), the mode, the matcher's settings
+key and a digest of both images: :attr:`oetr.eval.pair_stream.Pair.digest`), the mode, the matcher's settings
 (:attr:`oetr.matchers.FeatureMatcher.settings`), the matching settings, and the overlap source: the
 ground-truth boxes for ``gt``, a digest of the network's weights and configuration for ``model``, the
 first pass's settings for ``matches``. The identity is stored in the entry too and compared on
@@ -93,7 +93,7 @@ def model_digest(model) -> str:
 
 def entry_identity(pair_key: str, images: str, mode: str, matcher: dict, matching: dict, overlap) -> dict:
     """The JSON-able identity of a cache entry (see the module docstring); ``images`` is the pair's
-    :attr:`~oetr.eval.pairs.Pair.digest`, ``overlap`` the mode's overlap source."""
+    :attr:`~oetr.eval.pair_stream.Pair.digest`, ``overlap`` the mode's overlap source."""
     return {
         "pair": pair_key,
         "images": images,

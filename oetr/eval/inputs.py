@@ -1,11 +1,11 @@
 """The image pairs ``oetr evaluate`` reads: datagen shards, SuperGlue pairs files, OETR-assets pairs files.
 
-Every input becomes a :class:`~oetr.eval.pairs.PairInput`: a stream of :class:`~oetr.eval.pairs.Pair`
+Every input becomes a :class:`~oetr.eval.pair_stream.PairInput`: a stream of :class:`~oetr.eval.pair_stream.Pair`
 (ground truth, images checked from their headers and decoded when first read: a pair whose matches
-are all cached is never decoded) or :class:`~oetr.eval.pairs.Skipped` (a pair that cannot be used: an
+are all cached is never decoded) or :class:`~oetr.eval.pair_stream.Skipped` (a pair that cannot be used: an
 unreadable or oversized image, a broken shard sample), with how many pairs to expect and
 whether they carry boxes. Shards (:func:`open_shards`) are read with :mod:`oetr.data.shard_samples`;
-pairs files (:func:`~oetr.eval.pairs_files.open_pairs_file`) with :mod:`oetr.eval.pairs_files`.
+pairs files (:func:`~oetr.eval.ground_truth_files.open_pairs_file`) with :mod:`oetr.eval.ground_truth_files`.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ from oetr.data.shard_samples import (
 )
 from oetr.data.shard_specs import ShardSpecError, resolve_shards
 from oetr.eval.cache import encoded_digest
-from oetr.eval.pairs import (
+from oetr.eval.ground_truth_files import open_pairs_file
+from oetr.eval.pair_stream import (
     BAD_SAMPLE,
     UNREADABLE_IMAGE,
     UNREADABLE_SHARD,
@@ -40,7 +41,6 @@ from oetr.eval.pairs import (
     Skipped,
     UndecodableError,
 )
-from oetr.eval.pairs_files import open_pairs_file
 
 __all__ = [
     "BAD_SAMPLE",

@@ -25,7 +25,7 @@ from oetr.eval.metrics import (
     pose_auc,
     summarize,
 )
-from oetr.eval.pairs import ModeOutcome, Pair
+from oetr.eval.pair_stream import ModeOutcome, Pair
 from oetr.geometry.boxes import scale_stratum
 from oetr.utils.drawing import draw_box
 

@@ -39,7 +39,7 @@ from oetr.data.record_checks import file_stem
 from oetr.eval.cache import CachedMatches, MatchCache, entry_identity, matcher_settings, model_digest
 from oetr.eval.inputs import Pair, PairInput, Skipped
 from oetr.eval.metrics import PairResult, pair_result
-from oetr.eval.pairs import ModeOutcome, PairOutcome, UndecodableError
+from oetr.eval.pair_stream import ModeOutcome, PairOutcome, UndecodableError
 from oetr.eval.pose_cache import pose_errors
 from oetr.eval.report import (
     markdown_report,

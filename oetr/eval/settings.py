@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass
 from oetr.eval.metrics import RANSAC_THRESHOLD
 from oetr.geometry.estimators import ESTIMATORS
 from oetr.guidance.settings import GuidanceSettings
+from oetr.utils.settings_flags import POSES, comma_numbers, comma_separated, setting
 
 
 @dataclass(frozen=True)
@@ -20,9 +21,32 @@ class EvaluationSettings(GuidanceSettings):
             estimator's best (:func:`oetr.eval.report.sweep_summary`).
     """
 
-    estimators: tuple[str, ...] = ("ransac",)
-    ransac_threshold: float = RANSAC_THRESHOLD
-    threshold_sweep: tuple[float, ...] = ()
+    estimators: tuple[str, ...] = setting(
+        ("ransac",),
+        "pose estimators, comma-separated: ransac (OpenCV, the field's protocol), magsac (OpenCV USAC MAGSAC++), "
+        "poselib (LO-RANSAC with refinement, as LightGlue/glue-factory); the first gives the main table "
+        "(default ransac)",
+        POSES,
+        flag="estimator",
+        type=comma_separated(ESTIMATORS, "pose estimators"),
+        metavar="NAMES",
+    )
+    ransac_threshold: float = setting(
+        RANSAC_THRESHOLD,
+        "inlier threshold of the main table, pixels at the --long-side resolution",
+        POSES,
+        type=float,
+        metavar="PX",
+    )
+    threshold_sweep: tuple[float, ...] = setting(
+        (),
+        "more thresholds (same units) every estimator runs at; the report gives each estimator's AUC at its best "
+        "one, as glue-factory does (e.g. 0.5,1,1.5,2,2.5,3; default none)",
+        POSES,
+        flag="sweep",
+        type=comma_numbers,
+        metavar="PX,PX,...",
+    )
 
     def __post_init__(self):
         unknown = [e for e in self.estimators if e not in ESTIMATORS]

@@ -50,6 +50,7 @@ from oetr.guidance.matching import (
     whole_windows,
 )
 from oetr.matchers import Matcher, Matches
+from oetr.utils.settings_flags import GUIDANCE, setting
 
 KEPT_PLAIN_ENOUGH = "kept-plain-enough"
 FALLBACK_COVER = "fallback-boxes-cover-images"
@@ -89,7 +90,14 @@ class GuidanceCheck:
         threshold: RANSAC inlier threshold of the verification, pixels at the plain matching resolution.
     """
 
-    plain_enough: int = 100
+    plain_enough: int = setting(
+        100,
+        "--guidance checked: plain results with this many verified inliers are kept without trying the boxes "
+        "(default 100; 0: always compare both)",
+        GUIDANCE,
+        type=int,
+        metavar="N",
+    )
     min_gain: float = 1.3
     min_change: float = 0.1
     threshold: float = 2.0

@@ -20,7 +20,8 @@ import numpy as np
 
 from oetr.geometry.two_view import verified_inliers
 from oetr.guidance.matching import Window
-from oetr.matchers import Matcher, make_matcher
+from oetr.matchers import MATCHERS, Matcher, make_matcher
+from oetr.utils.settings_flags import GUIDANCE, setting
 
 
 @dataclass
@@ -36,8 +37,8 @@ class MatchesOverlap:
         planar_ratio: homography inliers / fundamental-matrix inliers above which the homography's are used.
     """
 
-    matcher: str = "sift"
-    long_side: int = 320
+    matcher: str = setting("sift", "--overlap matches: matcher of the first pass", GUIDANCE, choices=list(MATCHERS))
+    long_side: int = setting(320, "--overlap matches: long side of the first pass", GUIDANCE, type=int, metavar="PX")
     threshold: float = 2.0
     min_inliers: int = 8
     max_keypoints: int = 1024

@@ -8,8 +8,8 @@ one place, and the boxes each one guides with.
   first, :mod:`oetr.guidance.first_pass`).
 
 What the modes read of a pair and of a stream of pairs is stated here (:class:`GuidedPair`,
-:class:`PairSource`) rather than imported: the evaluation's :class:`oetr.eval.pairs.Pair` and
-:class:`~oetr.eval.pairs.PairInput` are such objects, and guidance does not import the evaluation.
+:class:`PairSource`) rather than imported: the evaluation's :class:`oetr.eval.pair_stream.Pair` and
+:class:`~oetr.eval.pair_stream.PairInput` are such objects, and guidance does not import the evaluation.
 """
 
 from __future__ import annotations

@@ -8,6 +8,11 @@ from dataclasses import dataclass
 
 from oetr.guidance.check import GuidanceCheck
 from oetr.guidance.modes import GT, MODEL
+from oetr.utils.settings_flags import GUIDANCE, MATCHING, pixels_or_native, setting
+
+LONG_SIDE_HELP = (
+    "plain matching resizes images to this long side, guided crops are capped at it; 'native' keeps the images' size"
+)
 
 
 @dataclass(frozen=True)
@@ -28,11 +33,24 @@ class GuidanceSettings:
             the rules of :func:`oetr.guidance.matching.match_pair` (as ``gt`` and ``matches`` are matched).
     """
 
-    long_side: int | None = 640
-    min_matches: int = 20
+    long_side: int | None = setting(640, LONG_SIDE_HELP, MATCHING, type=pixels_or_native, metavar="PX")
+    min_matches: int = setting(20, "guided results with fewer fall back", MATCHING, type=int, metavar="N")
     min_box_side: float = 8.0
-    box_margin: float = 0.1
-    model_threads: int | None = 1
+    box_margin: float = setting(
+        0.1,
+        "widen estimated boxes (model, matches) by this fraction of their size on every side before guiding "
+        "(default 0.1; ground-truth boxes never)",
+        GUIDANCE,
+        type=float,
+        metavar="F",
+    )
+    model_threads: int | None = setting(
+        1,
+        "torch threads of --overlap model's predictions (default 1: fastest between matching calls)",
+        GUIDANCE,
+        type=int,
+        metavar="N",
+    )
     check: GuidanceCheck | None = GuidanceCheck()
 
     def __post_init__(self):

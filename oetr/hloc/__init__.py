@@ -1,7 +1,7 @@
 """hloc's files and the match step that writes them (``oetr match``), so that hloc and COLMAP read our matches.
 
 :mod:`.io` (``features.h5``, ``matches.h5``), :mod:`.h5_checks` (their datasets checked before they are read:
-the files are untrusted), :mod:`.pairs` (``pairs.txt``: made and read), :mod:`.match` (every
+the files are untrusted), :mod:`.pair_lists` (``pairs.txt``: made and read), :mod:`.match` (every
 pair of a pairs file matched, guided by overlap boxes) and :mod:`.keypoint_pool` (one keypoint set per image
 from matches found pair by pair).
 

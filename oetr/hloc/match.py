@@ -43,9 +43,10 @@ from oetr.guidance.settings import GuidanceSettings
 from oetr.guidance.shared_keypoints import SharedKeypoints
 from oetr.hloc.io import PairIndices, write_features, write_matches
 from oetr.hloc.keypoint_pool import MERGE_RADIUS, FeaturePool
-from oetr.hloc.pairs import PairsFile
+from oetr.hloc.pair_lists import PairsFile
 from oetr.matchers import Matcher
 from oetr.utils.files import write_text_atomically
+from oetr.utils.settings_flags import MATCHING, pixels_or_native, setting
 
 MATCH_MODES = (NONE, MODEL, MATCHES)  # overlap modes that need no ground truth
 FEATURES, MATCHES_FILE, SUMMARY = "features.h5", "matches.h5", "summary.json"
@@ -72,11 +73,36 @@ class MatchSettings(GuidanceSettings):
         max_pixels: images of more pixels are refused (read from their header first).
     """
 
-    long_side: int | None = 1024
+    long_side: int | None = setting(
+        1024,
+        "pairs with an image longer than this are matched at this long side (guided crops capped at it), smaller "
+        "pairs at their size, never enlarged; 'native' keeps the images' size",
+        MATCHING,
+        type=pixels_or_native,
+        metavar="PX",
+    )
     overlap: str = NONE
-    keypoints: str = PER_IMAGE
-    merge_radius: float = MERGE_RADIUS
-    max_pixels: int = MAX_PIXELS
+    keypoints: str = setting(
+        PER_IMAGE,
+        "per-image (default): each image's keypoints are detected once per resolution level and the boxes choose "
+        "which are matched and at which level, so that they chain into tracks; per-pair: detected in each pair's "
+        "crops (the paper's guided matching)",
+        MATCHING,
+        choices=KEYPOINT_MODES,
+    )
+    merge_radius: float = setting(
+        MERGE_RADIUS,
+        "keypoints of one image this close (original pixels) are one keypoint",
+        MATCHING,
+        type=float,
+        metavar="PX",
+    )
+    max_pixels: int = setting(
+        MAX_PIXELS,
+        f"refuse images of more pixels, read from their header first (default {MAX_PIXELS:,})",
+        type=int,
+        metavar="N",
+    )
 
     def __post_init__(self):
         if self.overlap not in MATCH_MODES:

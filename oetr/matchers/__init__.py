@@ -39,7 +39,7 @@ __all__ = [
     "FeatureMatcher",
     "Features",
     "Matcher",
-    "MatcherOptions",
+    "MatcherSettings",
     "Matches",
     "NearestNeighbour",
     "hamming_distances",
@@ -50,7 +50,7 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class MatcherOptions:
+class MatcherSettings:
     """What :func:`make_matcher` hands every registered builder.
 
     Attributes:
@@ -70,32 +70,32 @@ class MatcherOptions:
 class MatcherEntry:
     """A registered matcher: its builder, default keypoint budget and which weights files it reads."""
 
-    build: Callable[[MatcherOptions], FeatureMatcher]
+    build: Callable[[MatcherSettings], FeatureMatcher]
     max_keypoints: int
-    weight_files: tuple[str, ...] = ()  # names of MatcherOptions fields it reads
+    weight_files: tuple[str, ...] = ()  # names of MatcherSettings fields it reads
 
 
-def _sift(o: MatcherOptions) -> FeatureMatcher:
+def _sift(o: MatcherSettings) -> FeatureMatcher:
     return FeatureMatcher(SIFT(o.max_keypoints), NearestNeighbour("l2", 0.8))
 
 
-def _colmap_sift(o: MatcherOptions) -> FeatureMatcher:
+def _colmap_sift(o: MatcherSettings) -> FeatureMatcher:
     from oetr.matchers.colmap import ColmapSIFT
 
     return FeatureMatcher(ColmapSIFT(o.max_keypoints), NearestNeighbour("angle", 0.8, max_angle=0.7))
 
 
-def _orb(o: MatcherOptions) -> FeatureMatcher:
+def _orb(o: MatcherSettings) -> FeatureMatcher:
     return FeatureMatcher(ORB(o.max_keypoints), NearestNeighbour("hamming"))
 
 
-def _disk(o: MatcherOptions) -> FeatureMatcher:
+def _disk(o: MatcherSettings) -> FeatureMatcher:
     from oetr.matchers.learned import DISK
 
     return FeatureMatcher(DISK(o.max_keypoints, o.weights, o.device), NearestNeighbour("l2"))
 
 
-def _disk_lightglue(o: MatcherOptions) -> FeatureMatcher:
+def _disk_lightglue(o: MatcherSettings) -> FeatureMatcher:
     from oetr.matchers.learned import DISK, LightGlue
 
     return FeatureMatcher(DISK(o.max_keypoints, o.weights, o.device), LightGlue(o.lightglue_weights, device=o.device))
@@ -143,7 +143,7 @@ def make_matcher(
     if unused:
         raise ValueError(f"matcher {name!r} reads no {' or '.join(unused)} file")
     learned = bool(entry.weight_files)
-    options = MatcherOptions(
+    options = MatcherSettings(
         max_keypoints=entry.max_keypoints if max_keypoints is None else max_keypoints,
         device=str(torch_device(device)) if learned else None,
         **{k: None if v is None else Path(v) for k, v in files.items()},

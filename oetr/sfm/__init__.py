@@ -17,15 +17,15 @@ May import: :mod:`oetr.geometry`, :mod:`oetr.utils`.
 
 from oetr.sfm.accuracy import PoseAccuracy, pose_accuracy
 from oetr.sfm.alignment import Similarity, align_centers
-from oetr.sfm.reconstruct import ReconstructionOptions, ReconstructionResult, reconstruct
+from oetr.sfm.reconstruct import ReconstructionResult, ReconstructionSettings, reconstruct
 from oetr.sfm.report import Run, write_report
 from oetr.sfm.stats import ModelStats, model_stats, registered_poses
 
 __all__ = [
     "ModelStats",
     "PoseAccuracy",
-    "ReconstructionOptions",
     "ReconstructionResult",
+    "ReconstructionSettings",
     "Run",
     "Similarity",
     "align_centers",

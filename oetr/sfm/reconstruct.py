@@ -33,7 +33,7 @@ FULL_DISK = 1 << 20  # bytes free below which a failed SQLite write is taken for
 
 
 @dataclass
-class ReconstructionOptions:
+class ReconstructionSettings:
     """How to reconstruct.
 
     Attributes:
@@ -120,7 +120,7 @@ def _colmap_log(verbose: bool):
         pycolmap.logging.minloglevel = before
 
 
-def _verify(database: Path, options: ReconstructionOptions) -> None:
+def _verify(database: Path, options: ReconstructionSettings) -> None:
     """pycolmap's geometric verification of every matched pair of the database: an essential matrix for
     pairs of cameras with a prior focal length (EXIF or known), a fundamental matrix otherwise, a homography
     to tell planar and rotation-only pairs; the inliers of the best model become the pair's verified matches."""
@@ -147,8 +147,8 @@ def _verified_counts(database: Path) -> tuple[int, int]:
     return sum(n > 0 for n in inliers), int(sum(inliers))
 
 
-def _map(database: Path, images_dir: Path, out_dir: Path, refine: bool, options: ReconstructionOptions) -> list:
-    """pycolmap's incremental mapping, tried with up to :attr:`ReconstructionOptions.mapping_trials` seeds until
+def _map(database: Path, images_dir: Path, out_dir: Path, refine: bool, options: ReconstructionSettings) -> list:
+    """pycolmap's incremental mapping, tried with up to :attr:`ReconstructionSettings.mapping_trials` seeds until
     a model registers every image that has verified pairs; the trial whose largest model registers most images
     (then most points) wins, and its models, largest first, are moved into ``out_dir/sparse/<rank>``.
 
@@ -220,7 +220,7 @@ def reconstruct(
     keypoints: Mapping[str, np.ndarray],
     matches: Mapping[tuple[str, str], np.ndarray],
     out_dir: str | Path,
-    options: ReconstructionOptions | None = None,
+    options: ReconstructionSettings | None = None,
     cameras: Mapping[str, Camera] | None = None,
 ) -> ReconstructionResult:
     """Reconstruct the images of ``keypoints`` from their matches.
@@ -231,7 +231,7 @@ def reconstruct(
             image, pixel centres at ``+0.5``. Only these images are reconstructed.
         matches: ``{(name0, name1): (M, 2) int array}``, indices into ``keypoints[name0]`` and ``keypoints[name1]``.
         out_dir: where the database and the models go (see the module docstring).
-        options: :class:`ReconstructionOptions` (default: its defaults).
+        options: :class:`ReconstructionSettings` (default: its defaults).
         cameras: known intrinsics, ``{image name: Camera}`` for every image; ``None``: the image reader's.
     Returns:
         The :class:`ReconstructionResult`; a mapping that makes no model gives 0 registered images, no error.
@@ -239,7 +239,7 @@ def reconstruct(
         ValueError: a bad input, naming it (a missing image, a keypoint index out of range, ...).
         OSError: the database or a model could not be written (full disk, read-only folder), naming the file.
     """
-    options = options or ReconstructionOptions()
+    options = options or ReconstructionSettings()
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     keypoints, matches = check_inputs(images_dir, keypoints, matches)
     refine = cameras is None if options.refine_intrinsics is None else options.refine_intrinsics

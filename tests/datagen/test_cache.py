@@ -9,8 +9,8 @@ import pytest
 
 from datagen.cache import ByteLRU
 from datagen.errors import BadInputError
-from datagen.pairs.overlap import PairScorer
 from datagen.scene import DEPTH_READERS, View
+from datagen.training_pairs.overlap import PairScorer
 from oetr.geometry.cameras import Camera, Pose
 
 

@@ -13,7 +13,7 @@ import numpy as np
 from datagen.cli.main import main
 from datagen.io import read_image
 from datagen.sources import open_source
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthSettings, write_synthetic
 
 
 def test_synth_then_inspect(tmp_path, capsys):
@@ -124,7 +124,7 @@ def test_console_script_writes_what_write_synthetic_writes(tmp_path):
     result = subprocess.run([str(datagen), "-q", "synth", "--out", str(tmp_path / "cli"), *flags], capture_output=True)
     assert result.returncode == 0, result.stderr
     assert result.stdout.decode().startswith(f"1 synthetic scenes in {tmp_path / 'cli'} (MegaDepth layout)")
-    config = SynthConfig(scenes=1, views=2, seed=5, long_side=64, supersample=1)
+    config = SynthSettings(scenes=1, views=2, seed=5, long_side=64, supersample=1)
     write_synthetic(tmp_path / "api", config, progress=False)
     images = {run: sorted((tmp_path / run).rglob("*.jpg")) for run in ("cli", "api")}
     assert len(images["cli"]) == 2 and all(max(read_image(path).shape[:2]) == 64 for path in images["cli"])
@@ -154,6 +154,6 @@ def test_unknown_build_settings_of_a_pipeline_are_one_clear_error(tmp_path, monk
 
 def test_hidden_leftover_folders_are_not_scenes(tmp_path):
     root = tmp_path / "syn"
-    write_synthetic(root, SynthConfig(scenes=1, views=2, long_side=64), progress=False)
+    write_synthetic(root, SynthSettings(scenes=1, views=2, long_side=64), progress=False)
     (root / "Undistorted_SfM" / ".synth001.tmp").mkdir()  # what an interrupted `datagen synth` leaves
     assert open_source("synthetic", root).scene_ids() == ["synth000"]

@@ -65,7 +65,7 @@ def test_invalid_depths_and_points_outside_the_image_are_ignored():
 
 def test_colmap_source_with_point_depth_builds_points_ground_truth(synthetic_root, tmp_path):
     from datagen.build.run import run_build
-    from datagen.config import BuildConfig
+    from datagen.config import BuildSettings
 
     ws = colmap_workspace(synthetic_root, tmp_path / "ws", text=False, with_depth=False)
     scene = open_source("colmap", ws, depth="points").load_scene("ws")
@@ -76,7 +76,7 @@ def test_colmap_source_with_point_depth_builds_points_ground_truth(synthetic_roo
         both = (depth > 0) & (exact > 0)
         assert both.mean() > 0.3
         assert np.median(np.abs(depth[both] / exact[both] - 1)) < 0.05  # interpolated between exact points
-    config = BuildConfig(source="colmap", root=str(ws), source_options={"depth": "points"}, pairs_per_scene=6)
+    config = BuildSettings(source="colmap", root=str(ws), source_options={"depth": "points"}, pairs_per_scene=6)
     manifest = run_build(config, tmp_path / "shards", progress=False)
     assert manifest["pairs"] > 0
     records = [json.loads(line) for line in (tmp_path / "shards" / "pairs.jsonl").read_text().splitlines()]

@@ -19,10 +19,10 @@ import pytest
 import torch
 import webdataset as wds
 
-from datagen.build.run import BuildConfig, run_build
-from datagen.pairs.overlap import dense_overlap
+from datagen.build.run import BuildSettings, run_build
 from datagen.scene import View
 from datagen.sources import open_source
+from datagen.training_pairs.overlap import dense_overlap
 from oetr.data.shard_samples import decode_sample
 from oetr.data.shard_specs import resolve_shards
 from oetr.geometry.visibility import sample_depth
@@ -41,7 +41,7 @@ def shards(synthetic_root, tmp_path_factory):
     """Shards from the session's synthetic scenes, depth stored at full resolution (exact crops)."""
     out = tmp_path_factory.mktemp("shards")
     run_build(
-        BuildConfig(source="synthetic", root=str(synthetic_root), depth_size=256, pairs_per_scene=0),
+        BuildSettings(source="synthetic", root=str(synthetic_root), depth_size=256, pairs_per_scene=0),
         out,
         progress=False,
     )

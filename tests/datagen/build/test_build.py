@@ -21,18 +21,18 @@ import pytest
 import webdataset as wds
 from exact_overlap import exact_overlap
 
-from datagen.build.run import BuildConfig, run_build
+from datagen.build.run import BuildSettings, run_build
 from datagen.cli.main import main
 from datagen.errors import BadInputError
 from datagen.io import write_depth_h5
-from datagen.pairs.overlap import dense_overlap
 from datagen.scene import View
 from datagen.sources import open_source
 from datagen.synth.cameras import intrinsics, look_at
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthSettings, write_synthetic
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import Primitive, World
+from datagen.training_pairs.overlap import dense_overlap
 from oetr.geometry.boxes import box_iou
 from oetr.geometry.cameras import Camera, Pose
 from oetr.geometry.visibility import sample_depth
@@ -41,12 +41,12 @@ from oetr.geometry.visibility import sample_depth
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("build_src")
-    write_synthetic(root, SynthConfig(scenes=3, views=8, seed=11, long_side=320, points_per_view=300), progress=False)
+    write_synthetic(root, SynthSettings(scenes=3, views=8, seed=11, long_side=320, points_per_view=300), progress=False)
     return root
 
 
 def _config(root, **kw):
-    return BuildConfig(source="synthetic", root=str(root), **{"pairs_per_scene": 12, **kw})
+    return BuildSettings(source="synthetic", root=str(root), **{"pairs_per_scene": 12, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -207,7 +207,7 @@ def _as_megadepth(dataset, dest, names):
 def test_imc2021_scenes_never_reach_train(dataset, tmp_path):
     root = _as_megadepth(dataset, tmp_path / "md", {"synth000": "0008", "synth001": "0015", "synth002": "0100"})
     manifest = run_build(
-        BuildConfig(source="megadepth", root=str(root), pairs_per_scene=5), tmp_path / "out", progress=False
+        BuildSettings(source="megadepth", root=str(root), pairs_per_scene=5), tmp_path / "out", progress=False
     )
     assert manifest["excluded_scenes"] == ["0008"]
     assert manifest["splits"]["train"]["scenes"] == ["0100"] and manifest["splits"]["val"]["scenes"] == ["0015"]
@@ -224,7 +224,7 @@ def test_bad_views_are_skipped_and_counted_not_the_scene(dataset, tmp_path):
     depths = sorted((root / "phoenix/S6/zl548/MegaDepth_v1/0100/dense0/depths").iterdir())
     write_depth_h5(depths[1], np.ones((10, 10), np.float32))  # an ordinal mask of the wrong size
     manifest = run_build(
-        BuildConfig(source="megadepth", root=str(root), pairs_per_scene=0), tmp_path / "out", progress=False
+        BuildSettings(source="megadepth", root=str(root), pairs_per_scene=0), tmp_path / "out", progress=False
     )
     stats = manifest["scenes"]["0100"]
     assert stats["pairs"] > 0 and stats["bad_views"] == 2
@@ -264,7 +264,7 @@ def test_sparse_ground_truth_without_depth(dataset, tmp_path):
     pycolmap.Reconstruction(dataset / "Undistorted_SfM/synth000/sparse").write_text(ws / "sparse")
     shutil.copytree(dataset / "Undistorted_SfM/synth000/images", ws / "images")
     manifest = run_build(
-        BuildConfig(source="colmap", root=str(ws), pairs_per_scene=0), tmp_path / "out", progress=False
+        BuildSettings(source="colmap", root=str(ws), pairs_per_scene=0), tmp_path / "out", progress=False
     )
     records = _records(tmp_path / "out")
     assert manifest["scenes"]["ws"]["gt"] == "sparse" and records
@@ -280,7 +280,7 @@ def test_sparse_ground_truth_without_depth(dataset, tmp_path):
 
 def _dense_all(dataset, out):
     run_build(
-        BuildConfig(
+        BuildSettings(
             source="megadepth",
             root=str(dataset),
             scenes=["synth000"],
@@ -309,7 +309,7 @@ def test_frustum_fallback_without_sparse_points(dataset, tmp_path):
         "poses": [v.cam_from_world.matrix for v in scene.views],
     }
     np.savez(root / "scene_info/s.npz", **{k: np.array([*v, 0], dtype=object)[:-1] for k, v in fields.items()})
-    config = BuildConfig(
+    config = BuildSettings(
         source="megadepth", root=str(root), source_options={"trust_pickle": True}, pairs_per_scene=0, val_scenes=[]
     )
     manifest = run_build(config, tmp_path / "out", progress=False)
@@ -348,7 +348,7 @@ def test_cli_build_show_stats(dataset, tmp_path, capsys):
 
 
 def test_bad_overlap_range_is_one_clear_error_before_any_scene_is_read(tmp_path):
-    config = BuildConfig(source="synthetic", root=str(tmp_path / "never_rendered"), min_overlap=0.8, max_overlap=0.5)
+    config = BuildSettings(source="synthetic", root=str(tmp_path / "never_rendered"), min_overlap=0.8, max_overlap=0.5)
     with pytest.raises(BadInputError, match="min_overlap < max_overlap") as err:
         run_build(config, tmp_path / "out", progress=False)
     assert err.value.reason == "bad-config" and not (tmp_path / "never_rendered").exists()
@@ -361,7 +361,7 @@ def test_scene_ids_that_would_share_sample_keys_are_refused(dataset, tmp_path):
             tmp_path / "many" / name / "sparse"
         )
     with pytest.raises(BadInputError, match=r"s\.1 and s_1 would share sample keys.*--scenes") as err:
-        run_build(BuildConfig(source="colmap", root=str(tmp_path / "many")), tmp_path / "out", progress=False)
+        run_build(BuildSettings(source="colmap", root=str(tmp_path / "many")), tmp_path / "out", progress=False)
     assert err.value.reason == "key-clash" and not (tmp_path / "out").exists()
 
 
@@ -371,7 +371,7 @@ def test_records_of_a_folder_of_workspaces_name_the_workspace(dataset, tmp_path)
     pycolmap.Reconstruction(dataset / "Undistorted_SfM/synth000/sparse").write_binary(ws / "sparse")
     shutil.copytree(dataset / "Undistorted_SfM/synth000/images", ws / "images")
     run_build(
-        BuildConfig(source="colmap", root=str(tmp_path / "many"), pairs_per_scene=4), tmp_path / "out", progress=False
+        BuildSettings(source="colmap", root=str(tmp_path / "many"), pairs_per_scene=4), tmp_path / "out", progress=False
     )
     records = _records(tmp_path / "out")
     assert records and all(r["image0"].startswith("ws/images/") for r in records)
@@ -392,7 +392,7 @@ def test_a_truncated_images_bin_fails_its_scene_only(dataset, tmp_path):
     with pytest.raises(BadInputError, match=r"bad/sparse/images\.bin: truncated or corrupt COLMAP model file") as err:
         open_source("colmap", tmp_path / "many").load_scene("bad")
     assert err.value.reason == "bad-model"
-    config = BuildConfig(source="colmap", root=str(tmp_path / "many"), pairs_per_scene=4, val_scenes=[])
+    config = BuildSettings(source="colmap", root=str(tmp_path / "many"), pairs_per_scene=4, val_scenes=[])
     manifest = run_build(config, tmp_path / "out", progress=False)
     assert manifest["skipped_scenes"] == {"bad": "bad-model"} and list(manifest["scenes"]) == ["good"]
     assert manifest["pairs"] > 0
@@ -404,7 +404,7 @@ def test_images_outside_the_workspace(synthetic_root, tmp_path):
     (ws / "sparse").mkdir(parents=True)
     pycolmap.Reconstruction(synthetic_root / "Undistorted_SfM/synth000/sparse").write_binary(ws / "sparse")
     images = shutil.copytree(synthetic_root / "Undistorted_SfM/synth000/images", tmp_path / "elsewhere")
-    config = BuildConfig(
+    config = BuildSettings(
         source="colmap", root=str(ws), source_options={"image_dir": str(images)}, min_overlap=0.0, max_overlap=1.0
     )
     manifest = run_build(config, tmp_path / "out", progress=False)

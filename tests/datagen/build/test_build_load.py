@@ -17,7 +17,7 @@ import time
 import pytest
 from build_processes import output_differences, snapshot, start_build, wait_until_gone
 
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthSettings, write_synthetic
 
 KILLS = int(os.environ.get("OETR_LOAD_KILLS", "3"))
 CONCURRENT = max(1, KILLS // 4)
@@ -30,7 +30,7 @@ pytestmark = pytest.mark.load
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("load_src")
-    write_synthetic(root, SynthConfig(scenes=6, views=6, seed=5, long_side=160, points_per_view=200), progress=False)
+    write_synthetic(root, SynthSettings(scenes=6, views=6, seed=5, long_side=160, points_per_view=200), progress=False)
     return root
 
 

@@ -16,7 +16,7 @@ from datagen.build.run import run_build
 from datagen.build.scene import HELD, SceneFailure
 from datagen.cli.main import main
 from datagen.errors import SkipCounter
-from datagen.pairs.selection import PairPlan, ScoredChunk
+from datagen.training_pairs.selection import PairPlan, ScoredChunk
 
 SCENE = "synth001"  # 13 to 15 candidates: four chunks of at most 4
 

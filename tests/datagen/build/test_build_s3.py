@@ -16,7 +16,7 @@ import pytest
 pytest.importorskip("s3fs")
 moto_server = pytest.importorskip("moto.server")
 
-from datagen.build.run import BuildConfig, run_build  # noqa: E402
+from datagen.build.run import BuildSettings, run_build  # noqa: E402
 from datagen.cli.main import main as datagen_main  # noqa: E402
 from datagen.errors import BadInputError  # noqa: E402
 from datagen.report.stats import read_records  # noqa: E402
@@ -56,8 +56,8 @@ def s3(tmp_path_factory):
     server.stop()
 
 
-def _config(root) -> BuildConfig:
-    return BuildConfig(source="synthetic", root=str(root), pairs_per_scene=6, depth_size=64, shard_size=2)
+def _config(root) -> BuildSettings:
+    return BuildSettings(source="synthetic", root=str(root), pairs_per_scene=6, depth_size=64, shard_size=2)
 
 
 @pytest.fixture(scope="module")

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen.build.run import BuildConfig, run_build
-from datagen.pairs.overlap import dense_overlap
+from datagen.build.run import BuildSettings, run_build
 from datagen.scene import View
+from datagen.training_pairs.overlap import dense_overlap
 from oetr.geometry.cameras import Camera, Pose
 from oetr.geometry.visibility import sample_depth
 
@@ -24,7 +24,7 @@ def _records(out):
 def test_megadepth_sample_pair(shared_data, tmp_path):
     """Real, noisy MegaDepth depth: one pair, large scale change (README: indices 1474 and 1462)."""
     root = shared_data / "megadepth_sample"
-    config = BuildConfig(
+    config = BuildSettings(
         source="megadepth",
         root=str(root),
         min_overlap=0.0,
@@ -71,7 +71,7 @@ def test_seven_scenes_rgbd(shared_data):
                     samples[j],
                     depths[i],
                     depths[j],
-                    BuildConfig("", "").depth_tolerance,
+                    BuildSettings("", "").depth_tolerance,
                 ).overlap0
     same_sequence = np.kron(np.eye(4), np.ones((3, 3))).astype(bool)
     assert overlap[same_sequence].min() > 0.75  # consecutive frames of one sequence
@@ -81,7 +81,7 @@ def test_seven_scenes_rgbd(shared_data):
 
 def test_maupertuis_sparse(shared_data, tmp_path):
     """A real COLMAP text model without depth: sparse ground truth."""
-    config = BuildConfig(
+    config = BuildSettings(
         source="colmap",
         root=str(shared_data / "maupertuis_colmap"),
         min_overlap=0.0,

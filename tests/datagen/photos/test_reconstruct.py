@@ -13,7 +13,7 @@ from datagen.cli.main import main
 from datagen.errors import BadInputError
 from datagen.photos.collections import find_collections
 from datagen.sources import open_source
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthSettings, write_synthetic
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +21,9 @@ def collections(tmp_path_factory):
     """A folder of two collections: ``synth000`` (8 rendered views at 960 px, the scene the guided
     reconstruction test registers) and ``tiny`` (one image: nothing to reconstruct)."""
     root = tmp_path_factory.mktemp("render")
-    config = SynthConfig(scenes=1, views=8, long_side=960, seed=2, distance=(8.0, 12.0), supersample=1, photometric=0.0)
+    config = SynthSettings(
+        scenes=1, views=8, long_side=960, seed=2, distance=(8.0, 12.0), supersample=1, photometric=0.0
+    )
     write_synthetic(root, config, progress=False)
     photos = root / "Undistorted_SfM"
     (photos / "tiny").mkdir()
@@ -98,10 +100,10 @@ def test_ray_executor_reconstructs_the_same_scenes(collections, tmp_path):
     import tempfile
     from pathlib import Path
 
-    from datagen.photos.config import SfMConfig
+    from datagen.photos.config import SfMSettings
     from datagen.photos.run import run_reconstruct
 
-    config = SfMConfig(photos=str(collections), mapping_trials=1)
+    config = SfMSettings(photos=str(collections), mapping_trials=1)
     here = run_reconstruct(config, tmp_path / "here", progress=False)
     temp = Path(tempfile.mkdtemp(prefix="oetr-ray-", dir="/tmp"))  # Ray's sockets want a short path
     ray.init(num_cpus=2, include_dashboard=False, _temp_dir=str(temp / "ray"), logging_level=logging.ERROR)

@@ -11,12 +11,12 @@ import pytest
 
 from datagen.errors import BadInputError
 from datagen.sources import open_source
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthSettings, write_synthetic
 from datagen.synth.world import World
 
 
 def test_same_seed_same_files_with_any_number_of_workers(tmp_path):
-    config = SynthConfig(scenes=2, views=3, seed=3, long_side=128, points_per_view=50)
+    config = SynthSettings(scenes=2, views=3, seed=3, long_side=128, points_per_view=50)
     digests = []
     for run, workers in (("a", 1), ("b", 2)):
         write_synthetic(tmp_path / run, config, progress=False, workers=workers)
@@ -33,13 +33,13 @@ def test_same_seed_same_files_with_any_number_of_workers(tmp_path):
 
 
 def test_other_config_in_same_folder_is_refused(tmp_path):
-    write_synthetic(tmp_path, SynthConfig(scenes=1, views=2, long_side=96, points_per_view=20), progress=False)
+    write_synthetic(tmp_path, SynthSettings(scenes=1, views=2, long_side=96, points_per_view=20), progress=False)
     with pytest.raises(BadInputError, match="another configuration"):
-        write_synthetic(tmp_path, SynthConfig(scenes=1, views=3, long_side=96), progress=False)
+        write_synthetic(tmp_path, SynthSettings(scenes=1, views=3, long_side=96), progress=False)
 
 
 def test_a_dataset_written_before_a_setting_existed_is_read_as_the_default(tmp_path):
-    config = SynthConfig(scenes=1, views=2, long_side=96, points_per_view=20)
+    config = SynthSettings(scenes=1, views=2, long_side=96, points_per_view=20)
     write_synthetic(tmp_path, config, progress=False)
     marker = tmp_path / "synthetic.json"
     stored = json.loads(marker.read_text())
@@ -48,13 +48,13 @@ def test_a_dataset_written_before_a_setting_existed_is_read_as_the_default(tmp_p
     marker.write_text(json.dumps(stored))
     assert write_synthetic(tmp_path, config, progress=False) == ["synth000"]
     with pytest.raises(BadInputError, match="another configuration"):
-        write_synthetic(tmp_path, SynthConfig(scenes=1, views=2, long_side=96, points_per_view=20, max_tilt=70))
+        write_synthetic(tmp_path, SynthSettings(scenes=1, views=2, long_side=96, points_per_view=20, max_tilt=70))
 
 
 def test_appearance_changes_the_pixels_and_never_the_geometry(tmp_path):
     settings = {"scenes": 1, "views": 3, "seed": 4, "long_side": 96, "points_per_view": 20, "planar_share": 1.0}
     for name, share in (("plain", 0.0), ("changed", 1.0)):
-        write_synthetic(tmp_path / name, SynthConfig(**settings, appearance_share=share), progress=False)
+        write_synthetic(tmp_path / name, SynthSettings(**settings, appearance_share=share), progress=False)
     plain, changed = (open_source("synthetic", tmp_path / n).load_scene("synth000") for n in ("plain", "changed"))
     for a, b in zip(plain.views, changed.views, strict=True):
         np.testing.assert_array_equal(a.camera.K, b.camera.K)
@@ -65,18 +65,18 @@ def test_appearance_changes_the_pixels_and_never_the_geometry(tmp_path):
 
 def test_bad_settings_and_empty_texture_folders_fail_before_rendering(tmp_path):
     with pytest.raises(ValueError, match="planar_share"):
-        SynthConfig(planar_share=1.5)
+        SynthSettings(planar_share=1.5)
     with pytest.raises(ValueError, match="photometric"):
-        SynthConfig(photometric=1.0)
+        SynthSettings(photometric=1.0)
     with pytest.raises(ValueError, match="planar_distance"):
-        SynthConfig(planar_distance=(2.0, 1.0))
+        SynthSettings(planar_distance=(2.0, 1.0))
     with pytest.raises(ValueError, match="max_tilt"):
-        SynthConfig(max_tilt=89)
+        SynthSettings(max_tilt=89)
     with pytest.raises(ValueError, match="appearance_share"):
-        SynthConfig(appearance_share=-0.1)
+        SynthSettings(appearance_share=-0.1)
     (tmp_path / "photos").mkdir()
     with pytest.raises(BadInputError, match="holds no images"):
-        write_synthetic(tmp_path / "out", SynthConfig(textures=str(tmp_path / "photos")), progress=False, workers=2)
+        write_synthetic(tmp_path / "out", SynthSettings(textures=str(tmp_path / "photos")), progress=False, workers=2)
     assert not (tmp_path / "out").exists()
 
 
@@ -109,7 +109,7 @@ def test_dataset_reads_back_with_exact_geometry(synthetic_root):
 
 def test_views_vary_in_size_orientation_and_scale(tmp_path):
     root = tmp_path / "s"
-    write_synthetic(root, SynthConfig(scenes=1, views=14, seed=1, long_side=160, points_per_view=150), progress=False)
+    write_synthetic(root, SynthSettings(scenes=1, views=14, seed=1, long_side=160, points_per_view=150), progress=False)
     scene = open_source("synthetic", root).load_scene("synth000")
     assert {v.camera.width > v.camera.height for v in scene.views} == {True, False}
     # Scale ratio of paper Eq. 5 on the boxes of the points two views share: some pairs reach 4.

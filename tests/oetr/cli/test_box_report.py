@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen.build.run import BuildConfig, run_build
+from datagen.build.run import BuildSettings, run_build
 from oetr.cli.main import main
 from oetr.eval.box_report import draw
 
@@ -17,7 +17,7 @@ from oetr.eval.box_report import draw
 @pytest.fixture(scope="module")
 def shards(synthetic_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("box_report_shards")
-    run_build(BuildConfig(source="synthetic", root=str(synthetic_root), pairs_per_scene=6), out, progress=False)
+    run_build(BuildSettings(source="synthetic", root=str(synthetic_root), pairs_per_scene=6), out, progress=False)
     return out
 
 

@@ -10,7 +10,7 @@ import json
 import pytest
 
 from datagen.sources import open_source
-from datagen.synth.generate import SynthConfig, write_synthetic
+from datagen.synth.generate import SynthSettings, write_synthetic
 from oetr.cli.main import main
 from oetr.sfm import pose_accuracy
 from oetr.sfm.stats import registered_poses
@@ -29,7 +29,7 @@ def rendered(tmp_path_factory):
     the OpenCV, pycolmap, open3d, numpy or Pillow version. Without the intrinsics, self-calibration
     dominates the pose errors (1.2 to 1.6 degrees for every camera, plain matching included)."""
     root = tmp_path_factory.mktemp("render")
-    config = SynthConfig(
+    config = SynthSettings(
         scenes=1, views=VIEWS, long_side=960, seed=2, distance=(8.0, 12.0), supersample=1, photometric=0.0
     )
     write_synthetic(root, config, progress=False)

@@ -13,12 +13,12 @@ import webdataset as wds
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from datagen.build.run import BuildConfig, run_build
+from datagen.build.run import BuildSettings, run_build
 from oetr.data.record_checks import check_record
 from oetr.data.records import PairRecord
 from oetr.data.shard_samples import BadSampleError, BrokenShard, ShardSample, SkipLog, decode_sample, raw_samples
 from oetr.eval.inputs import Pair, Skipped, shard_pair
-from oetr.eval.pairs import UndecodableError
+from oetr.eval.pair_stream import UndecodableError
 
 # Derandomized: the same examples every run (CI must not fail by chance); widen max_examples to search more.
 FUZZ = settings(
@@ -36,7 +36,7 @@ json_values = st.recursive(
 @pytest.fixture(scope="module")
 def samples(synthetic_root, tmp_path_factory) -> list[dict]:
     out = tmp_path_factory.mktemp("fuzz")
-    run_build(BuildConfig(source="synthetic", root=str(synthetic_root), pairs_per_scene=4), out, progress=False)
+    run_build(BuildSettings(source="synthetic", root=str(synthetic_root), pairs_per_scene=4), out, progress=False)
     manifest = json.loads((out / "manifest.json").read_text())
     urls = [str(out / s) for split in manifest["splits"].values() for s in split["shards"]]
     raw = wds.WebDataset(urls, shardshuffle=False)

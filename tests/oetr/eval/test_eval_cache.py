@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-import oetr.eval.pairs_files
+import oetr.eval.ground_truth_files
 from oetr.data.records import IMAGE_FIELDS, META_FIELD
 from oetr.data.shard_samples import SkipLog
 from oetr.eval.cache import MatchCache
 from oetr.eval.inputs import BAD_SAMPLE, UNREADABLE_IMAGE, Pair, Skipped, open_pairs_file, shard_pair
-from oetr.eval.pairs import UndecodableError
+from oetr.eval.pair_stream import UndecodableError
 from oetr.eval.runner import EvaluationSettings, evaluate_pairs, run_evaluation
 from oetr.matchers import make_matcher
 
@@ -39,13 +39,13 @@ def _pairs_file(folder, *lines: tuple[str, str, int, int]):
 @pytest.fixture
 def decodes(monkeypatch) -> list[int]:
     """Counts the images the pairs-file reader decodes."""
-    calls, real = [], oetr.eval.pairs_files.decode_image_file
+    calls, real = [], oetr.eval.ground_truth_files.decode_image_file
 
     def counted(*args, **settings):
         calls.append(1)
         return real(*args, **settings)
 
-    monkeypatch.setattr(oetr.eval.pairs_files, "decode_image_file", counted)
+    monkeypatch.setattr(oetr.eval.ground_truth_files, "decode_image_file", counted)
     return calls
 
 

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen.build.run import BuildConfig, run_build
+from datagen.build.run import BuildSettings, run_build
+from oetr.eval.ground_truth_files import OETR_ASSETS, SUPERGLUE, parse_pairs_file
 from oetr.eval.inputs import BAD_SAMPLE, InputError, Skipped, open_pairs_file, open_shards, shard_pair
-from oetr.eval.pairs_files import OETR_ASSETS, SUPERGLUE, parse_pairs_file
 from oetr.eval.runner import EvaluationSettings, evaluate_pair_modes
 
 
@@ -18,7 +18,7 @@ from oetr.eval.runner import EvaluationSettings, evaluate_pair_modes
 def records(synthetic_root, tmp_path_factory) -> list[dict]:
     """The records of a build of the two synthetic scenes."""
     out = tmp_path_factory.mktemp("input_shards")
-    run_build(BuildConfig(source="synthetic", root=str(synthetic_root), pairs_per_scene=12), out, progress=False)
+    run_build(BuildSettings(source="synthetic", root=str(synthetic_root), pairs_per_scene=12), out, progress=False)
     return [json.loads(line) for line in (out / "pairs.jsonl").read_text().splitlines()]
 
 
@@ -77,7 +77,7 @@ def test_malformed_pairs_lines_name_file_and_line(tmp_path, text, where, message
     assert message in str(info.value)
 
 
-def test_empty_or_missing_pairs_files(tmp_path):
+def test_empty_or_missing_ground_truth_files(tmp_path):
     (tmp_path / "empty.txt").write_text("# nothing\n\n")
     with pytest.raises(InputError, match="no pairs"):
         parse_pairs_file(tmp_path / "empty.txt")

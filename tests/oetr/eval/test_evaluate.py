@@ -13,7 +13,7 @@ import pytest
 import torch
 from failing_disks import full_disk, read_only
 
-from datagen.build.run import BuildConfig, run_build
+from datagen.build.run import BuildSettings, run_build
 from oetr.cli.main import main
 from oetr.eval.cache import MatchCache
 from oetr.eval.inputs import (
@@ -42,7 +42,7 @@ METRICS = {"pairs", "auc@5", "auc@10", "auc@20", "maa@10", "precision", "matchin
 def build(synthetic_root, tmp_path_factory):
     """Shards of the two synthetic scenes (train: 9 pairs, val: 4), images stored at their source size."""
     out = tmp_path_factory.mktemp("eval_shards")
-    run_build(BuildConfig(source="synthetic", root=str(synthetic_root), pairs_per_scene=12), out, progress=False)
+    run_build(BuildSettings(source="synthetic", root=str(synthetic_root), pairs_per_scene=12), out, progress=False)
     return out
 
 

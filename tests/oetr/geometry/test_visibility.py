@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from exact_overlap import exact_overlap
 
-from datagen.pairs.overlap import dense_overlap
 from datagen.scene import View
 from datagen.synth.cameras import intrinsics, look_at
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
 from datagen.synth.world import Primitive, World
+from datagen.training_pairs.overlap import dense_overlap
 from oetr.geometry.boxes import box_iou
 from oetr.geometry.cameras import Camera, PairGeometry, Pose
 from oetr.geometry.visibility import depth_overlap, sample_depth, samples_overlap

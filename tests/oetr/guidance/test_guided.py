@@ -220,8 +220,8 @@ def test_graf_zoomed_guided_by_homography_boxes(shared_data):
 
 @pytest.mark.shared_data
 def test_megadepth_sample_guided_by_depth_boxes(shared_data):
-    from datagen.pairs.overlap import PairScorer
     from datagen.sources import open_source
+    from datagen.training_pairs.overlap import PairScorer
 
     root = shared_data / "megadepth_sample"
     scene = open_source("megadepth", root, scene_info=root / "sample.npz", trust_pickle=True).load_scene("sample")

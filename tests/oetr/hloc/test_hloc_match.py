@@ -17,7 +17,7 @@ from matching_pairs import texture
 
 from oetr.cli.main import main
 from oetr.hloc.io import list_images, read_colmap_keypoints, read_keypoints, read_matches
-from oetr.hloc.pairs import read_pairs
+from oetr.hloc.pair_lists import read_pairs
 
 SIZE = (320, 240)
 VIEWS = {"a.png": (100, 100, 2.0), "b.png": (300, 250, 1.5), "d.png": (200, 150, 2.5), "sub/c.png": (350, 300, 1.0)}

@@ -14,10 +14,10 @@ import pytest
 from sfm_scene import make_scene
 
 from oetr.geometry.cameras import Camera
-from oetr.sfm import ReconstructionOptions, Run, pose_accuracy, reconstruct, write_report
+from oetr.sfm import ReconstructionSettings, Run, pose_accuracy, reconstruct, write_report
 from oetr.sfm.database import check_inputs, write_database
 
-ONE_THREAD = ReconstructionOptions(num_threads=1)  # pytest -n 2 on two cores
+ONE_THREAD = ReconstructionSettings(num_threads=1)  # pytest -n 2 on two cores
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +103,7 @@ def test_models_are_written_largest_first(tmp_path):
     scene = make_scene(tmp_path, views=10, num_points=300)
     group = {name: int(name[len("view") : -len(".png")]) < 6 for name in scene.keypoints}
     matches = {pair: m for pair, m in scene.matches.items() if group[pair[0]] == group[pair[1]]}
-    options = ReconstructionOptions(num_threads=1, mapping={"min_model_size": 3})
+    options = ReconstructionSettings(num_threads=1, mapping={"min_model_size": 3})
     result = reconstruct(scene.images_dir, scene.keypoints, matches, tmp_path / "out", options)
     assert result.num_models == 2 and result.stats.num_registered == 6
     assert set(result.poses) == {name for name, first in group.items() if first}
@@ -165,11 +165,11 @@ def test_auto_camera_mode_shares_a_camera_per_device(tmp_path):
         write_database(path, scene.images_dir, keypoints, matches, camera_mode=mode)
         with pycolmap.Database.open(path) as db:
             assert db.num_cameras() == cameras, mode
-    assert ReconstructionOptions().camera_mode == "auto"
+    assert ReconstructionSettings().camera_mode == "auto"
 
 
 def test_a_negative_min_model_size_is_refused_before_mapping(small_scene, tmp_path):
-    options = ReconstructionOptions(num_threads=1, mapping={"min_model_size": -4})
+    options = ReconstructionSettings(num_threads=1, mapping={"min_model_size": -4})
     with pytest.raises(ValueError, match="min_model_size must not be negative"):
         reconstruct(small_scene.images_dir, small_scene.keypoints, small_scene.matches, tmp_path, options)
 

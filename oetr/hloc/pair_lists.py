@@ -21,7 +21,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from oetr.utils.files import write_text_atomically
-from oetr.utils.pairs_text import pairs_file_fields
+from oetr.utils.text_fields import pairs_file_fields
 
 # What hloc's extract_features globs for, and a few more formats OpenCV decodes (compared lower-case).
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")

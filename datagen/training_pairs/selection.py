@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datagen.config import BuildConfig
+from datagen.config import BuildSettings
 from datagen.errors import BadInputError, SkipCounter
-from datagen.pairs.covisibility import candidate_pairs
-from datagen.pairs.overlap import Overlap, PairScorer, sparse_overlap
-from datagen.pairs.sampling import balanced_sample, overlap_edges, scene_rng
 from datagen.scene import Scene
+from datagen.training_pairs.covisibility import candidate_pairs
+from datagen.training_pairs.overlap import Overlap, PairScorer, sparse_overlap
+from datagen.training_pairs.sampling import balanced_sample, overlap_edges, scene_rng
 from oetr.geometry.boxes import box_size
 
 PRESAMPLE_BINS = 10
@@ -107,7 +107,7 @@ class ScoredChunk:
     bad_views: dict[str, str]
 
 
-def plan_pairs(scene: Scene, config: BuildConfig) -> PairPlan:
+def plan_pairs(scene: Scene, config: BuildSettings) -> PairPlan:
     """The candidates of ``scene`` to score: covisible pairs, with depth on both sides for dense ground
     truth, pre-sampled by their proxy overlap when there are far more than ``pairs_per_scene`` needs.
 
@@ -155,7 +155,7 @@ def score_chunk(
     return ScoredChunk(start, stop, scored, skips, bad_views)
 
 
-def choose_pairs(scene_id: str, config: BuildConfig, plan: PairPlan, chunks: list[ScoredChunk]) -> Selection:
+def choose_pairs(scene_id: str, config: BuildSettings, plan: PairPlan, chunks: list[ScoredChunk]) -> Selection:
     """The pairs kept from the scored ``chunks``, which must cover ``plan`` in order: those in the
     overlap range with boxes that are not degenerate, balanced over the overlap bins."""
     starts, stops = [c.start for c in chunks], [c.stop for c in chunks]
@@ -188,7 +188,7 @@ def choose_pairs(scene_id: str, config: BuildConfig, plan: PairPlan, chunks: lis
     )
 
 
-def select_pairs(scene: Scene, config: BuildConfig, scorer: PairScorer, progress: Progress) -> Selection:
+def select_pairs(scene: Scene, config: BuildSettings, scorer: PairScorer, progress: Progress) -> Selection:
     """Choose the scene's pairs in this process: :func:`plan_pairs`, one :func:`score_chunk` of all of
     them, :func:`choose_pairs`. Raises ``BadInputError`` when the scene has nothing to compute overlaps from.
     """

@@ -1,7 +1,7 @@
 """Pairs files as text, whatever their format: the fields of every line that holds a pair, numbered.
 
-The scaffold that hloc's pairs files (:mod:`oetr.hloc.pairs`) and the field's pairs files with ground truth
-(:mod:`oetr.eval.pairs_files`) are read with alike: fields are separated by white space, blank lines and lines
+The scaffold that hloc's pairs files (:mod:`oetr.hloc.pair_lists`) and the field's pairs files with ground truth
+(:mod:`oetr.eval.ground_truth_files`) are read with alike: fields are separated by white space, blank lines and lines
 starting with ``#`` are skipped.
 """
 

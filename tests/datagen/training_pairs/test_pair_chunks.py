@@ -11,9 +11,9 @@ from build_processes import small_config, small_scenes
 
 from datagen.build.ray import ScenePlan, chunk_task
 from datagen.build.scene import HeldScene, load_scene
-from datagen.pairs.overlap import PairScorer
-from datagen.pairs.selection import choose_pairs, plan_pairs, score_chunk, select_pairs
 from datagen.timing import StageTimer
+from datagen.training_pairs.overlap import PairScorer
+from datagen.training_pairs.selection import choose_pairs, plan_pairs, score_chunk, select_pairs
 
 
 def _ignore(*_):

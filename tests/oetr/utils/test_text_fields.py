@@ -1,10 +1,10 @@
-"""The numbered fields of a pairs file's lines, whatever its format (:mod:`oetr.utils.pairs_text`)."""
+"""The numbered fields of a pairs file's lines, whatever its format (:mod:`oetr.utils.text_fields`)."""
 
 from __future__ import annotations
 
 import pytest
 
-from oetr.utils.pairs_text import pairs_file_fields
+from oetr.utils.text_fields import pairs_file_fields
 
 
 def test_blank_and_comment_lines_are_skipped_and_numbers_kept(tmp_path):

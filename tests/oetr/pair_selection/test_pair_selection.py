@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from oetr.cli.main import main
-from oetr.hloc.pairs import read_pairs, top_pairs
-from oetr.pairs.overlap import box_fraction, overlap_scores
-from oetr.pairs.retrieval import global_descriptors, similarity
+from oetr.hloc.pair_lists import read_pairs, top_pairs
+from oetr.pair_selection.overlap import box_fraction, overlap_scores
+from oetr.pair_selection.retrieval import global_descriptors, similarity
 
 SIZE = 160  # px, side of the generated views
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datagen.pairs.sampling import balanced_sample, overlap_edges, scene_rng
-from datagen.pairs.splits import assign_splits
 from datagen.sources import SOURCES
+from datagen.training_pairs.sampling import balanced_sample, overlap_edges, scene_rng
+from datagen.training_pairs.splits import assign_splits
 
 # glue-factory's clean lists, as the design notes give them.
 GLUE_FACTORY_TEST = "0008 0019 0021 0024 0025 0032 0063 1589"

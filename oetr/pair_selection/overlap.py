@@ -9,7 +9,7 @@ lies between), in ``[0, 1]``.
 Cost: one network call per candidate pair (the shipped ``lite`` network at its 384 px: SIFT evidence on both images,
 the XFeat backbone and the transformer), 0.16-0.21 CPU s a pair on one core: a third to two thirds of what matching
 the pair with SIFT at 640 px costs (0.29-0.59 CPU s on the sets below). Candidates therefore come from retrieval
-(each image's ``K`` nearest, :mod:`oetr.pairs.retrieval`), not from all ``n (n - 1) / 2`` pairs.
+(each image's ``K`` nearest, :mod:`oetr.pair_selection.retrieval`), not from all ``n (n - 1) / 2`` pairs.
 
 Measured (``python bench/pairs.py``, candidates 2N): at the same N it chose no better pairs than retrieval alone.
 Top-N recall of the pairs sharing most 3D points, N = 3 / 5: fountain-P11 0.85 / 0.95 (retrieval 0.94 / 1.00),

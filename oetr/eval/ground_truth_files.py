@@ -30,9 +30,17 @@ import numpy as np
 from oetr.data.images import MAX_PIXELS, ImageFileError, checked_size, decode_image_file, image_file_bytes
 from oetr.data.record_checks import check_camera_matrix, check_rigid, file_stem
 from oetr.eval.cache import encoded_digest
-from oetr.eval.pairs import UNREADABLE_IMAGE, EncodedImages, InputError, Pair, PairInput, Skipped, UndecodableError
+from oetr.eval.pair_stream import (
+    UNREADABLE_IMAGE,
+    EncodedImages,
+    InputError,
+    Pair,
+    PairInput,
+    Skipped,
+    UndecodableError,
+)
 from oetr.geometry.cameras import Camera, PairGeometry, Pose
-from oetr.utils.pairs_text import pairs_file_fields
+from oetr.utils.text_fields import pairs_file_fields
 
 SUPERGLUE = "superglue"
 OETR_ASSETS = "oetr-assets"
