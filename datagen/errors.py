@@ -29,6 +29,10 @@ class BadInputError(Exception):
         return type(self), (self.path, self.problem, self.reason)
 
 
+class UsageError(Exception):
+    """A command line that cannot run (a missing option, an unknown source): one ``error:`` line, exit 2."""
+
+
 class ClusterError(RuntimeError):
     """The cluster could not run a build's task: its workers were lost more often than Ray retries,
     or the cluster cannot be reached. The message is one line; finished scenes are kept."""

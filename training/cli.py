@@ -5,8 +5,8 @@ oetr-train validate -c training/configs/tiny-cpu.yaml --ckpt_path runs/tiny/chec
 oetr-train fit --print_config
 oetr-train fit -c training/configs/tiny-cpu.yaml --threads 2    # torch threads of the training process
 
-Shards that yield nothing usable, and a ``--ckpt_path`` that is not a checkpoint, end in one line ``error: ...``
-and exit status 2.
+Shards that yield nothing usable, a ``--ckpt_path`` that is not a checkpoint, and ``--model.init_weights`` that
+are no checkpoint or hold another network than ``--model.model`` end in one line ``error: ...`` and exit status 2.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from oetr.data.shard_samples import ShardReadError
 from oetr.data.shard_specs import ShardSpecError
 from oetr.model.checkpoint import CheckpointError, read_checkpoint
 from training.data import ShardDataModule
-from training.module import OETRModule
+from training.module import InitWeightsError, OETRModule
 
 # --ckpt_path values Lightning resolves itself to a checkpoint of the run (and "registry:NAME", of its registry)
 LIGHTNING_CKPT_NAMES = ("last", "best", "hpc")
@@ -120,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
         OETRTrainCLI(
             OETRModule, ShardDataModule, seed_everything_default=0, args=argv, save_config_kwargs={"overwrite": True}
         )
-    except (ShardSpecError, ShardReadError, CheckpointError) as e:  # shards naming or yielding nothing usable
+    # Shards naming or yielding nothing usable, checkpoints (--ckpt_path, --model.init_weights) that cannot be used
+    except (ShardSpecError, ShardReadError, CheckpointError, InitWeightsError) as e:
         print(f"error: {_one_line(e)}", file=sys.stderr)
         return 2
     close_distributed()

@@ -17,6 +17,7 @@ logger has ``add_image``, and to PNG files under the log folder otherwise.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
@@ -35,6 +36,7 @@ from oetr.guidance.settings import GuidanceSettings
 from oetr.matchers import make_matcher
 from oetr.model import OETR
 from oetr.model.checkpoint import SHIPPED_WEIGHTS
+from oetr.model.config import PRESETS, OETRConfig
 from oetr.model.inference import IMAGENET_MEAN, IMAGENET_STD
 from oetr.model.losses import LossWeights, OETRLoss
 from oetr.utils.drawing import draw_box, fit_height
@@ -46,6 +48,22 @@ GUIDED_VALIDATION = GuidanceSettings(long_side=None, check=None)
 
 def _recall_key(threshold: float) -> str:
     return f"recall{round(threshold * 100)}"  # module names cannot hold dots
+
+
+class InitWeightsError(ValueError):
+    """``init_weights`` that hold another network than ``model`` names; the message names the file."""
+
+
+def _network(conf: OETRConfig) -> OETRConfig:
+    """``conf`` but its inference long side, which no weight depends on (a training checkpoint holds the size
+    it was trained at): the network itself."""
+    return dataclasses.replace(conf, long_side=OETRConfig.long_side)
+
+
+def _network_name(conf: OETRConfig) -> str:
+    """``"the 'lite' network"`` for the network of a preset, ``"another network"`` for one of its own."""
+    presets = (name for name, preset in PRESETS.items() if _network(preset) == _network(conf))
+    return next((f"the {name!r} network" for name in presets), "another network")
 
 
 class OETRModule(pl.LightningModule):
@@ -66,7 +84,8 @@ class OETRModule(pl.LightningModule):
             (on rank 0; 0: none).
         init_weights: start from these network weights (fine-tuning): a checkpoint of
             :meth:`OETR.save_checkpoint` or of training, or ``"shipped"`` for the shipped model; its
-            config must be the one ``model`` names. Loaded after ``backbone_weights``, replacing them.
+            network must be the one ``model`` names (its long side may differ). Loaded after
+            ``backbone_weights``, replacing them.
     """
 
     def __init__(
@@ -104,11 +123,18 @@ class OETRModule(pl.LightningModule):
         self._pose_errors: dict[str, list[float]] = {"plain": [], "guided": []}
 
     def _start_from(self, weights: str) -> None:
-        """Load every network weight of checkpoint ``weights`` (``"shipped"``: the shipped model)."""
+        """Load every network weight of checkpoint ``weights`` (``"shipped"``: the shipped model).
+
+        Raises:
+            oetr.model.checkpoint.CheckpointError: a file that is no OETR checkpoint.
+            InitWeightsError: a checkpoint of another network than ``model``.
+        """
         start = OETR.pretrained() if weights == "shipped" else OETR.from_checkpoint(weights)
-        if start.conf != self.model.conf:
+        if _network(start.conf) != _network(self.model.conf):
             name = SHIPPED_WEIGHTS if weights == "shipped" else weights
-            raise ValueError(f"{name}: init_weights hold another network than model={self.hparams.model!r}")
+            raise InitWeightsError(
+                f"{name}: init_weights hold {_network_name(start.conf)}, not the one of model={self.hparams.model!r}"
+            )
         self.model.load_state_dict(start.state_dict())
         logger.info("network weights loaded from %s", weights)
 

@@ -1,23 +1,15 @@
-"""One build at a time per output folder: an exclusive ``flock`` on ``OUT/.lock``, held for the whole build.
-
-The lock belongs to the open file, so it goes away with the last process holding it (the build and
-the workers it hands the file to), however they end: a killed build never leaves a stale lock. The
-file itself stays; it holds the last holder's pid, host and start time, for the message a second
-build gets.
-"""
+"""One build at a time per output folder: :class:`oetr.utils.folder_lock.FolderLock` (an exclusive ``flock`` on
+``OUT/.lock``, held for the whole build, gone with its last holder), refusing a second build with a
+:class:`~datagen.errors.BadInputError`."""
 
 from __future__ import annotations
 
-import fcntl
-import json
-import os
-import socket
-import time
 from pathlib import Path
 
 from datagen.errors import BadInputError
+from oetr.utils.folder_lock import LOCK_NAME, FolderLock
 
-LOCK_NAME = ".lock"
+__all__ = ["LOCK_NAME", "BuildLock", "FolderBusyError"]
 
 
 class FolderBusyError(BadInputError):
@@ -32,38 +24,8 @@ class FolderBusyError(BadInputError):
         return type(self), (self.path, self.holder)
 
 
-def _describe(holder: bytes) -> str:
-    try:
-        info = json.loads(holder)
-        return f"pid {info['pid']} on {info['host']} (since {info['since']})"
-    except (ValueError, KeyError, TypeError):  # the holder has not written its name yet
-        return "another process"
+class BuildLock(FolderLock):
+    """``with BuildLock(out): ...`` holds ``out/.lock`` or raises :class:`FolderBusyError` at once."""
 
-
-class BuildLock:
-    """``with BuildLock(out): ...`` holds ``out/.lock`` or raises ``FolderBusyError`` at once (no waiting)."""
-
-    def __init__(self, out: Path):
-        self.path = Path(out) / LOCK_NAME
-        self.fd: int | None = None
-
-    def __enter__(self) -> BuildLock:
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _describe(os.pread(fd, 4096, 0))
-            os.close(fd)
-            raise FolderBusyError(self.path.parent, holder) from None
-        since = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": since}).encode(), 0)
-        self.fd = fd
-        return self
-
-    def fileno(self) -> int:
-        return self.fd
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        os.close(self.fd)  # releases the lock (workers that inherited it are gone by now)
-        self.fd = None
+    def busy_error(self, holder: str) -> Exception:
+        return FolderBusyError(self.path.parent, holder)

@@ -10,7 +10,7 @@ from pathlib import Path
 from datagen.build.pipelines import find_pipelines_file
 from datagen.cli.common import add_source_arguments, source_settings
 from datagen.config import BuildSettings, add_build_arguments, flag_values
-from datagen.errors import BadInputError
+from datagen.errors import BadInputError, UsageError
 from datagen.report.tables import print_build_summary
 
 
@@ -81,7 +81,7 @@ def run_build_command(args: argparse.Namespace) -> int:
     values.update(flag_values(args))
     out = args.out or settings.get("out")
     if out is None:
-        raise SystemExit("error: give --out DIR (or a pipeline with an 'out' entry)")
+        raise UsageError("give --out DIR (or a pipeline with an 'out' entry)")
     config = BuildSettings(source=name, root=root, source_options=options, scenes=args.scenes, **values)
     if args.executor == "ray":
         from datagen.build.ray import MISSING, ray_available

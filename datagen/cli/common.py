@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from datagen.build.pipelines import load_pipeline
+from datagen.errors import UsageError
 from datagen.scene import select_scenes
 from datagen.sources import SOURCES, SourceOption, open_source
 
@@ -52,9 +53,9 @@ def source_settings(args: argparse.Namespace) -> tuple[str, str, dict, dict]:
     name = args.source or settings.get("source")
     root = args.root or settings.get("root")
     if name is None or root is None:
-        raise SystemExit("error: give --source and --root, or --pipeline NAME")
+        raise UsageError("give --source and --root, or --pipeline NAME")
     if name not in SOURCES:  # a pipeline's `source:`; the flag's choices are checked by argparse
-        raise SystemExit(f"error: unknown source {name!r}; choose one of {', '.join(SOURCES)}")
+        raise UsageError(f"unknown source {name!r}; choose one of {', '.join(SOURCES)}")
     entry = SOURCES[name]
     options = dict(settings.get("options") or {})
     if entry.pipeline_section:

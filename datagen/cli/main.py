@@ -28,7 +28,7 @@ from datagen.cli.reconstruct import add_reconstruct
 from datagen.cli.show import add_show
 from datagen.cli.stats import add_stats
 from datagen.cli.synth import add_synth
-from datagen.errors import BadInputError, ClusterError
+from datagen.errors import BadInputError, ClusterError, UsageError
 from oetr.utils.files import os_error_line
 from oetr.utils.signals import report_interrupt, sigterm_as_interrupt
 
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with sigterm_as_interrupt():
             return args.run(args)
-    except BadInputError as e:
+    except (BadInputError, UsageError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # disk full, read-only folder, permissions: the system said no, in one line

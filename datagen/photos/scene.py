@@ -256,7 +256,6 @@ def _map(config: SfMSettings, images_dir: Path, work: Path, threads: int, result
         mapping={"min_model_size": config.min_model_size},
     )
     mapped = reconstruct(images_dir, keypoints, matches, work, options)
-    (work / "reconstruction.json").write_text(json.dumps(mapped.to_dict(), indent=1) + "\n")
     stats = mapped.stats
     result.verified_pairs, result.models = mapped.num_verified_pairs, mapped.num_models
     result.registered, result.points = stats.num_registered, stats.num_points3D

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from datagen.errors import BadInputError
 from datagen.scene import Scene
 from datagen.sources.megadepth import MegaDepthSource
 from datagen.synth.generate import MARKER, SynthSettings, write_synthetic
@@ -21,8 +22,12 @@ class SyntheticSource(MegaDepthSource):
     def __init__(self, root: str | Path, progress: bool = False, **config):
         root = Path(root)
         if config or not (root / MARKER).is_file():
+            try:
+                settings = SynthSettings(**config)
+            except (TypeError, ValueError) as e:  # the options of a pipeline or of open_source's caller
+                raise BadInputError(root, f"synthetic scene settings: {e}", "config") from e
             root.mkdir(parents=True, exist_ok=True)
-            write_synthetic(root, SynthSettings(**config), progress=progress)
+            write_synthetic(root, settings, progress=progress)
         super().__init__(root)
 
     def load_scene(self, scene_id: str) -> Scene:

@@ -36,13 +36,62 @@ from datagen.synth.cameras import planar_cameras, random_cameras
 from datagen.synth.photos import PHOTO_SPLITS, photo_files
 from datagen.synth.render import Renderer
 from datagen.synth.textures import TextureBank
-from datagen.synth.world import World, planar_world, random_world
+from datagen.synth.world import PLANE_SIDE, World, planar_world, random_world
 from datagen.workers.pool import WorkerPool
 from oetr.geometry.cameras import Camera, Pose
 
 MARKER = "synthetic.json"
 SCENE_STAMP = "synth_config.json"  # in each finished scene folder: the configuration that rendered it
 # The MegaDepth folders written (:mod:`datagen.sources.megadepth` reads them; synth may not import sources)
+
+# Bounds of every setting, checked when the settings are made (a pipelines file may set them), before anything is
+# rendered: beyond them a view or a scene would not fit in memory, or the cameras would never see the world.
+# px: long_side x supersample, the side of the rays cast for a view's colour: 16.7 M rays, 4 GB at the peak of
+# rendering (about 230 bytes a ray).
+MAX_RENDER_SIDE = 4096
+# views x long_side^2: the pixels of a scene's float32 depth maps, held together until its sparse points are made
+# (4 GiB).
+MAX_SCENE_PIXELS = 1 << 30
+INT_LIMITS: dict[str, tuple[int, int]] = {  # inclusive
+    "scenes": (1, 1000),  # scene folders synth000..synth999
+    "views": (2, 1000),  # a scene; its depth maps are held together (MAX_SCENE_PIXELS)
+    "seed": (0, 2**63 - 1),  # numpy seeds are non-negative
+    "long_side": (32, MAX_RENDER_SIDE),  # px
+    "supersample": (1, 8),
+    "points_per_view": (1, 10_000),
+}
+NUMBER_LIMITS: dict[str, tuple[float, float]] = {  # inclusive
+    "planar_share": (0.0, 1.0),
+    "appearance_share": (0.0, 1.0),
+    "photometric": (0.0, 0.9),  # exposure gains 1 -/+ it: 0.1 is already a near-black view
+    "max_tilt": (0.0, 80.0),  # degrees
+}
+DISTANCE_LIMITS: dict[str, tuple[float, float]] = {  # world units: the nearest near and the farthest far
+    "distance": (0.5, 40.0),  # street worlds: farther than half the ground's 80 units, a camera looks from off it
+    "planar_distance": (0.1, PLANE_SIDE),  # farther than the plane's side, no view sees the plane alone
+}
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)  # True is an int to Python, not here
+
+
+def _check_int(name: str, value, low: int, high: int) -> None:
+    if not (isinstance(value, int) and _is_number(value) and low <= value <= high):
+        raise ValueError(f"{name} must be an integer in {low}..{high}, got {value!r}")
+
+
+def _check_number(name: str, value, low: float, high: float) -> None:
+    if not (_is_number(value) and low <= value <= high):  # NaN and infinities fail the comparisons
+        raise ValueError(f"{name} must be a number in [{low}, {high}], got {value!r}")
+
+
+def _checked_range(name: str, value, low: float, high: float) -> tuple[float, float]:
+    """``value`` as a ``(near, far)`` pair of floats with ``low <= near < far <= high`` (world units)."""
+    pair = tuple(value) if isinstance(value, list | tuple) else ()
+    if not (len(pair) == 2 and all(map(_is_number, pair)) and low <= pair[0] < pair[1] <= high):
+        raise ValueError(f"{name} must be (near, far) with {low} <= near < far <= {high} world units, got {value!r}")
+    return float(pair[0]), float(pair[1])
 
 
 @dataclass
@@ -84,20 +133,28 @@ class SynthSettings:
     appearance_share: float = 0.0
 
     def __post_init__(self):
+        """Check every setting against its bounds (:data:`INT_LIMITS`, :data:`NUMBER_LIMITS`,
+        :data:`DISTANCE_LIMITS`, :data:`MAX_RENDER_SIDE`, :data:`MAX_SCENE_PIXELS`); ValueError names the setting."""
         if self.photo_split not in PHOTO_SPLITS:
             raise ValueError(f"photo_split must be one of {', '.join(PHOTO_SPLITS)}, got {self.photo_split!r}")
-        if not 0 <= self.planar_share <= 1:
-            raise ValueError(f"planar_share must be in [0, 1], got {self.planar_share}")
-        if not 0 <= self.photometric < 1:
-            raise ValueError(f"photometric must be in [0, 1) (exposure gains 1 -/+ it), got {self.photometric}")
-        if not 0 < self.planar_distance[0] < self.planar_distance[1]:
-            raise ValueError(f"planar_distance must be (near, far) with 0 < near < far, got {self.planar_distance}")
-        if not 0 <= self.max_tilt < 85:
-            raise ValueError(f"max_tilt must be in [0, 85) degrees, got {self.max_tilt}")
-        if not 0 <= self.appearance_share <= 1:
-            raise ValueError(f"appearance_share must be in [0, 1], got {self.appearance_share}")
-        if self.scenes < 1 or self.views < 2:
-            raise ValueError(f"need at least 1 scene and 2 views a scene, got {self.scenes} and {self.views}")
+        if not (self.textures is None or isinstance(self.textures, str)):
+            raise ValueError(f"textures must be a folder, got {self.textures!r}")
+        for name, (low, high) in INT_LIMITS.items():
+            _check_int(name, getattr(self, name), low, high)
+        for name, (low, high) in NUMBER_LIMITS.items():
+            _check_number(name, getattr(self, name), low, high)
+        for name, (low, high) in DISTANCE_LIMITS.items():
+            setattr(self, name, _checked_range(name, getattr(self, name), low, high))
+        if self.long_side * self.supersample > MAX_RENDER_SIDE:
+            raise ValueError(
+                f"long_side x supersample must be at most {MAX_RENDER_SIDE} px (the rays of a view), "
+                f"got {self.long_side} x {self.supersample}"
+            )
+        if self.views * self.long_side**2 > MAX_SCENE_PIXELS:
+            raise ValueError(
+                f"views x long_side^2 must be at most {MAX_SCENE_PIXELS:,} (the depth pixels a scene holds), "
+                f"got {self.views} x {self.long_side}^2"
+            )
 
     def to_json(self) -> dict:
         return {**asdict(self), "distance": list(self.distance), "planar_distance": list(self.planar_distance)}

@@ -4,6 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from oetr.cli.common import MIN_LONG_SIDE, CommandError
+from oetr.data.images import MAX_LONG_SIDE
+
+MAX_PICTURES = 64  # pairs drawn in pairs.png: rows of 244 px, a sheet of at most 15,616 px
+
 
 def add_box_report(subparsers) -> None:
     p = subparsers.add_parser(
@@ -20,10 +25,27 @@ def add_box_report(subparsers) -> None:
     p.add_argument("--shards", required=True, help="a datagen build folder, or shard URLs/patterns")
     p.add_argument("--split", default="val", help="split of a build folder (default: val)")
     p.add_argument("--out", type=Path, required=True, help="report folder")
-    p.add_argument("--long-side", type=int, help="inference long side (default: the model's)")
-    p.add_argument("--max-pairs", type=int, help="at most this many pairs")
-    p.add_argument("--pictures", type=int, default=8, help="pairs drawn in pairs.png (default 8)")
+    p.add_argument(
+        "--long-side",
+        type=int,
+        metavar="PX",
+        help=f"inference long side, {MIN_LONG_SIDE}..{MAX_LONG_SIDE} px (default: the model's)",
+    )
+    p.add_argument("--max-pairs", type=int, metavar="N", help="at most this many pairs, at least 1 (default: all)")
+    p.add_argument(
+        "--pictures", type=int, default=8, metavar="N", help=f"pairs drawn in pairs.png, 0..{MAX_PICTURES} (default 8)"
+    )
     p.set_defaults(run=run_box_report)
+
+
+def check_sizes(args) -> None:
+    """Refuse ``--long-side``, ``--max-pairs`` and ``--pictures`` out of their bounds, before anything is loaded."""
+    if args.long_side is not None and not MIN_LONG_SIDE <= args.long_side <= MAX_LONG_SIDE:
+        raise CommandError(f"--long-side must be in {MIN_LONG_SIDE}..{MAX_LONG_SIDE} px, got {args.long_side}")
+    if args.max_pairs is not None and args.max_pairs < 1:
+        raise CommandError(f"--max-pairs must be at least 1, got {args.max_pairs}")
+    if not 0 <= args.pictures <= MAX_PICTURES:
+        raise CommandError(f"--pictures must be in 0..{MAX_PICTURES}, got {args.pictures}")
 
 
 def run_box_report(args) -> int:
@@ -32,6 +54,7 @@ def run_box_report(args) -> int:
     from oetr.eval.box_report import ESTIMATORS, write_box_report
     from oetr.model import OETR
 
+    check_sizes(args)
     model = OETR.from_checkpoint(args.checkpoint)
     reference = None
     if args.reference is not None:

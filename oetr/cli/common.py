@@ -10,7 +10,7 @@ from typing import TypeVar
 
 import torch
 
-from oetr.data.images import MAX_PIXELS
+from oetr.data.images import DECODER_MAX_PIXELS, MAX_LONG_SIDE, MAX_PIXELS
 from oetr.guidance.check import GuidanceCheck
 from oetr.guidance.first_pass import MatchesOverlap
 from oetr.guidance.modes import MATCHES, MODEL
@@ -42,8 +42,11 @@ def add_max_pixels(p: argparse.ArgumentParser) -> None:
 
 
 def check_max_pixels(args: argparse.Namespace) -> None:
-    if args.max_pixels < 1:
-        raise CommandError("--max-pixels must be at least 1")
+    """Refuse a ``--max-pixels`` outside ``1..DECODER_MAX_PIXELS`` (OpenCV decodes no larger image)."""
+    if not 1 <= args.max_pixels <= DECODER_MAX_PIXELS:
+        raise CommandError(
+            f"--max-pixels must be in 1..{DECODER_MAX_PIXELS:,} (OpenCV decodes no larger image), got {args.max_pixels}"
+        )
 
 
 def load_model(checkpoint: Path | None, device: torch.device) -> OETR:
@@ -106,8 +109,8 @@ def check_options(args: argparse.Namespace, modes: Sequence[str]) -> None:
         raise CommandError("--checkpoint is only used by --overlap model")
     if args.plain_enough < 0:
         raise CommandError("--plain-enough must not be negative")
-    if args.matches_long_side < MIN_LONG_SIDE:
-        raise CommandError(f"--matches-long-side must be at least {MIN_LONG_SIDE}")
+    if not MIN_LONG_SIDE <= args.matches_long_side <= MAX_LONG_SIDE:
+        raise CommandError(f"--matches-long-side must be in {MIN_LONG_SIDE}..{MAX_LONG_SIDE} px")
     if args.max_keypoints is not None and args.max_keypoints < 1:
         raise CommandError("--max-keypoints must be at least 1")
 

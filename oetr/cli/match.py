@@ -33,7 +33,8 @@ def add_match(subparsers) -> None:
         "--images), each guided by its overlap boxes (--overlap model: an OETR network; matches: a "
         "low-resolution first matching pass; none: whole images), and write features.h5, matches.h5 (hloc's "
         "layout, one keypoint set per image: matched keypoints of all its pairs, merged within "
-        "--merge-radius) and summary.json into --out.",
+        "--merge-radius) and summary.json into --out. Symbolic links inside --images are followed, files and folders "
+        "alike; names are paths under --images, without '..' parts.",
     )
     p.add_argument("--images", type=Path, required=True, metavar="DIR", help="the folder the names are relative to")
     p.add_argument("--pairs", type=Path, required=True, metavar="FILE", help="pairs file: 'name0 name1' a line")

@@ -5,6 +5,8 @@ its N most similar by a global descriptor (``--retrieval``, :mod:`oetr.pair_sele
 the most 3D points in an existing COLMAP model (``--covisibility``, :mod:`oetr.pair_selection.covisibility`), or
 with the N of largest overlap predicted by the OETR network among its retrieval candidates (``--overlap-score``,
 :mod:`oetr.pair_selection.overlap`). Pairs are unordered and listed once (:func:`oetr.hloc.pair_lists.top_pairs`).
+The images are those :func:`oetr.hloc.pair_lists.list_folder_images` finds: symbolic links followed, a folder it
+cannot list or a name a pairs file cannot hold an error, not a gap in the file.
 """
 
 from __future__ import annotations
@@ -17,8 +19,15 @@ from pathlib import Path
 import numpy as np
 
 from oetr.cli.common import MIN_LONG_SIDE, CommandError, load_model
-from oetr.data.images import read_image_file
-from oetr.hloc.pair_lists import exhaustive_pairs, folder_images, sequential_pairs, top_pairs, write_pairs
+from oetr.data.images import MAX_LONG_SIDE, read_image_file
+from oetr.hloc.pair_lists import (
+    exhaustive_pairs,
+    list_folder_images,
+    sequential_pairs,
+    shown,
+    top_pairs,
+    write_pairs,
+)
 from oetr.pair_selection.retrieval import LONG_SIDE
 
 CANDIDATES = 2  # --overlap-score: candidates per image, as a multiple of N
@@ -35,7 +44,8 @@ def add_pairs(subparsers) -> None:
         "descriptor (--retrieval N: VLAD of the shipped network's XFeat features), with the N sharing the most "
         "3D points in a COLMAP model (--covisibility N --model DIR), or with the N of largest overlap predicted "
         "by the OETR network among its --candidates most similar (--overlap-score N: one network call per "
-        "candidate pair).",
+        "candidate pair). Symbolic links inside --images are followed, files and folders alike (each real folder "
+        "listed once, so a link loop ends), and named by their own path under --images.",
     )
     p.add_argument("--images", type=Path, required=True, metavar="DIR", help="the image folder")
     p.add_argument("--out", type=Path, required=True, metavar="FILE", help="the pairs file to write")
@@ -59,7 +69,8 @@ def add_pairs(subparsers) -> None:
         type=int,
         default=LONG_SIDE,
         metavar="PX",
-        help=f"--retrieval, --overlap-score: long side of the images for their descriptors (default {LONG_SIDE})",
+        help="--retrieval, --overlap-score: long side of the images for their descriptors, at most "
+        f"{MAX_LONG_SIDE}; smaller images are not enlarged (default {LONG_SIDE})",
     )
     p.add_argument(
         "--checkpoint",
@@ -84,8 +95,8 @@ def _check(args: argparse.Namespace) -> None:
         raise CommandError(f"--candidates ({args.candidates}) must be at least --overlap-score ({args.overlap_score})")
     if args.checkpoint is not None and args.overlap_score is None:
         raise CommandError("--checkpoint is only used by --overlap-score")
-    if args.long_side < MIN_LONG_SIDE:
-        raise CommandError(f"--long-side must be at least {MIN_LONG_SIDE}")
+    if not MIN_LONG_SIDE <= args.long_side <= MAX_LONG_SIDE:  # before any image is read or resized
+        raise CommandError(f"--long-side must be in [{MIN_LONG_SIDE}, {MAX_LONG_SIDE}] px, got {args.long_side}")
 
 
 def _read_bgr(folder: Path, name: str) -> np.ndarray:
@@ -128,27 +139,43 @@ def _overlap_scores(args: argparse.Namespace, names: list[str]) -> tuple[np.ndar
     return scores, f"; {len(candidates)} network calls on the {k} most similar images of each"
 
 
+def _skipped_note(links: list[str]) -> str:
+    """The summary's words on folder links not followed (their folder was listed already: a loop, or a second
+    link to one folder)."""
+    if not links:
+        return ""
+    shown_links = ", ".join(shown(link) for link in links[:3]) + (", ..." if len(links) > 3 else "")
+    return f"; {len(links)} folder link(s) to a folder listed already, not followed ({shown_links})"
+
+
+def _choose(args: argparse.Namespace, names: list[str]) -> tuple[list[tuple[str, str]], str]:
+    """The pairs of the chosen way, and what the summary says of how they were found."""
+    if args.exhaustive:
+        return exhaustive_pairs(names), ""
+    if args.sequential is not None:
+        return sequential_pairs(names, args.sequential), ""
+    if args.retrieval is not None:
+        return top_pairs(names, _retrieval_scores(args, names), args.retrieval), ""
+    if args.covisibility is not None:
+        scores, note = _covisibility_scores(args, names)
+        return top_pairs(names, scores, args.covisibility), note
+    scores, note = _overlap_scores(args, names)
+    return top_pairs(names, scores, args.overlap_score), note
+
+
 def run_pairs(args) -> int:
     _check(args)
-    names = folder_images(args.images)
+    listing = list_folder_images(args.images)
+    names = listing.names
     if len(names) < 2:
-        raise CommandError(f"{args.images}: {len(names)} image(s) found, a pair needs 2")
-    start, note = time.perf_counter(), ""
-    if args.exhaustive:
-        pairs = exhaustive_pairs(names)
-    elif args.sequential is not None:
-        pairs = sequential_pairs(names, args.sequential)
-    elif args.retrieval is not None:
-        pairs = top_pairs(names, _retrieval_scores(args, names), args.retrieval)
-    elif args.covisibility is not None:
-        scores, note = _covisibility_scores(args, names)
-        pairs = top_pairs(names, scores, args.covisibility)
-    else:
-        scores, note = _overlap_scores(args, names)
-        pairs = top_pairs(names, scores, args.overlap_score)
+        raise CommandError(f"{shown(args.images)}: {len(names)} image(s) found, a pair needs 2")
+    start = time.perf_counter()
+    pairs, note = _choose(args, names)
     try:
         write_pairs(args.out, pairs)
     except OSError as e:
-        raise CommandError(f"{args.out}: cannot write the pairs file ({e.strerror or e})") from e
-    print(f"wrote {len(pairs)} pairs of {len(names)} images to {args.out} in {time.perf_counter() - start:.1f} s{note}")
+        raise CommandError(f"{shown(args.out)}: cannot write the pairs file ({e.strerror or e})") from e
+    seconds = time.perf_counter() - start
+    note = _skipped_note(listing.skipped_links) + note
+    print(f"wrote {len(pairs)} pairs of {len(names)} images to {shown(args.out)} in {seconds:.1f} s{note}")
     return 0

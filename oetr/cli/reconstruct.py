@@ -3,20 +3,17 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from oetr.cli.common import CommandError, add_max_pixels, check_max_pixels
 from oetr.data.images import MAX_PIXELS, image_file_size
 from oetr.hloc.io import list_images, list_pairs, read_colmap_keypoints, read_matches
-from oetr.hloc.match import FEATURES, MATCHES_FILE
+from oetr.hloc.match import FEATURES, MATCHES_FILE, check_outputs
 from oetr.hloc.pair_lists import check_name, read_pairs
 from oetr.sfm import ReconstructionSettings, reconstruct
 from oetr.sfm.camera_file import read_cameras
 from oetr.sfm.database import CAMERA_MODES
-from oetr.utils.files import write_text_atomically
-
-RESULT = "reconstruction.json"
+from oetr.sfm.reconstruct import RESULT
 
 
 def add_reconstruct(subparsers) -> None:
@@ -26,7 +23,8 @@ def add_reconstruct(subparsers) -> None:
         description="Import the keypoints and matches of --matches (features.h5, matches.h5: oetr match's or "
         "hloc's) into a COLMAP database, verify every matched pair geometrically and map incrementally, all "
         "with pycolmap; writes database.db, the models largest first in sparse/0, sparse/1, ... and "
-        f"{RESULT} (registered images, points, track length, reprojection error, times) into --out.",
+        f"{RESULT} (registered images, points, track length, reprojection error, times) into --out. Symbolic links "
+        "inside --images are followed, files and folders alike; names are paths under --images, without '..' parts.",
     )
     p.add_argument("--images", type=Path, required=True, metavar="DIR", help="the folder the image names are in")
     p.add_argument(
@@ -85,6 +83,7 @@ def read_match_files(folder: Path, pairs_file: Path | None = None):
     for path in (features, matches_file):
         if not path.is_file():
             raise CommandError(f"{path}: not found (run oetr match --out {folder} first)")
+    check_outputs(folder)
     try:
         names = list_images(features)
         for name in names:
@@ -151,7 +150,6 @@ def run_reconstruct(args) -> int:
         except ValueError as e:
             raise CommandError(str(e)) from e
     result = reconstruct(args.images, keypoints, matches, args.out, options, cameras)
-    write_text_atomically(args.out / RESULT, json.dumps(result.to_dict(), indent=1) + "\n")
     s, t = result.stats, result.timings
     line = f"registered {s.num_registered} of {s.num_images} images in {result.num_models} model(s)"
     if s.num_points3D:

@@ -10,6 +10,12 @@ failure: ``<path>: no such image file``, ``<path>: cannot read the image (<syste
 ``<path>: not a decodable image`` (no header Pillow reads, damaged data, or data that decode to another size
 than the header's) and ``<path>: <W>x<H> image: <n> pixels, above the limit of <max> (--max-pixels raises it)``.
 Encoded bytes already in memory (shard samples) are decoded by :func:`decode_image`.
+
+Every size that a user or a file can set has an upper bound, checked before anything of that size is allocated,
+and input beyond it is refused in one line naming the file (or flag) and the problem (the command line exits
+with status 2). The bounds that several commands share are here: :data:`MAX_PIXELS` (images),
+:data:`DECODER_MAX_PIXELS` (the most a pixel limit may be raised to) and :data:`MAX_LONG_SIDE` (the side images
+are resized to for the network).
 """
 
 from __future__ import annotations
@@ -24,6 +30,11 @@ from PIL import Image
 # Pixels (width x height) of the largest image decoded by default: 100 megapixels, 300 MB as RGB uint8.
 # Pillow's own decompression-bomb limit plays the same role for Pillow; this one is the toolkit's.
 MAX_PIXELS = 100_000_000
+# OpenCV's CV_IO_MAX_IMAGE_PIXELS: its decoders raise on larger images, so no pixel limit may exceed it.
+DECODER_MAX_PIXELS = 1 << 30
+# px: the longest side an image is resized to for the network, as a checkpoint's config may ask for
+# (oetr.model.config.INT_LIMITS["long_side"]): about 4x the paper's 1200 px.
+MAX_LONG_SIDE = 8192
 
 
 def header_size(data: bytes | np.ndarray) -> tuple[int, int] | None:

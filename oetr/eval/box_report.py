@@ -8,12 +8,14 @@ ground truth (:func:`oetr.geometry.boxes.box_metrics`: mean IoU, recall at IoU 0
 overall and per scale-ratio stratum, beside two baselines: the whole image, and the tight boxes of
 the RANSAC inliers of a low-resolution SIFT pass (:mod:`oetr.guidance.first_pass`, what users try first).
 ``--reference`` adds a second network (e.g. the shipped model beside a freshly trained one). Writes
-``report.json``, ``report.md`` and ``pairs.png`` (ground truth green, prediction red, the reference
-blue) into ``--out`` and prints the table. The command is :mod:`oetr.cli.box_report`.
+``report.json``, ``pairs.jsonl``, ``report.md`` and ``pairs.png`` (ground truth green, prediction red, the
+reference blue) into ``--out``, as one commit (:mod:`oetr.utils.output_set`), and prints the table. The command
+is :mod:`oetr.cli.box_report`.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 from pathlib import Path
 
@@ -21,11 +23,23 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from oetr.data.shard_samples import BadSampleError, BrokenShard, SkipLog, decode_sample, decoded_samples, raw_samples
+from oetr.data.shard_samples import (
+    BadSampleError,
+    BrokenShard,
+    ShardReadError,
+    SkipLog,
+    decode_sample,
+    decoded_samples,
+    raw_samples,
+)
 from oetr.geometry.boxes import SCALE_STRATUM_NAMES, box_metrics, scale_stratum
 from oetr.guidance.first_pass import MatchesOverlap
 from oetr.model import OETR
 from oetr.utils.drawing import draw_box, fit_height
+from oetr.utils.files import write_text_atomically
+from oetr.utils.output_set import OutputSet
+
+PICTURE = "pairs.png"
 
 
 def predict_split(
@@ -35,15 +49,21 @@ def predict_split(
     max_pairs: int | None,
     reference: OETR | None = None,
     first_pass: MatchesOverlap | None = None,
+    names: tuple[str, str] = ("the network", "the reference network"),
 ) -> tuple[list[dict], dict[str, int]]:
     """Per pair: key, scale ratio, image sizes, ground-truth, predicted (``pred``), reference network
     (``ref``) and first-pass (``matches``) boxes, stored-image pixels; and the samples skipped
-    (undecodable images, bad records), counted by reason."""
+    (undecodable images, bad records), counted by reason.
+
+    Raises:
+        ValueError: a network that gives non-finite boxes, named by ``names`` (the model's, the reference's),
+            naming the pair: a NaN box has no IoU, and JSON holds no NaN.
+    """
     rows, skips = [], SkipLog("the shards of the report")
     first_pass = first_pass or MatchesOverlap()
     for decoded in tqdm(decoded_samples(urls, skips, depth=False), desc="predict", unit="pair"):
         record, (image0, image1) = decoded.record, decoded.images
-        boxes = model.predict(image0, image1, color="rgb", long_side=long_side)
+        boxes = finite(model.predict(image0, image1, color="rgb", long_side=long_side), names[0], record.key)
         matches = first_pass(image0, image1)
         row = {
             "key": record.key,
@@ -58,12 +78,20 @@ def predict_split(
             "matches1": matches[1].tolist(),
         }
         if reference is not None:
-            ref = reference.predict(image0, image1, color="rgb")
+            ref = finite(reference.predict(image0, image1, color="rgb"), names[1], record.key)
             row.update(ref0=ref["box0"].tolist(), ref1=ref["box1"].tolist())
         rows.append(row)
         if max_pairs and len(rows) >= max_pairs:
             break
     return rows, dict(skips.counts)
+
+
+def finite(boxes: dict[str, np.ndarray], network: str, key: str) -> dict[str, np.ndarray]:
+    """``boxes`` of the ``predict`` of ``network`` (its checkpoint), when they are finite: finite weights can
+    still overflow (a checkpoint trained to divergence)."""
+    if not all(np.isfinite(boxes[k]).all() for k in ("box0", "box1")):
+        raise ValueError(f"{network}: the network gave non-finite boxes for pair {key}")
+    return boxes
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -138,8 +166,16 @@ def draw(rows: list[dict], urls: list[str], n: int, path: Path) -> Path | None:
         return None
     width = max(t.shape[1] for t in tiles)
     sheet = np.concatenate([np.pad(t, ((0, 4), (0, width - t.shape[1]), (0, 0))) for t in tiles], axis=0)
-    cv2.imwrite(str(path), sheet)
+    if not cv2.imwrite(str(path), sheet):
+        raise OSError(errno.EIO, "cannot write the picture", str(path))
     return path
+
+
+def shards_name(urls: list[str]) -> str:
+    """The shards ``urls`` in a few words: the one shard, or the first and how many more."""
+    if not urls:
+        return "no shards"
+    return urls[0] if len(urls) == 1 else f"{urls[0]} and {len(urls) - 1} more shards"
 
 
 def write_box_report(
@@ -159,15 +195,25 @@ def write_box_report(
     Returns the summary (with the ``skipped`` sample counts) and the markdown table.
 
     Raises:
-        oetr.data.shard_samples.ShardReadError: shards that yield nothing usable.
+        oetr.data.shard_samples.ShardReadError: shards that yield no usable pair (nothing is written).
+        ValueError: a network that gives non-finite boxes (:func:`predict_split`).
     """
-    rows, skipped = predict_split(model, urls, long_side, max_pairs, reference)
+    names = (description["checkpoint"], reference_name or "the reference network")
+    rows, skipped = predict_split(model, urls, long_side, max_pairs, reference, names=names)
+    if not rows:  # no metric is defined on no pair: a report of NaNs would say nothing (and is no JSON)
+        raise ShardReadError(f"{shards_name(urls)}: not one usable pair to report on (skipped: {skipped or 'none'})")
     summary = summarize(rows)
-    out.mkdir(parents=True, exist_ok=True)
     report = {**description, "skipped": skipped, **summary}
-    (out / "report.json").write_text(json.dumps(report, indent=2))
-    (out / "pairs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     table = markdown(summary, description["checkpoint"], reference_name)
-    (out / "report.md").write_text(table)
-    draw(rows, urls, pictures, out / "pairs.png")
+    texts = {
+        "report.json": json.dumps(report, indent=2, allow_nan=False),
+        "pairs.jsonl": "".join(json.dumps(r, allow_nan=False) + "\n" for r in rows),
+        "report.md": table,
+    }
+    with OutputSet(out) as outputs:  # the four files replace an earlier report's together, or not at all
+        for name, text in texts.items():
+            outputs.write(name, lambda path, text=text: write_text_atomically(path, text))
+        drawn = []  # the picture's path, None when there is no pair to draw
+        outputs.write(PICTURE, lambda path: drawn.append(draw(rows, urls, pictures, path)))
+        outputs.commit([*texts, PICTURE] if drawn[0] is not None else list(texts), remove=[PICTURE])
     return {**summary, "skipped": skipped}, table

@@ -25,10 +25,12 @@ before any lookup, and the resize to the matching resolution is part of the matc
 neither is in the image digest. Pairs given decoded (tests, benchmarks) are keyed on their pixels
 (:func:`image_digest`).
 
-Entries are untrusted on reading (:func:`check_entry`): a file that is truncated, empty, not a zip,
-from another layout, or whose arrays have the wrong shapes, dtypes, non-finite values or match indices
-out of range is an *invalid* entry: logged with its file, counted (:attr:`MatchCache.invalid`, also a
-miss), matched again and rewritten atomically. Not part of it: the torch
+Entries are untrusted on reading (:func:`parse_entry`): a file that does not decode (truncated, empty, not a
+zip, damaged; :mod:`oetr.eval.entries`), from another layout, or whose arrays are not exactly what
+:meth:`MatchCache.store` writes for its identity (dtypes and shapes, checked before any value; finite keypoints
+inside the windows the matcher saw, match indices in range, windows inside the images when their sizes are given,
+the matching path and the boxes its mode allows) is an *invalid* entry: logged with its file, counted
+(:attr:`MatchCache.invalid`, also a miss), matched again and rewritten atomically. Not part of it: the torch
 threads of the model's predictions (which may move its boxes in the last bits) and the pose estimator
 and thresholds (which do not touch the matches: the estimates are cached on their own, in :attr:`MatchCache.poses`,
 :mod:`oetr.eval.pose_cache`). The files, their checks and counts are :mod:`oetr.eval.entries`'.
@@ -38,15 +40,27 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
-from oetr.eval.entries import EntryFolder, InvalidEntryError
+from oetr.eval.entries import EntryFolder, InvalidEntryError, check_finite, checked_array, checked_text
 from oetr.eval.pose_cache import PoseCache
-from oetr.guidance.matching import PairMatches, Window
+from oetr.guidance.check import CHECKED_PATHS, Verified
+from oetr.guidance.matching import FALLBACK_DEGENERATE, FALLBACK_FEW_MATCHES, GUIDED, PLAIN, PairMatches, Window
+from oetr.guidance.modes import GT, NONE
 from oetr.matchers import Matcher, Matches
+
+# The paths match_pair takes (a mode without a guidance check) and checked_match's; all but GUIDED match the
+# whole images.
+MATCH_PAIR_PATHS = frozenset({PLAIN, GUIDED, FALLBACK_DEGENERATE, FALLBACK_FEW_MATCHES})
+# How far past the window it saw a matcher may place a keypoint, in the window's (resized) pixels: sub-pixel
+# refinement can move a keypoint at the border a fraction of a pixel out.
+EDGE_PIXELS = 1.0
+COUNTS = frozenset(f.name for f in fields(Verified))  # what a guidance check verified in one result
+Sizes = tuple[tuple[int, int], tuple[int, int]]  # ``(W, H)`` of both images
+Windows = tuple[Window, Window]  # what the matcher saw of each image
 
 
 @dataclass
@@ -133,19 +147,20 @@ class MatchCache(EntryFolder):
         """Where the entry of ``identity`` lives."""
         return self.entry_path(identity["pair"], identity, subfolder=identity["mode"])
 
-    def load(self, identity: dict) -> CachedMatches | None:
-        """The entry of ``identity``; ``None`` when absent, invalid (logged and counted), or when overwriting."""
-        return self.load_entry(self.path(identity), identity, _parse)
+    def load(self, identity: dict, sizes: Sizes | None = None) -> CachedMatches | None:
+        """The entry of ``identity``; ``None`` when absent, invalid (logged and counted), or when overwriting.
+        ``sizes``: the pair's ``(W, H)`` image sizes, when known (the entry's windows must lie inside them)."""
+        return self.load_entry(self.path(identity), identity, lambda arrays: parse_entry(arrays, identity, sizes))
 
     def store(self, identity: dict, entry: CachedMatches) -> None:
         """Write the entry of ``identity`` (:meth:`~oetr.eval.entries.EntryFolder.store_entry`)."""
         m = entry.matched.matches
         windows = [[w.x0, w.y0, w.width, w.height, w.out_width, w.out_height] for w in entry.matched.windows]
-        arrays = {
-            "kpts0": m.kpts0,
-            "kpts1": m.kpts1,
-            "matches": m.matches,
-            "scores": m.scores,
+        arrays = {  # exactly the dtypes parse_entry accepts
+            "kpts0": np.asarray(m.kpts0, np.float64),
+            "kpts1": np.asarray(m.kpts1, np.float64),
+            "matches": np.asarray(m.matches, np.int64),
+            "scores": np.asarray(m.scores, np.float64),
             "path": np.array(entry.matched.path),
             "reason": np.array(entry.matched.reason),
             "verified": np.array(json.dumps(entry.matched.verified)),
@@ -157,48 +172,116 @@ class MatchCache(EntryFolder):
         self.store_entry(self.path(identity), identity, arrays)
 
 
-def check_entry(data: dict[str, np.ndarray]) -> None:
-    """Raise :class:`InvalidEntryError` unless the arrays of an entry are what :meth:`MatchCache.store` writes:
-    ``kpts0`` ``(N, 2)`` and ``kpts1`` ``(M, 2)`` finite floats, ``matches`` ``(K, 2)`` integers indexing them,
-    ``scores`` ``(K,)`` finite, ``windows`` ``(2, 6)`` integers (origin >= 0, sizes >= 1), boxes empty or
-    ``(4,)`` finite, ``seconds`` a finite number >= 0."""
-    k0, k1, matches, scores = data["kpts0"], data["kpts1"], data["matches"], data["scores"]
-    for name, kpts in (("kpts0", k0), ("kpts1", k1)):
-        if kpts.ndim != 2 or kpts.shape[1] != 2 or kpts.dtype.kind != "f" or not np.isfinite(kpts).all():
-            raise InvalidEntryError(f"{name}: {kpts.dtype} {kpts.shape}, not finite (N, 2) floats")
-    if matches.ndim != 2 or matches.shape[1] != 2 or matches.dtype.kind not in "iu":
-        raise InvalidEntryError(f"matches: {matches.dtype} {matches.shape}, not (K, 2) integers")
-    if len(matches) and (matches.min() < 0 or matches[:, 0].max() >= len(k0) or matches[:, 1].max() >= len(k1)):
-        raise InvalidEntryError(f"matches: indices out of range of {len(k0)} and {len(k1)} keypoints")
-    if scores.shape != (len(matches),) or scores.dtype.kind != "f" or not np.isfinite(scores).all():
-        raise InvalidEntryError(f"scores: {scores.dtype} {scores.shape}, not {len(matches)} finite floats")
-    windows = data["windows"]
-    whole = windows.shape == (2, 6) and windows.dtype.kind in "iu"
-    if not whole or (windows[:, :2] < 0).any() or (windows[:, 2:] < 1).any():
-        raise InvalidEntryError(f"windows: {windows.dtype} {windows.shape}, not two windows of whole pixels")
-    for name in ("box0", "box1"):
-        box = data[name]
-        if box.shape not in ((0,), (4,)) or not np.isfinite(box).all():
-            raise InvalidEntryError(f"{name}: {box.shape}, not empty or 4 finite numbers")
-    seconds = data["seconds"]
-    if seconds.shape != () or not np.isfinite(seconds) or seconds < 0:
+def parse_entry(arrays: dict[str, np.ndarray], identity: dict, sizes: Sizes | None = None) -> CachedMatches:
+    """The match entry of ``arrays``, which must be what :meth:`MatchCache.store` writes for ``identity`` (each
+    array's dtype and shape checked before its values); raises :class:`InvalidEntryError` naming the first array
+    that is not:
+
+    * ``path`` a path of the mode: ``plain`` in ``none``, one of :data:`~oetr.guidance.check.CHECKED_PATHS` with a
+      guidance check (in the identity's matching settings), else one of :data:`MATCH_PAIR_PATHS`; ``reason`` a
+      string; ``verified`` JSON: with a check ``{"plain": counts}`` and maybe ``"guided"``, counts
+      ``{"inliers", "cells"}`` integers >= 0, else null (entries written before the guidance check have neither
+      reason nor verified, nor a check in their identity);
+    * ``windows`` ``(2, 6)`` int64 :class:`~oetr.guidance.matching.Window` fields (origin >= 0, sizes >= 1), inside
+      ``sizes`` when given, no output side beyond the identity's long side, whole images on every path but guided;
+    * ``kpts0`` ``(N, 2)`` and ``kpts1`` ``(M, 2)`` finite float64 pixels inside their windows (up to
+      :data:`EDGE_PIXELS`), ``matches`` ``(K, 2)`` int64 indexing them, ``scores`` ``(K,)`` finite float64;
+    * ``box0``, ``box1`` float64, empty or ``(4,)`` finite: empty in the ``none`` mode, the identity's in ``gt``;
+    * ``seconds`` a finite float64 >= 0.
+    """
+    checked = "check" in identity["matching"]
+    path = checked_text(arrays, "path")
+    paths = {PLAIN} if identity["mode"] == NONE else CHECKED_PATHS if checked else MATCH_PAIR_PATHS
+    if path not in paths:
+        raise InvalidEntryError(f"path: {path!r:.60}, not a matching path of the {identity['mode']} mode")
+    reason = checked_text(arrays, "reason") if "reason" in arrays else ""
+    windows = _windows(arrays, path, identity["matching"]["long_side"], sizes)
+    matched = PairMatches(_matches(arrays, windows), path, windows, reason, _verified(arrays, checked))
+    box0, box1 = _guiding_boxes(arrays, identity)
+    seconds = checked_array(arrays, "seconds", np.float64, ())
+    if not (np.isfinite(seconds) and seconds >= 0):
         raise InvalidEntryError("seconds: not a finite number >= 0")
+    return CachedMatches(box0, box1, matched, float(seconds))
 
 
-def _parse(arrays: dict[str, np.ndarray]) -> CachedMatches:
-    """The match entry of checked ``arrays`` (:func:`check_entry`)."""
+def _windows(arrays: dict[str, np.ndarray], path: str, long_side: int | None, sizes: Sizes | None) -> Windows:
+    """The two windows of an entry matched on ``path`` at ``long_side`` (:func:`parse_entry`)."""
+    values = checked_array(arrays, "windows", np.int64, (2, 6))
+    if (values[:, :2] < 0).any() or (values[:, 2:] < 1).any():
+        raise InvalidEntryError("windows: not two windows of whole pixels (origin >= 0, sizes >= 1)")
+    windows = tuple(Window(*(int(v) for v in row)) for row in values)  # Python ints: forged values cannot overflow
+    for k, w in enumerate(windows):
+        if sizes is not None and (w.x0 + w.width > sizes[k][0] or w.y0 + w.height > sizes[k][1]):
+            raise InvalidEntryError(f"windows: {w} reaches past its {sizes[k][0]}x{sizes[k][1]} image")
+        if long_side is not None and max(w.out_width, w.out_height) > long_side:
+            raise InvalidEntryError(f"windows: {w} is matched beyond the long side {long_side}")
+        whole = sizes[k] if sizes is not None else (w.width, w.height)
+        if path != GUIDED and w != Window.whole(*whole, long_side):
+            raise InvalidEntryError(f"windows: {w} is not the whole image that the {path} path matches")
+    return windows
+
+
+def _matches(arrays: dict[str, np.ndarray], windows: Windows) -> Matches:
+    """The keypoints, matches and scores of an entry whose matcher saw ``windows`` (:func:`parse_entry`)."""
+    kpts = [checked_array(arrays, name, np.float64, (None, 2)) for name in ("kpts0", "kpts1")]
+    matches = checked_array(arrays, "matches", np.int64, (None, 2))
+    scores = checked_array(arrays, "scores", np.float64, (len(matches),))
+    for k, (points, window) in enumerate(zip(kpts, windows, strict=True)):
+        check_finite(f"kpts{k}", points)
+        _check_inside(f"kpts{k}", points, window)
+    check_finite("scores", scores)
+    if len(matches) and ((matches < 0).any() or (matches >= [len(kpts[0]), len(kpts[1])]).any()):
+        raise InvalidEntryError(f"matches: indices out of range of {len(kpts[0])} and {len(kpts[1])} keypoints")
+    return Matches(kpts[0], kpts[1], matches, scores)
+
+
+def _check_inside(name: str, points: np.ndarray, window: Window) -> None:
+    """Raise :class:`InvalidEntryError` unless ``(N, 2)`` pixels lie in ``window`` (up to :data:`EDGE_PIXELS`)."""
+    margin = EDGE_PIXELS / window.scale  # (2,) original pixels
+    low = np.array([window.x0, window.y0]) - margin
+    high = np.array([window.x0 + window.width, window.y0 + window.height]) + margin
+    if ((points < low) | (points > high)).any():
+        raise InvalidEntryError(f"{name}: keypoints outside the window {window} the matcher saw")
+
+
+def _verified(arrays: dict[str, np.ndarray], checked: bool) -> dict[str, dict[str, int]] | None:
+    """What the guidance check of an entry verified (:attr:`~oetr.guidance.matching.PairMatches.verified`); ``None``
+    for an entry matched without one (``checked``: the identity has one)."""
+    if "verified" not in arrays and not checked:  # written before the guidance check
+        return None
+    text = checked_text(arrays, "verified")
     try:
-        check_entry(arrays)
-        text = {k: str(arrays[k]) for k in ("path", "reason", "verified") if k in arrays}
-        # Entries written before the guidance check have neither reason nor verified (nor a check in their identity).
-        verified = json.loads(text["verified"]) if "verified" in text else None
-        matching_path = text["path"]
-    except KeyError as e:
-        raise InvalidEntryError(f"no {e} array") from e
-    except json.JSONDecodeError as e:
+        verified = json.loads(text)
+    except (ValueError, RecursionError) as e:  # RecursionError: deeply nested JSON
         raise InvalidEntryError(f"verified: not JSON ({e})") from e
-    matches = Matches(arrays["kpts0"], arrays["kpts1"], arrays["matches"].astype(np.int64), arrays["scores"])
-    windows = tuple(Window(*(int(v) for v in w)) for w in arrays["windows"])
-    boxes = [arrays[k] if arrays[k].size else None for k in ("box0", "box1")]
-    matched = PairMatches(matches, matching_path, windows, text.get("reason", ""), verified)
-    return CachedMatches(boxes[0], boxes[1], matched, float(arrays["seconds"]))
+    results = isinstance(verified, dict) and "plain" in verified and set(verified) <= {"plain", "guided"}
+    if checked and not (results and all(_is_counts(v) for v in verified.values())):
+        raise InvalidEntryError(f"verified: {str(verified)[:60]}, not the plain (and guided) counts of a check")
+    if not checked and verified is not None:
+        raise InvalidEntryError(f"verified: {str(verified)[:60]}, for a mode matched without a check")
+    return verified
+
+
+def _is_counts(value) -> bool:
+    """Whether ``value`` is one result's :class:`~oetr.guidance.check.Verified` as a dict."""
+    return (
+        isinstance(value, dict)
+        and set(value) == COUNTS
+        and all(type(n) is int and n >= 0 for n in value.values())  # type(): not a bool
+    )
+
+
+def _guiding_boxes(arrays: dict[str, np.ndarray], identity: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The boxes that guided an entry of ``identity``, ``None`` for none (:func:`parse_entry`)."""
+    boxes = [checked_array(arrays, name, np.float64, (None,)) for name in ("box0", "box1")]
+    for k, box in enumerate(boxes):
+        if len(box) not in (0, 4):
+            raise InvalidEntryError(f"box{k}: {box.shape}, not empty or 4 numbers")
+        check_finite(f"box{k}", box)
+    mode = identity["mode"]
+    if mode == NONE and any(len(box) for box in boxes):
+        raise InvalidEntryError("box0, box1: the none mode matches without boxes")
+    truths = identity["overlap"]
+    if mode == GT and not all(np.array_equal(box, truth) for box, truth in zip(boxes, truths, strict=True)):
+        raise InvalidEntryError("box0, box1: not the pair's ground-truth boxes of its identity")
+    return boxes[0] if len(boxes[0]) else None, boxes[1] if len(boxes[1]) else None

@@ -9,7 +9,9 @@ the unit translation and the number of inliers, or that there was no estimate. I
 (not of the match entry, whose matches may be recomputed), both intrinsic matrices (the points are
 normalised with them), each estimator's settings (its ``repr``) with the version of the library behind it,
 and the normalised thresholds. The errors against the true pose are recomputed on every run (cheap, and
-the true pose is not part of the key).
+the true pose is not part of the key). Entries are untrusted on reading (:func:`check_estimates`): one whose
+arrays are not what :meth:`PoseCache.store` writes, or whose estimates are not poses (an R that is no rotation,
+a t that is no unit vector), is unusable, logged, counted and estimated again.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from oetr.eval.entries import EntryFolder, InvalidEntryError
+from oetr.eval.entries import EntryFolder, InvalidEntryError, check_finite, checked_array
 from oetr.eval.metrics import PoseErrors, counted, estimate_errors, normalized_points
 from oetr.geometry.cameras import PairGeometry
 from oetr.geometry.estimators import PoseEstimator
@@ -31,6 +33,9 @@ from oetr.matchers import Matches
 
 # One estimate: R (3, 3), unit t (3,) and the inlier count, or None where the estimator found no pose.
 CountedEstimate = tuple[np.ndarray, np.ndarray, int] | None
+# How far a cached estimate's R may be from a rotation (R^T R = I, det R = +1) and its t from unit length: the
+# estimators' own are within 1e-12; a forged R (a reflection, a scaled matrix) would pass off its errors as real.
+POSE_TOLERANCE = 1e-4
 
 
 def points_digest(mkpts0: np.ndarray, mkpts1: np.ndarray) -> str:
@@ -118,21 +123,35 @@ def _estimator_names(identity: dict) -> list[str]:
 
 def check_estimates(arrays: dict[str, np.ndarray], estimators: int, thresholds: int, num_matches: int) -> None:
     """Raise :class:`~oetr.eval.entries.InvalidEntryError` unless ``arrays`` are what :meth:`PoseCache.store`
-    writes for that many estimators and thresholds: ``R`` ``(E, T, 3, 3)`` and ``t`` ``(E, T, 3)`` finite floats,
-    ``inliers`` ``(E, T)`` integers in ``[0, num_matches]``, ``found`` ``(E, T)`` booleans."""
+    writes for that many estimators and thresholds (dtypes and shapes checked before any value): ``R``
+    ``(E, T, 3, 3)`` and ``t`` ``(E, T, 3)`` finite float64, ``inliers`` ``(E, T)`` int64 in ``[0, num_matches]``,
+    ``found`` ``(E, T)`` bool; every estimate found a rotation and a unit translation (up to
+    :data:`POSE_TOLERANCE`), every other one no inliers."""
     shape = (estimators, thresholds)
-    wanted = {"R": (*shape, 3, 3), "t": (*shape, 3), "inliers": shape, "found": shape}
-    for name, kinds in (("R", "f"), ("t", "f"), ("inliers", "iu"), ("found", "b")):
-        if name not in arrays:
-            raise InvalidEntryError(f"no {name!r} array")
-        array = arrays[name]
-        if array.shape != wanted[name] or array.dtype.kind not in kinds:
-            raise InvalidEntryError(f"{name}: {array.dtype} {array.shape}, not {wanted[name]}")
-    if not (np.isfinite(arrays["R"]).all() and np.isfinite(arrays["t"]).all()):
-        raise InvalidEntryError("R, t: not finite")
-    inliers = arrays["inliers"]
+    R = checked_array(arrays, "R", np.float64, (*shape, 3, 3))
+    t = checked_array(arrays, "t", np.float64, (*shape, 3))
+    inliers = checked_array(arrays, "inliers", np.int64, shape)
+    found = checked_array(arrays, "found", np.bool_, shape)
+    check_finite("R", R)
+    check_finite("t", t)
     if inliers.size and (inliers.min() < 0 or inliers.max() > num_matches):
         raise InvalidEntryError(f"inliers: outside [0, {num_matches}]")
+    if (inliers[~found] != 0).any():
+        raise InvalidEntryError("inliers: estimates that found no pose have some")
+    _check_poses(R[found], t[found])
+
+
+def _check_poses(R: np.ndarray, t: np.ndarray) -> None:
+    """Raise :class:`~oetr.eval.entries.InvalidEntryError` unless every ``(n, 3, 3)`` ``R`` is a rotation and
+    every ``(n, 3)`` ``t`` has unit length (up to :data:`POSE_TOLERANCE`)."""
+    with np.errstate(over="ignore", invalid="ignore"):  # forged huge values: inf and NaN fail the comparisons
+        error = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(initial=0)
+        det = np.linalg.det(R)
+        norm = np.linalg.norm(t, axis=-1)
+    if not error <= POSE_TOLERANCE or not (np.abs(det - 1) <= POSE_TOLERANCE).all():
+        raise InvalidEntryError("R: not a rotation (R^T R = I, det R = +1)")
+    if not (np.abs(norm - 1) <= POSE_TOLERANCE).all():
+        raise InvalidEntryError("t: not a unit translation")
 
 
 def pose_errors(

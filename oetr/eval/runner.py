@@ -19,7 +19,9 @@ ratio (for the strata of the paper's Table 2) is Eq. 5 of its ground-truth boxes
 :mod:`oetr.eval.metrics`, overall and per stratum, per mode; the sweep; the skipped pairs), ``pairs.jsonl``
 (one line per pair and mode: the :class:`~oetr.eval.metrics.PairResult` plus the boxes used, what the
 matcher saw, the time and every estimator's pose error), ``report.md``, ``pose_error.png`` and
-``matches/<key>_<mode>.png`` for the first pairs.
+``matches/<key>_<mode>.png`` for the first pairs. They are one commit (:mod:`oetr.utils.output_set`): a run
+that fails or is stopped leaves an earlier run's outputs whole; the match cache (``OUT/cache`` by default) is not
+one of them, it keeps what was matched.
 """
 
 from __future__ import annotations
@@ -67,6 +69,10 @@ from oetr.guidance.modes import (
 )
 from oetr.matchers import Matcher
 from oetr.utils.files import write_text_atomically
+from oetr.utils.output_set import OutputSet
+
+PAIRS_FILE, REPORT, REPORT_MD = "pairs.jsonl", "report.json", "report.md"
+POSE_PLOT, PICTURES = "pose_error.png", "matches"
 
 
 def _match_mode(
@@ -118,7 +124,7 @@ def evaluate_pair_modes(
             identity = entry_identity(
                 pair.key, images, mode, matcher_settings(matcher), settings.matching(mode), sources.identity(mode, pair)
             )
-            entry = cache.load(identity)
+            entry = cache.load(identity, pair.sizes)
         cached = entry is not None
         if entry is None:
             plain = plain_entry if settings.check_of(mode) is not None else None
@@ -213,33 +219,30 @@ def run_evaluation(
     if cache is not None:
         matcher_settings(matcher)  # fail before any work
     sources = OverlapSources(model if MODEL in modes else None, first_pass, digest)
-    out = Path(out)
-    pictures = out / "matches"
-    pictures.mkdir(parents=True, exist_ok=True)
-    for stale in pictures.glob("*.png"):  # from an earlier run into the same folder
-        stale.unlink()
-
     pairs = itertools.islice(pair_input.pairs, max_pairs)
     total = pair_input.total if max_pairs is None else min(max_pairs, pair_input.total or max_pairs)
     tally = _Tally(modes, settings)
-    outcomes = evaluate_pairs(pairs, matcher, modes, settings, sources, cache)
-    with tqdm(outcomes, total=total, unit="pair", disable=not progress) as bar:
-        _write_outcomes(bar, tally, out, match_pictures)
-    report = {
-        "oetr_version": __version__,
-        "input": pair_input.description,
-        "settings": {
-            **(info or {}),
-            **asdict(settings),
-            **({"matches": first_pass.settings()} if MATCHES in modes else {}),
-        },
-        **tally.summary(),
-    }
-    if cache is not None:
-        report["cache"] = {"folder": str(cache.folder), **cache.counts(), "poses": cache.poses.counts()}
-    write_text_atomically(out / "report.json", json.dumps(report, indent=2) + "\n")
-    write_text_atomically(out / "report.md", markdown_report(report))
-    plot_pose_errors({mode: [r.error_pose for r in tally.results[mode]] for mode in modes}, out / "pose_error.png")
+    with OutputSet(out) as outputs:  # the outputs below replace an earlier run's together, or not at all
+        outcomes = evaluate_pairs(pairs, matcher, modes, settings, sources, cache)
+        with tqdm(outcomes, total=total, unit="pair", disable=not progress) as bar:
+            _write_outcomes(bar, tally, outputs, match_pictures)
+        report = {
+            "oetr_version": __version__,
+            "input": pair_input.description,
+            "settings": {
+                **(info or {}),
+                **asdict(settings),
+                **({"matches": first_pass.settings()} if MATCHES in modes else {}),
+            },
+            **tally.summary(),
+        }
+        if cache is not None:
+            report["cache"] = {"folder": str(cache.folder), **cache.counts(), "poses": cache.poses.counts()}
+        outputs.write(REPORT, lambda path: write_text_atomically(path, json.dumps(report, indent=2) + "\n"))
+        outputs.write(REPORT_MD, lambda path: write_text_atomically(path, markdown_report(report)))
+        errors = {mode: [r.error_pose for r in tally.results[mode]] for mode in modes}
+        outputs.write(POSE_PLOT, lambda path: plot_pose_errors(errors, path))
+        outputs.commit([PAIRS_FILE, REPORT, REPORT_MD, POSE_PLOT, PICTURES])
     return report
 
 
@@ -276,29 +279,23 @@ class _Tally:
         }
 
 
-def _write_outcomes(bar, tally: _Tally, out: Path, match_pictures: int) -> None:
+def _write_outcomes(bar, tally: _Tally, outputs: OutputSet, match_pictures: int) -> None:
     """Every outcome of ``bar`` (a progress bar over :func:`evaluate_pairs`) into ``tally``, one line per mode
-    into ``out/pairs.jsonl`` (written beside and moved into place at the end: a run that stops leaves the earlier
-    file whole) and the first ``match_pictures`` pairs drawn into ``out/matches/``."""
-    pictures = out / "matches"
-    partial = out / "pairs.jsonl.partial"
-    try:
-        with open(partial, "w") as lines:
-            for item in bar:
-                if not isinstance(item, Skipped) and tally.pairs < match_pictures:
-                    item = _drawable(item)
-                if isinstance(item, Skipped):
-                    tally.skipped.append(item)
-                    bar.set_postfix(skipped=len(tally.skipped))
-                    continue
-                drawn = tally.pairs < match_pictures
-                for mode, outcome in item.modes.items():
-                    tally.add(mode, outcome)
-                    lines.write(json.dumps(pair_record(item.pair, outcome)) + "\n")
-                    if drawn:
-                        picture = pictures / f"{file_stem(item.pair.key)}_{mode}.png"  # keys come from untrusted inputs
-                        cv2.imwrite(str(picture), match_picture(item.pair, outcome))
-    except BaseException:  # an interrupt or an error: the earlier pairs.jsonl stays, the partial one goes
-        partial.unlink(missing_ok=True)
-        raise
-    partial.replace(out / "pairs.jsonl")
+    into the staged ``pairs.jsonl`` and the first ``match_pictures`` pairs drawn into the staged ``matches/``."""
+    pictures = outputs.staged(PICTURES)
+    pictures.mkdir()
+    with open(outputs.staged(PAIRS_FILE), "w") as lines:
+        for item in bar:
+            if not isinstance(item, Skipped) and tally.pairs < match_pictures:
+                item = _drawable(item)
+            if isinstance(item, Skipped):
+                tally.skipped.append(item)
+                bar.set_postfix(skipped=len(tally.skipped))
+                continue
+            drawn = tally.pairs < match_pictures
+            for mode, outcome in item.modes.items():
+                tally.add(mode, outcome)
+                lines.write(json.dumps(pair_record(item.pair, outcome)) + "\n")
+                if drawn:
+                    picture = pictures / f"{file_stem(item.pair.key)}_{mode}.png"  # keys come from untrusted inputs
+                    cv2.imwrite(str(picture), match_picture(item.pair, outcome))

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from oetr.data.images import MAX_LONG_SIDE
 from oetr.guidance.check import GuidanceCheck
 from oetr.guidance.modes import GT, MODEL
 from oetr.utils.settings_flags import GUIDANCE, MATCHING, pixels_or_native, setting
@@ -54,8 +55,8 @@ class GuidanceSettings:
     check: GuidanceCheck | None = GuidanceCheck()
 
     def __post_init__(self):
-        if self.long_side is not None and self.long_side < 8:
-            raise ValueError(f"the long side must be at least 8 px, got {self.long_side}")
+        if self.long_side is not None and not 8 <= self.long_side <= MAX_LONG_SIDE:  # plain matching may enlarge
+            raise ValueError(f"--long-side must be in 8..{MAX_LONG_SIDE} px or native, got {self.long_side}")
         if not 0 <= self.box_margin <= 1:
             raise ValueError(f"the box margin must lie in [0, 1], got {self.box_margin}")
         if self.min_matches < 0:

@@ -45,7 +45,8 @@ from oetr.hloc.io import PairIndices, write_features, write_matches
 from oetr.hloc.keypoint_pool import MERGE_RADIUS, FeaturePool
 from oetr.hloc.pair_lists import PairsFile
 from oetr.matchers import Matcher
-from oetr.utils.files import write_text_atomically
+from oetr.utils.files import file_digest, write_text_atomically
+from oetr.utils.output_set import OutputSet
 from oetr.utils.settings_flags import MATCHING, pixels_or_native, setting
 
 MATCH_MODES = (NONE, MODEL, MATCHES)  # overlap modes that need no ground truth
@@ -55,6 +56,7 @@ IMAGE_CACHE = 8  # decoded images kept between pairs (sequential pairs reuse the
 PER_IMAGE, PER_PAIR = "per-image", "per-pair"
 KEYPOINT_MODES = (PER_IMAGE, PER_PAIR)  # keypoints detected once per image, or in every pair's crops
 T = TypeVar("T")
+MAX_MERGE_RADIUS = 16.0  # px
 
 
 @dataclass(frozen=True)
@@ -109,8 +111,8 @@ class MatchSettings(GuidanceSettings):
             raise ValueError(f"--overlap must be one of {', '.join(MATCH_MODES)}, got {self.overlap!r}")
         if self.keypoints not in KEYPOINT_MODES:
             raise ValueError(f"--keypoints must be one of {', '.join(KEYPOINT_MODES)}, got {self.keypoints!r}")
-        if not self.merge_radius >= 0:
-            raise ValueError(f"the merge radius must be at least 0 px, got {self.merge_radius}")
+        if not 0 <= self.merge_radius <= MAX_MERGE_RADIUS:  # larger would merge an image's keypoints into a few
+            raise ValueError(f"--merge-radius must lie in [0, {MAX_MERGE_RADIUS:g}] px, got {self.merge_radius:g}")
         super().__post_init__()
 
     def pair_long_side(self, shape0: tuple[int, ...], shape1: tuple[int, ...]) -> int | None:
@@ -212,13 +214,55 @@ def match_pairs(
     """
     start = time.perf_counter()
     folder, out = Path(folder), Path(out)
-    sources = sources or OverlapSources()
     images = _Images(folder, pairs, settings.max_pixels)
     sizes = check_images(folder, pairs, images)
+    with _outputs(out) as outputs:  # held from the start: a second run into ``out`` is refused before matching
+        matched = _match_all(pairs, images, sizes, matcher, settings, sources or OverlapSources(), progress)
+        features, pooled, per_pair, detected = matched
+        outputs.write(FEATURES, lambda path: write_features(path, features))
+        counts = {name: len(f.keypoints) for name, f in features.items()}
+        outputs.write(MATCHES_FILE, lambda path: write_matches(path, pooled, counts))
+        run = {"images": str(folder), "pairs_file": str(pairs.path), "out": str(out)}
+        recorded = {**asdict(settings), **(info or {})}
+        seconds = time.perf_counter() - start
+        summary = _summary(run, recorded, pairs.duplicates, per_pair, features, detected, seconds)
+        summary["outputs"] = {name: file_digest(outputs.staged(name)) for name in (FEATURES, MATCHES_FILE)}
+        outputs.write(SUMMARY, lambda path: write_text_atomically(path, json.dumps(summary, indent=1) + "\n"))
+        outputs.commit([FEATURES, MATCHES_FILE, SUMMARY])
+    return summary
+
+
+def check_outputs(folder: Path) -> None:
+    """Refuse ``features.h5`` or ``matches.h5`` of ``folder`` that are not the files its ``summary.json`` was
+    written with (sizes and SHA-256 digests); folders without a summary, or with one of before the digests (hloc's,
+    older runs), are not checked.
+
+    Raises:
+        ValueError: naming the file that differs.
+    """
+    try:
+        outputs = json.loads((folder / SUMMARY).read_text()).get("outputs")
+    except (OSError, ValueError, AttributeError):
+        return
+    for name, recorded in (outputs if isinstance(outputs, dict) else {}).items():
+        if name in (FEATURES, MATCHES_FILE) and (folder / name).is_file() and file_digest(folder / name) != recorded:
+            raise ValueError(
+                f"{folder / name}: not the file {folder / SUMMARY} was written with (another run's?); "
+                f"run oetr match --out {folder} again"
+            )
+
+
+def _outputs(out: Path) -> OutputSet:
+    """The output set of ``out`` (:mod:`oetr.utils.output_set`), its folder made now."""
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ValueError(f"{out}: cannot create the output folder ({e.strerror or e})") from e
+    return OutputSet(out)
+
+
+def _match_all(pairs: PairsFile, images: _Images, sizes, matcher: Matcher, settings: MatchSettings, sources, progress):
+    """Match every pair; returns ``(features, pooled matches, per-pair records, detected keypoints per image)``."""
     pool = FeaturePool(settings.merge_radius)
     for name, size in sizes.items():
         pool.add_image(name, size)
@@ -244,14 +288,7 @@ def match_pairs(
         for name, count in zip((pair.name0, pair.name1), used, strict=True):
             detected[name] = max(detected[name], count)
         per_pair.append(_pair_record(pair, result, (box0, box1), used, matched, time.perf_counter() - pair_start))
-    features = pool.features()
-    write_features(out / FEATURES, features)
-    write_matches(out / MATCHES_FILE, pooled, {name: len(f.keypoints) for name, f in features.items()})
-    run = {"images": str(folder), "pairs_file": str(pairs.path), "out": str(out)}
-    recorded = {**asdict(settings), **(info or {})}
-    summary = _summary(run, recorded, pairs.duplicates, per_pair, features, detected, time.perf_counter() - start)
-    write_text_atomically(out / SUMMARY, json.dumps(summary, indent=1) + "\n")
-    return summary
+    return pool.features(), pooled, per_pair, detected
 
 
 def _pair_record(pair, result, boxes, used: tuple[int, int], matched, seconds: float) -> dict:

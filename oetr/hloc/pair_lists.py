@@ -2,11 +2,12 @@
 
 hloc's readers (``parse_retrieval``, ``triangulation.import_matches``) split every line in two and
 know no comments, so :func:`write_pairs` writes nothing else; :func:`read_pairs` also skips blank
-lines and lines starting with ``#``. Names are relative POSIX paths without ``.``/``..`` parts and
-without white space (which the format cannot hold); an image named twice in a pair, and a pair named
+lines and lines starting with ``#``. Names are relative POSIX paths without ``.``/``..`` parts, in
+UTF-8 and without white space (which the format cannot hold); an image named twice in a pair, and a pair named
 again (in either order, as hloc's ``find_unique_new_pairs`` drops it), are told apart from good lines.
 
-Retrieval-free pairs from a folder: :func:`exhaustive_pairs` (every pair once, ``n (n - 1) / 2``)
+The images of a folder: :func:`list_folder_images` (symbolic links followed, every folder readable or an
+error). Retrieval-free pairs from them: :func:`exhaustive_pairs` (every pair once, ``n (n - 1) / 2``)
 and :func:`sequential_pairs` (each image with the next ``n`` in sorted name order, for videos and
 ordered captures). :func:`top_pairs` keeps each image's ``n`` best partners by any pair score
 (retrieval similarity, shared 3D points, predicted overlap).
@@ -14,6 +15,7 @@ ordered captures). :func:`top_pairs` keeps each image's ``n`` best partners by a
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -50,6 +52,10 @@ def check_name(name: str) -> str | None:
     """Why ``name`` cannot name an image in a pairs file, or ``None`` when it can."""
     if any(c.isspace() for c in name):
         return "white space in a name (hloc's pairs files split lines on it)"
+    try:
+        name.encode("utf-8")  # a file name's bytes that are not UTF-8 come as lone surrogates (os.fsdecode)
+    except UnicodeEncodeError:
+        return "a name that is not valid UTF-8 (a pairs file is UTF-8 text)"
     path = PurePosixPath(name)
     # as_posix() differs for "./a", "a//b", "a/./b" and "a/": one image, one spelling.
     if path.is_absolute() or "\\" in name or path.as_posix() != name or ".." in path.parts:
@@ -86,28 +92,93 @@ def read_pairs(path: str | Path) -> PairsFile:
     return PairsFile(path, pairs, duplicates)
 
 
-def folder_images(folder: str | Path) -> list[str]:
-    """Names (relative POSIX paths, sorted) of the image files under ``folder``, sub-folders
-    included, hidden files and folders left out.
+@dataclass
+class FolderImages:
+    """The images of a folder (:func:`list_folder_images`): ``names`` (sorted) and ``skipped_links`` (folder
+    links to a folder already listed, relative POSIX paths)."""
+
+    names: list[str]
+    skipped_links: list[str]
+
+
+def shown(path: str | Path) -> str:
+    """``path`` as text that can always be printed: bytes that are not UTF-8 (which ``os.fsdecode`` turns into
+    lone surrogates) as ``\\xNN`` escapes."""
+    return os.fsencode(path).decode("utf-8", "backslashreplace")
+
+
+def list_folder_images(folder: str | Path) -> FolderImages:
+    """The image files under ``folder`` (:data:`IMAGE_SUFFIXES`), sub-folders included, hidden files and
+    folders left out, named by their relative POSIX path (a link's own path, not its target's).
+
+    Symbolic links are followed, files and folders alike, as ``oetr match`` and hloc open a name (a path under
+    the folder; hloc's own listing, a ``**`` glob, does not descend into folder links on Python 3.11). Each real
+    folder is listed once, the folder's own tree first, then the links in the order found: a folder link to a
+    folder already listed (a loop to an ancestor, a second way to one folder) is skipped and counted. A link
+    that leaves the folder is followed too: the names are what ``..`` checks see, the targets are the user's.
 
     Raises:
-        ValueError: ``folder`` is not a folder, or an image's name cannot go into a pairs file.
+        ValueError: ``folder`` is not a folder, a folder under it cannot be listed (its images would be left
+            out), a symbolic link leads nowhere (it may have been a folder of images), or a name cannot go into
+            a pairs file (naming the image, as :func:`shown` prints it).
     """
     folder = Path(folder)
     if not folder.is_dir():
-        raise ValueError(f"{folder}: not a folder")
-    names = []
-    for path in folder.rglob("*"):
-        relative = path.relative_to(folder)
-        if any(part.startswith(".") for part in relative.parts) or path.suffix.lower() not in IMAGE_SUFFIXES:
-            continue
-        if path.is_file():
-            names.append(relative.as_posix())
+        raise ValueError(f"{shown(folder)}: not a folder")
+    names, links, skipped = [], [], []
+    listed = {folder.resolve()}
+    real = [PurePosixPath()]  # folders to list, relative to `folder`; links wait until the real tree is done
+    while real or links:
+        if not real:
+            link = links.pop(0)
+            target = (folder / link).resolve()
+            if target in listed:
+                skipped.append(link.as_posix())
+                continue
+            listed.add(target)
+            real.append(link)
+        files, folders, folder_links = _folder_entries(folder, real.pop())
+        names += files
+        for sub in folders:
+            resolved = (folder / sub).resolve()
+            if resolved not in listed:  # in a linked tree, a real folder may be listed already
+                listed.add(resolved)
+                real.append(sub)
+        links += folder_links
     for name in names:
-        problem = check_name(name)
-        if problem:
-            raise ValueError(f"{folder / name}: {problem}")
-    return sorted(names)
+        if problem := check_name(name):
+            raise ValueError(f"{shown(folder / name)}: {problem}; rename it")
+    return FolderImages(sorted(names), sorted(skipped))
+
+
+def _folder_entries(root: Path, relative: PurePosixPath) -> tuple[list[str], list[PurePosixPath], list[PurePosixPath]]:
+    """The image names, real sub-folders and folder links of one folder, in name order, hidden ones left out."""
+    path = root / relative
+    files, folders, links = [], [], []
+    try:
+        with os.scandir(path) as scan:
+            entries = sorted(scan, key=lambda e: e.name)
+    except OSError as e:
+        raise ValueError(
+            f"{shown(path)}: cannot list the folder ({e.strerror or e}): its images would be left out"
+        ) from e
+    for entry in entries:
+        if entry.name.startswith("."):
+            continue
+        # os.path.exists follows the link: False when its target is missing, out of reach or a loop of links
+        if entry.is_symlink() and not os.path.exists(entry.path):  # maybe a folder of images: refused, not left out
+            target = shown(os.readlink(entry))
+            raise ValueError(f"{shown(entry.path)}: a symbolic link to nothing ({target}); mend or remove it")
+        if entry.is_dir():
+            (links if entry.is_symlink() else folders).append(relative / entry.name)
+        elif entry.is_file() and Path(entry.name).suffix.lower() in IMAGE_SUFFIXES:
+            files.append((relative / entry.name).as_posix())
+    return files, folders, links
+
+
+def folder_images(folder: str | Path) -> list[str]:
+    """The sorted image names of :func:`list_folder_images`."""
+    return list_folder_images(folder).names
 
 
 def exhaustive_pairs(names: Sequence[str]) -> list[tuple[str, str]]:

@@ -114,6 +114,13 @@ def _as_rgb(image: np.ndarray, color: str) -> np.ndarray:
     return np.ascontiguousarray(image[..., ::-1] if color == "bgr" else image)
 
 
+def resized_size(size: tuple[int, int], long_side: int) -> tuple[int, int]:
+    """``(W', H')`` px of a ``(W, H)`` px image resized by :func:`resize_long_side` to ``long_side`` px."""
+    w, h = size
+    s = long_side / max(w, h)
+    return max(1, round(w * s)), max(1, round(h * s))
+
+
 def resize_long_side(rgb: np.ndarray, long_side: int) -> tuple[np.ndarray, tuple[float, float]]:
     """Resize so that the long side is ``long_side`` px, keeping the aspect ratio.
 
@@ -127,7 +134,7 @@ def resize_long_side(rgb: np.ndarray, long_side: int) -> tuple[np.ndarray, tuple
     """
     h, w = rgb.shape[:2]
     s = long_side / max(h, w)
-    new_w, new_h = max(1, round(w * s)), max(1, round(h * s))
+    new_w, new_h = resized_size((w, h), long_side)
     if (new_w, new_h) == (w, h):
         return rgb, (1.0, 1.0)
     if s > 1:
@@ -197,15 +204,23 @@ def network_rgb(
         under ``multiple`` px, before or after resizing (too small or too elongated to see).
     """
     h, w = _checked(image, color).shape[:2]
-    if min(h, w) < multiple:
-        raise ValueError(f"image is {w}x{h}: both sides must be at least the network stride ({multiple} px)")
+    check_network_size((w, h), long_side, multiple)
     rgb, scale = resized_rgb(image, long_side, color)
-    if min(rgb.shape[:2]) < multiple:
+    return rgb, scale, (w, h)
+
+
+def check_network_size(size: tuple[int, int], long_side: int, multiple: int) -> None:
+    """Raise ValueError for a ``(W, H)`` px image that :func:`network_rgb` refuses: a short side under
+    ``multiple`` px, before or after resizing to ``long_side`` px. From the size alone, so that a reader may
+    check an image file's header before decoding it."""
+    w, h = size
+    if min(w, h) < multiple:
+        raise ValueError(f"image is {w}x{h}: both sides must be at least the network stride ({multiple} px)")
+    if min(resized_size(size, long_side)) < multiple:
         raise ValueError(
             f"image is {w}x{h}: resized to a long side of {long_side} px its short side falls under "
             f"{multiple} px; use a larger long side"
         )
-    return rgb, scale, (w, h)
 
 
 def prepare_rgb(

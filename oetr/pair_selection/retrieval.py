@@ -1,12 +1,15 @@
 """Global image descriptors for choosing pairs: VLAD of the shipped lite network's XFeat cells.
 
-Each image is resized to a long side of ``long_side`` px (640 by default) and described by the frozen XFeat
-backbone of the shipped ``lite`` OETR network (:meth:`oetr.model.OETR.pretrained`; the weights ship in the
-package, nothing is downloaded): one L2-normalised 64-D descriptor per 8x8 px cell. Each image becomes the
-VLAD of its cells over a fixed vocabulary of :data:`VOCABULARY` centres (residuals to their nearest centre
+Each image is shrunk to a long side of ``long_side`` px (640 by default; ``oetr pairs`` allows at most
+:data:`oetr.data.images.MAX_LONG_SIDE`, 8192: XFeat's activations take 340 MB at 2048 x 1536 px, so about 5 GB at
+8192 x 6144), never enlarged: an image smaller than that is described at its own size (enlarging adds no detail, and
+memory grows with the square of the side: a square image enlarged to 100000 px is 30 GB of RGB bytes), and described
+by the frozen XFeat backbone of the shipped ``lite`` OETR network (:meth:`oetr.model.OETR.pretrained`; the weights
+ship in the package, nothing is downloaded): one L2-normalised 64-D descriptor per 8x8 px cell. Each image becomes
+the VLAD of its cells over a fixed vocabulary of :data:`VOCABULARY` centres (residuals to their nearest centre
 summed per centre, signed square root, each centre's block L2-normalised, then the whole): ``32 x 64 = 2048``
-floats, compared by dot product. The vocabulary ships in ``oetr/weights/xfeat-vlad32.npy`` (``(32, 64)``
-float32, 8 KB): k-means (:func:`fit_vocabulary`, seed 0) of 200 cells drawn from each of 250 BSDS500 photographs
+floats, compared by dot product. The vocabulary ships in ``oetr/weights/xfeat-vlad32.npy`` (``(32, 64)`` float32,
+8 KB): k-means (:func:`fit_vocabulary`, seed 0) of 200 cells drawn from each of 250 BSDS500 photographs
 (every other file of ``../shared/data/photos_bsds500`` by name, at 480 px; ``python bench/descriptors.py
 --fit-vocabulary``). A vocabulary fitted to the collection itself is worse on small sets: its centres are the
 means of the very cells they describe, so the residual sums of a few views of one place cancel (six views of
@@ -67,9 +70,9 @@ def shipped_trunk() -> FrozenTrunk:
 
 @torch.inference_mode()
 def image_cells(trunk: FrozenTrunk, image: np.ndarray, long_side: int = LONG_SIDE, color: str = "bgr") -> np.ndarray:
-    """``(h*w, 64)`` float16 L2-normalised XFeat descriptors of ``image`` (``uint8`` ``(H, W, 3)``) resized to
-    ``long_side`` px, one per 8x8 px cell."""
-    rgb, _ = resized_rgb(image, long_side, color)
+    """``(h*w, 64)`` float16 L2-normalised XFeat descriptors of ``image`` (``uint8`` ``(H, W, 3)``) shrunk to a
+    long side of ``long_side`` px (an image already smaller is kept at its size), one per 8x8 px cell."""
+    rgb, _ = resized_rgb(image, min(long_side, max(image.shape[:2])), color)
     cells = trunk.image_features(normalize_image(rgb)[None])[0]  # [64, h, w]
     return cells.flatten(1).T.numpy().astype(np.float16)
 

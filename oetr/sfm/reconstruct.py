@@ -5,16 +5,20 @@ its incremental mapping, no COLMAP binary.
 
 * ``database.db``: images, cameras, keypoints, matches and the verified two-view geometries;
 * ``sparse/0``: the largest model (most registered images) in COLMAP's binary format, ``sparse/1`` ... the
-  other models, largest first (COLMAP starts a new model where the incremental mapping cannot go on).
+  other models, largest first (COLMAP starts a new model where the incremental mapping cannot go on);
+* ``reconstruction.json``: :meth:`ReconstructionResult.to_dict`.
 
-A run that fails (bad input, a full disk, a read-only folder, an interrupt) removes the database it began:
-no half-written ``database.db`` is left to be taken for a finished one.
+The three are one commit (:mod:`oetr.utils.output_set`): built in ``out_dir/.staging`` and moved into place
+together once the mapping is done, under a lock on ``out_dir``. A run that fails (bad input, a full disk, a
+read-only folder, pycolmap refusing an option, an interrupt) leaves the earlier run's outputs as they were; a
+run that makes no model removes the earlier ``sparse/``, which would not belong to the new database.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import json
 import os
 import shutil
 import tempfile
@@ -28,8 +32,11 @@ import numpy as np
 from oetr.geometry.cameras import Camera, Pose
 from oetr.sfm.database import AUTO, check_inputs, write_database
 from oetr.sfm.stats import ModelStats, model_stats, registered_poses
+from oetr.utils.files import write_text_atomically
+from oetr.utils.output_set import OutputSet, UnchangedOutputError
 
 FULL_DISK = 1 << 20  # bytes free below which a failed SQLite write is taken for a full disk
+DATABASE, SPARSE, RESULT = "database.db", "sparse", "reconstruction.json"
 
 
 @dataclass
@@ -147,10 +154,11 @@ def _verified_counts(database: Path) -> tuple[int, int]:
     return sum(n > 0 for n in inliers), int(sum(inliers))
 
 
-def _map(database: Path, images_dir: Path, out_dir: Path, refine: bool, options: ReconstructionSettings) -> list:
+def _map(database: Path, images_dir: Path, sparse: Path, refine: bool, options: ReconstructionSettings) -> list:
     """pycolmap's incremental mapping, tried with up to :attr:`ReconstructionSettings.mapping_trials` seeds until
     a model registers every image that has verified pairs; the trial whose largest model registers most images
-    (then most points) wins, and its models, largest first, are moved into ``out_dir/sparse/<rank>``.
+    (then most points) wins, and its models, largest first, are moved into ``sparse/<rank>`` (made only when there
+    is a model).
 
     Why trials: the mapper starts from one initial pair, and where no pair meets its strict conditions (100
     inliers, 16 degrees of triangulation angle) it relaxes them and may start from a pair that grows no further
@@ -164,12 +172,11 @@ def _map(database: Path, images_dir: Path, out_dir: Path, refine: bool, options:
     pipeline.ba_refine_focal_length = refine
     pipeline.ba_refine_extra_params = refine
     pipeline.mergedict(options.mapping)
-    if pipeline.min_model_size < 0:  # pycolmap's own check would abort the process later, after sparse/ is gone
+    if pipeline.min_model_size < 0:  # pycolmap's own check would abort the process
         raise ValueError(f"min_model_size must not be negative, got {pipeline.min_model_size}")
     connected = _connected_images(database)
-    sparse = out_dir / "sparse"
     # pycolmap writes model k into <output>/k; scratch folders beside sparse/ let them be renamed by size.
-    with tempfile.TemporaryDirectory(dir=out_dir, prefix=".mapping-") as scratch:
+    with tempfile.TemporaryDirectory(dir=sparse.parent, prefix=".mapping-") as scratch:
         best = None
         for trial in range(max(1, options.mapping_trials)):
             pipeline.random_seed = options.seed + trial
@@ -182,7 +189,6 @@ def _map(database: Path, images_dir: Path, out_dir: Path, refine: bool, options:
             if size[0] >= connected:
                 break
         _, folder, ranked = best
-        shutil.rmtree(sparse, ignore_errors=True)
         if ranked:
             sparse.mkdir()
         for rank, (key, _) in enumerate(ranked):
@@ -205,14 +211,16 @@ def _connected_images(database: Path) -> int:
 
 def _write_error(database: Path, error: RuntimeError) -> Exception:
     """What a pycolmap ``RuntimeError`` most likely was (SQLite's "No registered database factory succeeded"
-    hides it): a read-only folder or a full disk as an ``OSError`` naming the database, otherwise the error."""
+    hides it): a read-only folder or a full disk as an ``OSError`` naming the database (and saying that nothing
+    of its folder was changed), otherwise the error."""
     folder = database.parent
     if not os.access(folder, os.W_OK):
         code = errno.EROFS if os.statvfs(folder).f_flag & os.ST_RDONLY else errno.EACCES
-        return OSError(code, os.strerror(code), str(database))
-    if shutil.disk_usage(folder).free < FULL_DISK:
-        return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(database))
-    return error
+    elif shutil.disk_usage(folder).free < FULL_DISK:
+        code = errno.ENOSPC
+    else:
+        return error
+    return UnchangedOutputError(OSError(code, os.strerror(code)), database, folder)
 
 
 def reconstruct(
@@ -243,35 +251,43 @@ def reconstruct(
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     keypoints, matches = check_inputs(images_dir, keypoints, matches)
     refine = cameras is None if options.refine_intrinsics is None else options.refine_intrinsics
-    out_dir.mkdir(parents=True, exist_ok=True)
-    database = out_dir / "database.db"
-    try:
-        with _colmap_log(options.verbose):
-            start = time.perf_counter()
-            write_database(database, images_dir, keypoints, matches, cameras, options.camera_mode, options.camera_model)
-            imported = time.perf_counter()
-            _verify(database, options)
-            verified = time.perf_counter()
-            num_verified_pairs, num_inlier_matches = _verified_counts(database)
-            mapping_start = time.perf_counter()
-            models = _map(database, images_dir, out_dir, refine, options)
-            mapped = time.perf_counter()
-    except BaseException as e:
-        for path in (database, *(database.with_name(database.name + end) for end in ("-shm", "-wal", "-journal"))):
-            path.unlink(missing_ok=True)
-        if isinstance(e, RuntimeError):  # pycolmap's C++ errors name neither the file nor the cause
-            raise _write_error(database, e) from e
-        raise
+    with OutputSet(out_dir) as outputs:
+        database = outputs.staged(DATABASE)
+        try:
+            with _colmap_log(options.verbose):
+                start = time.perf_counter()
+                write_database(
+                    database, images_dir, keypoints, matches, cameras, options.camera_mode, options.camera_model
+                )
+                imported = time.perf_counter()
+                _verify(database, options)
+                verified = time.perf_counter()
+                num_verified_pairs, num_inlier_matches = _verified_counts(database)
+                mapping_start = time.perf_counter()
+                models = _map(database, images_dir, outputs.staged(SPARSE), refine, options)
+                mapped = time.perf_counter()
+        except RuntimeError as e:  # pycolmap's C++ errors name neither the file nor the cause
+            raise _write_error(out_dir / DATABASE, e) from e
+        timings = {"import": imported - start, "verification": verified - imported, "mapping": mapped - mapping_start}
+        result = _result(out_dir, models, matches, len(keypoints), (num_verified_pairs, num_inlier_matches), timings)
+        text = json.dumps(result.to_dict(), indent=1) + "\n"
+        outputs.write(RESULT, lambda path: write_text_atomically(path, text))
+        outputs.commit([DATABASE, SPARSE, RESULT] if models else [DATABASE, RESULT], remove=[SPARSE])
+    return result
+
+
+def _result(out_dir: Path, models: list, matches, num_images: int, verified: tuple[int, int], timings: dict):
+    """The :class:`ReconstructionResult` of the ranked ``models`` (largest first), with its final paths."""
     largest = models[0] if models else None
     return ReconstructionResult(
         out_dir=out_dir,
-        database=database,
-        model_dir=out_dir / "sparse" / "0" if largest is not None else None,
+        database=out_dir / DATABASE,
+        model_dir=out_dir / SPARSE / "0" if largest is not None else None,
         num_models=len(models),
         num_pairs=len(matches),
-        num_verified_pairs=num_verified_pairs,
-        num_inlier_matches=num_inlier_matches,
-        stats=model_stats(largest, len(keypoints)) if largest is not None else ModelStats.empty(len(keypoints)),
+        num_verified_pairs=verified[0],
+        num_inlier_matches=verified[1],
+        stats=model_stats(largest, num_images) if largest is not None else ModelStats.empty(num_images),
         poses=registered_poses(largest) if largest is not None else {},
-        timings={"import": imported - start, "verification": verified - imported, "mapping": mapped - mapping_start},
+        timings=timings,
     )

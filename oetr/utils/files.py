@@ -8,6 +8,7 @@ only once complete, removing it on any failure; its errors name the final file. 
 from __future__ import annotations
 
 import errno
+import hashlib
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -43,9 +44,22 @@ def write_text_atomically(path: str | Path, text: str) -> None:
     replace_atomically(path, lambda f: f.write(text.encode()))
 
 
+def file_digest(path: str | Path) -> dict:
+    """``{"bytes": size, "sha256": hex digest}`` of a file: what a manifest records to tell its file from another
+    run's."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    return {"bytes": Path(path).stat().st_size, "sha256": digest.hexdigest()}
+
+
 def os_error_line(error: OSError) -> str:
-    """``"<path>: <what the system said> (<errno name>)"``, e.g. ``"out/x.h5: No space left on device (ENOSPC)"``."""
+    """``"<path>: <what the system said> (<errno name>)"``, e.g. ``"out/x.h5: No space left on device (ENOSPC)"``,
+    followed by ``"; nothing in <folder> was changed"`` for an error that says so (an ``unchanged`` folder)."""
     name = errno.errorcode.get(error.errno) if error.errno is not None else None
     text = f"{error.strerror or error}{f' ({name})' if name else ''}"
+    if (unchanged := getattr(error, "unchanged", None)) is not None:  # oetr.utils.output_set.UnchangedOutputError
+        text += f"; nothing in {unchanged} was changed"
     paths = [p for p in (error.filename, error.filename2) if p is not None]
     return f"{' -> '.join(map(str, paths))}: {text}" if paths else text

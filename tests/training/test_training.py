@@ -27,10 +27,11 @@ from oetr.data.shard_samples import decode_sample
 from oetr.data.shard_specs import resolve_shards
 from oetr.geometry.visibility import sample_depth
 from oetr.model import OETR
+from oetr.model.checkpoint import SHIPPED_WEIGHTS
 from training.augment import Augmentation
 from training.cli import main as train_main
 from training.data import ShardDataModule, ShardPairs
-from training.module import OETRModule
+from training.module import InitWeightsError, OETRModule
 from training.processing import PairProcessor, collate, crop_labels
 
 CONFIG = Path(__file__).resolve().parents[2] / "training" / "configs" / "tiny-cpu.yaml"
@@ -339,8 +340,34 @@ def test_fine_tuning_starts_from_the_given_weights_and_refuses_another_network(s
     assert train_main(_fit_args(shards, tmp_path / "tuned", f"--model.init_weights={tmp_path / 'start.pt'}")) == 0
     tuned = OETR.from_checkpoint(tmp_path / "tuned" / "checkpoints" / "last.ckpt")
     assert not torch.equal(tuned.state_dict()["center_head.conv.weight"], start.state_dict()["center_head.conv.weight"])
-    with pytest.raises(ValueError, match=r"start\.pt: init_weights hold another network"):
+    with pytest.raises(InitWeightsError, match=r"start\.pt: init_weights hold the 'small' network, not the one of"):
         OETRModule(model={**OETR("small").conf.to_dict(), "dim": 32}, init_weights=str(tmp_path / "start.pt"))
+
+
+def test_init_weights_may_hold_another_long_side(tmp_path):
+    """A training checkpoint holds the size it was trained at (``--data.resize``); no weight depends on it."""
+    start = OETR({**OETR("small").conf.to_dict(), "long_side": 128})
+    start.save_checkpoint(tmp_path / "trained.ckpt")
+    module = OETRModule(model="small", init_weights=str(tmp_path / "trained.ckpt"))
+    torch.testing.assert_close(module.model.state_dict(), start.state_dict(), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("weights", ["shipped", "lite.pt", "own.pt"])
+def test_init_weights_of_another_network_are_one_line_naming_file_and_network(tmp_path, capsys, weights):
+    """The shipped model, a lite checkpoint or one of a network of its own, to fine-tune the ``small`` preset:
+    one line naming the file and the network it holds, exit status 2, nothing built."""
+    if weights == "lite.pt":
+        OETR("lite").save_checkpoint(tmp_path / weights)
+    elif weights == "own.pt":
+        OETR({**OETR("small").conf.to_dict(), "dim": 32}).save_checkpoint(tmp_path / weights)
+    path = SHIPPED_WEIGHTS if weights == "shipped" else tmp_path / weights
+    value = weights if weights == "shipped" else path
+    held = "another network" if weights == "own.pt" else "the 'lite' network"
+    args = ["fit", "-c", str(CONFIG), "--data.shards=unused", f"--trainer.default_root_dir={tmp_path / 'run'}"]
+    assert train_main([*args, "--model.model=small", f"--model.init_weights={value}"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: {path}: init_weights hold {held}, not the one of model='small'\n", err
+    assert not (tmp_path / "run").exists()
 
 
 class _Payload:

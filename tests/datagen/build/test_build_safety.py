@@ -28,12 +28,12 @@ from build_processes import (
 )
 from source_layouts import SCENE, _glue_factory_layout
 
-import datagen.build.lock
 from datagen.build.lock import BuildLock
 from datagen.build.run import run_build
 from datagen.build.shards import scene_done_path
 from datagen.cli.main import main
 from datagen.sources import open_source
+from oetr.utils import folder_lock
 
 
 @pytest.fixture(scope="module")
@@ -229,11 +229,11 @@ def test_read_only_output_folder_is_one_line(dataset, tmp_path, capsys, monkeypa
     real_open = os.open
 
     def read_only(path, flags, *args, **kwargs):
-        if str(path).endswith(datagen.build.lock.LOCK_NAME) and flags & os.O_CREAT:
+        if str(path).endswith(folder_lock.LOCK_NAME) and flags & os.O_CREAT:
             raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
         return real_open(path, flags, *args, **kwargs)
 
-    monkeypatch.setattr(datagen.build.lock.os, "open", read_only)
+    monkeypatch.setattr(folder_lock.os, "open", read_only)
     out = tmp_path / "out"
     assert main(_cli_args(dataset, out)) == 2
     assert _one_line(capsys) == f"error: {out}/.lock: Read-only file system (EROFS)"

@@ -4,7 +4,9 @@
 
 from __future__ import annotations
 
+import errno
 import importlib
+import json
 import os
 import resource
 import shutil
@@ -18,6 +20,8 @@ import pytest
 from failing_disks import full_disk, read_only
 
 from oetr.cli.main import main
+from oetr.utils.files import file_digest
+from oetr.utils.folder_lock import FolderLock
 
 # oetr.sfm exports the function reconstruct, which hides its module of that name from attribute access
 reconstruct_module = importlib.import_module("oetr.sfm.reconstruct")
@@ -50,6 +54,15 @@ def _error_line(capsys) -> str:
     return err[0]
 
 
+def UNCHANGED(out) -> str:
+    return f"nothing in {out} was changed"
+
+
+def _outputs(folder) -> list[str]:
+    """What ``folder`` holds but its lock file (which stays, as a lock file does)."""
+    return sorted(p.name for p in folder.iterdir() if p.name != ".lock")
+
+
 def _leftovers(folder) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if ".partial" in p.name)
 
@@ -76,8 +89,8 @@ def test_match_on_a_full_disk_is_one_line_and_leaves_no_file(images, matched, tm
     out = tmp_path / "match"
     full_disk(monkeypatch, limit)
     assert main(["match", "-q", "--images", str(images), "--pairs", str(pairs), "--out", str(out)]) == 2
-    assert _error_line(capsys) == f"error: {out}/features.h5: No space left on device (ENOSPC)"
-    assert sorted(p.name for p in out.iterdir()) == []
+    assert _error_line(capsys) == f"error: {out}/features.h5: No space left on device (ENOSPC); {UNCHANGED(out)}"
+    assert _outputs(out) == []
 
 
 def test_match_into_a_read_only_folder(images, matched, tmp_path, capsys, monkeypatch):
@@ -109,8 +122,8 @@ def test_reconstruct_on_a_full_disk_names_the_database_and_removes_it(images, ma
     monkeypatch.setattr(reconstruct_module.shutil, "disk_usage", lambda path: usage(1 << 30, 1 << 30, 0))
     out = tmp_path / "sfm"
     assert main(["reconstruct", "--images", str(images), "--matches", str(match), "--out", str(out)]) == 2
-    assert _error_line(capsys) == f"error: {out}/database.db: No space left on device (ENOSPC)"
-    assert sorted(p.name for p in out.iterdir()) == []
+    assert _error_line(capsys) == f"error: {out}/database.db: No space left on device (ENOSPC); {UNCHANGED(out)}"
+    assert _outputs(out) == []
 
 
 def test_reconstruct_refuses_images_above_the_pixel_limit(images, matched, tmp_path, capsys):
@@ -147,8 +160,8 @@ def test_match_on_a_real_full_disk(images, matched, tmpfs):
     command = [sys.executable, "-m", "oetr.cli.main", "match", "-q", "--images", str(images), "--pairs", str(pairs)]
     done = subprocess.run([*command, "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 2, done.stderr
-    assert done.stderr.strip() == f"error: {out}/features.h5: No space left on device (ENOSPC)"
-    assert sorted(p.name for p in out.iterdir()) == []
+    assert done.stderr.strip() == f"error: {out}/features.h5: No space left on device (ENOSPC); {UNCHANGED(out)}"
+    assert _outputs(out) == []
 
 
 def test_match_under_a_file_size_limit(images, matched, tmp_path):
@@ -160,5 +173,91 @@ def test_match_under_a_file_size_limit(images, matched, tmp_path):
     limit = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, resource.RLIM_INFINITY))  # noqa: E731
     done = subprocess.run([*command, "--out", str(out)], capture_output=True, text=True, timeout=300, preexec_fn=limit)
     assert done.returncode == 2, done.stderr
-    assert done.stderr.strip() == f"error: {out}/features.h5: File too large (EFBIG)"
-    assert sorted(p.name for p in out.iterdir()) == []
+    assert done.stderr.strip() == f"error: {out}/features.h5: File too large (EFBIG); {UNCHANGED(out)}"
+    assert _outputs(out) == []
+
+
+def _bytes(folder) -> dict:
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file() and p.name != ".lock"}
+
+
+def test_match_failing_after_features_keeps_every_earlier_output(images, matched, tmp_path, capsys, monkeypatch):
+    """The three files are one commit: a disk that fills at matches.h5 leaves the earlier features.h5 too."""
+    pairs, earlier = matched
+    out = tmp_path / "match"
+    shutil.copytree(earlier, out)
+    before = _bytes(out)
+
+    def full(path, *args):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr("oetr.hloc.match.write_matches", full)
+    args = ["match", "-q", "--images", str(images), "--pairs", str(pairs), "--out", str(out), "--overlap", "none"]
+    assert main([*args, "--max-keypoints", "64"]) == 2
+    assert _error_line(capsys) == f"error: {out}/matches.h5: No space left on device (ENOSPC); {UNCHANGED(out)}"
+    assert _bytes(out) == before and _outputs(out) == sorted(before)
+
+
+def test_a_second_match_into_a_folder_being_written_is_refused(images, matched, tmp_path, capsys):
+    pairs, _ = matched
+    out = tmp_path / "match"
+    out.mkdir()
+    args = ["match", "-q", "--images", str(images), "--pairs", str(pairs), "--out", str(out), "--overlap", "none"]
+    with FolderLock(out):
+        assert main(args) == 2
+        assert _error_line(capsys).startswith(f"error: {out} is being written by pid {os.getpid()} on ")
+    assert _outputs(out) == []
+    assert main(args) == 0
+
+
+def test_the_summary_names_the_files_it_was_written_with(matched):
+    _, match = matched
+    summary = json.loads((match / "summary.json").read_text())
+    assert summary["outputs"] == {name: file_digest(match / name) for name in ("features.h5", "matches.h5")}
+
+
+def _tree(folder) -> dict:
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != ".lock"
+    }
+
+
+@pytest.mark.parametrize("failure", ["mapping", "interrupt"])
+def test_a_failed_reconstruct_keeps_the_earlier_database_and_models(
+    images, matched, tmp_path, capsys, monkeypatch, failure
+):
+    _, match = matched
+    out = tmp_path / "sfm"
+    args = ["reconstruct", "--images", str(images), "--matches", str(match), "--out", str(out)]
+    main(args)
+    capsys.readouterr()
+    before = _tree(out)
+    assert {"database.db", "reconstruction.json"} <= set(before)
+
+    def refused(*args, **kwargs):
+        if failure == "interrupt":
+            raise KeyboardInterrupt
+        raise ValueError("Check failed: options_->Check()")  # what pycolmap says of an option it refuses
+
+    monkeypatch.setattr(reconstruct_module, "_map", refused)
+    assert main(args) == (130 if failure == "interrupt" else 2)
+    assert _tree(out) == before
+
+
+def test_reconstruct_refuses_match_files_of_two_runs(images, matched, tmp_path, capsys):
+    """features.h5 of one run beside the matches.h5 and summary.json of another: refused before anything is read."""
+    pairs, match = matched
+    mixed = tmp_path / "mixed"
+    shutil.copytree(match, mixed)
+    other = tmp_path / "other"
+    command = ["match", "-q", "--images", str(images), "--pairs", str(pairs), "--overlap", "none"]
+    assert main([*command, "--out", str(other), "--max-keypoints", "64"]) == 0
+    shutil.copy(other / "features.h5", mixed / "features.h5")
+    args = ["reconstruct", "--images", str(images), "--matches", str(mixed), "--out", str(tmp_path / "sfm")]
+    assert main(args) == 2
+    assert _error_line(capsys) == (
+        f"error: {mixed}/features.h5: not the file {mixed}/summary.json was written with (another run's?); "
+        f"run oetr match --out {mixed} again"
+    )

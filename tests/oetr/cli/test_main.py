@@ -42,7 +42,7 @@ def test_a_signal_during_match_is_one_line_and_leaves_no_file(views, tmp_path, s
         pytest.skip("matching finished before the signal reached it")
     assert match.returncode == status, err
     assert err.strip().splitlines() == ["error: interrupted"]
-    assert list(out.iterdir()) == []  # features.h5 and matches.h5 are written at the end, whole
+    assert [p.name for p in out.iterdir()] in ([], [".lock"])  # the outputs are one commit, at the end
 
 
 # `oetr match` with the interrupt landing inside the construction of its tqdm bar, where the signal above lands now

@@ -167,7 +167,7 @@ def test_cli_errors_are_one_line(build, records, checkpoint, synthetic_root, tmp
         "--pairs needs --images": ["--pairs", str(good)],
         "no such images folder": ["--pairs", str(good), "--images", str(tmp_path / "none")],
         "--overlap gt needs ground-truth boxes": [*pairs, "--overlap", "gt"],
-        "--matches-long-side must be at least 32": [*pairs, "--overlap", "matches", "--matches-long-side", "8"],
+        "--matches-long-side must be in 32..8192 px": [*pairs, "--overlap", "matches", "--matches-long-side", "8"],
         "not a PyTorch checkpoint": [*pairs, "--overlap", "model", "--checkpoint", str(tmp_path / "notes.ckpt")],
         "only used by --overlap model": [*pairs, "--checkpoint", str(checkpoint)],
         "not a datagen build folder": ["--shards", str(tmp_path)],
@@ -296,15 +296,20 @@ class _StoppedSIFT(_CountingSIFT):
 
 
 def test_a_run_that_stops_leaves_the_earlier_outputs_whole(build, tmp_path):
-    """``pairs.jsonl`` and ``report.json`` are written beside and moved into place: an interrupted run into the
-    folder of an earlier one leaves that run's files as they were (issue 34's cut ``pairs.jsonl``)."""
+    """The outputs are one commit: an interrupted run into the folder of an earlier one leaves every file of that
+    run as it was (issue 34's cut ``pairs.jsonl``)."""
     out = tmp_path / "run"
     _run(build, out, _CountingSIFT(), ["none"], None)
-    before = {name: (out / name).read_bytes() for name in ("pairs.jsonl", "report.json")}
+    files = lambda: {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}  # noqa: E731
+    before = files()
+    assert {"pairs.jsonl", "report.json", "report.md", "pose_error.png"} <= set(before)
     with pytest.raises(KeyboardInterrupt):
         _run(build, out, _StoppedSIFT(stop_at=3), ["none"], None)
-    assert {name: (out / name).read_bytes() for name in before} == before
-    assert not (out / "pairs.jsonl.partial").exists()
+    after = files()
+    assert {name: after.get(name) for name in before if name != ".lock"} == {
+        name: data for name, data in before.items() if name != ".lock"
+    }
+    assert set(after) == set(before)
 
 
 def test_a_second_run_and_another_estimator_match_nothing_again(build, tmp_path):

@@ -127,6 +127,14 @@ def test_every_input_of_an_estimate_is_in_its_key(tmp_path, change):
         (lambda a: a.update(inliers=a["inliers"] + 1000), "inliers: outside"),
         (lambda a: a.update(t=a["t"][:, :1]), "t: float64"),
         (lambda a: a.pop("found"), "no 'found' array"),
+        # Forged: a valid file of the right identity whose estimates are not poses (their errors would be wrong).
+        pytest.param(lambda a: a.update(R=-a["R"]), "R: not a rotation", id="reflection"),  # orthonormal, det -1
+        pytest.param(lambda a: a.update(R=a["R"][..., [1, 0, 2], :]), "R: not a rotation", id="rows swapped"),
+        pytest.param(lambda a: a.update(R=a["R"] * 1.01), "R: not a rotation", id="scaled R"),
+        pytest.param(lambda a: a.update(t=a["t"] * 2), "t: not a unit translation", id="long t"),
+        pytest.param(lambda a: a.update(found=~a["found"]), "found no pose have some", id="inliers of none"),
+        pytest.param(lambda a: a.update(R=a["R"].astype(np.float32)), "R: float32", id="float32 R"),
+        pytest.param(lambda a: a.update(t=np.full(a["t"].shape, "x")), "t: <U1", id="text t"),  # dtype first
     ],
 )
 def test_a_damaged_entry_is_counted_logged_and_made_again(tmp_path, caplog, damage, reason):

@@ -163,14 +163,15 @@ def test_bad_input_is_one_line_naming_the_file_and_line(images, tmp_path, capsys
     others = {
         "the images folder does not exist": ["--images", str(tmp_path / "none"), "--overlap", "none"],
         "only used by --overlap model": ["--images", str(tmp_path), "--overlap", "none", "--checkpoint", "c.pt"],
-        "the merge radius must be at least 0 px": ["--images", str(tmp_path), "--merge-radius", "-1"],
+        "--merge-radius must lie in [0, 16] px, got -1": ["--images", str(tmp_path), "--merge-radius", "-1"],
+        "--merge-radius must lie in [0, 16] px, got inf": ["--images", str(tmp_path), "--merge-radius", "inf"],
     }
     for message, args in others.items():
         assert main([*match, *args]) == 2, message
         err = capsys.readouterr().err
         assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
     # Nothing is written on bad input (the truncated image, found while matching, leaves an empty folder).
-    assert not [p for p in (tmp_path / "out").rglob("*") if p.is_file()]
+    assert not [p for p in (tmp_path / "out").rglob("*") if p.is_file() and p.name != ".lock"]
 
 
 def test_pairs_errors_are_one_line(images, tmp_path, capsys):

@@ -230,7 +230,7 @@ def test_images_above_the_pixel_limit_are_refused_before_decoding(tmp_path, caps
     code, out, err = run(["predict", str(small_image), str(small_image), "--max-pixels", "20000"], capsys)
     assert code == 0 and json.loads(out)["size0"] == [200, 100]
     code, out, err = run(["predict", str(small_image), str(small_image), "--max-pixels", "0"], capsys)
-    assert code == 2 and "--max-pixels must be at least 1" in err
+    assert code == 2 and "--max-pixels must be in 1..1,073,741,824" in err
 
 
 def test_decode_image_is_bounded_too(tmp_path):
