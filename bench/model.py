@@ -3,12 +3,20 @@
     python bench/model.py                                   # the default cases below, fp32
     python bench/model.py --cases official@1216x912 paper@1216x912 --rounds 3   # ratios: min-max of 3 rounds
     python bench/model.py --train --cases small@320x320 paper@640x480 --dtypes fp32 bf16
+    python bench/model.py --cases official@640x480 official-weights@640x480 official@1216x912 official-weights@1216x912
 
 Cases are ``NETWORK@WxH`` for one image pair of that size:
 
 * ``official``: the official network as its code builds and runs it (:mod:`official_oetr`: 44.45 M
   parameters, NHWC float images in ``[0, 1]`` normalised inside the call, no masks, ``torch.no_grad``);
-  every ratio is against it.
+  every ratio is against it. Its forward follows the official one statement by statement, so it holds each
+  tensor as long as the official code does and its peak memory is the official network's: in fp32 its row
+  also gives the peak of the tensors the official code holds, worked out from that code
+  (:func:`official_oetr.expected_peak`; the measured growth adds op scratch and the allocator's slack).
+* ``official-weights``: the toolkit running the official network (:class:`oetr.model.official.OfficialOETR`,
+  the ``official`` case's weights read through the official file's layout) by its ``predict`` at the case's size
+  (``resize="long-side"``: the same pixels as the ``official`` case; its folded BatchNorms, channels-last weights
+  and inference mode); the aim is at most 0.6x the official time and 0.5x its memory growth;
 * ``paper``, ``small``: :meth:`oetr.model.OETR.predict` on uint8 images of that size, at that size, as
   a user calls it (normalisation included; its ResNet trunk with BatchNorm folded into the convolutions,
   :meth:`oetr.model.folding.FoldsBatchNorms.folded`, made in the warm-up call);
@@ -103,6 +111,8 @@ def run_case(case: str, dtype: str, repeats: int, train: bool, queue) -> None:
         model = OETR.pretrained(map_location=device)
     elif network == "official":
         model = OfficialOETR().to(device)
+    elif network == "official-weights":
+        model = official_weights_network(OfficialOETR()).to(device)
     else:
         model = OETR(network).to(device)
     params = sum(p.numel() for p in model.parameters()) / 1e6
@@ -130,10 +140,12 @@ def run_case(case: str, dtype: str, repeats: int, train: bool, queue) -> None:
         model.eval()
 
         long_side = max(width, height) if model.conf.backbone == "resnet50" else None
+        # The official network at the case's size, as the rendition runs (its own square resize: official@640x640).
+        options = {"resize": "long-side"} if network == "official-weights" else {}
 
         def call():
             with autocast:
-                model.predict(image0, image1, long_side=long_side)
+                model.predict(image0, image1, long_side=long_side, **options)
 
     def synced():
         call()
@@ -150,6 +162,19 @@ def run_case(case: str, dtype: str, repeats: int, train: bool, queue) -> None:
     queue.put((params, 1000 * statistics.median(times), peak.value))
 
 
+def official_weights_network(rendition: torch.nn.Module):
+    """The toolkit's official network (:class:`oetr.model.official.OfficialOETR`) holding the weights of
+    ``rendition`` (an :class:`official_oetr.OfficialOETR`), read as the official file would be."""
+    from official_layout import official_state_dict
+
+    from oetr.model import OETR
+    from oetr.model.official_weights import toolkit_state_dict
+
+    model = OETR("official")
+    model.load_state_dict(toolkit_state_dict(official_state_dict(rendition.state_dict())))
+    return model
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), help="NETWORK@WxH ...")
@@ -162,6 +187,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if args.train and any(case.startswith("official@") for case in args.cases):
         parser.error("--train times our networks only (the official case is its inference code)")
+    from official_oetr import expected_peak  # beside this file, as run_case imports it
 
     cuda = torch.cuda.is_available()
     device = f"CUDA {torch.cuda.get_device_name()}" if cuda else f"CPU, {torch.get_num_threads()} threads"
@@ -182,9 +208,12 @@ def main(argv=None) -> None:
                     continue
                 params, ms, mib = measured
                 size = case.split("@")[1]
+                ratio = ""
                 if case.startswith("official@"):
                     official[(size, dtype)] = (ms, mib)
-                ratio = ""
+                    if dtype == "fp32":  # the walk counts 4-byte tensors
+                        width, height = (int(v) for v in size.split("x"))
+                        ratio = f"its tensors' peak {expected_peak(width, height)[0] / 2**20:.0f} MiB"
                 if (size, dtype) in official and not case.startswith("official@"):
                     base_ms, base_mib = official[(size, dtype)]
                     memory = mib / base_mib if mib and base_mib else None

@@ -88,7 +88,7 @@ def test_make_targets_files_and_links_exist():
             assert (ROOT / command[1]).is_file(), command[1]
     text = README.read_text()
     for link in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", text):
-        assert (ROOT / link).is_file(), link
+        assert link.startswith("https://") or (ROOT / link).is_file(), link  # the web is not reachable here
     for path in re.findall(r"`((?:training/configs|oetr|datagen|bench|docs)/[\w./-]+\.(?:yaml|py|md))`", text):
         assert (ROOT / path).is_file(), path
 

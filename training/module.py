@@ -37,7 +37,6 @@ from oetr.matchers import make_matcher
 from oetr.model import OETR
 from oetr.model.checkpoint import SHIPPED_WEIGHTS
 from oetr.model.config import PRESETS, OETRConfig
-from oetr.model.inference import IMAGENET_MEAN, IMAGENET_STD
 from oetr.model.losses import LossWeights, OETRLoss
 from oetr.utils.drawing import draw_box, fit_height
 
@@ -113,8 +112,9 @@ class OETRModule(pl.LightningModule):
         if init_weights:
             self._start_from(init_weights)
         self.loss = OETRLoss(LossWeights(**(loss_weights or {})))
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        # The network's own input normalisation (ImageNet's; the official network's (x - 0.45) / 0.225).
+        self.register_buffer("mean", torch.tensor(self.model.input_mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(self.model.input_std).view(1, 3, 1, 1), persistent=False)
         self.val_metrics = torch.nn.ModuleDict({
             "loss": MeanMetric(), "iou": MeanMetric(), "iou_whole": MeanMetric(),
             **{_recall_key(t): MeanMetric() for t in RECALL_THRESHOLDS},
@@ -139,7 +139,7 @@ class OETRModule(pl.LightningModule):
         logger.info("network weights loaded from %s", weights)
 
     def _normalize(self, image: torch.Tensor) -> torch.Tensor:
-        """``[B, 3, H, W]`` uint8 RGB -> ImageNet-normalised float."""
+        """``[B, 3, H, W]`` uint8 RGB -> float, normalised as the network expects."""
         return (image.float() / 255 - self.mean) / self.std
 
     def forward(self, batch: dict) -> dict:

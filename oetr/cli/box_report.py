@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from oetr.cli.common import MIN_LONG_SIDE, CommandError
+from oetr.cli.common import CHECKPOINT_HELP, MIN_LONG_SIDE, CommandError
 from oetr.data.images import MAX_LONG_SIDE
 
 MAX_PICTURES = 64  # pairs drawn in pairs.png: rows of 244 px, a sheet of at most 15,616 px
@@ -16,7 +16,7 @@ def add_box_report(subparsers) -> None:
         help="box accuracy of a checkpoint on held-out shards, against the trivial baselines",
         description="Box-accuracy report of a trained checkpoint on held-out shards, against the trivial baseline.",
     )
-    p.add_argument("--checkpoint", required=True, help="an OETR or Lightning checkpoint")
+    p.add_argument("--checkpoint", required=True, help=CHECKPOINT_HELP)
     p.add_argument(
         "--reference",
         help="a second network to show beside it (at its own long side): a checkpoint, or 'shipped' for the "

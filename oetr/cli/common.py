@@ -20,6 +20,7 @@ from oetr.model import OETR
 from oetr.utils.settings_flags import GUIDANCE, MATCHING, add_setting_flags, argument_group, flag_values
 
 MIN_LONG_SIDE = 32  # px: the coarsest network stride
+CHECKPOINT_HELP = "a checkpoint: the toolkit's, a Lightning one, or the official code's oetr.pth"
 CHECKED, ALWAYS = "checked", "always"
 GUIDANCE_POLICIES = (CHECKED, ALWAYS)  # --guidance: the per-pair decision, or the crops every time
 FIRST_PASS = "matches"  # the prefix of the first pass's flags: --matches-matcher, --matches-long-side
@@ -82,7 +83,7 @@ def add_guidance_options(p: argparse.ArgumentParser, settings: type[GuidanceSett
         "--checkpoint",
         type=Path,
         metavar="FILE",
-        help="the OETR checkpoint of --overlap model (default: the shipped lite model)",
+        help=f"--overlap model: {CHECKPOINT_HELP} (default: the shipped lite model)",
     )
     guidance.add_argument(
         "--guidance",

@@ -17,12 +17,13 @@
         [--max-pairs N] [--match-pictures N] [--cache DIR] [--overwrite] [--device D] [-q]
     oetr box-report --checkpoint C --shards SPEC [--split val] --out DIR [--reference C|shipped] [--long-side N]
         [--max-pairs N] [--pictures N]
+    oetr convert SOURCE OUT   # e.g. the official oetr.pth -> the toolkit's checkpoint format
 
 Each subcommand is a module of this folder (:mod:`oetr.cli.predict`, :mod:`oetr.cli.pairs`, :mod:`oetr.cli.match`,
-:mod:`oetr.cli.reconstruct`, :mod:`oetr.cli.evaluate`, :mod:`oetr.cli.box_report`) whose ``add_<name>(subparsers)``
-registers its arguments and its ``run(args) -> int``. A problem with the inputs ends in one line
-``error: ...`` on stderr and exit status 2; Ctrl-C in ``error: interrupted`` and status 130, SIGTERM alike
-(status 143).
+:mod:`oetr.cli.reconstruct`, :mod:`oetr.cli.evaluate`, :mod:`oetr.cli.box_report`, :mod:`oetr.cli.convert`)
+whose ``add_<name>(subparsers)`` registers its arguments and its ``run(args) -> int``. A problem with the inputs
+ends in one line ``error: ...`` on stderr and exit status 2; Ctrl-C in ``error: interrupted`` and status 130,
+SIGTERM alike (status 143).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import sys
 
 from oetr.cli.box_report import add_box_report
 from oetr.cli.common import CommandError
+from oetr.cli.convert import add_convert
 from oetr.cli.evaluate import add_evaluate
 from oetr.cli.match import add_match
 from oetr.cli.pairs import add_pairs
@@ -51,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_match(subparsers)
     add_reconstruct(subparsers)
     add_box_report(subparsers)
+    add_convert(subparsers)
     return parser
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oetr.cli.common import MIN_LONG_SIDE, CommandError, load_model
+from oetr.cli.common import CHECKPOINT_HELP, MIN_LONG_SIDE, CommandError, load_model
 from oetr.data.images import MAX_LONG_SIDE, read_image_file
 from oetr.hloc.pair_lists import (
     exhaustive_pairs,
@@ -76,7 +76,7 @@ def add_pairs(subparsers) -> None:
         "--checkpoint",
         type=Path,
         metavar="FILE",
-        help="--overlap-score: the OETR checkpoint (default: the shipped one)",
+        help=f"--overlap-score: {CHECKPOINT_HELP} (default: the shipped one)",
     )
     p.add_argument("--device", default="cpu", help="--overlap-score: torch device of the network (default cpu)")
     p.set_defaults(run=run_pairs)

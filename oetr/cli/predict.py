@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from oetr.cli.common import MIN_LONG_SIDE, CommandError, check_max_pixels, load_model
+from oetr.cli.common import CHECKPOINT_HELP, MIN_LONG_SIDE, CommandError, check_max_pixels, load_model
 from oetr.data.images import (
     DECODER_MAX_PIXELS,
     MAX_LONG_SIDE,
@@ -48,7 +48,7 @@ def _rgb_color(text: str) -> tuple[int, int, int]:
 
 def add_predict(subparsers) -> None:
     p = subparsers.add_parser("predict", help="estimate the overlap boxes of an image pair")
-    p.add_argument("--checkpoint", type=Path, help="an OETR checkpoint (.ckpt / .pt); default: the shipped lite model")
+    p.add_argument("--checkpoint", type=Path, help=f"{CHECKPOINT_HELP}; default: the shipped lite model")
     p.add_argument("image0", type=Path)
     p.add_argument("image1", type=Path)
     p.add_argument("--out", type=Path, help="draw the boxes into this image (PNG or JPEG)")

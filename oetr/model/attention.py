@@ -48,6 +48,11 @@ def split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
     return x.unflatten(-1, (heads, -1))
 
 
+def wide(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in float32, or as it is when it is wider (float64: tests of exact arithmetic)."""
+    return x if x.dtype == torch.float64 else x.float()
+
+
 def linear_attention(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -61,11 +66,11 @@ def linear_attention(
     Args:
         q: ``[B, N, H, D]``; k, v: ``[B, M, H, D]``; q_mask: ``[B, N]``; kv_mask: ``[B, M]`` (bool).
     Returns:
-        ``[B, N, H, D]`` float32, 0 at masked queries. Computed in float32 even under autocast: the
-        key sums run over thousands of cells and would lose their precision in bfloat16.
+        ``[B, N, H, D]`` float32 (float64 for float64 inputs), 0 at masked queries. Computed in float32 even under
+        autocast: the key sums run over thousands of cells and would lose their precision in bfloat16.
     """
     with torch.autocast(q.device.type, enabled=False):
-        q, k, v = F.elu(q.float()) + 1, F.elu(k.float()) + 1, v.float()
+        q, k, v = F.elu(wide(q)) + 1, F.elu(wide(k)) + 1, wide(v)
         if q_mask is not None:
             q = q * q_mask[:, :, None, None]
         if kv_mask is not None:
@@ -118,17 +123,18 @@ class AttentionLayer(nn.Module):
 
 
 class CorrelationEncoder(nn.Module):
-    """``num_layers`` x (self, cross) attention over the two images' tokens, then a LayerNorm.
+    """``num_layers`` x (self, cross) attention over the two images' tokens, then a LayerNorm (``final_norm``;
+    the official network has none).
 
     Cross-attention updates both images from each other's previous state (symmetric). Every layer
     has its own weights; the self layer and the cross layer of one step are shared by both images.
     """
 
-    def __init__(self, dim: int, heads: int, num_layers: int, mlp_ratio: int = 2):
+    def __init__(self, dim: int, heads: int, num_layers: int, mlp_ratio: int = 2, final_norm: bool = True):
         super().__init__()
         self.self_layers = nn.ModuleList(AttentionLayer(dim, heads, mlp_ratio) for _ in range(num_layers))
         self.cross_layers = nn.ModuleList(AttentionLayer(dim, heads, mlp_ratio) for _ in range(num_layers))
-        self.norm = nn.LayerNorm(dim)
+        self.norm = nn.LayerNorm(dim) if final_norm else nn.Identity()
         for p in self.parameters():
             if p.dim() > 1:
                 nn.init.xavier_uniform_(p)

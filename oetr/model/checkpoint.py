@@ -1,7 +1,8 @@
 """Checkpoint files: their format, read and written, and their contents into a network (the config checked,
 the weights checked and loaded).
 
-Checkpoints are ``torch.save``'d dicts ``{"oetr_config": dict, "state_dict": dict, ...}``:
+Checkpoints are ``torch.save``'d dicts ``{"oetr_config": dict, "state_dict": dict, ...}``, or the official code's
+state dict (``oetr.pth``: :mod:`oetr.model.official_weights`, read as the ``official`` preset's weights):
 ``oetr_config`` is :meth:`OETRConfig.to_dict` (JSON-able), ``state_dict`` the network's tensors,
 whose keys may carry a ``"model."`` prefix (a Lightning module holding the network as ``model``).
 ``torch.save`` writes them as zip archives of uncompressed entries; anything else is refused before
@@ -22,7 +23,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .config import OETRConfig
+from oetr.utils.files import replace_atomically
+
+from .config import OFFICIAL, PRESETS, OETRConfig
+from .official_weights import is_official_state_dict, toolkit_state_dict
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "oetr-lite.pt"  # see weights/MODEL_CARD.md
 # Numbers in a loadable network: 7.6x the paper's 26.4 M, 800 MB of float32. The config's bounds alone
@@ -41,8 +45,9 @@ class CheckpointError(ValueError):
 
 
 def write_checkpoint(path: str | Path, config: dict, state_dict: dict[str, torch.Tensor]) -> None:
-    """Write the checkpoint format of the module docstring."""
-    torch.save({"format": CHECKPOINT_FORMAT, "oetr_config": config, "state_dict": state_dict}, Path(path))
+    """Write the checkpoint format of the module docstring, whole or not at all (an earlier file stays)."""
+    checkpoint = {"format": CHECKPOINT_FORMAT, "oetr_config": config, "state_dict": state_dict}
+    replace_atomically(path, lambda file: torch.save(checkpoint, file))
 
 
 def read_checkpoint(path: str | Path, map_location="cpu") -> tuple[dict, dict[str, torch.Tensor]]:
@@ -63,6 +68,11 @@ def read_checkpoint(path: str | Path, map_location="cpu") -> tuple[dict, dict[st
     except Exception as e:  # pickle, zip and EOF errors alike mean "not a checkpoint"
         problem = "not a PyTorch checkpoint, or one holding more than tensors and plain data"
         raise CheckpointError(path, f"{problem} (torch.load with weights_only=True: {type(e).__name__})") from e
+    if isinstance(ckpt, dict) and is_official_state_dict(ckpt):
+        try:
+            return PRESETS[OFFICIAL].to_dict(), toolkit_state_dict(ckpt)
+        except ValueError as e:
+            raise CheckpointError(path, f"an official OETR state dict, but {e}") from e
     if not isinstance(ckpt, dict) or not isinstance(ckpt.get("oetr_config"), dict):
         found = sorted(map(str, ckpt)) if isinstance(ckpt, dict) else type(ckpt).__name__
         raise CheckpointError(path, f"not an OETR checkpoint (no 'oetr_config' dict; found {found})")
@@ -117,22 +127,25 @@ def check_weights(skeleton: nn.Module, state: dict[str, torch.Tensor], path: str
         )
     missing, unexpected = expected.keys() - state.keys(), state.keys() - expected.keys()
     if missing or unexpected:
+        named = getattr(state, "original", {})
+        missing, unexpected = {named.get(k, k) for k in missing}, {named.get(k, k) for k in unexpected}
         raise CheckpointError(
             path,
             f"weights do not fit the config (missing {sorted(missing)[:3]}, unexpected {sorted(unexpected)[:3]})",
         )
+    named = getattr(state, "original", {})  # keys renamed on reading: messages name the file's own
     for key, want in expected.items():
-        got = state[key]
+        got, name = state[key], named.get(key, key)
         if got.shape != want.shape:
             raise CheckpointError(
-                path, f"weights do not fit the config: {key} is {list(got.shape)}, the network's is {list(want.shape)}"
+                path, f"weights do not fit the config: {name} is {list(got.shape)}, the network's is {list(want.shape)}"
             )
         if got.layout != torch.strided or got.dtype.is_floating_point != want.dtype.is_floating_point:
             raise CheckpointError(
-                path, f"weights do not fit the config: {key} is a {got.layout} {got.dtype} tensor, not {want.dtype}"
+                path, f"weights do not fit the config: {name} is a {got.layout} {got.dtype} tensor, not {want.dtype}"
             )
         if got.dtype.is_floating_point and not bool(torch.isfinite(got).all()):
-            raise CheckpointError(path, f"weights hold NaN or infinite values ({key})")
+            raise CheckpointError(path, f"weights hold NaN or infinite values ({name})")
 
 
 def load_weights(model: nn.Module, state: dict[str, torch.Tensor], path: str | Path) -> None:

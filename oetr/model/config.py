@@ -14,6 +14,8 @@ from .trunks import TRUNKS
 
 RESNET = "resnet50"
 BACKBONES = (RESNET, *TRUNKS)
+TOOLKIT, OFFICIAL = "toolkit", "official"  # the architectures: this toolkit's, the official code's
+ARCHITECTURES = (TOOLKIT, OFFICIAL)
 
 # Inclusive bounds of every integer field (of each element, for the tuples). They reach well beyond the
 # presets (paper: width 64, blocks 3/4/6, dim 256, 8 heads, 4 + 2 layers, 1200 px) in both directions;
@@ -42,6 +44,8 @@ class OETRConfig:
     """Widths and depths of the network, and its inference resolution.
 
     Attributes:
+        architecture: ``"toolkit"`` (this toolkit's networks) or ``"official"`` (the official code's, to load its
+            weights: :mod:`oetr.model.official`; a ResNet-50 backbone without evidence or downsampling).
         backbone: ``"resnet50"`` (a ResNet trunk to layer3 of the two sizes below), ``"xfeat"`` or
             ``"efficientnet-lite0"`` (frozen pretrained stride-8 trunks, :mod:`oetr.model.trunks`).
         evidence: add the correspondence evidence maps (:mod:`oetr.model.evidence`) to the
@@ -61,6 +65,7 @@ class OETRConfig:
         long_side: long side in pixels that ``predict`` resizes images to.
     """
 
+    architecture: str = TOOLKIT
     backbone: str = RESNET
     evidence: bool = False
     downsample: bool = False
@@ -98,6 +103,10 @@ class OETRConfig:
 
     def __post_init__(self):
         """Types, :data:`INT_LIMITS` and the fields' relations; raises ValueError naming the field."""
+        if not isinstance(self.architecture, str) or self.architecture not in ARCHITECTURES:
+            raise ValueError(f"unknown architecture {self.architecture!r}; choose one of {', '.join(ARCHITECTURES)}")
+        if self.architecture == OFFICIAL and (self.backbone != RESNET or self.evidence or self.downsample):
+            raise ValueError("the official architecture has a resnet50 backbone, no evidence and no downsample")
         if not isinstance(self.backbone, str) or self.backbone not in BACKBONES:
             raise ValueError(f"unknown backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
         for name in BOOL_FIELDS:
@@ -175,4 +184,7 @@ PRESETS: dict[str, OETRConfig] = {
         head_groups=16,
         long_side=384,
     ),
+    # The official code's network (oetr.model.official), to load its trained weights: the paper's sizes, its
+    # decoder and heads, BatchNorm trained as there; predict resizes to its 640 x 640 square.
+    "official": OETRConfig(architecture=OFFICIAL, frozen_bn=False, long_side=640),
 }

@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 (the usual name)
 from torch import nn
 
-from .attention import qkv_projections, split_heads
+from .attention import qkv_projections, split_heads, wide
 from .padding import extent_mask, zero_outside
 
 
@@ -69,16 +69,17 @@ class QueryDecoder(nn.Module):
 
 
 class MaskedGroupNorm(nn.GroupNorm):
-    """GroupNorm with statistics over the valid cells only (parameters as ``nn.GroupNorm``); float32 output."""
+    """GroupNorm with statistics over the valid cells only (parameters as ``nn.GroupNorm``); float32 output
+    (float64 for float64 input)."""
 
     def forward(self, x: torch.Tensor, extent: torch.Tensor | None = None) -> torch.Tensor:
         b, c, h, w = x.shape
-        x = x.float().reshape(b, self.num_groups, c // self.num_groups, h, w)
+        x = wide(x).reshape(b, self.num_groups, c // self.num_groups, h, w)
         if extent is None:
             mean = x.mean(dim=(2, 3, 4), keepdim=True)
             var = x.var(dim=(2, 3, 4), unbiased=False, keepdim=True)
         else:
-            m = extent_mask(extent, h, w)[:, None, None].float()
+            m = extent_mask(extent, h, w)[:, None, None].to(x.dtype)
             count = m.sum(dim=(2, 3, 4), keepdim=True) * (c // self.num_groups)
             mean = (x * m).sum(dim=(2, 3, 4), keepdim=True) / count
             var = ((x - mean).square() * m).sum(dim=(2, 3, 4), keepdim=True) / count
@@ -127,10 +128,10 @@ class CenterHead(nn.Module):
             return prob @ cell_centers(h, w, self.stride, prob.device), prob.unflatten(1, (h, w))
 
 
-def cell_centers(h: int, w: int, stride: int, device=None) -> torch.Tensor:
-    """``[h * w, 2]`` float32 centres ``(x, y)``, in input pixels, of the cells of a grid (row-major)."""
+def cell_centers(h: int, w: int, stride: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """``[h * w, 2]`` centres ``(x, y)``, in input pixels, of the cells of a grid (row-major)."""
     ys, xs = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
-    return (torch.stack([xs, ys], dim=-1).reshape(-1, 2).float() + 0.5) * stride
+    return (torch.stack([xs, ys], dim=-1).reshape(-1, 2).to(dtype) + 0.5) * stride
 
 
 class BoxHead(nn.Module):

@@ -33,6 +33,7 @@ import torch
 from torch import nn
 
 from oetr.model import inference
+from oetr.model.inference import IMAGENET_MEAN, IMAGENET_STD
 
 from .attention import CorrelationEncoder, sine_positional_encoding
 from .backbone import ResNetTrunk, load_imagenet_weights
@@ -62,15 +63,16 @@ class OETR(nn.Module):
     ``[x0, y0, x1, y1]``.
     """
 
+    input_mean, input_std = IMAGENET_MEAN, IMAGENET_STD  # what forward's images are normalised with
+
+    def __new__(cls, conf: OETRConfig | str | dict = "paper"):
+        """The network of ``conf``'s architecture (:data:`NETWORKS`; ``official``:
+        :class:`~oetr.model.official.OfficialOETR`)."""
+        return super().__new__(NETWORKS.get(_config(conf).architecture, cls) if cls is OETR else cls)
+
     def __init__(self, conf: OETRConfig | str | dict = "paper"):
         super().__init__()
-        if isinstance(conf, str):
-            if conf not in PRESETS:
-                raise ValueError(f"unknown OETR preset {conf!r}; presets: {sorted(PRESETS)}")
-            conf = PRESETS[conf]
-        elif isinstance(conf, dict):
-            conf = OETRConfig.from_dict(conf)
-        self.conf = conf
+        self.conf = conf = _config(conf)
         if conf.backbone == RESNET:
             self.backbone = ResNetTrunk(conf.backbone_width, conf.backbone_blocks, conf.frozen_bn)
             backbone_stride = 16
@@ -327,6 +329,20 @@ class OETR(nn.Module):
         model = cls(conf)
         load_weights(model, state, path)
         return model.to(map_location).eval()
+
+
+# Architecture -> its network, for those built on OETR in modules of their own (they add themselves: this module
+# cannot import them, they import it).
+NETWORKS: dict[str, type[OETR]] = {}
+
+
+def _config(conf: OETRConfig | str | dict) -> OETRConfig:
+    """The config ``conf`` names: a preset's name, a dict (:meth:`OETRConfig.from_dict`) or a config."""
+    if isinstance(conf, str):
+        if conf not in PRESETS:
+            raise ValueError(f"unknown OETR preset {conf!r}; presets: {sorted(PRESETS)}")
+        return PRESETS[conf]
+    return OETRConfig.from_dict(conf) if isinstance(conf, dict) else conf
 
 
 def _layout_probe(module: nn.Module) -> torch.Tensor:

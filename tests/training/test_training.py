@@ -569,3 +569,20 @@ def test_loader_evidence_is_what_the_network_computes_itself(shards):
         computed = module({k: v for k, v in batch.items() if not k.startswith("evidence")})
     torch.testing.assert_close(given["box0"], computed["box0"])
     torch.testing.assert_close(given["box1"], computed["box1"])
+
+
+def test_the_official_weights_fine_tune(shards, tmp_path):
+    """``--model.model=official --model.init_weights=oetr.pth``: the official network starts from the official
+    file, is fed its own normalisation, and trains."""
+    from official_checkpoint import write_official_checkpoint
+
+    official = write_official_checkpoint(tmp_path / "oetr.pth")
+    module = OETRModule(model="official", init_weights=str(official))
+    for key, value in OETR.from_checkpoint(official).state_dict().items():
+        torch.testing.assert_close(module.model.state_dict()[key], value, rtol=0, atol=0)
+    assert module.mean.flatten().tolist() == pytest.approx([0.45] * 3)
+    extra = ["--model.model=official", f"--model.init_weights={official}", "--data.epoch_samples=2"]
+    extra += ["--data.batch_size=1", "--trainer.limit_val_batches=1"]
+    assert train_main(_fit_args(shards, tmp_path / "tuned", *extra)) == 0
+    tuned = OETR.from_checkpoint(tmp_path / "tuned" / "checkpoints" / "last.ckpt")
+    assert tuned.conf.architecture == "official"
