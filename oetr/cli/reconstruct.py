@@ -8,7 +8,7 @@ from pathlib import Path
 from oetr.cli.common import CommandError, add_max_pixels, check_max_pixels
 from oetr.data.images import MAX_PIXELS, image_file_size
 from oetr.hloc.io import list_images, list_pairs, read_colmap_keypoints, read_matches
-from oetr.hloc.match import FEATURES, MATCHES_FILE, check_outputs
+from oetr.hloc.match_outputs import FEATURES, MATCHES_FILE, check_outputs
 from oetr.hloc.pair_lists import check_name, read_pairs
 from oetr.sfm import ReconstructionSettings, reconstruct
 from oetr.sfm.camera_file import read_cameras

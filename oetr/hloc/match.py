@@ -43,14 +43,13 @@ from oetr.guidance.settings import GuidanceSettings
 from oetr.guidance.shared_keypoints import SharedKeypoints
 from oetr.hloc.io import PairIndices, write_features, write_matches
 from oetr.hloc.keypoint_pool import MERGE_RADIUS, FeaturePool
+from oetr.hloc.match_outputs import FEATURES, MATCHES_FILE, SUMMARY, output_set
 from oetr.hloc.pair_lists import PairsFile
 from oetr.matchers import Matcher
 from oetr.utils.files import file_digest, write_text_atomically
-from oetr.utils.output_set import OutputSet
 from oetr.utils.settings_flags import MATCHING, pixels_or_native, setting
 
 MATCH_MODES = (NONE, MODEL, MATCHES)  # overlap modes that need no ground truth
-FEATURES, MATCHES_FILE, SUMMARY = "features.h5", "matches.h5", "summary.json"
 ALL_PATHS = (PLAIN, FALLBACK_FEW_MATCHES, *CHECKED_PATHS)  # guided, plain and every fallback, in summary order
 IMAGE_CACHE = 8  # decoded images kept between pairs (sequential pairs reuse their neighbours)
 PER_IMAGE, PER_PAIR = "per-image", "per-pair"
@@ -216,7 +215,7 @@ def match_pairs(
     folder, out = Path(folder), Path(out)
     images = _Images(folder, pairs, settings.max_pixels)
     sizes = check_images(folder, pairs, images)
-    with _outputs(out) as outputs:  # held from the start: a second run into ``out`` is refused before matching
+    with output_set(out) as outputs:  # held from the start: a second run into ``out`` is refused before matching
         matched = _match_all(pairs, images, sizes, matcher, settings, sources or OverlapSources(), progress)
         features, pooled, per_pair, detected = matched
         outputs.write(FEATURES, lambda path: write_features(path, features))
@@ -230,35 +229,6 @@ def match_pairs(
         outputs.write(SUMMARY, lambda path: write_text_atomically(path, json.dumps(summary, indent=1) + "\n"))
         outputs.commit([FEATURES, MATCHES_FILE, SUMMARY])
     return summary
-
-
-def check_outputs(folder: Path) -> None:
-    """Refuse ``features.h5`` or ``matches.h5`` of ``folder`` that are not the files its ``summary.json`` was
-    written with (sizes and SHA-256 digests); folders without a summary, or with one of before the digests (hloc's,
-    older runs), are not checked.
-
-    Raises:
-        ValueError: naming the file that differs.
-    """
-    try:
-        outputs = json.loads((folder / SUMMARY).read_text()).get("outputs")
-    except (OSError, ValueError, AttributeError):
-        return
-    for name, recorded in (outputs if isinstance(outputs, dict) else {}).items():
-        if name in (FEATURES, MATCHES_FILE) and (folder / name).is_file() and file_digest(folder / name) != recorded:
-            raise ValueError(
-                f"{folder / name}: not the file {folder / SUMMARY} was written with (another run's?); "
-                f"run oetr match --out {folder} again"
-            )
-
-
-def _outputs(out: Path) -> OutputSet:
-    """The output set of ``out`` (:mod:`oetr.utils.output_set`), its folder made now."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ValueError(f"{out}: cannot create the output folder ({e.strerror or e})") from e
-    return OutputSet(out)
 
 
 def _match_all(pairs: PairsFile, images: _Images, sizes, matcher: Matcher, settings: MatchSettings, sources, progress):

@@ -188,3 +188,16 @@ PRESETS: dict[str, OETRConfig] = {
     # decoder and heads, BatchNorm trained as there; predict resizes to its 640 x 640 square.
     "official": OETRConfig(architecture=OFFICIAL, frozen_bn=False, long_side=640),
 }
+
+
+def named_config(conf: OETRConfig | str | dict) -> OETRConfig:
+    """The config ``conf`` names: a preset's name, a dict (:meth:`OETRConfig.from_dict`) or a config.
+
+    Raises:
+        ValueError: an unknown preset, or a dict :meth:`OETRConfig.from_dict` refuses.
+    """
+    if isinstance(conf, str):
+        if conf not in PRESETS:
+            raise ValueError(f"unknown OETR preset {conf!r}; presets: {sorted(PRESETS)}")
+        return PRESETS[conf]
+    return OETRConfig.from_dict(conf) if isinstance(conf, dict) else conf

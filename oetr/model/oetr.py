@@ -25,7 +25,9 @@ the loaders, which read best together.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from concurrent.futures import Future
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +48,7 @@ from .checkpoint import (
     read_checkpoint,
     write_checkpoint,
 )
-from .config import PRESETS, RESNET, OETRConfig
+from .config import RESNET, OETRConfig, named_config
 from .evidence import CELL, EVIDENCE_CHANNELS, MatchEvidence, evidence_thread
 from .heads import BoxHead, CenterHead, QueryDecoder, clip_to_image, sides_to_xyxy
 from .inputs import check_image, rgb_uint8
@@ -68,11 +70,11 @@ class OETR(nn.Module):
     def __new__(cls, conf: OETRConfig | str | dict = "paper"):
         """The network of ``conf``'s architecture (:data:`NETWORKS`; ``official``:
         :class:`~oetr.model.official.OfficialOETR`)."""
-        return super().__new__(NETWORKS.get(_config(conf).architecture, cls) if cls is OETR else cls)
+        return super().__new__(NETWORKS.get(named_config(conf).architecture, cls) if cls is OETR else cls)
 
     def __init__(self, conf: OETRConfig | str | dict = "paper"):
         super().__init__()
-        self.conf = conf = _config(conf)
+        self.conf = conf = named_config(conf)
         if conf.backbone == RESNET:
             self.backbone = ResNetTrunk(conf.backbone_width, conf.backbone_blocks, conf.frozen_bn)
             backbone_stride = 16
@@ -260,14 +262,9 @@ class OETR(nn.Module):
         """
         long_side = long_side or self.conf.long_side
         device = next(self.parameters()).device
-        if device.type == "cpu":
-            with torch.inference_mode(False):  # weights made here must stay usable for training
-                self._to_channels_last()
-            if threads is None and self.evidence is not None:
-                threads = 1
-        was_training = self.training
-        self.eval()
-        try:
+        if device.type == "cpu" and threads is None and self.evidence is not None:
+            threads = 1
+        with self._predicting():
             # The second image is resized in the evidence thread while this one resizes the first (OpenCV
             # releases the GIL): 8 ms each for 12-megapixel photos. Unpadded: a padded image gives exactly the
             # same boxes, and the masks would only cost time.
@@ -279,12 +276,24 @@ class OETR(nn.Module):
                 p0, p1 = (inference.prepare_rgb(*x, self.stride, pad=False) for x in (first, second.result()))
                 x0, x1 = p0.tensor[None].to(device), p1.tensor[None].to(device)
                 out = self._estimate(x0, x1, None, None, evidence, swapped=False)
-        finally:
-            self.train(was_training)
         return {
             "box0": p0.to_original(out["box0"][0].cpu().numpy()),
             "box1": p1.to_original(out["box1"][0].cpu().numpy()),
         }
+
+    @contextmanager
+    def _predicting(self) -> Iterator[None]:
+        """What every ``predict`` runs in: eval mode (the caller's mode restored after), and on a CPU the weights
+        channels-last (:meth:`_to_channels_last`)."""
+        if next(self.parameters()).device.type == "cpu":
+            with torch.inference_mode(False):  # weights made here must stay usable for training
+                self._to_channels_last()
+        was_training = self.training
+        self.eval()
+        try:
+            yield
+        finally:
+            self.train(was_training)
 
     def _to_channels_last(self) -> None:
         """Store the convolution weights channels-last (values unchanged), once: on a CPU the backbones
@@ -331,18 +340,8 @@ class OETR(nn.Module):
         return model.to(map_location).eval()
 
 
-# Architecture -> its network, for those built on OETR in modules of their own (they add themselves: this module
-# cannot import them, they import it).
+# Architecture -> the network built on OETR in a module of its own, which adds itself (it imports this module).
 NETWORKS: dict[str, type[OETR]] = {}
-
-
-def _config(conf: OETRConfig | str | dict) -> OETRConfig:
-    """The config ``conf`` names: a preset's name, a dict (:meth:`OETRConfig.from_dict`) or a config."""
-    if isinstance(conf, str):
-        if conf not in PRESETS:
-            raise ValueError(f"unknown OETR preset {conf!r}; presets: {sorted(PRESETS)}")
-        return PRESETS[conf]
-    return OETRConfig.from_dict(conf) if isinstance(conf, dict) else conf
 
 
 def _layout_probe(module: nn.Module) -> torch.Tensor:

@@ -43,7 +43,7 @@ from torch import nn
 
 from .attention import CorrelationEncoder, linear_attention, split_heads, wide
 from .backbone import ResNetTrunk
-from .config import OFFICIAL, PRESETS, OETRConfig
+from .config import OFFICIAL, OETRConfig, named_config
 from .heads import MaskedGroupNorm, cell_centers, clip_to_image, sides_to_xyxy
 from .inference import PreparedImage, check_network_size, resized_rgb, to_rgb, torch_threads
 from .inputs import check_image
@@ -231,18 +231,11 @@ class OfficialOETR(OETR):
             raise ValueError(f"resize must be official or long-side and network_color rgb or bgr, got {resize!r}")
         size = long_side or self.conf.long_side
         device = next(self.parameters()).device
-        if device.type == "cpu":
-            with torch.inference_mode(False):  # weights made here must stay usable for training
-                self._to_channels_last()
-        was_training = self.training
-        self.eval()
-        try:
+        with self._predicting():
             prepared = [official_input(x, size, color, resize, network_color) for x in (image0, image1)]
             with torch_threads(threads):
                 x0, x1 = (p.tensor[None].to(device) for p in prepared)
                 out = self._estimate(x0, x1, None, None, None, swapped=False)
-        finally:
-            self.train(was_training)
         return {f"box{i}": p.to_original(out[f"box{i}"][0].cpu().numpy()) for i, p in enumerate(prepared)}
 
 
@@ -270,10 +263,7 @@ def official_input(image: np.ndarray, size: int, color: str, resize: str, networ
 
 
 def _official_config(conf: OETRConfig | str | dict) -> OETRConfig:
-    if isinstance(conf, str):
-        conf = PRESETS[OFFICIAL] if conf == OFFICIAL else None
-    elif isinstance(conf, dict):
-        conf = OETRConfig.from_dict(conf)
-    if conf is None or conf.architecture != OFFICIAL:
+    conf = named_config(conf)
+    if conf.architecture != OFFICIAL:
         raise ValueError("the official network is made from the 'official' preset or a config of its architecture")
     return conf

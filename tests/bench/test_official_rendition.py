@@ -2,20 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
-
-BENCH = Path(__file__).resolve().parents[2] / "bench"
+from official_checkpoint import bench_module
 
 
 @pytest.fixture(scope="module")
 def official_oetr():
-    spec = importlib.util.spec_from_file_location("official_oetr", BENCH / "official_oetr.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = bench_module("official_oetr")
     return module
 
 
