@@ -8,6 +8,7 @@ load from torchvision's own ``resnet50-*.pth`` file. Nothing is ever downloaded.
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import torch
@@ -65,6 +66,11 @@ def _torchvision_resnet50() -> nn.Module | None:
     except Exception:  # absent, or built for another torch (fails at import with assorted errors)
         return None
     return resnet50(weights=None)
+
+
+BANDED_PIXELS = 1 << 20  # input pixels from which inference runs the stride-4 stages in bands (ResNetTrunk.banded)
+BANDS = 2
+BAND_HALO = 32  # px of the neighbouring bands each band reads: 4 stride-8 rows
 
 
 class ResNetTrunk(FoldsBatchNorms):
@@ -134,16 +140,47 @@ class ResNetTrunk(FoldsBatchNorms):
         return self.runner().run(x, extent)
 
     def run(self, x: torch.Tensor, extent: torch.Tensor | None = None):
-        """:meth:`forward` with these modules as they are."""
-        x = self.conv1(zero_outside(x, extent))
-        extent = strided_extent(extent, self.conv1)
-        # After the ReLU every value is >= 0, so zeros in the padding leave each max unchanged.
-        x = self.maxpool(zero_outside(self.relu(self.bn1(x)), extent))
-        extent = strided_extent(extent, self.maxpool)
-        for layer in (self.layer1, self.layer2, self.layer3):
-            for block in layer:
-                x, extent = bottleneck_forward(block, x, extent)
+        """:meth:`forward` with these modules as they are. Without gradients, a large unpadded input runs its
+        full-resolution part in bands (:meth:`banded`)."""
+        blocks = [*self.layer1, *self.layer2, *self.layer3]
+        early = len(self.layer1) + 1  # the stem, layer1 and layer2's first block: everything above stride 8
+        if extent is None and not torch.is_grad_enabled() and x.shape[-2] * x.shape[-1] >= BANDED_PIXELS:
+            x = self.banded(x, blocks[:early])
+        else:
+            x, extent = self._through(x, extent, blocks[:early])
+        return self._through(x, extent, blocks[early:], stem=False)
+
+    def _through(self, x, extent, blocks, stem: bool = True):
+        """The stem (with ``stem``), then ``blocks``: ``(x, extent)``."""
+        if stem:
+            x = self.conv1(zero_outside(x, extent))
+            extent = strided_extent(extent, self.conv1)
+            # After the ReLU every value is >= 0, so zeros in the padding leave each max unchanged.
+            x = self.maxpool(zero_outside(self.relu(self.bn1(x)), extent))
+            extent = strided_extent(extent, self.maxpool)
+        for block in blocks:
+            x, extent = bottleneck_forward(block, x, extent)
         return x, extent
+
+    def banded(self, x: torch.Tensor, blocks) -> torch.Tensor:
+        """The stem and ``blocks`` (to stride 8) on ``[B, 3, H, W]`` in :data:`BANDS` horizontal bands, each read
+        with :data:`BAND_HALO` rows of its neighbours: the same stride-8 map, with at most one band's stride-4
+        maps alive at a time (those hold the peak: at 1216x912, 71 MB each).
+
+        Exact: every layer here is local, and the rows a band's borders spoil (zero padding where the image goes
+        on) lie within its halo, which is cut off: the stem reaches 1 stride-4 row, layer1's 3x3 convolutions 3,
+        layer2's first one 1 more, 5 stride-4 rows in all, under the 4 stride-8 rows (32 px) of the halo; bands
+        start on multiples of 8 px, so their grids are the whole image's.
+        """
+        height = x.shape[-2]
+        rows = -(-height // 8)  # the stride-8 map's height: each stride-2 layer gives ceil(n / 2)
+        edges = [round(rows * k / BANDS) for k in range(BANDS + 1)]
+        bands = []
+        for top, bottom in itertools.pairwise(edges):
+            start, stop = max(0, 8 * top - BAND_HALO), min(height, 8 * bottom + BAND_HALO)
+            band, _ = self._through(x[..., start:stop, :], None, blocks)
+            bands.append(band[..., top - start // 8 : bottom - start // 8, :])
+        return torch.cat(bands, dim=-2)
 
     def conv_batchnorm_pairs(self) -> list[tuple[nn.Module, str, str]]:
         pairs = [(self, "conv1", "bn1")]

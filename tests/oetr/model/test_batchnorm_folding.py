@@ -150,3 +150,28 @@ def test_predict_gives_the_boxes_of_the_unfolded_network(preset):
     plain = model.predict(*images)
     for k in ("box0", "box1"):
         assert abs(folded[k] - plain[k]).max() < 1e-3
+
+
+@pytest.mark.parametrize("size", [(1024, 1024), (1030, 1025), (1100, 1000)])
+def test_large_inputs_run_in_bands_with_the_same_features(size):
+    """Without gradients, an input of BANDED_PIXELS or more runs its stride-4 stages in bands
+    (:meth:`ResNetTrunk.banded`): the same features (float rounding apart), any height, with or without folding."""
+    from oetr.model.backbone import BANDED_PIXELS
+
+    trunk = trunk_with_statistics()
+    x = torch.randn(1, 3, *size)
+    assert size[0] * size[1] >= BANDED_PIXELS
+    blocks = [*trunk.layer1, *trunk.layer2, *trunk.layer3]
+    with torch.no_grad():
+        whole, _ = trunk._through(x, None, blocks)
+        banded, extent = trunk(x)
+    assert extent is None
+    torch.testing.assert_close(banded, whole, rtol=1e-5, atol=1e-5)
+    calls = []
+    original = trunk.banded
+    trunk.banded = lambda *args: calls.append(1) or original(*args)
+    with torch.enable_grad():
+        trunk(x)  # with gradients (training): never banded
+    with torch.no_grad():
+        trunk(x)
+    assert calls == [1]

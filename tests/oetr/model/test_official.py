@@ -139,3 +139,30 @@ def test_every_command_takes_the_official_file(official_file, tmp_path, capsys):
     assert main(["convert", str(tmp_path / "other.pt"), str(tmp_path / "x.pt")]) == 2
     assert capsys.readouterr().err.startswith(f"error: {tmp_path / 'other.pt'}: not an OETR checkpoint")
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_match_and_evaluate_take_the_official_file(official_file, tmp_path, capsys):
+    """``oetr match --overlap model`` and ``oetr evaluate --overlap model`` with ``--checkpoint oetr.pth``."""
+    from matching_pairs import texture
+
+    from oetr.cli.main import main
+
+    tex = texture(np.random.default_rng(4), 700)
+    names = ["a.png", "b.png"]
+    cv2.imwrite(str(tmp_path / names[0]), tex[:480, :640])
+    cv2.imwrite(str(tmp_path / names[1]), tex[100:580, 60:700])
+    (tmp_path / "pairs.txt").write_text("a.png b.png\n")
+    args = ["match", "-q", "--images", str(tmp_path), "--pairs", str(tmp_path / "pairs.txt"), "--overlap", "model"]
+    assert main([*args, "--checkpoint", str(official_file), "--out", str(tmp_path / "m"), "--guidance", "always"]) == 0
+    summary = json.loads((tmp_path / "m" / "summary.json").read_text())
+    assert summary["settings"]["checkpoint"] == str(official_file)
+    k = np.eye(3)
+    k[:2] = [[500, 0, 320], [0, 500, 240]]
+    pose = np.eye(4)
+    pose[:3, 3] = [0.1, 0, 0]
+    line = " ".join(map(str, ["a.png", "b.png", 0, 0, *k.ravel(), *k.ravel(), *pose.ravel()]))
+    (tmp_path / "gt.txt").write_text(line + "\n")
+    args = ["evaluate", "-q", "--pairs", str(tmp_path / "gt.txt"), "--images", str(tmp_path), "--overlap", "model"]
+    assert main([*args, "--checkpoint", str(official_file), "--out", str(tmp_path / "e"), "--match-pictures", "0"]) == 0
+    report = json.loads((tmp_path / "e" / "report.json").read_text())
+    assert report["pairs"] == 1
