@@ -31,6 +31,9 @@ Where it still differs from the official code: the ResNet-50 is ours (:class:`oe
 the same modules and arithmetic as torchvision's, which this environment lacks), weights are random rather
 than ImageNet's, dropout (identity in eval) is left out, and the position frequencies follow the official
 expression (``-math.log(10000.0) / d_model // 2``, which Python reads as ``floor(-log(1e4) / 256 / 2) = -1``).
+
+Over 300 lines in one file, and on purpose: the forward and the memory walk that checks it (:class:`LiveTensors`,
+:func:`expected_peak`) follow the same official statements side by side, and split apart they would drift.
 """
 
 from __future__ import annotations

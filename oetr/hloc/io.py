@@ -36,7 +36,7 @@ COLMAP's convention, where ``(0, 0)`` is the top-left *corner* of the image. Thi
 COLMAP's convention, so :func:`write_features` subtracts 0.5 and :func:`read_colmap_keypoints`
 adds it back: files written here are read by hloc (and by :func:`read_keypoints`) exactly as its
 own, and a COLMAP database filled by hloc from them holds this package's keypoints. Writers and readers of both
-files share what they know of hloc's layout (names, dtypes, conventions) here, in one place.
+files share what they know of hloc's layout here, in one place (why it is not split into writers and readers).
 """
 
 from __future__ import annotations
