@@ -6,10 +6,12 @@
 With ``--model``, also what model-guided matching costs as ``oetr evaluate --overlap model`` and
 ``oetr match`` run it against plain matching: the default, checked guidance (plain matching first,
 the network's prediction and the crops only where plain matching verifies too few inliers, the
-better verified result kept), and ``--guidance always`` (prediction *plus* the crops for every
-pair), with the paths the check took; for each torch thread count of ``--model-threads``, on an
-idle machine and on a busy one (another process keeping one core busy, as a second job or a data
-loader would): the thread setting ``oetr evaluate`` uses is chosen from this table.
+better verified result kept; the crop that keeps plain's resolution matched on plain's keypoints,
+:mod:`oetr.guidance.plain_reuse`), the same check detecting every crop again (``detect``, as before that
+module), and ``--guidance always`` (prediction *plus* the crops for every pair), with the paths the check
+took; for each torch thread count of ``--model-threads``, on an idle machine and on a busy one (another
+process keeping one core busy, as a second job or a data loader would): the thread setting ``oetr evaluate``
+uses is chosen from this table.
 
 Pairs: views of freshly rendered synthetic scenes (in a temporary folder) and, when present, the
 real MegaDepth pair of ``../shared/data/megadepth_sample``; ground-truth boxes come from depth
@@ -42,6 +44,7 @@ from oetr.eval.pair_stream import Pair
 from oetr.eval.runner import EvaluationSettings
 from oetr.geometry.boxes import scale_ratio
 from oetr.geometry.cameras import PairGeometry
+from oetr.guidance.check import GuidanceCheck
 from oetr.guidance.guide import guide_pair
 from oetr.guidance.modes import GT, MODEL, NONE
 from oetr.matchers import make_matcher
@@ -152,39 +155,42 @@ def bench_model(model: OETR, matcher_name: str, pairs: list[Pair], long_side: in
                 repeats: int, threads: list[int]) -> None:  # fmt: skip
     """Plain matching vs model-guided matching as users run it, per thread count, idle and busy: the
     default, checked guidance (:func:`oetr.guidance.check.checked_match`: plain first, the network
-    and the crops only where plain matching verifies fewer than ``plain_enough`` inliers) and
-    ``--guidance always`` (prediction + crops for every pair), each one :func:`oetr.guidance.guide.guide_pair`."""
+    and the crops only where plain matching verifies fewer than ``plain_enough`` inliers), the same check
+    detecting every crop again, and ``--guidance always`` (prediction + crops for every pair), each one
+    :func:`oetr.guidance.guide.guide_pair`."""
     matcher = make_matcher(matcher_name, max_keypoints=max_keypoints)
     checked_settings = EvaluationSettings(long_side=long_side)  # the default check
-    always_settings = EvaluationSettings(long_side=long_side, check=None)
+    policies = {  # what is timed against plain matching
+        "checked": checked_settings,
+        "detect": EvaluationSettings(long_side=long_side, check=GuidanceCheck(reuse_plain=False)),
+        "always": EvaluationSettings(long_side=long_side, check=None),
+    }
     guide_pair(matcher, pairs[0].image0, pairs[0].image1, NONE, None, checked_settings)  # warm-up
     print(f"\n{matcher_name}: plain vs model-guided matching, seconds over {len(pairs)} pairs (ratios to plain)")
-    header = f"{'load':6s} {'threads':>7s} {'plain':>8s} {'checked':>8s} {'ratio':>6s} {'always':>8s} {'ratio':>6s}"
-    print(f"{header}  paths")
+    columns = "".join(f" {name:>8s} {'ratio':>6s}" for name in policies)
+    print(f"{'load':6s} {'threads':>7s} {'plain':>8s}{columns}  paths (checked)")
     for busy in (False, True):
         with busy_core(busy):
             for n in threads:
-                totals, paths = np.zeros(3), Counter()
+                totals, paths = Counter(), Counter()
                 for pair in pairs:
                     images = (pair.image0, pair.image1)
-                    plain, _ = best_time(partial(guide_pair, matcher, *images, NONE, None, checked_settings), repeats)
+                    seconds, _ = best_time(partial(guide_pair, matcher, *images, NONE, None, checked_settings), repeats)
+                    totals["plain"] += seconds
 
                     def predict(pair=pair, n=n):
                         boxes = model.predict(pair.image0, pair.image1, threads=n)
                         return boxes["box0"], boxes["box1"]
 
-                    checked, (result, _) = best_time(
-                        partial(guide_pair, matcher, *images, MODEL, predict, checked_settings), repeats
-                    )
-                    paths[result.path] += 1
-                    always, _ = best_time(
-                        partial(guide_pair, matcher, *images, MODEL, predict, always_settings), repeats
-                    )
-                    totals += (plain, checked, always)
-                taken = ", ".join(f"{path} {count}" for path, count in paths.most_common())
-                print(f"{'busy' if busy else 'idle':6s} {n:7d} {totals[0]:8.3f} {totals[1]:8.3f} "
-                      f"{totals[1] / totals[0]:6.2f} {totals[2]:8.3f} {totals[2] / totals[0]:6.2f}  {taken}",
-                      flush=True)  # fmt: skip
+                    for name, settings in policies.items():
+                        seconds, (result, _) = best_time(
+                            partial(guide_pair, matcher, *images, MODEL, predict, settings), repeats
+                        )
+                        totals[name] += seconds
+                        paths[result.path] += name == "checked"
+                taken = ", ".join(f"{path} {count}" for path, count in paths.most_common() if count)
+                ratios = "".join(f" {totals[name]:8.3f} {totals[name] / totals['plain']:6.2f}" for name in policies)
+                print(f"{'busy' if busy else 'idle':6s} {n:7d} {totals['plain']:8.3f}{ratios}  {taken}", flush=True)
 
 
 def main() -> None:

@@ -49,6 +49,7 @@ from oetr.guidance.matching import (
     plan_windows,
     whole_windows,
 )
+from oetr.guidance.plain_reuse import match_on_plain
 from oetr.matchers import Matcher, Matches
 from oetr.utils.settings_flags import GUIDANCE, setting
 
@@ -88,6 +89,9 @@ class GuidanceCheck:
         min_change: crops are matched only when they change the matcher's view of an image by more than
             this: a share of the image cut away, or a relative change of its resize ratio.
         threshold: RANSAC inlier threshold of the verification, pixels at the plain matching resolution.
+        grid: the verified inliers' coverage is counted in cells of a ``grid x grid`` division of each image.
+        reuse_plain: the crops are matched by :func:`oetr.guidance.plain_reuse.match_on_plain` (an image whose
+            crop keeps plain's resolution on plain's keypoints); ``False``: every crop detected again.
     """
 
     plain_enough: int = setting(
@@ -102,6 +106,7 @@ class GuidanceCheck:
     min_change: float = 0.1
     threshold: float = 2.0
     grid: int = 16
+    reuse_plain: bool = True
 
     def __post_init__(self):
         if self.plain_enough < 0 or self.min_gain < 0 or not 0 <= self.min_change < 1 or self.threshold <= 0:
@@ -174,7 +179,10 @@ def checked_match(
     if not check.changes(guided_windows, plain_windows):
         reason = f"the boxes cover the images (crops would change them by at most {check.min_change:g})"
         return result(FALLBACK_COVER, reason), boxes
-    guided = match_windows(matcher, image0, image1, guided_windows)
+    if check.reuse_plain:
+        guided = match_on_plain(matcher, image0, image1, guided_windows, plain, plain_windows)
+    else:
+        guided = match_windows(matcher, image0, image1, guided_windows)
     verified["guided"] = check.verify(guided, plain_windows)
     g, p = verified["guided"], verified["plain"]
     counts = f"guided {g.inliers} vs plain {p.inliers} verified inliers in {g.cells} vs {p.cells} grid cells"

@@ -86,6 +86,11 @@ class Window:
         interpolation = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
         return cv2.resize(crop, (self.out_width, self.out_height), interpolation=interpolation)
 
+    def holds(self, xy: np.ndarray) -> np.ndarray:
+        """``(N,)`` bool: which of ``(N, 2)`` original image pixels lie in the window's pixels."""
+        x, y = xy[:, 0], xy[:, 1]
+        return (x >= self.x0) & (x < self.x0 + self.width) & (y >= self.y0) & (y < self.y0 + self.height)
+
     def to_image(self, xy: np.ndarray) -> np.ndarray:
         """``(N, 2)`` window (resized) pixels -> original image pixels, both in COLMAP's convention."""
         return xy / self.scale + (self.x0, self.y0)

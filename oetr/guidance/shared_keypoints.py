@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -137,14 +137,8 @@ class SharedKeypoints:
         size = (image.shape[1], image.shape[0])
         features = self.level(name, image, window_level(window, size, self.long_side))
         xy = features.keypoints
-        inside = (
-            (xy[:, 0] >= window.x0)
-            & (xy[:, 0] < window.x0 + window.width)
-            & (xy[:, 1] >= window.y0)
-            & (xy[:, 1] < window.y0 + window.height)
-        )
         at_level = window.rescaled(features.factor)
-        index = np.flatnonzero(inside)
+        index = np.flatnonzero(window.holds(xy))
         budget = self.matcher.extractor.max_keypoints
         if features.scores is not None and len(index) > budget:  # the strongest, in detection order
             index = np.sort(index[np.argsort(-features.scores[index], kind="stable")[:budget]])
@@ -171,17 +165,4 @@ class PairOfImages:
         """Match the keypoints of each image's level inside its window; keypoints in image pixels."""
         f0, xy0, size0 = self.shared.select(self.name0, image0, windows[0])
         f1, xy1, size1 = self.shared.select(self.name1, image1, windows[1])
-        if len(f0.keypoints) and len(f1.keypoints):
-            matches, scores = self.shared.matcher.matcher(f0, f1, size0, size1)
-        else:
-            matches, scores = np.zeros((0, 2), np.int64), np.zeros(0)
-        return Matches(
-            xy0,
-            xy1,
-            np.asarray(matches, np.int64).reshape(-1, 2),
-            np.asarray(scores, np.float64),
-            f0.descriptors,
-            f1.descriptors,
-            f0.scores,
-            f1.scores,
-        )
+        return replace(self.shared.matcher.match_features(f0, f1, size0, size1), kpts0=xy0, kpts1=xy1)

@@ -105,19 +105,25 @@ class FeatureMatcher:
     settings: dict | None = None
 
     def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
-        f0, f1 = self.extractor(image0), self.extractor(image1)
         size0, size1 = (image0.shape[1], image0.shape[0]), (image1.shape[1], image1.shape[0])
-        if len(f0.keypoints) and len(f1.keypoints):
-            matches, scores = self.matcher(f0, f1, size0, size1)
+        return self.match_features(self.extractor(image0), self.extractor(image1), size0, size1)
+
+    def match_features(
+        self, features0: Features, features1: Features, size0: tuple[int, int], size1: tuple[int, int]
+    ) -> Matches:
+        """Match two images' features, already extracted; ``size`` is an image's ``(W, H)`` in the pixels of
+        its keypoints, which the result keeps (for the callers that map them back)."""
+        if len(features0.keypoints) and len(features1.keypoints):
+            matches, scores = self.matcher(features0, features1, size0, size1)
         else:
             matches, scores = np.zeros((0, 2), np.int64), np.zeros(0)
         return Matches(
-            f0.keypoints,
-            f1.keypoints,
-            matches.astype(np.int64),
-            scores.astype(np.float64),
-            f0.descriptors,
-            f1.descriptors,
-            f0.scores,
-            f1.scores,
+            features0.keypoints,
+            features1.keypoints,
+            np.asarray(matches, np.int64).reshape(-1, 2),
+            np.asarray(scores, np.float64),
+            features0.descriptors,
+            features1.descriptors,
+            features0.scores,
+            features1.scores,
         )
