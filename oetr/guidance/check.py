@@ -18,7 +18,9 @@ homography for a planar scene). So :func:`checked_match` decides per pair, plain
    :attr:`GuidanceCheck.min_gain` times the grid cells plain's cover (``guided``); else keep plain
    (``fallback-plain-verified-better``). Coverage, not count: crops enlarged to the matching
    resolution find more inliers in less of the scene, and a box that cuts the overlap in half can
-   verify as many inliers as the whole images, in half the cells.
+   verify as many inliers as the whole images, in half the cells. The crops are matched on what plain
+   matching found where they keep its resolution (:mod:`oetr.guidance.plain_reuse`: the image whose overlap is
+   the larger one is not detected again), so that the check costs little more than the guided pass alone.
 
 Both results are verified in the same units, pixels at the plain matching resolution, so the counts
 compare the same thing. :attr:`oetr.guidance.matching.PairMatches.reason` says in words why a path was taken,

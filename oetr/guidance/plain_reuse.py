@@ -3,22 +3,21 @@ resolution is matched on plain's keypoints instead of being detected again.
 
 :func:`oetr.guidance.check.checked_match` matches a pair plain first and its crops only where that is not enough.
 The crop of the image whose overlap is the larger one keeps plain's resize ratio
-(:func:`oetr.guidance.matching.plan_windows`), so detecting it again finds, inside the crop, what plain detection
-found there. Each image of the guided pass is therefore served as :mod:`oetr.guidance.shared_keypoints` serves a
-window, by resolution level (steps of :data:`~oetr.guidance.shared_keypoints.LEVEL_STEP`):
+(:func:`oetr.guidance.matching.plan_windows`: only the other one is enlarged), so detecting it again finds, inside
+the crop, what plain detection found there. So:
 
-* a window whose zoom over plain's window (:attr:`~oetr.guidance.matching.Window.scale`, averaged over both axes)
-  rounds to level 0, below ``sqrt(LEVEL_STEP)`` (about 1.19), is matched on **plain's keypoints inside it**
-  (``x0 <= x < x0 + width``, the same for ``y``), in window pixels at plain's resolution, with the window's size at
-  that resolution as the image size (as its crop would have been matched); their image coordinates are plain's,
-  to the bit;
-* a window enlarged further is cropped, resized and detected on its own, as before.
+* a window at plain's resolution (:func:`keeps_plain_resolution`: its size resized by plain's ratios is its output
+  size, to the pixel) is matched on **plain's keypoints inside it** (:meth:`~oetr.guidance.matching.Window.holds`),
+  in window pixels at plain's resolution, with the window's size at that resolution as the image size (as its crop
+  would have been matched); their image coordinates are plain's, to the bit;
+* any other window (enlarged, even slightly, or shrunk by the crops' long-side cap) is cropped, resized and
+  detected on its own, as before.
 
-What changes against detecting the level-0 crop: its keypoints are those plain matching's budget kept in the whole
+What changes against detecting that crop: its keypoints are those plain matching's budget kept in the whole
 image (a crop detected with the whole budget keeps weaker ones too), and none are lost or added along the crop's
 border. On hard pairs this saves one of the guided pass's two detections (``bench/guided.py``).
 
-Plain results read from a cache have no descriptors: the level-0 image is then detected again on its plain window,
+Plain results read from a cache have no descriptors: the image is then detected again on its plain window,
 which gives the same keypoints (detection is deterministic), so a result does not depend on where plain's came
 from. Matchers that are not a :class:`~oetr.matchers.FeatureMatcher` match the crops as before, and a
 :class:`~oetr.guidance.matching.WindowMatcher` shares keypoints itself.
@@ -26,19 +25,19 @@ from. Matchers that are not a :class:`~oetr.matchers.FeatureMatcher` match the c
 
 from __future__ import annotations
 
-import math
+from dataclasses import replace
 
 import numpy as np
 
 from oetr.guidance.matching import Window, WindowMatcher, match_windows
-from oetr.guidance.shared_keypoints import LEVEL_STEP
 from oetr.matchers import FeatureMatcher, Features, Matcher, Matches
 
 
 def keeps_plain_resolution(window: Window, plain: Window) -> bool:
-    """Whether guided ``window`` is served by the ``plain`` window's keypoints: its mean zoom over plain's rounds
-    to level 0 (module docstring)."""
-    return float(np.mean(window.scale / plain.scale)) < math.sqrt(LEVEL_STEP)
+    """Whether guided ``window`` shows its pixels at the ``plain`` window's resolution: resized by plain's
+    per-axis ratios, its pixels would make its output size, to the pixel (the rounding of either size)."""
+    planned = np.array([window.width, window.height]) * plain.scale
+    return bool(np.all(np.abs(planned - (window.out_width, window.out_height)) <= 1.0))
 
 
 def match_on_plain(
@@ -63,9 +62,7 @@ def match_on_plain(
             found_xy = windows[k].to_image(found.keypoints)
             sides.append((found, found_xy, (windows[k].out_width, windows[k].out_height)))
     (f0, xy0, size0), (f1, xy1, size1) = sides
-    m = matcher.match_features(f0, f1, size0, size1)
-    m.kpts0, m.kpts1 = xy0, xy1
-    return m
+    return replace(matcher.match_features(f0, f1, size0, size1), kpts0=xy0, kpts1=xy1)
 
 
 def _image_features(matches: Matches, k: int) -> Features | None:

@@ -14,12 +14,12 @@ from oetr.guidance.plain_reuse import keeps_plain_resolution, match_on_plain
 from oetr.matchers import FeatureMatcher, Matches, make_matcher
 
 
-def test_a_window_keeps_plain_resolution_below_level_one():
+def test_a_window_keeps_plain_resolution_to_the_pixel():
     plain = Window.whole(1280, 960, 640)  # shown at half size
-    assert keeps_plain_resolution(Window(100, 50, 400, 300, 200, 150), plain)  # a crop at plain's ratio
-    assert keeps_plain_resolution(Window(100, 50, 400, 300, 236, 177), plain)  # 1.18x: still level 0
-    assert not keeps_plain_resolution(Window(100, 50, 400, 300, 240, 180), plain)  # 1.2x: level 1
-    assert keeps_plain_resolution(Window(0, 0, 1280, 960, 448, 336), plain)  # shrunk by the long-side cap
+    assert keeps_plain_resolution(Window(100, 50, 401, 301, 200, 150), plain)  # plain's ratio, sizes rounded
+    assert keeps_plain_resolution(Window(0, 0, 1280, 960, 640, 480), plain)
+    assert not keeps_plain_resolution(Window(100, 50, 400, 300, 210, 158), plain)  # 1.05x
+    assert not keeps_plain_resolution(Window(0, 0, 1280, 960, 600, 450), plain)  # shrunk by the long-side cap
 
 
 def _grid_matcher() -> tuple[FeatureMatcher, GridExtractor, FirstMatches]:
