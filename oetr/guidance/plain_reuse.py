@@ -15,7 +15,9 @@ the crop, what plain detection found there. So:
 
 What changes against detecting that crop: its keypoints are those plain matching's budget kept in the whole
 image (a crop detected with the whole budget keeps weaker ones too), and none are lost or added along the crop's
-border. On hard pairs this saves one of the guided pass's two detections (``bench/guided.py``).
+border. On hard pairs this saves one of the guided pass's two detections (``bench/guided.py``); on the real dev
+sets the default gate's results are those of detecting both crops (``docs/benchmarks.md``, "Checked guidance's
+cost on hard pairs"), where serving slightly enlarged crops from plain's keypoints too changed them.
 
 Plain results read from a cache have no descriptors: the image is then detected again on its plain window,
 which gives the same keypoints (detection is deterministic), so a result does not depend on where plain's came
