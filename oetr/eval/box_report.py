@@ -38,6 +38,7 @@ from oetr.model import OETR
 from oetr.utils.drawing import draw_box, fit_height
 from oetr.utils.files import write_text_atomically
 from oetr.utils.output_set import OutputSet
+from oetr.utils.signals import raise_if_interrupted
 
 PICTURE = "pairs.png"
 
@@ -62,6 +63,7 @@ def predict_split(
     rows, skips = [], SkipLog("the shards of the report")
     first_pass = first_pass or MatchesOverlap()
     for decoded in tqdm(decoded_samples(urls, skips, depth=False), desc="predict", unit="pair"):
+        raise_if_interrupted()
         record, (image0, image1) = decoded.record, decoded.images
         boxes = finite(model.predict(image0, image1, color="rgb", long_side=long_side), names[0], record.key)
         matches = first_pass(image0, image1)

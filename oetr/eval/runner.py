@@ -70,6 +70,7 @@ from oetr.guidance.modes import (
 from oetr.matchers import Matcher
 from oetr.utils.files import write_text_atomically
 from oetr.utils.output_set import OutputSet
+from oetr.utils.signals import raise_if_interrupted
 
 PAIRS_FILE, REPORT, REPORT_MD = "pairs.jsonl", "report.json", "report.md"
 POSE_PLOT, PICTURES = "pose_error.png", "matches"
@@ -286,6 +287,7 @@ def _write_outcomes(bar, tally: _Tally, outputs: OutputSet, match_pictures: int)
     pictures.mkdir()
     with open(outputs.staged(PAIRS_FILE), "w") as lines:
         for item in bar:
+            raise_if_interrupted()
             if not isinstance(item, Skipped) and tally.pairs < match_pictures:
                 item = _drawable(item)
             if isinstance(item, Skipped):

@@ -48,6 +48,7 @@ from oetr.hloc.pair_lists import PairsFile
 from oetr.matchers import Matcher
 from oetr.utils.files import file_digest, write_text_atomically
 from oetr.utils.settings_flags import MATCHING, pixels_or_native, setting
+from oetr.utils.signals import raise_if_interrupted
 
 MATCH_MODES = (NONE, MODEL, MATCHES)  # overlap modes that need no ground truth
 ALL_PATHS = (PLAIN, FALLBACK_FEW_MATCHES, *CHECKED_PATHS)  # guided, plain and every fallback, in summary order
@@ -240,6 +241,7 @@ def _match_all(pairs: PairsFile, images: _Images, sizes, matcher: Matcher, setti
     pooled, per_pair = [], []
     detected: dict[str, int] = dict.fromkeys(sizes, 0)  # the most keypoints an image was matched with
     for pair in tqdm(pairs.pairs, desc="pairs", unit="pair", disable=not progress, smoothing=0.1):
+        raise_if_interrupted()
         pair_start = time.perf_counter()
         image0, image1 = images(pair.name0, pair.line), images(pair.name1, pair.line)
 

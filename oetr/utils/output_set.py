@@ -21,6 +21,7 @@ from pathlib import Path
 
 from oetr.utils.files import write_text_atomically
 from oetr.utils.folder_lock import FolderLock
+from oetr.utils.signals import raise_if_interrupted
 
 STAGING = ".staging"
 COMMIT = "COMMIT"  # in the staging folder: the outputs to move into place and those to remove
@@ -93,7 +94,9 @@ class OutputSet:
 
         Raises:
             FileNotFoundError: an output of ``names`` was not staged (nothing in ``out`` has changed then).
+            KeyboardInterrupt: a signal was received and swallowed (:func:`oetr.utils.signals.raise_if_interrupted`).
         """
+        raise_if_interrupted()  # a Ctrl-C that a finalizer swallowed still leaves ``out`` as it was
         names, remove = list(names), [r for r in remove if r not in names]
         if missing := [n for n in names if not self.staged(n).exists()]:
             raise FileNotFoundError(f"{self.staged(missing[0])}: an output to commit was never written")

@@ -1,6 +1,12 @@
 """SIGTERM handled as Ctrl-C: a command stopped by ``kill`` (a job scheduler, ``timeout``, a container
 stop) goes through the clean-up and the one line of an interrupted one, and exits with status 143.
 
+No interrupt is lost: Python drops an exception raised inside a finalizer (``__del__``, printed as "Exception
+ignored"), so a Ctrl-C or SIGTERM that lands while one runs (an HDF5 handle, a progress bar being freed) would let
+the command run on to the end and commit its outputs. Within :func:`sigterm_as_interrupt` both signals are
+recorded as well as raised, and :func:`raise_if_interrupted`, called between units of work and before outputs are
+committed, raises one that was swallowed.
+
 Native libraries install their own SIGTERM handlers: pycolmap (glog's failure handlers, which print a
 native stack dump) when it is imported, and ``ray.init`` (``sys.exit``), whose ``ray.shutdown`` then leaves
 the default (a silent death). :func:`sigterm_as_interrupt` imports pycolmap before installing ours, so
@@ -26,29 +32,56 @@ class Terminated(KeyboardInterrupt):
     exit_status = 128 + signal.SIGTERM
 
 
+class _Received:
+    """The signals received in the running :func:`sigterm_as_interrupt` block (numbers, in order)."""
+
+    def __init__(self) -> None:
+        self.signals: list[int] = []
+
+
+_RECEIVED = _Received()
+
+
 @contextmanager
 def sigterm_as_interrupt() -> Iterator[None]:
-    """Within the block, SIGTERM raises :class:`Terminated` in the main thread (a CLI's ``main`` runs its
-    command in it); the handler before it is put back after. A native library's blocking call that checks for
-    signals (Ray's ``ray.wait``) may catch the :class:`Terminated` raised inside it and raise a plain
-    ``KeyboardInterrupt`` of its own: after a SIGTERM, that leaves the block as :class:`Terminated` too."""
+    """Within the block, SIGTERM raises :class:`Terminated` and Ctrl-C ``KeyboardInterrupt`` in the main thread (a
+    CLI's ``main`` runs its command in it), each also recorded for :func:`raise_if_interrupted`; the handlers
+    before them are put back after. A native library's blocking call that checks for signals (Ray's ``ray.wait``)
+    may catch the :class:`Terminated` raised inside it and raise a plain ``KeyboardInterrupt`` of its own: after a
+    SIGTERM, that leaves the block as :class:`Terminated` too."""
     from oetr.utils.colmap import pycolmap  # noqa: F401  (installs glog's handlers: now, so that ours replaces them)
 
-    received = threading.Event()
+    def raise_interrupt(signum: int, frame) -> None:
+        _RECEIVED.signals.append(signum)
+        raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
 
-    def raise_terminated(signum: int, frame) -> None:
-        received.set()
-        raise Terminated
-
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous_int = signal.getsignal(signal.SIGINT)
+    _RECEIVED.signals.clear()
     with keeping_sigterm_handler():
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, raise_terminated)
+        if main_thread:
+            signal.signal(signal.SIGTERM, raise_interrupt)
+            signal.signal(signal.SIGINT, raise_interrupt)
         try:
             yield
         except KeyboardInterrupt as e:
-            if received.is_set() and not isinstance(e, Terminated):
+            if signal.SIGTERM in _RECEIVED.signals and not isinstance(e, Terminated):
                 raise Terminated from e
             raise
+        finally:
+            _RECEIVED.signals.clear()
+            if main_thread and previous_int is not None:
+                signal.signal(signal.SIGINT, previous_int)
+
+
+def raise_if_interrupted() -> None:
+    """Raise the interrupt of a signal received in the running :func:`sigterm_as_interrupt` block (:class:`Terminated`
+    after a SIGTERM, else ``KeyboardInterrupt``): one whose exception a finalizer swallowed. Nothing outside such a
+    block, nor before any signal; call it between units of work and before committing outputs."""
+    if signal.SIGTERM in _RECEIVED.signals:
+        raise Terminated
+    if _RECEIVED.signals:
+        raise KeyboardInterrupt
 
 
 def exit_status(interrupt: KeyboardInterrupt) -> int:

@@ -1,4 +1,4 @@
-"""SIGTERM as Ctrl-C within a command, the handlers before it put back after."""
+"""SIGTERM as Ctrl-C within a command, no interrupt lost in a finalizer, the handlers before it put back after."""
 
 from __future__ import annotations
 
@@ -9,10 +9,12 @@ import time
 
 import pytest
 
+from oetr.utils.output_set import OutputSet
 from oetr.utils.signals import (
     Terminated,
     exit_status,
     keeping_sigterm_handler,
+    raise_if_interrupted,
     release_interrupted,
     report_interrupt,
     sigterm_as_interrupt,
@@ -43,6 +45,42 @@ def test_sigterm_turned_into_a_plain_interrupt_by_a_library_still_leaves_as_term
     with pytest.raises(KeyboardInterrupt) as interrupt, sigterm_as_interrupt():
         raise KeyboardInterrupt  # Ctrl-C, no SIGTERM
     assert not isinstance(interrupt.value, Terminated) and exit_status(interrupt.value) == 130
+
+
+class SignalledWhileFreed:
+    """An object whose ``__del__`` receives ``signum``: Python drops the exception its handler raises there."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+
+    def __del__(self):
+        os.kill(os.getpid(), self.signum)
+        time.sleep(0.05)  # the handler runs (and raises) here
+
+
+@pytest.mark.parametrize(("signum", "status"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["INT", "TERM"])
+def test_an_interrupt_a_finalizer_swallowed_is_raised_at_the_next_check(monkeypatch, signum, status):
+    monkeypatch.setattr(sys, "unraisablehook", lambda unraisable: None)
+    before = signal.getsignal(signal.SIGINT)
+    raise_if_interrupted()  # outside a block, nothing
+    with pytest.raises(KeyboardInterrupt) as interrupt, sigterm_as_interrupt():
+        raise_if_interrupted()  # no signal yet
+        SignalledWhileFreed(signum)  # freed at once: the interrupt is raised in its __del__ and dropped
+        raise_if_interrupted()
+        pytest.fail("the interrupt was lost")
+    assert exit_status(interrupt.value) == status
+    assert signal.getsignal(signal.SIGINT) is before
+    raise_if_interrupted()  # the block's signals end with it
+
+
+def test_outputs_are_not_committed_after_a_swallowed_interrupt(tmp_path, monkeypatch):
+    monkeypatch.setattr(sys, "unraisablehook", lambda unraisable: None)
+    out = tmp_path / "out"
+    with pytest.raises(KeyboardInterrupt), sigterm_as_interrupt(), OutputSet(out) as outputs:
+        outputs.write("report.json", lambda path: path.write_text("{}"))
+        SignalledWhileFreed(signal.SIGINT)
+        outputs.commit(["report.json"])
+    assert not (out / "report.json").exists()
 
 
 def test_a_handler_replaced_within_the_block_is_put_back():
