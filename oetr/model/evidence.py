@@ -22,20 +22,16 @@ network sees them, so the result depends on the image content only, never on pad
 
 from __future__ import annotations
 
-import ctypes
 import functools
 import os
-import threading
-from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
 from oetr.geometry.two_view import verified_inliers
+from oetr.utils.blas import blas_on_one_thread
 
 EVIDENCE_CHANNELS = 6
 CELL = 8  # pixels of a grid cell (the stride-8 feature maps)
@@ -85,7 +81,7 @@ class MatchEvidence:
         """Verified matches of two ``(H, W)`` uint8 grey images: ``(K, 4)`` inlier keypoints ``(x, y, size,
         angle)`` of each (x, y in OpenCV's pixel-centre coordinates, angle in degrees), row k of one matching
         row k of the other; ``None`` when there are fewer than ``min_inliers``."""
-        with opencv_blas_on_one_thread():
+        with blas_on_one_thread():  # MAGSAC's fits and two_nearest's product: nothing left spinning
             return self._inliers(image0, image1)
 
     def _inliers(self, image0: np.ndarray, image1: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -167,55 +163,6 @@ def _splat(target: np.ndarray, mine: np.ndarray, other: np.ndarray, other_size: 
     for c in range(EVIDENCE_CHANNELS):
         sums = np.bincount(flat, weights=values[c], minlength=h * w)
         target[c] = (sums / np.maximum(count, 1)).reshape(h, w)
-
-
-@contextmanager
-def opencv_blas_on_one_thread() -> Iterator[None]:
-    """Run the block with OpenCV's own OpenBLAS on one thread (opencv-python ships one for its LAPACK and
-    ``cv2.gemm``: MAGSAC's fits and :func:`two_nearest` call it). Its worker threads spin after every call:
-    on 2 cores one of them took 60 ms of CPU per ``predict``, stolen from the evidence and the backbone.
-    The calls here are small, one thread is what they need; nothing changes where OpenCV has no OpenBLAS.
-    The setting is the process's: blocks running at once in several threads share it, the first one in sets
-    it and the last one out puts back what was there before."""
-    blas = _opencv_openblas()
-    if blas is None:
-        yield
-        return
-    with _BLAS_STATE.lock:
-        if _BLAS_STATE.inside == 0:
-            _BLAS_STATE.before = blas.openblas_get_num_threads()
-            blas.openblas_set_num_threads(1)
-        _BLAS_STATE.inside += 1
-    try:
-        yield
-    finally:
-        with _BLAS_STATE.lock:
-            _BLAS_STATE.inside -= 1
-            if _BLAS_STATE.inside == 0:
-                blas.openblas_set_num_threads(_BLAS_STATE.before)
-
-
-class _BlasState:
-    """How many :func:`opencv_blas_on_one_thread` blocks are running, and the thread count before the first."""
-
-    def __init__(self) -> None:
-        self.lock, self.inside, self.before = threading.Lock(), 0, 1
-
-
-_BLAS_STATE = _BlasState()
-
-
-@functools.cache
-def _opencv_openblas() -> ctypes.CDLL | None:
-    """The OpenBLAS that OpenCV loaded from its wheel's libraries folder (the loaded one: same path), or ``None``."""
-    for path in sorted(Path(cv2.__file__).resolve().parents[1].glob("opencv*.libs/libopenblas*.so*")):
-        try:
-            blas = ctypes.CDLL(str(path))
-            blas.openblas_get_num_threads.restype = ctypes.c_int
-            return blas
-        except (OSError, AttributeError):
-            continue
-    return None
 
 
 @functools.cache

@@ -19,6 +19,7 @@ from oetr.matchers import (
     make_matcher,
     mutual_nearest_neighbours,
 )
+from oetr.matchers.nearest import column_argmin
 from oetr.utils.wheels import wheel_weights
 
 
@@ -50,6 +51,23 @@ def test_mutual_nearest_neighbours_hand_computed():
     np.testing.assert_allclose(scores, [-1.9, -0.5, -0.9])
     matches, _ = mutual_nearest_neighbours(distances, ratio=0.8)
     np.testing.assert_array_equal(matches, [[2, 2], [3, 0]])
+
+
+@pytest.mark.parametrize("shape", [(1, 5), (7, 1), (40, 30), (300, 257)])
+def test_column_argmin_is_numpys_argmin_along_the_first_axis(shape):
+    """Ties (few distinct values), signed zeros and NaN included: the lowest row of each column's minimum."""
+    rng = np.random.default_rng(shape[0])
+    values = rng.integers(-3, 4, size=shape).astype(np.float32)  # many ties
+    values[rng.random(shape) < 0.1] = -0.0
+    for case in (values, rng.normal(size=shape).astype(np.float32), values.astype(np.float64)):
+        index, smallest = column_argmin(case)
+        np.testing.assert_array_equal(index, case.argmin(axis=0))
+        np.testing.assert_array_equal(smallest, case.min(axis=0))
+    with_nan = values.copy()
+    with_nan[rng.random(shape) < 0.2] = np.nan
+    index, smallest = column_argmin(with_nan)
+    np.testing.assert_array_equal(index, with_nan.argmin(axis=0))
+    np.testing.assert_array_equal(smallest, with_nan.min(axis=0))
 
 
 @pytest.mark.parametrize("ratio", [None, 0.8])

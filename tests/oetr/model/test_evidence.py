@@ -14,13 +14,7 @@ import torch
 from matching_pairs import zoom_pair
 
 from oetr.model import OETR
-from oetr.model.evidence import (
-    MatchEvidence,
-    _opencv_openblas,
-    keypoint_thread,
-    opencv_blas_on_one_thread,
-    two_nearest,
-)
+from oetr.model.evidence import MatchEvidence, keypoint_thread, two_nearest
 
 
 def test_concurrent_detection_gives_the_sequential_maps():
@@ -91,28 +85,3 @@ def test_two_nearest_is_bfmatchers_knn_match_to_the_bit(seed):
     assert len(d0) > 300
     for got, expected in zip(two_nearest(d0, d1), _knn_match(d0, d1), strict=True):
         np.testing.assert_array_equal(got, expected)
-
-
-def test_opencvs_blas_runs_on_one_thread_inside_the_block_only():
-    blas = _opencv_openblas()
-    if blas is None:
-        pytest.skip("this OpenCV has no OpenBLAS of its own")
-    before = blas.openblas_get_num_threads()
-    with opencv_blas_on_one_thread():
-        assert blas.openblas_get_num_threads() == 1
-    assert blas.openblas_get_num_threads() == before
-
-
-def test_overlapping_blocks_put_back_the_thread_count_of_before_the_first():
-    """Two threads' blocks, the first out before the second: neither leaves the other's one thread behind."""
-    blas = _opencv_openblas()
-    if blas is None:
-        pytest.skip("this OpenCV has no OpenBLAS of its own")
-    before = blas.openblas_get_num_threads()
-    first, second = opencv_blas_on_one_thread(), opencv_blas_on_one_thread()
-    first.__enter__()
-    second.__enter__()
-    first.__exit__(None, None, None)
-    assert blas.openblas_get_num_threads() == 1  # the second block is still running
-    second.__exit__(None, None, None)
-    assert blas.openblas_get_num_threads() == before
