@@ -5,7 +5,8 @@ No interrupt is lost: Python drops an exception raised inside a finalizer (``__d
 ignored"), so a Ctrl-C or SIGTERM that lands while one runs (an HDF5 handle, a progress bar being freed) would let
 the command run on to the end and commit its outputs. Within :func:`sigterm_as_interrupt` both signals are
 recorded as well as raised, and :func:`raise_if_interrupted`, called between units of work and before outputs are
-committed, raises one that was swallowed.
+committed, raises one that was swallowed; Python's "Exception ignored" report of it is not printed (the command's
+one line says it), while any other exception a finalizer drops is reported as before.
 
 Native libraries install their own SIGTERM handlers: pycolmap (glog's failure handlers, which print a
 native stack dump) when it is imported, and ``ray.init`` (``sys.exit``), whose ``ray.shutdown`` then leaves
@@ -55,6 +56,13 @@ def sigterm_as_interrupt() -> Iterator[None]:
         _RECEIVED.signals.append(signum)
         raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
 
+    previous_hook = sys.unraisablehook
+
+    def report_unraisable(unraisable) -> None:
+        # An interrupt a finalizer (or a weakref callback, as the import system's) dropped: recorded, raised later.
+        if not (isinstance(unraisable.exc_value, KeyboardInterrupt) and _RECEIVED.signals):
+            previous_hook(unraisable)
+
     main_thread = threading.current_thread() is threading.main_thread()
     previous_int = signal.getsignal(signal.SIGINT)
     _RECEIVED.signals.clear()
@@ -62,6 +70,7 @@ def sigterm_as_interrupt() -> Iterator[None]:
         if main_thread:
             signal.signal(signal.SIGTERM, raise_interrupt)
             signal.signal(signal.SIGINT, raise_interrupt)
+        sys.unraisablehook = report_unraisable
         try:
             yield
         except KeyboardInterrupt as e:
@@ -69,6 +78,7 @@ def sigterm_as_interrupt() -> Iterator[None]:
                 raise Terminated from e
             raise
         finally:
+            sys.unraisablehook = previous_hook
             _RECEIVED.signals.clear()
             if main_thread and previous_int is not None:
                 signal.signal(signal.SIGINT, previous_int)

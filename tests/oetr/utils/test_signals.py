@@ -73,6 +73,26 @@ def test_an_interrupt_a_finalizer_swallowed_is_raised_at_the_next_check(monkeypa
     raise_if_interrupted()  # the block's signals end with it
 
 
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["INT", "TERM"])
+def test_a_swallowed_interrupt_is_not_reported_but_other_dropped_errors_are(monkeypatch, signum):
+    """Python's "Exception ignored" report of the interrupt a finalizer dropped is not printed (the command's one
+    line says it); another error a finalizer drops is still reported, and the hook of before is back after."""
+    reported = []
+    monkeypatch.setattr(sys, "unraisablehook", reported.append)
+    hook = sys.unraisablehook
+    with pytest.raises(KeyboardInterrupt), sigterm_as_interrupt():
+        FailsWhenFreed()
+        SignalledWhileFreed(signum)
+        raise_if_interrupted()
+    assert [type(r.exc_value) for r in reported] == [ValueError]
+    assert sys.unraisablehook is hook
+
+
+class FailsWhenFreed:
+    def __del__(self):
+        raise ValueError("a finalizer's own error")
+
+
 def test_outputs_are_not_committed_after_a_swallowed_interrupt(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "unraisablehook", lambda unraisable: None)
     out = tmp_path / "out"
